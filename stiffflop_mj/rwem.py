@@ -1,0 +1,307 @@
+"""Reward-weighted EM policy search with importance sampling (paper §3.2, Eq. 3), behind ask/tell.
+
+The search distribution N(mean, cov) over a flat parameter vector theta (P,) is re-estimated after every
+told rollout (once ``n_initial`` rollouts have been told) from the ``n_best`` best rollouts seen so far,
+weighted by their raw non-negative returns, plus a minimum exploration covariance Sigma_0 (``min_cov``):
+
+    mean <- sum_m R_m theta_m / sum_m R_m
+    cov  <- sum_m R_m (theta_m - c)(theta_m - c)^T / sum_m R_m + Sigma_0
+
+with c the *new* mean by default (``cov_around="new"``, the paper's Eq. 3) or the mean before the update
+(``cov_around="old"``, as PbDlib's code and PoWER do). Until ``n_initial`` rollouts are told, ``ask`` samples
+the initial distribution N(mean0, cov0) (PbDlib: 10 initial samples, then one per iteration).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import numpy as np
+
+__all__ = ["RewardWeightedEM", "rng_state_to_json", "rng_from_json"]
+
+_STATE_VERSION = 1
+
+
+def rng_state_to_json(rng: np.random.Generator) -> str:
+    """The bit-generator state of ``rng`` as a JSON string (no pickle)."""
+    return json.dumps(rng.bit_generator.state, default=lambda o: np.asarray(o).tolist())
+
+
+def rng_from_json(text: str) -> np.random.Generator:
+    """A Generator whose bit generator resumes exactly from ``rng_state_to_json`` output."""
+    state = json.loads(str(text))
+    name = state.get("bit_generator")
+    bitgen_cls = getattr(np.random, str(name), None)
+    if (
+        bitgen_cls is None
+        or not isinstance(bitgen_cls, type)
+        or not issubclass(bitgen_cls, np.random.BitGenerator)
+    ):
+        raise ValueError(f"unknown bit generator {name!r} in rng state")
+    bitgen = bitgen_cls()
+    reference = bitgen.state
+
+    def restore(value: Any, ref: Any) -> Any:
+        if isinstance(ref, dict):
+            return {k: restore(value[k], ref[k]) for k in ref}
+        if isinstance(ref, np.ndarray):
+            return np.asarray(value, dtype=ref.dtype)
+        return value
+
+    bitgen.state = restore(state, reference)
+    return np.random.Generator(bitgen)
+
+
+def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None or isinstance(rng, (int, np.integer)):
+        return np.random.default_rng(rng)
+    raise ValueError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
+
+
+def _spd(name: str, value: object, P: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a (P, P) symmetric positive definite matrix; returns it and its Cholesky factor."""
+    cov = np.array(value, dtype=float)
+    if cov.shape != (P, P):
+        raise ValueError(f"{name} must have shape ({P}, {P}), got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    if np.abs(cov - cov.T).max() > 1e-10 * max(1.0, float(np.abs(cov).max())):
+        raise ValueError(f"{name} must be symmetric")
+    cov = 0.5 * (cov + cov.T)
+    try:
+        chol = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{name} must be positive definite") from None
+    return cov, chol
+
+
+def _as_cov(name: str, value: object, P: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar s -> s I; vector (P,) -> diag; matrix (P, P) as is. Must be SPD."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = float(arr) * np.eye(P)
+    elif arr.ndim == 1:
+        if arr.shape != (P,):
+            raise ValueError(f"{name} as a vector of variances must have shape ({P},), got {arr.shape}")
+        arr = np.diag(arr)
+    return _spd(name, arr, P)
+
+
+class RewardWeightedEM:
+    """Reward-weighted EM (paper Eq. 3) with the M best rollouts so far as importance sampling.
+
+    mean0 (P,), cov0 (P, P) (or a scalar / (P,) variances): initial search distribution.
+    n_best: M, the number of best rollouts reused. min_cov: Sigma_0, scalar s (s I), (P,) or (P, P).
+    n_initial: rollouts sampled from the initial distribution before the first update.
+    cov_around: "new" (paper) or "old" (PbDlib, PoWER) mean for the covariance estimate.
+    Returns must be finite and >= 0. If the best returns sum to zero the distribution is kept unchanged.
+    """
+
+    def __init__(
+        self,
+        mean0: object,
+        cov0: object,
+        *,
+        n_best: int = 5,
+        min_cov: object = 0.1,
+        n_initial: int = 10,
+        cov_around: Literal["new", "old"] = "new",
+        rng: np.random.Generator | int | None = None,
+    ) -> None:
+        mean = np.array(mean0, dtype=float)
+        if mean.ndim != 1 or mean.size == 0:
+            raise ValueError(f"mean0 must be a non-empty 1-D array (P,), got shape {mean.shape}")
+        if not np.all(np.isfinite(mean)):
+            raise ValueError("mean0 contains NaN or infinite values")
+        P = mean.size
+        if isinstance(n_best, bool) or not isinstance(n_best, (int, np.integer)) or n_best < 1:
+            raise ValueError(f"n_best must be a positive integer, got {n_best!r}")
+        if isinstance(n_initial, bool) or not isinstance(n_initial, (int, np.integer)) or n_initial < 1:
+            raise ValueError(f"n_initial must be a positive integer, got {n_initial!r}")
+        if cov_around not in ("new", "old"):
+            raise ValueError(f"cov_around must be 'new' or 'old', got {cov_around!r}")
+        self._P = P
+        self._mean0 = mean
+        self._cov0, self._chol0 = _as_cov("cov0", cov0, P)
+        self._min_cov, _ = _as_cov("min_cov", min_cov, P)
+        self.n_best = int(n_best)
+        self.n_initial = int(n_initial)
+        self.cov_around: str = cov_around
+        self.rng = _as_rng(rng)
+        self._mean = mean.copy()
+        self._cov = self._cov0.copy()
+        self._chol = self._chol0.copy()
+        self._thetas: list[np.ndarray] = []
+        self._returns: list[float] = []
+        self._best: list[int] = []  # indices into history, best first (ties: earlier first)
+
+    # ----------------------------------------------------------------- ask / tell
+    @property
+    def n_params(self) -> int:
+        return self._P
+
+    def ask(self) -> np.ndarray:
+        """A new parameter vector theta (P,) sampled from the current search distribution."""
+        z = self.rng.standard_normal(self._P)
+        return self._mean + self._chol @ z
+
+    def tell(self, theta: object, ret: float) -> None:
+        """Report the return (finite, >= 0) of a rollout with parameters theta (P,)."""
+        th = np.array(theta, dtype=float)
+        if th.shape != (self._P,):
+            raise ValueError(f"theta must have shape ({self._P},), got {th.shape}")
+        if not np.all(np.isfinite(th)):
+            raise ValueError("theta contains NaN or infinite values")
+        try:
+            r = float(ret)
+        except (TypeError, ValueError):
+            raise ValueError(f"ret must be a real number, got {ret!r}") from None
+        if not np.isfinite(r):
+            raise ValueError(f"ret must be finite, got {r}")
+        if r < 0:
+            raise ValueError(f"ret must be non-negative (rewards are treated as likelihoods), got {r}")
+        n = len(self._returns)
+        self._thetas.append(th)
+        self._returns.append(r)
+        pos = len(self._best)
+        while pos > 0 and self._returns[self._best[pos - 1]] < r:
+            pos -= 1
+        if pos < self.n_best:
+            self._best.insert(pos, n)
+            del self._best[self.n_best :]
+        if n + 1 >= self.n_initial:
+            self._update()
+
+    def _update(self) -> None:
+        idx = self._best
+        R = np.array([self._returns[i] for i in idx])
+        total = R.sum()
+        if not total > 0:
+            return  # no information in the best rollouts: keep the current distribution
+        w = R / total
+        T = np.stack([self._thetas[i] for i in idx])
+        new_mean = w @ T
+        centre = new_mean if self.cov_around == "new" else self._mean
+        diff = T - centre
+        cov = (w * diff.T) @ diff + self._min_cov
+        cov = 0.5 * (cov + cov.T)
+        self._mean = new_mean
+        self._cov = cov
+        self._chol = np.linalg.cholesky(cov)
+
+    # ----------------------------------------------------------------- read-outs
+    @property
+    def mean(self) -> np.ndarray:
+        """Current search mean (P,)."""
+        return self._mean.copy()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Current search covariance (P, P)."""
+        return self._cov.copy()
+
+    @property
+    def min_cov(self) -> np.ndarray:
+        return self._min_cov.copy()
+
+    @property
+    def n_told(self) -> int:
+        return len(self._returns)
+
+    @property
+    def best(self) -> tuple[np.ndarray, float]:
+        """Best rollout so far: (theta (P,), return). Ties go to the earliest."""
+        if not self._best:
+            raise ValueError("no rollout has been told yet")
+        i = self._best[0]
+        return self._thetas[i].copy(), self._returns[i]
+
+    @property
+    def history(self) -> list[tuple[np.ndarray, float]]:
+        """All told rollouts in order: [(theta (P,), return), ...]."""
+        return [(t.copy(), r) for t, r in zip(self._thetas, self._returns, strict=True)]
+
+    @property
+    def thetas(self) -> np.ndarray:
+        """Told parameter vectors (n, P)."""
+        return np.array(self._thetas).reshape(-1, self._P)
+
+    @property
+    def returns(self) -> np.ndarray:
+        """Told returns (n,)."""
+        return np.array(self._returns, dtype=float)
+
+    # ----------------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume identically, as numpy arrays, ints and strings (npz / JSON friendly).
+
+        For JSON, convert arrays with ``.tolist()``; ``from_state_dict`` accepts lists, arrays, 0-d arrays.
+        """
+        return {
+            "version": _STATE_VERSION,
+            "mean0": self._mean0.copy(),
+            "cov0": self._cov0.copy(),
+            "min_cov": self._min_cov.copy(),
+            "n_best": self.n_best,
+            "n_initial": self.n_initial,
+            "cov_around": self.cov_around,
+            "mean": self._mean.copy(),
+            "cov": self._cov.copy(),
+            "thetas": self.thetas,
+            "returns": self.returns,
+            "rng_state": rng_state_to_json(self.rng),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any]) -> RewardWeightedEM:
+        """Rebuild from ``state_dict()`` output (also after a round trip through npz or JSON)."""
+        required = (
+            "mean0",
+            "cov0",
+            "min_cov",
+            "n_best",
+            "n_initial",
+            "cov_around",
+            "mean",
+            "cov",
+            "thetas",
+            "returns",
+            "rng_state",
+        )
+        missing = [k for k in required if k not in state]
+        if missing:
+            raise ValueError(f"state is missing {missing}")
+        version = int(np.asarray(state.get("version", _STATE_VERSION)))
+        if version != _STATE_VERSION:
+            raise ValueError(f"unsupported state version {version}")
+        obj = cls(
+            np.asarray(state["mean0"], dtype=float),
+            np.asarray(state["cov0"], dtype=float),
+            n_best=int(np.asarray(state["n_best"])),
+            min_cov=np.asarray(state["min_cov"], dtype=float),
+            n_initial=int(np.asarray(state["n_initial"])),
+            cov_around=str(np.asarray(state["cov_around"])),  # type: ignore[arg-type]
+            rng=rng_from_json(str(np.asarray(state["rng_state"]))),
+        )
+        P = obj._P
+        returns = np.asarray(state["returns"], dtype=float).reshape(-1)
+        thetas = np.asarray(state["thetas"], dtype=float).reshape(-1, P)
+        if thetas.shape[0] != returns.shape[0]:
+            raise ValueError(f"state has {thetas.shape[0]} thetas but {returns.shape[0]} returns")
+        if not (np.all(np.isfinite(returns)) and np.all(returns >= 0) and np.all(np.isfinite(thetas))):
+            raise ValueError("state history contains invalid thetas or returns")
+        obj._thetas = [t.copy() for t in thetas]
+        obj._returns = [float(r) for r in returns]
+        order = np.argsort(-returns, kind="stable")
+        obj._best = [int(i) for i in order[: obj.n_best]]
+        mean = np.asarray(state["mean"], dtype=float)
+        if mean.shape != (P,) or not np.all(np.isfinite(mean)):
+            raise ValueError(f"state mean must be a finite ({P},) array")
+        obj._mean = mean.copy()
+        obj._cov, obj._chol = _spd("state cov", state["cov"], P)
+        return obj

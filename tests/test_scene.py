@@ -1,0 +1,328 @@
+"""The surgical scene: loading and stepping, trocar geometry, organ plates, pulsation, generated XML."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import pytest
+
+from stiffflop_mj.arm_model import ArmParams
+from stiffflop_mj.scene import (
+    GENERATED_HEADER,
+    OrganParams,
+    PulsatingOrgan,
+    SceneParams,
+    _quiet_flex_warning,
+    build_scene_spec,
+    default_scene_path,
+    load_scene_model,
+    organ_names,
+    scene_xml,
+)
+
+G = 9.81
+
+
+def _compile(spec: mujoco.MjSpec) -> mujoco.MjModel:
+    with _quiet_flex_warning():
+        return spec.compile()
+
+
+def _data(model: mujoco.MjModel) -> mujoco.MjData:
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def _run(model: mujoco.MjModel, data: mujoco.MjData, seconds: float, hooks=()) -> None:
+    for _ in range(int(round(seconds / model.opt.timestep))):
+        for hook in hooks:
+            hook(model, data)
+        mujoco.mj_step(model, data)
+
+
+def _chamber_actuators(model: mujoco.MjModel) -> np.ndarray:
+    return np.array([i for i in range(model.nu) if "/chamber" in model.actuator(i).name])
+
+
+def _organ_mass(model: mujoco.MjModel, organ: str) -> float:
+    body = model.body(organ).id
+    return float(sum(model.body_mass[b] for b in range(model.nbody) if model.body_parentid[b] == body))
+
+
+@pytest.fixture(scope="module")
+def scene_model() -> mujoco.MjModel:
+    return load_scene_model()
+
+
+@pytest.mark.parametrize("n_segments", [1, 2, 3])
+@pytest.mark.parametrize("n_bodies", [5, 10])
+def test_scene_simulates_one_second_of_random_pressures(n_segments: int, n_bodies: int) -> None:
+    model = load_scene_model(ArmParams(n_segments=n_segments, n_bodies=n_bodies))
+    data = _data(model)
+    rng = np.random.default_rng(n_segments * 10 + n_bodies)
+    chambers = _chamber_actuators(model)
+    assert chambers.size == 3 * n_segments
+    hook = PulsatingOrgan(model, "balloon", seed=3)
+    insertion = model.actuator("insertion").id
+    steps_per_change = int(round(0.1 / model.opt.timestep))
+    for _ in range(10):
+        lo, hi = model.actuator_ctrlrange[chambers].T
+        data.ctrl[chambers] = rng.uniform(lo, hi)
+        data.ctrl[insertion] = rng.uniform(*model.actuator_ctrlrange[insertion])
+        for _ in range(steps_per_change):
+            hook(model, data)
+            mujoco.mj_step(model, data)
+    assert data.time == pytest.approx(1.0)
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
+
+
+def test_scene_contents(scene_model: mujoco.MjModel) -> None:
+    m = scene_model
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_DISCRETE
+    names = organ_names(SceneParams())
+    assert len(names) >= 2
+    for name in names:
+        f = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, name)
+        assert f >= 0 and m.body(name).id > 0
+        assert m.flex_dim[f] == 3 and m.flex_interp[f] == 1 and m.flex_nodenum[f] == 8  # trilinear
+        adr = m.flex_stiffnessadr[f]
+        assert np.abs(m.flex_stiffness[adr : adr + 24 * 24]).max() > 0  # elasticity is present
+        plate = "plate_" + name[len("organ_"):]
+        sensor = m.sensor(plate)
+        assert sensor.type[0] == mujoco.mjtSensor.mjSENS_TOUCH
+        assert m.site_bodyid[sensor.objid[0]] == m.body(plate).id
+    for cam in ("overview", "side", "tip"):
+        assert m.camera(cam).id >= 0
+    assert m.cam_bodyid[m.camera("tip").id] == m.site_bodyid[m.site("tip").id]
+    assert m.nlight >= 3
+    assert (m.vis.global_.offwidth, m.vis.global_.offheight) == SceneParams().offscreen_size_px
+    # The arm's collision geoms and the trocar staves collide with each other.
+    arm_geom = m.geom("seg1/disk1_collision").id
+    stave = m.geom("trocar_stave0").id
+    assert (m.geom_contype[arm_geom] & m.geom_conaffinity[stave]) or (
+        m.geom_contype[stave] & m.geom_conaffinity[arm_geom]
+    )
+    # The keyframe covers the organs' node dofs, at rest.
+    assert m.key_qpos.shape[1] == m.nq
+
+
+def test_insertion_slide_runs_along_the_trocar_axis() -> None:
+    sp = SceneParams()
+    arm = ArmParams(gravity=False)
+    model = load_scene_model(arm, sp)
+    data = _data(model)
+    axis, port = sp.port_axis, sp.port_center_m
+    ins = model.joint("insertion")
+    np.testing.assert_allclose(data.xaxis[ins.id], axis, atol=1e-12)
+    for depth in (0.0, 0.05, 0.1, 0.2):
+        data.qpos[ins.qposadr[0]] = depth
+        mujoco.mj_forward(model, data)
+        # At insertion 0 the tip is at the outer mouth of the cannula; it then advances along the axis.
+        expected = port + (depth - 0.5 * sp.trocar_length_m) * axis
+        np.testing.assert_allclose(data.site("tip").xpos, expected, atol=1e-9)
+        # The straight arm passes through the ring without touching it.
+        trocar = model.body("trocar").id
+        touching = [c for c in data.contact[: data.ncon] if trocar in (model.geom_bodyid[c.geom[0]],
+                                                                         model.geom_bodyid[c.geom[1]])]
+        assert not touching
+
+
+def test_trocar_ring_holds_the_arm_laterally() -> None:
+    sp = SceneParams()
+    model = load_scene_model(ArmParams(), sp)
+    data = _data(model)
+    depth = 0.12
+    data.ctrl[model.actuator("insertion").id] = depth
+    data.qpos[model.joint("insertion").qposadr[0]] = depth
+    tip_body = model.site_bodyid[model.site("tip").id]
+    data.xfrc_applied[tip_body, :3] = [0.0, 1.0, 0.0]  # push the tip sideways
+    _run(model, data, 0.6)
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    trocar = model.body("trocar").id
+    touching = [c for c in data.contact[: data.ncon] if trocar in (model.geom_bodyid[c.geom[0]],
+                                                                     model.geom_bodyid[c.geom[1]])]
+    assert touching, "the pushed arm should lean on the cannula"
+    # Disks inside the cannula stay within it (small contact penetration allowed).
+    rel = data.xpos[1:] - sp.port_center_m
+    along = rel @ sp.port_axis
+    radial = np.linalg.norm(rel - np.outer(along, sp.port_axis), axis=1)
+    disks = np.array([model.body(i).name.startswith("seg") for i in range(1, model.nbody)])
+    inside = disks & (np.abs(along) < 0.5 * sp.trocar_length_m)
+    assert inside.any()
+    radius = model.geom_size[model.geom("seg1/disk1_collision").id, 0]
+    limit = radius + sp.trocar_clearance_m
+    assert radial[inside].max() + radius < limit + 0.002
+
+
+def _scene_with_probe(above: str, gap_m: float = 0.004) -> tuple[mujoco.MjModel, float]:
+    sp = SceneParams()
+    organ = sp.organ(above)
+    spec = build_scene_spec(ArmParams(), sp)
+    top = sp.plate_thickness_m + 2 * organ.radii_m[2] + 2 * organ.vertex_radius_m
+    probe = spec.worldbody.add_body(name="probe", pos=[*organ.center_xy_m, top + 0.01 + gap_m])
+    probe.add_joint(name="probe", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], damping=2.0)
+    probe_mass = 0.01
+    probe.add_geom(name="probe", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0])
+    probe.mass, probe.inertia, probe.explicitinertial = probe_mass, [4e-7] * 3, True
+    for key in spec.keys:
+        key.qpos = [*key.qpos, 0.0]
+        key.qvel = [*key.qvel, 0.0]
+    return _compile(spec), probe_mass
+
+
+def test_plate_reads_organ_weight_then_a_push() -> None:
+    model, probe_mass = _scene_with_probe("liver")
+    data = _data(model)
+    data.qfrc_applied[model.joint("probe").dofadr[0]] = probe_mass * G  # hold the probe up
+    _run(model, data, 0.5)
+    rest = {o: float(data.sensor("plate_" + o).data[0]) for o in ("liver", "balloon")}
+    for organ, value in rest.items():  # oracle: each organ rests with its full weight on its plate
+        assert value == pytest.approx(_organ_mass(model, "organ_" + organ) * G, rel=0.03)
+    push_n = 1.5
+    data.qfrc_applied[model.joint("probe").dofadr[0]] = -push_n
+    _run(model, data, 0.6)
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    pushed = float(data.sensor("plate_liver").data[0])
+    # Static equilibrium: the plate carries the organ's weight plus the probe's push and weight.
+    assert pushed - rest["liver"] == pytest.approx(push_n + probe_mass * G, rel=0.05)
+    assert float(data.sensor("plate_balloon").data[0]) == pytest.approx(rest["balloon"], rel=0.03)
+
+
+def test_arm_inserted_onto_the_liver_loads_its_plate(scene_model: mujoco.MjModel) -> None:
+    m = scene_model
+    data = _data(m)
+    _run(m, data, 0.2)
+    rest = float(data.sensor("plate_liver").data[0])
+    insertion = m.actuator("insertion").id
+    for depth in np.linspace(0.0, 0.16, 50):  # insert slowly along the trocar axis, onto the liver
+        data.ctrl[insertion] = depth
+        _run(m, data, 0.01)
+    _run(m, data, 0.4)
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    liver = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "organ_liver")
+    arm_bodies = {i for i in range(m.nbody) if m.body(i).name.startswith("seg")}
+    arm_on_liver = [
+        c for c in data.contact[: data.ncon]
+        if liver in (int(c.flex[0]), int(c.flex[1]))
+        and any(g >= 0 and m.geom_bodyid[g] in arm_bodies for g in c.geom)
+    ]
+    assert arm_on_liver, "the inserted arm should press on the liver"
+    assert float(data.sensor("plate_liver").data[0]) > rest + 0.1
+
+
+def test_trilinear_interpolation_assumed_by_the_pulsation(scene_model: mujoco.MjModel) -> None:
+    m = scene_model
+    data = _data(m)
+    hook = PulsatingOrgan(m, "organ_balloon", seed=0)
+    nodes = data.xpos[hook._node_bodies]
+    np.testing.assert_allclose(hook._weights @ nodes, data.flexvert_xpos[hook._verts], atol=1e-12)
+
+
+def test_pressure_forces_are_the_gradient_of_p_times_volume(scene_model: mujoco.MjModel) -> None:
+    """Virtual work: sum_n F_n . dX_n = p dV for any small node displacement (central differences)."""
+    m = scene_model
+    data = _data(m)
+    hook = PulsatingOrgan(m, "balloon", seed=0)
+    p = 800.0
+    forces = hook.nodal_forces(data, p)
+    np.testing.assert_allclose(forces.sum(axis=0), 0.0, atol=1e-9 * np.abs(forces).max())
+    qadr = np.array([m.jnt_qposadr[m.body_jntadr[b] + i] for b in hook._node_bodies for i in range(3)])
+    rng = np.random.default_rng(0)
+    q0 = data.qpos.copy()
+    for _ in range(3):
+        dx = rng.normal(size=(8, 3)) * 1e-6
+        vols = []
+        for sign in (1.0, -1.0):
+            data.qpos[:] = q0
+            data.qpos[qadr] += sign * dx.ravel()
+            mujoco.mj_forward(m, data)
+            vols.append(hook.volume_m3(data))
+        assert float(np.sum(forces * dx)) == pytest.approx(p * (vols[0] - vols[1]) / 2, rel=1e-6)
+    data.qpos[:] = q0
+    mujoco.mj_forward(m, data)
+    hook(m, data)
+    np.testing.assert_allclose(data.xfrc_applied[hook._node_bodies, :3],
+                               hook.nodal_forces(data, hook.pressure_pa(data.time)))
+
+
+def test_pulsation_is_seeded_smooth_and_inflates(scene_model: mujoco.MjModel) -> None:
+    m = scene_model
+    t = np.linspace(0.0, 20.0, 2001)
+    a, b = PulsatingOrgan(m, "balloon", seed=7), PulsatingOrgan(m, "balloon", seed=7)
+    c = PulsatingOrgan(m, "balloon", seed=8)
+    pa = a.pressure_pa(t)
+    # Same seed, same signal, whatever order the times are asked in; another seed differs.
+    np.testing.assert_array_equal(pa, b.pressure_pa(t[::-1])[::-1])
+    assert np.abs(pa - c.pressure_pa(t)).max() > 0.2 * a.max_pressure_pa
+    assert pa.min() >= a.min_pressure_pa and pa.max() <= a.max_pressure_pa
+    assert pa.max() - pa.min() > 0.5 * (a.max_pressure_pa - a.min_pressure_pa)
+    assert np.abs(np.diff(pa)).max() < 0.1 * a.max_pressure_pa  # smooth at 10 ms sampling
+
+    def run(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        data = _data(m)
+        hook = PulsatingOrgan(m, "balloon", seed=seed)
+        vols, ps = [], []
+        for _ in range(30):
+            _run(m, data, 0.05, hooks=(hook,))
+            vols.append(hook.volume_m3(data))
+            ps.append(hook.pressure_pa(data.time))
+        assert [w.number for w in data.warning] == [0] * len(data.warning)
+        return data.qpos.copy(), np.array(vols), np.array(ps)
+
+    q1, v1, p1 = run(7)
+    q2, _, _ = run(7)
+    q3, _, _ = run(8)
+    np.testing.assert_allclose(q1, q2, rtol=0, atol=1e-12)
+    assert np.abs(q1 - q3).max() > 1e-4
+    # The organ's volume follows the pressure (inflating and deflating by several percent).
+    assert np.corrcoef(v1, p1)[0, 1] > 0.7
+    assert v1.max() / v1.min() > 1.05
+
+
+def test_committed_scene_xml_is_regenerated_identically() -> None:
+    committed = default_scene_path().read_text()
+    assert GENERATED_HEADER in committed.splitlines()[1]
+    assert scene_xml() == committed, "models/scene.xml is stale: run `python -m stiffflop_mj.scene`"
+
+
+def test_committed_scene_xml_loads_like_the_spec(scene_model: mujoco.MjModel) -> None:
+    with _quiet_flex_warning():
+        loaded = mujoco.MjModel.from_xml_path(str(default_scene_path()))
+    for attr in ("nq", "nv", "nu", "nbody", "ngeom", "nflex", "nflexvert", "nsensor", "ncam", "nlight"):
+        assert getattr(loaded, attr) == getattr(scene_model, attr), attr
+    np.testing.assert_allclose(loaded.body_pos, scene_model.body_pos, atol=1e-6)  # XML: 6 digits
+
+
+def test_bad_parameters_raise_value_error(scene_model: mujoco.MjModel) -> None:
+    with pytest.raises(ValueError, match="port_tilt_rad"):
+        SceneParams(port_tilt_rad=math.radians(80))
+    with pytest.raises(ValueError, match="cavity_height_m"):
+        SceneParams(cavity_height_m=-0.1)
+    with pytest.raises(ValueError, match="pulsating"):
+        SceneParams(pulsating="heart")
+    with pytest.raises(ValueError, match="organs"):
+        SceneParams(organs=(OrganParams("a", (0.0, 0.0), (0.02, 0.02, 0.02)),) * 2, pulsating=None)
+    with pytest.raises(ValueError, match="fit"):
+        SceneParams(organs=(OrganParams("a", (0.3, 0.0), (0.02, 0.02, 0.02)),), pulsating=None)
+    with pytest.raises(ValueError, match="count"):
+        OrganParams("a", (0.0, 0.0), (0.02, 0.02, 0.02), count=(4, 5, 5))
+    with pytest.raises(ValueError, match="radii_m"):
+        OrganParams("a", (0.0, 0.0), (0.02, -0.02, 0.02))
+    with pytest.raises(ValueError, match="poisson"):
+        OrganParams("a", (0.0, 0.0), (0.02, 0.02, 0.02), poisson=0.5)
+    with pytest.raises(ValueError, match="organ_name"):
+        PulsatingOrgan(scene_model, "spleen", seed=0)
+    with pytest.raises(ValueError, match="max_pressure_pa"):
+        PulsatingOrgan(scene_model, "balloon", seed=0, min_pressure_pa=10.0, max_pressure_pa=5.0)
+    with pytest.raises(ValueError, match="seed"):
+        PulsatingOrgan(scene_model, "balloon", seed=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="t:"):
+        PulsatingOrgan(scene_model, "balloon", seed=0).pressure_pa(-1.0)
+    with pytest.raises(ValueError, match="scene_params"):
+        build_scene_spec(ArmParams(), replace)  # type: ignore[arg-type]

@@ -122,8 +122,8 @@ class ArmParams:
             raise ValueError(
                 f"chamber_radius_m must be below the arm radius {self.diameter_m / 2}, "
                 f"got {self.chamber_radius_m}")
-        if self.max_bend_rad > 2 * math.pi:
-            raise ValueError(f"max_bend_rad must be <= 2 pi, got {self.max_bend_rad}")
+        if self.max_bend_rad > math.pi:
+            raise ValueError(f"max_bend_rad must be <= pi (the kinematics' limit), got {self.max_bend_rad}")
         if not (isinstance(self.jam_factor, int | float) and math.isfinite(self.jam_factor)
                 and self.jam_factor >= 1):
             raise ValueError(f"jam_factor must be a finite number >= 1, got {self.jam_factor!r}")

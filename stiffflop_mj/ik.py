@@ -1,0 +1,403 @@
+"""Inverse kinematics of the continuum arm: point IK, trajectory tracking (paper Eq. 6) and nullspace tasks.
+
+Trajectory tracking integrates ``dq = J^+ dW`` with closed-loop error feedback: at every sample the
+configuration is corrected towards the next task target with damped least squares, several times if
+asked. Secondary tasks are solved in the nullspace of the higher-priority ones (recursive nullspace
+projection), which for a mid-point task is exactly the paper's
+``q0(t) = integral (I - J^+ J) J^+(s) dP/dt``. After each update the link lengths and bends are clipped
+to the arm's limits, so every returned configuration is feasible.
+
+Tasks (highest priority first in the list you pass):
+
+* :class:`TipTask` — tip position, optionally with the tip axis along a direction (paper's W, 5-D).
+* :class:`PointTask` — a backbone point ``P(s)`` follows its own trajectory (mid-point control).
+* :class:`TrocarTask` — the backbone passes through a fixed port point (needs a base: ``with_base``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.kinematics import ContinuumArm, _tip_from_arc
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "IKDidNotConverge",
+    "PointTask",
+    "TipTask",
+    "TrackResult",
+    "TrocarTask",
+    "solve_position",
+    "track",
+]
+
+
+class IKDidNotConverge(RuntimeError):
+    """The IK could not bring the residual below the tolerance."""
+
+    def __init__(self, residual_m: float, iters: int) -> None:
+        super().__init__(f"IK did not converge: residual {residual_m:.3e} m after {iters} iterations")
+        self.residual_m = residual_m
+        self.iters = iters
+
+
+def _finite(x: ArrayLike, name: str, shape_tail: tuple[int, ...]) -> Array:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: expected a numeric array") from err
+    if a.shape[a.ndim - len(shape_tail) :] != shape_tail:
+        raise ValueError(f"{name}: expected trailing shape {shape_tail}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+def _dls(J: Array, damping: float, *, eps: float = 0.05, max_damping: float = 0.05) -> Array:
+    """Singularity-robust pseudo-inverse: (m, n) -> (n, m).
+
+    Damped least squares with a damping that grows as the smallest singular value falls below
+    ``eps`` (Maciejewski & Klein), so near-singular directions of a (projected) task Jacobian cannot
+    produce large steps. Jacobians here are dimensionless (m per m) and O(1).
+    """
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    smin = sv[-1] if sv.size else 0.0
+    lam2 = damping**2 + (max(0.0, 1.0 - (smin / eps) ** 2)) * max_damping**2
+    return (Vt.T * (sv / (sv * sv + lam2))) @ U.T
+
+
+def _tip_error(
+    arm: ContinuumArm, q: Array, target: Array, s: float | None, direction: Array | None
+) -> tuple[Array, Array]:
+    """Stacked error (target - current) and Jacobian for a point (+ optional tip axis) task."""
+    if direction is None:
+        p = arm.point(q, arm.n_links if s is None else s)
+        return target - p, arm.jacobian(q, s)
+    W = arm.task(q, direction)
+    J = arm.task_jacobian(q, direction)
+    e = np.concatenate([target - W[:3], -W[3:]])
+    return e, J
+
+
+def _arc_coords(arm: ContinuumArm, q: Array) -> Array:
+    """q -> x = [base..., (beta, alpha, L) per link], the coordinates in which the limits are boxes."""
+    Q = arm.links(q)
+    beta = arm.bends(q)
+    alpha = np.arctan2(Q[..., 1], Q[..., 0])
+    x = np.stack([beta, alpha, arm.lengths(q)], axis=-1).reshape(-1)
+    off = arm.dof - 3 * arm.n_links
+    return np.concatenate([q[:off], x])
+
+
+def _from_arc_coords(arm: ContinuumArm, x: Array) -> Array:
+    off = arm.dof - 3 * arm.n_links
+    arc = x[off:].reshape(arm.n_links, 3)
+    Q = _tip_from_arc(arc[:, 2], arc[:, 1], arc[:, 0])
+    return np.concatenate([x[:off], Q.reshape(-1)])
+
+
+def solve_position(
+    arm: ContinuumArm,
+    target: ArrayLike,
+    *,
+    s: float | None = None,
+    q0: ArrayLike | None = None,
+    direction: ArrayLike | None = None,
+    tol_m: float = 1e-6,
+    max_iters: int = 200,
+    n_restarts: int = 8,
+) -> Array:
+    """Feasible q placing P(s) (tip when s is None) at ``target`` (3,) [m], optionally with the tip axis
+    along ``direction`` (3,).
+
+    Bounded least squares (scipy's trust-region reflective) in arc coordinates (beta, alpha, L) per link,
+    where the length and bending limits are exact box bounds. Starts from ``q0`` (default: slightly bent
+    rest pose), then from up to ``n_restarts`` deterministic random feasible poses. The orientation
+    residual is weighted by the arm length (meters at the arm's scale). Raises IKDidNotConverge.
+    """
+    from scipy.optimize import least_squares
+
+    tgt = _finite(target, "target", (3,))
+    dirn = None if direction is None else _finite(direction, "direction", (3,))
+    if s is not None and not 0.0 <= float(s) <= arm.n_links:
+        raise ValueError(f"s: must lie in [0, {arm.n_links}], got {s}")
+    if max_iters < 1:
+        raise ValueError("max_iters: must be >= 1")
+    off = arm.dof - 3 * arm.n_links
+    L0 = arm.rest_length_m
+    lo = np.concatenate([np.full(off, -np.inf), np.tile([0.0, -np.inf, L0], arm.n_links)])
+    hi = np.concatenate(
+        [np.full(off, np.inf), np.tile([arm.max_bend_rad, np.inf, (1 + arm.max_elongation) * L0], arm.n_links)]
+    )
+
+    row_scale = np.ones(3 if dirn is None else 5)
+    row_scale[3:] = arm.length_m
+
+    def residual(x: Array) -> Array:
+        e, _ = _tip_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
+        return e * row_scale
+
+    def jac(x: Array) -> Array:
+        _, J = _tip_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
+        # chain rule through the arc coordinates: dQ/d(beta, alpha, L) per link by central differences
+        # of the closed-form map (cheap, no kinematics involved)
+        arc = x[off:].reshape(arm.n_links, 3)
+        dQdx = np.zeros((arm.n_links, 3, 3))
+        for c, h in enumerate((1e-7, 1e-7, 1e-7 * L0)):
+            dp, dm = arc.copy(), arc.copy()
+            dp[:, c] += h
+            dm[:, c] -= h
+            dQdx[:, :, c] = (
+                _tip_from_arc(dp[:, 2], dp[:, 1], dp[:, 0]) - _tip_from_arc(dm[:, 2], dm[:, 1], dm[:, 0])
+            ) / (2 * h)
+        Jx = J.copy()
+        for i in range(arm.n_links):
+            cols = slice(off + 3 * i, off + 3 * i + 3)
+            Jx[:, cols] = J[:, cols] @ dQdx[i]
+        return -Jx * row_scale[:, None]
+
+    rng = np.random.default_rng(0)
+    starts = []
+    if q0 is not None:
+        starts.append(_arc_coords(arm, arm.clip_to_limits(_finite(q0, "q0", (arm.dof,)))))
+    x_rest = _arc_coords(arm, arm.rest_q())
+    x_rest[off::3] = 0.1
+    x_rest[off + 2 :: 3] = L0 * (1 + 0.5 * arm.max_elongation)
+    starts.append(x_rest)
+    for _ in range(n_restarts):
+        x = x_rest.copy()
+        x[off::3] = rng.uniform(0.0, arm.max_bend_rad, arm.n_links)
+        x[off + 1 :: 3] = rng.uniform(-np.pi, np.pi, arm.n_links)
+        x[off + 2 :: 3] = rng.uniform(L0, (1 + arm.max_elongation) * L0, arm.n_links)
+        starts.append(x)
+    best_cost, evals = np.inf, 0
+    for x_start in starts:
+        x_start = np.clip(x_start, lo, hi)
+        sol = least_squares(
+            residual, x_start, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+            xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=max_iters,
+        )  # fmt: skip
+        evals += sol.nfev
+        cost = float(np.linalg.norm(sol.fun))
+        if cost < best_cost:
+            best_cost, best_x = cost, sol.x
+        if best_cost <= tol_m:
+            return arm.clip_to_limits(_from_arc_coords(arm, best_x))
+    raise IKDidNotConverge(best_cost, evals)
+
+
+# --------------------------------------------------------------------------------------------------
+# Trajectory tracking with prioritized nullspace tasks
+# --------------------------------------------------------------------------------------------------
+class Task(Protocol):
+    """A tracking task: error (target - current) and its Jacobian at sample n."""
+
+    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]: ...
+
+    def n_samples(self) -> int | None: ...
+
+
+@dataclass(frozen=True)
+class TipTask:
+    """The tip follows ``positions`` (T, 3) [m]; with ``directions`` (T, 3) or (3,) its axis too."""
+
+    positions: ArrayLike
+    directions: ArrayLike | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "positions", _finite(self.positions, "TipTask.positions", (3,)))
+        if np.ndim(self.positions) != 2:
+            raise ValueError("TipTask.positions: expected shape (T, 3)")
+        if self.directions is not None:
+            d = _finite(self.directions, "TipTask.directions", (3,))
+            d = np.broadcast_to(d, np.shape(self.positions)).copy()
+            if np.any(np.linalg.norm(d, axis=-1) <= 0):
+                raise ValueError("TipTask.directions: zero vector")
+            object.__setattr__(self, "directions", d / np.linalg.norm(d, axis=-1, keepdims=True))
+
+    def n_samples(self) -> int | None:
+        return len(self.positions)  # type: ignore[arg-type]
+
+    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
+        if self.directions is None:
+            return _tip_error(arm, q, self.positions[n], None, None)  # type: ignore[index]
+        e, J = _tip_error(arm, q, self.positions[n], None, self.directions[n])  # type: ignore[index]
+        # orientation rows in meters at the arm's scale, so one damping fits both
+        e[3:] *= arm.length_m
+        J[3:] *= arm.length_m
+        return e, J
+
+
+@dataclass(frozen=True)
+class PointTask:
+    """Backbone point P(s) (s in [0, K]; K/2 = mid-point) follows ``positions`` (T, 3) [m]."""
+
+    s: float
+    positions: ArrayLike
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "positions", _finite(self.positions, "PointTask.positions", (3,)))
+        if np.ndim(self.positions) != 2:
+            raise ValueError("PointTask.positions: expected shape (T, 3)")
+
+    def n_samples(self) -> int | None:
+        return len(self.positions)  # type: ignore[arg-type]
+
+    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
+        return _tip_error(arm, q, self.positions[n], self.s, None)  # type: ignore[index]
+
+
+@dataclass(frozen=True)
+class TrocarTask:
+    """The backbone passes through ``port_m`` (3,) [m]: the backbone point nearest to the port is kept on
+    it, which for an inserting base is a remote-centre-of-motion constraint (2-D, across the body)."""
+
+    port_m: ArrayLike
+    n_search: int = 64
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "port_m", _finite(self.port_m, "TrocarTask.port_m", (3,)))
+
+    def n_samples(self) -> int | None:
+        return None
+
+    def nearest_s(self, arm: ContinuumArm, q: Array) -> float:
+        """Arc coordinate s in [0, K] of the backbone point closest to the port."""
+        pts = arm.backbone(q, self.n_search)
+        port = np.asarray(self.port_m)
+        i = int(np.argmin(np.sum((pts - port) ** 2, axis=-1)))
+        K = arm.n_links
+        h = 1.0 / self.n_search
+        s = i * h
+        # refine by a few Newton steps on |P(s) - port|^2 with dP/ds by central differences
+        for _ in range(3):
+            lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, K)
+            t = (arm.point(q, hi) - arm.point(q, lo)) / (hi - lo)
+            ds = float(np.dot(port - arm.point(q, s), t) / max(np.dot(t, t), 1e-18))
+            s = float(np.clip(s + ds, max(s - h, 0.0), min(s + h, K)))
+        return s
+
+    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
+        s = self.nearest_s(arm, q)
+        lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, arm.n_links)
+        t = arm.point(q, hi) - arm.point(q, lo)
+        t = t / np.linalg.norm(t)
+        # two directions across the body at the port
+        a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(t, a)
+        basis = np.stack([a, b])
+        e = basis @ (np.asarray(self.port_m) - arm.point(q, s))
+        return e, basis @ arm.jacobian(q, s)
+
+
+def _limit_values(arm: ContinuumArm, q: Array) -> Array:
+    """(K, 3) signed limit margins per link: L - L0, Lmax - L, beta_max - beta (>= 0 when feasible)."""
+    L = arm.lengths(q)
+    L0 = arm.rest_length_m
+    return np.stack([L - L0, (1 + arm.max_elongation) * L0 - L, arm.max_bend_rad - arm.bends(q)], axis=-1)
+
+
+def _violated_limits(arm: ContinuumArm, q: Array) -> list[tuple[int, int]]:
+    margins = _limit_values(arm, q)
+    tol = 1e-12 * arm.rest_length_m
+    return [(int(i), int(k)) for i, k in zip(*np.nonzero(margins < -tol), strict=True)]
+
+
+def _limit_task(
+    arm: ContinuumArm, q: Array, active: list[tuple[int, int]], buffer: float = 1e-3
+) -> tuple[Array, Array]:
+    """Active limits as equality constraints that bring the margin to a small buffer inside the limit
+    (``buffer`` x L0, or x 1 rad), so the clip after the step rarely has anything left to do.
+    Jacobian by central differences."""
+    off = arm.dof - 3 * arm.n_links
+    h = 1e-7 * arm.rest_length_m
+    margins = _limit_values(arm, q)
+    e = np.empty(len(active))
+    J = np.zeros((len(active), arm.dof))
+    for row, (i, k) in enumerate(active):
+        e[row] = buffer * (1.0 if k == 2 else arm.rest_length_m) - margins[i, k]
+        for c in range(3):
+            col = off + 3 * i + c
+            qp, qm = q.copy(), q.copy()
+            qp[col] += h
+            qm[col] -= h
+            J[row, col] = (_limit_values(arm, qp)[i, k] - _limit_values(arm, qm)[i, k]) / (2 * h)
+    scale = np.where([k == 2 for _, k in active], arm.rest_length_m, 1.0)
+    return e * scale, J * scale[:, None]
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """q (T, dof) along the trajectory and the residual norm of each task at each sample (T, n_tasks)."""
+
+    q: Array
+    errors: Array = field(repr=False)
+
+
+def track(
+    arm: ContinuumArm,
+    q0: ArrayLike,
+    tasks: Sequence[Task],
+    *,
+    iters_per_step: int = 3,
+    damping: float = 1e-3,
+    max_step: float = 0.2,
+    posture_gain: float = 0.0,
+    q_posture: ArrayLike | None = None,
+) -> TrackResult:
+    """Follow the tasks' trajectories from ``q0`` (paper Eq. 6 with closed-loop error feedback).
+
+    ``tasks`` are in priority order; each is solved in the nullspace of the ones before it. At each of
+    the T samples, ``iters_per_step`` damped least-squares corrections move q towards the sample's
+    targets. ``max_step`` bounds a correction (in units of the rest length), ``posture_gain`` adds a
+    pull towards ``q_posture`` (default the rest configuration) in the remaining nullspace, which
+    keeps redundant configurations away from the limits. Returns feasible configurations.
+    """
+    if not tasks:
+        raise ValueError("tasks: give at least one task")
+    lengths = {t.n_samples() for t in tasks} - {None}
+    if len(lengths) != 1:
+        raise ValueError(f"tasks: trajectory tasks must share one number of samples, got {sorted(lengths)}")
+    T = lengths.pop()
+    if iters_per_step < 1:
+        raise ValueError("iters_per_step: must be >= 1")
+    q = arm.clip_to_limits(_finite(q0, "q0", (arm.dof,)))
+    posture = arm.rest_q() if q_posture is None else _finite(q_posture, "q_posture", (arm.dof,))
+    lam = damping * arm.length_m
+    step_cap = max_step * arm.rest_length_m
+    out = np.empty((T, arm.dof))
+    errs = np.empty((T, len(tasks)))
+    eye = np.eye(arm.dof)
+    for n in range(T):
+        for _ in range(iters_per_step):
+            active: list[tuple[int, int]] = []
+            for _attempt in range(1 + 2 * arm.n_links):
+                stack = [_limit_task(arm, q, active)] if active else []
+                stack += [task.error_jacobian(arm, q, n) for task in tasks]
+                dq = np.zeros(arm.dof)
+                N = eye
+                for e, J in stack:
+                    JN = J @ N
+                    pinv = _dls(JN, lam)
+                    dq = dq + pinv @ (e - J @ dq)
+                    N = N - pinv @ JN
+                if posture_gain > 0.0:
+                    dq = dq + N @ (posture_gain * (posture - q))
+                norm = np.linalg.norm(dq)
+                if norm > step_cap:
+                    dq *= step_cap / norm
+                new = [c for c in _violated_limits(arm, q + dq) if c not in active]
+                if not new:
+                    break
+                active += new
+            q = arm.clip_to_limits(q + dq)
+        out[n] = q
+        errs[n] = [np.linalg.norm(task.error_jacobian(arm, q, n)[0]) for task in tasks]
+    return TrackResult(q=out, errors=errs)

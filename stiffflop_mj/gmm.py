@@ -12,7 +12,6 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 __all__ = ["GMM", "NotFittedError", "select_n_components"]
 
@@ -239,6 +238,10 @@ class GMM:
         resp[np.arange(X.shape[0]), np.argmin(d2, axis=1)] = 1.0
         wtot = w.sum()
         data_cov = _weighted_cov(X, w) + self.reg_covar * np.eye(X.shape[1])
+        try:
+            np.linalg.cholesky(data_cov)
+        except np.linalg.LinAlgError:
+            raise ValueError("X is degenerate (its covariance is singular): use reg_covar > 0") from None
         priors, means, covs = self._m_step(X, w, resp)
         ll_prev = -np.inf
         converged = False
@@ -291,19 +294,21 @@ class GMM:
         bad = priors <= 1e-12
         prec_chol = np.empty_like(covs)
         hldp = np.zeros(K)
-        eye = np.eye(D)
-        for k in range(K):
-            if bad[k]:
-                continue
-            try:
-                L = np.linalg.cholesky(covs[k])
-            except np.linalg.LinAlgError:
-                bad[k] = True
-                continue
-            prec_chol[k] = solve_triangular(L, eye, lower=True).T
-            hldp[k] = -np.sum(np.log(np.diag(L)))
-        if not bad.any():
+        try:
+            if bad.any():
+                raise np.linalg.LinAlgError
+            prec_chol, hldp = _cholesky_factors(covs)
             return priors, means, covs, False, (prec_chol, hldp)
+        except np.linalg.LinAlgError:
+            for k in range(K):  # find the culprits one by one (rare path)
+                if bad[k]:
+                    continue
+                try:
+                    pc, hl = _cholesky_factors(covs[k : k + 1])
+                except np.linalg.LinAlgError:
+                    bad[k] = True
+                    continue
+                prec_chol[k], hldp[k] = pc[0], hl[0]
         priors, means, covs = priors.copy(), means.copy(), covs.copy()
         good = ~bad
         if good.any():
@@ -313,15 +318,14 @@ class GMM:
             score = np.zeros(X.shape[0])
         seed_cov = data_cov * (1.0 / K) ** (2.0 / D)
         seed_cov.flat[:: D + 1] += self.reg_covar
-        L = np.linalg.cholesky(seed_cov)
-        seed_pc = solve_triangular(L, eye, lower=True).T
+        seed_pc, seed_hl = _cholesky_factors(seed_cov[None])
         order = np.argsort(score, kind="stable")  # worst-explained samples first
         for j, k in enumerate(np.flatnonzero(bad)):
             means[k] = X[order[j % X.shape[0]]]
             covs[k] = seed_cov
             priors[k] = 1.0 / K
-            prec_chol[k] = seed_pc
-            hldp[k] = -np.sum(np.log(np.diag(L)))
+            prec_chol[k] = seed_pc[0]
+            hldp[k] = seed_hl[0]
         priors /= priors.sum()
         return priors, means, covs, True, (prec_chol, hldp)
 
@@ -562,12 +566,13 @@ def select_n_components(
     n_init: int = 3,
     reg_covar: float = 1e-6,
     max_iter: int = 200,
-    tol: float = 1e-6,
+    tol: float = 1e-4,
     return_scores: bool = False,
 ) -> GMM | tuple[GMM, dict[int, float]]:
     """Fit one GMM per candidate K and return the one with the lowest BIC (paper: number of phases).
 
-    Deterministic given ``rng``. With ``return_scores`` also returns {K: BIC}.
+    Deterministic given ``rng``. ``tol`` defaults to PbDlib's stopping rule (mean log-likelihood gain below
+    1e-4), ample for ranking BIC values. With ``return_scores`` also returns {K: BIC}.
     """
     X = _check_data(X)
     w = _check_weights(weights, X.shape[0])

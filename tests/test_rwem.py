@@ -1,0 +1,217 @@
+"""Reward-weighted EM (paper Eq. 3): the update rule, importance sampling, checkpointing, toy problems."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.rwem import RewardWeightedEM, rng_from_json, rng_state_to_json
+
+PEAK_2D = np.array([1.5, -1.0])
+
+
+def _gauss_reward(peak: np.ndarray, width: float):
+    def reward(theta: np.ndarray) -> float:
+        return float(np.exp(-0.5 * np.sum((theta - peak) ** 2) / width**2))
+
+    return reward
+
+
+def _run(es: RewardWeightedEM, reward, n: int) -> list[float]:
+    best = []
+    for _ in range(n):
+        theta = es.ask()
+        es.tell(theta, reward(theta))
+        best.append(es.best[1])
+    return best
+
+
+@pytest.mark.parametrize("cov_around", ["new", "old"])
+def test_2d_toy_reaches_the_peak_in_median_over_30_seeds(cov_around: str) -> None:
+    reward = _gauss_reward(PEAK_2D, 1.0)  # rewards in [0, 1], start 1.8 away from the peak
+    dist = []
+    for seed in range(30):
+        es = RewardWeightedEM(
+            np.zeros(2), np.eye(2), n_best=5, min_cov=0.1, n_initial=10, cov_around=cov_around, rng=seed
+        )
+        _run(es, reward, 10 + 150)  # 10 initial samples, then one per iteration for 150 iterations
+        dist.append(np.linalg.norm(es.mean - PEAK_2D))
+    assert np.median(dist) < 0.1
+
+
+def test_20d_toy_improves_monotonically_in_best_return() -> None:
+    P = 20
+    peak = np.linspace(-1.0, 1.5, P)
+    reward = _gauss_reward(peak, 3.0)
+    for seed in range(3):
+        es = RewardWeightedEM(np.zeros(P), np.eye(P), n_best=5, min_cov=0.1, n_initial=10, rng=seed)
+        best, mean_return = [], []
+        for i in range(10 + 150):
+            theta = es.ask()
+            es.tell(theta, reward(theta))
+            best.append(es.best[1])
+            if i % 30 == 9:
+                mean_return.append(reward(es.mean))
+        assert np.all(np.diff(best) >= 0)
+        assert best[-1] > best[9] + 0.3  # clearly better than the best initial sample
+        assert np.all(np.diff(mean_return) > 0)  # the search mean climbs too, checkpoint after checkpoint
+        assert mean_return[-1] > reward(np.zeros(P)) + 0.3
+
+
+def test_update_follows_eq3_on_the_best_rollouts() -> None:
+    rng = np.random.default_rng(0)
+    P, M = 3, 4
+    thetas = rng.normal(size=(9, P))
+    rets = rng.uniform(0.1, 2.0, size=9)
+    min_cov = np.diag([0.1, 0.2, 0.3])
+    for around in ("new", "old"):
+        es = RewardWeightedEM(np.ones(P), 2 * np.eye(P), n_best=M, min_cov=min_cov, n_initial=9, cov_around=around)
+        for th, r in zip(thetas[:8], rets[:8], strict=True):
+            es.tell(th, r)
+        np.testing.assert_array_equal(es.mean, np.ones(P))  # no update before n_initial rollouts
+        np.testing.assert_array_equal(es.cov, 2 * np.eye(P))
+        es.tell(thetas[8], rets[8])
+        best = np.argsort(-rets)[:M]
+        w = rets[best] / rets[best].sum()
+        mean = w @ thetas[best]
+        centre = mean if around == "new" else np.ones(P)
+        d = thetas[best] - centre
+        cov = np.einsum("m,mi,mj->ij", w, d, d) + min_cov
+        np.testing.assert_allclose(es.mean, mean, atol=1e-12)
+        np.testing.assert_allclose(es.cov, cov, atol=1e-12)
+        assert es.best[1] == rets.max()
+        np.testing.assert_array_equal(es.best[0], thetas[np.argmax(rets)])
+
+
+def test_rollouts_worse_than_the_best_m_do_not_move_the_distribution() -> None:
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), n_best=3, n_initial=3, rng=1)
+    for th, r in [([1, 0], 3.0), ([0, 1], 2.0), ([1, 1], 1.0)]:
+        es.tell(th, r)
+    mean, cov = es.mean, es.cov
+    es.tell([5.0, 5.0], 0.5)  # not among the 3 best: importance sampling ignores it
+    np.testing.assert_array_equal(es.mean, mean)
+    np.testing.assert_array_equal(es.cov, cov)
+    es.tell([5.0, 5.0], 10.0)
+    assert es.mean[0] > 3.0
+    assert len(es.history) == 5 and es.n_told == 5
+    np.testing.assert_array_equal(es.returns, [3.0, 2.0, 1.0, 0.5, 10.0])
+
+
+def test_initial_asks_sample_the_initial_distribution() -> None:
+    mean0 = np.array([1.0, -2.0, 0.5])
+    cov0 = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 0.5]])
+    es = RewardWeightedEM(mean0, cov0, n_initial=4, rng=np.random.default_rng(5))
+    ref = np.random.default_rng(5)
+    L = np.linalg.cholesky(cov0)
+    for _ in range(4):
+        th = es.ask()
+        np.testing.assert_allclose(th, mean0 + L @ ref.standard_normal(3), atol=1e-12)
+        es.tell(th, 1.0)
+    assert not np.allclose(es.mean, mean0)  # the 4th tell triggered the first update
+    # and the empirical distribution of many asks is N(mean0, cov0)
+    es = RewardWeightedEM(mean0, cov0, rng=2)
+    S = np.array([es.ask() for _ in range(20000)])
+    np.testing.assert_allclose(S.mean(0), mean0, atol=0.05)
+    np.testing.assert_allclose(np.cov(S.T), cov0, atol=0.06)
+
+
+def test_zero_returns_keep_the_distribution() -> None:
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), n_initial=2, min_cov=0.5, rng=0)
+    for _ in range(6):
+        with np.errstate(all="raise"):
+            es.tell(es.ask(), 0.0)
+    np.testing.assert_array_equal(es.mean, np.zeros(2))
+    np.testing.assert_array_equal(es.cov, np.eye(2))
+
+
+def test_invalid_returns_and_shapes_raise() -> None:
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), rng=0)
+    with pytest.raises(ValueError, match="non-negative"):
+        es.tell(np.zeros(2), -0.1)
+    with pytest.raises(ValueError, match="finite"):
+        es.tell(np.zeros(2), float("nan"))
+    with pytest.raises(ValueError, match="finite"):
+        es.tell(np.zeros(2), float("inf"))
+    with pytest.raises(ValueError, match="shape"):
+        es.tell(np.zeros(3), 1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        es.tell(np.array([np.nan, 0.0]), 1.0)
+    with pytest.raises(ValueError, match="no rollout"):
+        _ = es.best
+    with pytest.raises(ValueError, match="positive definite"):
+        RewardWeightedEM(np.zeros(2), -np.eye(2))
+    with pytest.raises(ValueError, match="min_cov"):
+        RewardWeightedEM(np.zeros(2), np.eye(2), min_cov=np.zeros(3))
+    with pytest.raises(ValueError, match="cov_around"):
+        RewardWeightedEM(np.zeros(2), np.eye(2), cov_around="mid")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_best"):
+        RewardWeightedEM(np.zeros(2), np.eye(2), n_best=0)
+    assert es.n_told == 0  # nothing was recorded by the failed tells
+
+
+def test_min_cov_forms() -> None:
+    for mc, expected in ((0.2, 0.2 * np.eye(2)), ([0.1, 0.3], np.diag([0.1, 0.3])), (np.eye(2), np.eye(2))):
+        np.testing.assert_array_equal(RewardWeightedEM(np.zeros(2), np.eye(2), min_cov=mc).min_cov, expected)
+
+
+def _roundtrip_npz(state: dict) -> dict:
+    buf = io.BytesIO()
+    np.savez(buf, **state)
+    buf.seek(0)
+    with np.load(buf, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def _roundtrip_json(state: dict) -> dict:
+    text = json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in state.items()})
+    return json.loads(text)
+
+
+@pytest.mark.parametrize("transport", [lambda s: s, _roundtrip_npz, _roundtrip_json], ids=["dict", "npz", "json"])
+def test_checkpoint_resume_continues_identically(transport) -> None:
+    reward = _gauss_reward(np.array([1.0, 2.0, -1.0]), 1.5)
+    es = RewardWeightedEM(np.zeros(3), np.eye(3), n_initial=5, cov_around="old", rng=42)
+    _run(es, reward, 12)  # checkpoint in the middle of the run
+    resumed = RewardWeightedEM.from_state_dict(transport(es.state_dict()))
+    np.testing.assert_array_equal(resumed.mean, es.mean)
+    assert resumed.best[1] == es.best[1]
+    _run(es, reward, 20)
+    _run(resumed, reward, 20)
+    np.testing.assert_array_equal(es.thetas, resumed.thetas)
+    np.testing.assert_array_equal(es.mean, resumed.mean)
+    np.testing.assert_array_equal(es.cov, resumed.cov)
+    assert resumed.cov_around == "old" and resumed.n_initial == 5
+
+
+def test_state_dict_is_pickle_free_and_validated() -> None:
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), rng=0)
+    state = es.state_dict()
+    assert all(isinstance(v, (np.ndarray, int, str)) for v in state.values())
+    json.loads(state["rng_state"])
+    bad = dict(state)
+    del bad["mean"]
+    with pytest.raises(ValueError, match="missing"):
+        RewardWeightedEM.from_state_dict(bad)
+
+
+def test_rng_json_round_trip_for_other_bit_generators() -> None:
+    for bitgen in (np.random.PCG64(3), np.random.Philox(3), np.random.MT19937(3), np.random.SFC64(3)):
+        g = np.random.Generator(bitgen)
+        g.standard_normal(5)
+        h = rng_from_json(rng_state_to_json(g))
+        np.testing.assert_array_equal(g.standard_normal(7), h.standard_normal(7))
+
+
+def test_no_global_random_state_and_determinism() -> None:
+    before = np.random.get_state()[1].copy()
+    reward = _gauss_reward(PEAK_2D, 1.0)
+    runs = []
+    for _ in range(2):
+        es = RewardWeightedEM(np.zeros(2), np.eye(2), rng=np.random.default_rng(9))
+        _run(es, reward, 30)
+        runs.append(es.thetas)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(np.random.get_state()[1], before)

@@ -27,8 +27,7 @@ def _import_cma() -> Any:
         import cma
     except ImportError as exc:
         raise CMAUnavailable(
-            "the CMA-ES baseline needs the optional 'cma' package: "
-            "pip install 'stiffflop-mj[cma]' (or pip install cma)"
+            "the CMA-ES baseline needs the optional 'cma' package: pip install 'stiffflop-mj[cma]' (or pip install cma)"
         ) from exc
     return cma
 
@@ -52,9 +51,7 @@ class CMAES:
         cma = _import_cma()
         mean = np.array(mean0, dtype=float)
         if mean.ndim != 1 or mean.size < 2 or not np.all(np.isfinite(mean)):
-            raise ValueError(
-                f"mean0 must be a finite 1-D array with at least 2 entries, got shape {mean.shape}"
-            )
+            raise ValueError(f"mean0 must be a finite 1-D array with at least 2 entries, got shape {mean.shape}")
         P = mean.size
         self._P = P
         self._mean0 = mean
@@ -140,9 +137,7 @@ class CMAES:
     @property
     def cov(self) -> np.ndarray:
         """Current search covariance sigma^2 L C L^T (P, P) in theta coordinates."""
-        C = np.asarray(
-            self._es.sm.covariance_matrix if hasattr(self._es.sm, "covariance_matrix") else self._es.C
-        )
+        C = np.asarray(self._es.sm.covariance_matrix if hasattr(self._es.sm, "covariance_matrix") else self._es.C)
         return self._es.sigma**2 * (self._L @ C @ self._L.T)
 
     @property

@@ -67,6 +67,11 @@ def logsumexp(a: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
     return out if keepdims else np.squeeze(out, axis=axis)
 
 
+def _log_priors(priors: np.ndarray) -> np.ndarray:
+    """log(priors) with log(0) = -inf and no warning."""
+    return np.log(priors, out=np.full(priors.shape, -np.inf), where=priors > 0)
+
+
 def _cholesky_factors(covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Precision factors P_k (Sigma_k^-1 = P_k P_k^T), log|Sigma_k|^-1/2. (K, D, D) -> (K, D, D), (K,)."""
     L = np.linalg.cholesky(covariances)  # raises LinAlgError if any is not PD
@@ -75,9 +80,7 @@ def _cholesky_factors(covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return prec_chol, half_log_det_prec
 
 
-def _log_gauss(
-    X: np.ndarray, means: np.ndarray, prec_chol: np.ndarray, half_log_det_prec: np.ndarray
-) -> np.ndarray:
+def _log_gauss(X: np.ndarray, means: np.ndarray, prec_chol: np.ndarray, half_log_det_prec: np.ndarray) -> np.ndarray:
     """log N(x_n | mu_k, Sigma_k). X (N, D) -> (N, K)."""
     N, D = X.shape
     K = means.shape[0]
@@ -120,11 +123,7 @@ class GMM:
         n_init: int = 1,
         rng: np.random.Generator | int | None = None,
     ) -> None:
-        if (
-            isinstance(n_components, bool)
-            or not isinstance(n_components, (int, np.integer))
-            or n_components < 1
-        ):
+        if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or n_components < 1:
             raise ValueError(f"n_components must be a positive integer, got {n_components!r}")
         if not (np.isfinite(reg_covar) and reg_covar >= 0):
             raise ValueError(f"reg_covar must be finite and >= 0, got {reg_covar!r}")
@@ -140,16 +139,17 @@ class GMM:
         else:
             init = np.array(init, dtype=float)
             if init.ndim != 2 or init.shape[0] != n_components or not np.all(np.isfinite(init)):
-                raise ValueError(
-                    f"init centers must be a finite ({n_components}, D) array, got shape {init.shape}"
-                )
+                raise ValueError(f"init centers must be a finite ({n_components}, D) array, got shape {init.shape}")
         self.n_components = int(n_components)
         self.reg_covar = float(reg_covar)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.init = init
         self.n_init = int(n_init)
-        self.rng = _as_rng(rng)
+        if not (rng is None or isinstance(rng, (np.random.Generator, int, np.integer))):
+            raise ValueError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
+        self._rng_arg = rng
+        self._rng: np.random.Generator | None = None
         self.priors: np.ndarray | None = None
         self.means: np.ndarray | None = None
         self.covariances: np.ndarray | None = None
@@ -157,6 +157,13 @@ class GMM:
         self.n_iter_: int = 0
         self.lower_bound_: float = -np.inf
         self._cond_cache: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """The generator used by initialization (created on first use from the ``rng`` argument)."""
+        if self._rng is None:
+            self._rng = _as_rng(self._rng_arg)
+        return self._rng
 
     # ----------------------------------------------------------------- parameters
     @classmethod
@@ -264,9 +271,7 @@ class GMM:
             ll = float(w @ logsumexp(_log_gauss(X, means, *chol) + np.log(priors), axis=1) / wtot)
         return (priors, means, covs), converged, n_iter, ll
 
-    def _m_step(
-        self, X: np.ndarray, w: np.ndarray, resp: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _m_step(self, X: np.ndarray, w: np.ndarray, resp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         K, D = self.n_components, X.shape[1]
         wr = resp * w[:, None]
         nk = wr.sum(axis=0)
@@ -350,10 +355,8 @@ class GMM:
         """Log-density log p(x_n). X (N, D) -> (N,)."""
         self._check_fitted()
         X = _check_data(X, n_features=self.n_features)
-        with np.errstate(divide="ignore"):
-            log_priors = np.log(self.priors)
         return logsumexp(
-            _log_gauss(X, self.means, self._prec_chol, self._half_log_det_prec) + log_priors, axis=1
+            _log_gauss(X, self.means, self._prec_chol, self._half_log_det_prec) + _log_priors(self.priors), axis=1
         )
 
     def log_likelihood(self, X: object, weights: object = None) -> float:
@@ -376,8 +379,7 @@ class GMM:
         """Responsibilities h_k(x_n). X (N, D) -> (N, K)."""
         self._check_fitted()
         X = _check_data(X, n_features=self.n_features)
-        with np.errstate(divide="ignore"):
-            log_p = _log_gauss(X, self.means, self._prec_chol, self._half_log_det_prec) + np.log(self.priors)
+        log_p = _log_gauss(X, self.means, self._prec_chol, self._half_log_det_prec) + _log_priors(self.priors)
         return np.exp(log_p - logsumexp(log_p, axis=1, keepdims=True))
 
     def sample(self, n_samples: int, *, rng: np.random.Generator | int | None = None) -> np.ndarray:
@@ -396,23 +398,22 @@ class GMM:
         if t is None:
             D, K = self.n_features, self.n_components
             I = np.array(in_dims, dtype=int)
-            O = np.setdiff1d(np.arange(D), I)
+            mask = np.ones(D, dtype=bool)
+            mask[I] = False
+            O = np.flatnonzero(mask)
             nI = I.size
             S = self.covariances
             S_II = S[:, I[:, None], I[None, :]]
             S_OI = S[:, O[:, None], I[None, :]]
             prec_chol, hldp = _cholesky_factors(S_II)
             A = S_OI @ (prec_chol @ prec_chol.transpose(0, 2, 1))  # (K, nO, nI) regression matrices
-            with np.errstate(divide="ignore"):
-                log_priors = np.log(self.priors)
+            log_priors = _log_priors(self.priors)
             mu_I, mu_O = self.means[:, I], self.means[:, O]
             # centre inputs and outputs so that E[m m^T] - m m^T below does not cancel catastrophically
             x_ref = self.priors @ mu_I
             y_ref = self.priors @ mu_O
             a = A.transpose(0, 2, 1)  # (K, nI, nO): a[k, i] = column i of A_k
-            b = (
-                mu_O - y_ref + ((x_ref - mu_I)[:, None, :] @ a)[:, 0, :]
-            )  # m_k(x) - y_ref = b_k + A_k (x - x_ref)
+            b = mu_O - y_ref + ((x_ref - mu_I)[:, None, :] @ a)[:, 0, :]  # m_k(x) - y_ref = b_k + A_k (x - x_ref)
             t = {
                 "I": I,
                 "O": O,
@@ -439,9 +440,9 @@ class GMM:
             ba = ba + ba.transpose(0, 1, 3, 2)
             aa = a[:, :, None, :, None] * a[:, None, :, None, :]  # (K, nI, nI, nO, nO)
             t["C_flat"] = C.reshape(K, nO * nO)
-            t["Cbb_flat"] = (C + bb).reshape(K, nO * nO)
-            t["ba"] = ba.reshape(K * nI, nO * nO)
-            t["aa"] = aa.reshape(K * nI * nI, nO * nO)
+            t["W_cov"] = np.concatenate(
+                [(C + bb).reshape(K, nO * nO), ba.reshape(K * nI, nO * nO), aa.reshape(K * nI * nI, nO * nO)]
+            )
         return t
 
     def condition(
@@ -502,10 +503,8 @@ class GMM:
                 hxx = hx * xc
             else:
                 hxx = (hx.reshape(K, nI, 1, M) * xc[None, None, :, :]).reshape(K * nI * nI, M)
-            second = h.T @ t["Cbb_flat"]
-            second += hx.T @ t["ba"]
-            second += hxx.T @ t["aa"]
-            out_cov = second.reshape(M, nO, nO)
+            feats = np.concatenate([h, hx, hxx], axis=0)  # (K (1 + nI + nI^2), M)
+            out_cov = (feats.T @ t["W_cov"]).reshape(M, nO, nO)  # E[m m^T | x] + sum_k h_k C_k
             out_cov -= mean_c[:, :, None] * mean_c[:, None, :]
         mean = mean_c + t["y_ref"]
         if return_responsibilities:
@@ -525,9 +524,7 @@ def _weighted_choice(p: np.ndarray, rng: np.random.Generator) -> int:
     return min(i, p.size - 1)
 
 
-def _weighted_kmeans(
-    X: np.ndarray, w: np.ndarray, K: int, rng: np.random.Generator, max_iter: int = 100
-) -> np.ndarray:
+def _weighted_kmeans(X: np.ndarray, w: np.ndarray, K: int, rng: np.random.Generator, max_iter: int = 100) -> np.ndarray:
     """Weighted greedy k-means++ seeding (2 + ln K trials per center), weighted Lloyd. -> centers (K, D)."""
     N = X.shape[0]
     n_trials = 2 + int(np.log(K))

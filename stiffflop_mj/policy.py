@@ -163,9 +163,7 @@ class GMMPolicy:
         mean, _ = self._gmm.condition([0], self._check_t(t), cov=None)
         return mean
 
-    def predict_with_cov(
-        self, t: object, *, cov: Literal["total", "eq2"] = "total"
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def predict_with_cov(self, t: object, *, cov: Literal["total", "eq2"] = "total") -> tuple[np.ndarray, np.ndarray]:
         """GMR mean (T, D) and covariance (T, D, D) of q given t (T,); cov as in ``GMM.condition``."""
         if cov not in ("total", "eq2"):
             raise ValueError(f"cov must be 'total' or 'eq2', got {cov!r}")

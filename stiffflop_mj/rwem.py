@@ -35,11 +35,7 @@ def rng_from_json(text: str) -> np.random.Generator:
     state = json.loads(str(text))
     name = state.get("bit_generator")
     bitgen_cls = getattr(np.random, str(name), None)
-    if (
-        bitgen_cls is None
-        or not isinstance(bitgen_cls, type)
-        or not issubclass(bitgen_cls, np.random.BitGenerator)
-    ):
+    if bitgen_cls is None or not isinstance(bitgen_cls, type) or not issubclass(bitgen_cls, np.random.BitGenerator):
         raise ValueError(f"unknown bit generator {name!r} in rng state")
     bitgen = bitgen_cls()
     reference = bitgen.state

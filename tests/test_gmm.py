@@ -17,9 +17,7 @@ def _dataset(kind: str, seed: int) -> tuple[np.ndarray, int]:
     if kind == "blobs":
         K, D = 4, 3
         C = rng.normal(size=(K, D)) * 4
-        X = np.concatenate(
-            [rng.multivariate_normal(c, np.diag(rng.uniform(0.3, 1.5, D)), size=150) for c in C]
-        )
+        X = np.concatenate([rng.multivariate_normal(c, np.diag(rng.uniform(0.3, 1.5, D)), size=150) for c in C])
     elif kind == "aniso":
         K = 3
         X = rng.normal(size=(600, 2)) @ np.array([[2.0, 0.0], [1.5, 0.3]])

@@ -16,7 +16,8 @@ Anything non-finite in the state, or any growth of a ``data.warning`` counter, r
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+import math
+from collections.abc import Callable, Iterable
 
 import mujoco
 import numpy as np
@@ -46,6 +47,40 @@ def _link_rotation(Q: Array) -> Array:
     return np.array([[zz + yy - xx, -2 * x * y, 2 * x * z],
                      [-2 * x * y, xx + zz - yy, 2 * y * z],
                      [-2 * x * z, -2 * y * z, zz - xx - yy]]) / (xx + yy + zz)
+
+
+def _fit_shape(ends: Array, rest_length_m: float) -> Array:
+    """Shape coordinates (K, 3) of the fitted q of segment ends (K+1, 3): fit_q + control.shape_from_q,
+    in scalar arithmetic (this runs at every control step)."""
+    K = ends.shape[0] - 1
+    out = np.empty((K, 3))
+    e = ends.tolist()
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    for i in range(K):
+        dx, dy, dz = e[i + 1][0] - e[i][0], e[i + 1][1] - e[i][1], e[i + 1][2] - e[i][2]
+        x = r00 * dx + r10 * dy + r20 * dz  # Q = R^T d
+        y = r01 * dx + r11 * dy + r21 * dz
+        z = r02 * dx + r12 * dy + r22 * dz
+        r = math.hypot(x, y)
+        n2 = x * x + y * y + z * z
+        if z > 0 and r < 1e-4 * z:
+            ratio = r / z
+            B = 2.0 / z * (1.0 - ratio * ratio / 3.0)
+        else:
+            B = 2.0 * math.atan2(r, z) / r
+        out[i, 0], out[i, 1], out[i, 2] = -B * y, B * x, 0.5 * n2 * B - rest_length_m
+        if i + 1 < K:  # R <- R @ R(Q)
+            xx, yy, zz, inv = x * x, y * y, z * z, 1.0 / n2
+            a00, a01, a02 = (zz + yy - xx) * inv, -2 * x * y * inv, 2 * x * z * inv
+            a10, a11, a12 = a01, (xx + zz - yy) * inv, 2 * y * z * inv
+            a20, a21, a22 = -a02, -a12, (zz - xx - yy) * inv
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
+                r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21,
+                r00 * a02 + r01 * a12 + r02 * a22, r10 * a00 + r11 * a10 + r12 * a20,
+                r10 * a01 + r11 * a11 + r12 * a21, r10 * a02 + r11 * a12 + r12 * a22,
+                r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21,
+                r20 * a02 + r21 * a12 + r22 * a22)
+    return out
 
 
 def fit_q(ends: ArrayLike) -> Array:
@@ -183,7 +218,7 @@ class Simulation:
         self._seg_joints = seg_joints
         self._seg_qpos = [m.jnt_qposadr[j] for j in seg_joints]
         self._seg_dofs = [m.jnt_dofadr[j] for j in seg_joints]
-        self._hinge_qpos, self._slide_qpos, _, _ = chain_addresses(m)
+        self._hinge_qpos, self._slide_qpos, self._hinge_dof, self._slide_dof = chain_addresses(m)
         self._stiffness0 = m.jnt_stiffness.copy()
         self._damping0 = m.dof_damping.copy()
         self._spring0 = m.qpos_spring.copy()
@@ -192,7 +227,7 @@ class Simulation:
         # organs (flexes or bodies named organ_*) and plate sensors, from the scene
         self._organ_flex: dict[int, str] = {}
         for f in range(m.nflex):
-            name = m.flex(f).name.split("/")[-1]
+            name = (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_FLEX, f) or "").split("/")[-1]
             if name.startswith("organ_"):
                 self._organ_flex[f] = name
         self._organ_body: dict[int, str] = {}
@@ -252,6 +287,12 @@ class Simulation:
             p = np.clip(p + self.rng.normal(0.0, self.pressure_noise_pa, p.shape), 0.0, p_max)
         self.data.ctrl[self._act] = p
 
+    def _set_pressures_clipped(self, p: Array) -> None:
+        """set_pressures for a (K, 3) array already clipped to [0, p_max] (control loops)."""
+        if self.pressure_noise_pa > 0:
+            p = np.clip(p + self.rng.normal(0.0, self.pressure_noise_pa, p.shape), 0.0, self.params.p_max_pa)
+        self.data.ctrl[self._act] = p
+
     def pressures(self) -> Array:
         """Commanded chamber pressures (K, 3) [Pa]."""
         return self.data.ctrl[self._act].copy()
@@ -273,13 +314,13 @@ class Simulation:
 
     def _check(self, expected_time: float) -> None:
         d = self.data
-        numbers = np.array(d.warning.number)
-        grew = np.flatnonzero(numbers > self._warnings)
-        if grew.size:
-            self._warnings = numbers
+        numbers = d.warning.number
+        if (numbers > self._warnings).any():
+            grew = np.flatnonzero(numbers > self._warnings)
+            self._warnings = np.array(numbers)
             names = ", ".join(mujoco.mjtWarning(int(i)).name for i in grew)
             raise SimulationDiverged(max(d.time, expected_time), f"MuJoCo warning {names}")
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        if not math.isfinite(float(d.qpos.sum()) + float(d.qvel.sum())):
             raise SimulationDiverged(d.time, "non-finite state")
 
     def settle(self, *, tol_m_per_s: float = 2e-4, max_time_s: float = 3.0, min_time_s: float = 0.05,
@@ -371,6 +412,10 @@ class Simulation:
     def midpoint(self) -> Array:
         """Backbone mid-point (s = K/2) in the base frame (3,) [m]."""
         return self.point(0.5 * self.n_segments)
+
+    def measured_shape(self) -> Array:
+        """Shape coordinates (K, 3) (Theta_x, Theta_y [rad], dL [m]) of the measured q (see control)."""
+        return _fit_shape(self.segment_ends(), self.params.rest_length_m)
 
     def measured_q(self) -> Array:
         """Fitted internal variables [Q_1..Q_K] (3K,) [m], paper convention (see the module docstring)."""
@@ -485,19 +530,32 @@ class Simulation:
         return out
 
     # ---- helpers for controllers --------------------------------------------------------------------
-    def set_chain_shape(self, hinge_angles_rad: Sequence[ArrayLike] | ArrayLike,
-                        slides_m: Sequence[ArrayLike] | ArrayLike) -> None:
-        """Place the chain directly (no dynamics): per segment the hinge (x, y) angles (K, N, 2) [rad] and the
-        slide extensions (K, N-1) [m]; velocities are zeroed. Used to start a rollout at a given shape."""
-        th = np.asarray(hinge_angles_rad, dtype=np.float64)
-        sl = np.asarray(slides_m, dtype=np.float64)
+    def _chain_arrays(self, hinge: ArrayLike, slide: ArrayLike, what: str) -> tuple[Array, Array]:
+        th = np.asarray(hinge, dtype=np.float64)
+        sl = np.asarray(slide, dtype=np.float64)
         K, N = self.n_segments, self.n_bodies
         if th.shape != (K, N, 2) or sl.shape != (K, N - 1):
-            raise ValueError(f"expected hinge angles ({K}, {N}, 2) and slides ({K}, {N - 1}), "
+            raise ValueError(f"expected hinge {what} ({K}, {N}, 2) and slide {what} ({K}, {N - 1}), "
                              f"got {th.shape} and {sl.shape}")
-        m, d = self.model, self.data
+        if not (np.all(np.isfinite(th)) and np.all(np.isfinite(sl))):
+            raise ValueError(f"chain {what}: contain NaN or inf")
+        return th, sl
+
+    def set_chain_shape(self, hinge_angles_rad: ArrayLike, slides_m: ArrayLike) -> None:
+        """Place the chain directly (no dynamics): per segment the hinge (x, y) angles (K, N, 2) [rad] and the
+        slide extensions (K, N-1) [m]; the arm's velocities are zeroed. Used to start a rollout at a shape."""
+        th, sl = self._chain_arrays(hinge_angles_rad, slides_m, "angles")
+        d = self.data
         d.qpos[self._hinge_qpos] = th
         d.qpos[self._slide_qpos] = sl
         for dofs in self._seg_dofs:
             d.qvel[dofs] = 0.0
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(self.model, d)
+
+    def set_chain_velocity(self, hinge_rates_rad_per_s: ArrayLike, slide_rates_m_per_s: ArrayLike) -> None:
+        """Set the chain's joint velocities directly: hinge (K, N, 2) [rad/s], slides (K, N-1) [m/s]."""
+        th, sl = self._chain_arrays(hinge_rates_rad_per_s, slide_rates_m_per_s, "rates")
+        d = self.data
+        d.qvel[self._hinge_dof] = th
+        d.qvel[self._slide_dof] = sl
+        mujoco.mj_forward(self.model, d)

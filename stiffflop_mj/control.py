@@ -1,0 +1,362 @@
+"""Shape control of the soft arm: target internal variables q = [Q_1..Q_K] -> chamber pressures.
+
+Per segment the controller works in *shape coordinates* ``s = (Theta_x, Theta_y, dL)``: the bend rotation
+vector of the constant-curvature link (beta about ``(-sin a, cos a, 0)``, so ``Theta = beta (-sin a,
+cos a)``) and the elongation ``dL = L - L0``. They are smooth functions of Q_i (also through the straight
+link) and the arm's statics is linear in them (see ``arm_model``): ``diag(K_b, K_b, K_a) s = C p + G``
+with C the (3, 3) chamber matrix and G the generalized gravity load of the segment (zero without gravity).
+
+- **Feedforward** (inverse statics of the analytic model): ``p = C^-1 (S s* - G)``, clipped to
+  [0, p_max]. Given a MuJoCo model of the arm, G (and, along a moving target, the inertial loads) is
+  computed at the analytic target shape with MuJoCo's RNE and projected on s; a moving target adds the
+  Kelvin-Voigt damping term ``S relaxation_time_s ds*/dt`` that cancels the arm's lag.
+- **Feedback**: an integral term on the measured shape, ``z += k_i dt (s* - s_measured)``, acting as
+  ``C^-1 S z``, with back-calculation anti-windup when a pressure saturates.
+
+``execute`` runs a whole trajectory (the physics backend of the learning experiments).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.arm_model import ArmParams
+from stiffflop_mj.sim import Simulation, chain_addresses
+
+__all__ = [
+    "DriveResult",
+    "ShapeController",
+    "execute",
+    "q_from_shape",
+    "shape_from_q",
+]
+
+Array = NDArray[np.float64]
+
+
+# --------------------------------------------------------------------------------------------------
+# Shape coordinates
+# --------------------------------------------------------------------------------------------------
+def _sinc(x: Array) -> Array:
+    small = np.abs(x) < 1e-4
+    xs = np.where(small, 1.0, x)
+    return np.where(small, 1.0 - x * x / 6.0, np.sin(xs) / xs)
+
+
+def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
+    """Shape coordinates of each link: q (..., 3K) [m] -> s (..., K, 3) = (Theta_x, Theta_y [rad], dL [m])."""
+    Q = np.asarray(q, dtype=np.float64)
+    if Q.ndim == 0 or Q.shape[-1] % 3:
+        raise ValueError(f"q: expected a trailing dimension 3K, got shape {Q.shape}")
+    if not np.all(np.isfinite(Q)):
+        raise ValueError("q: contains NaN or inf")
+    Q = Q.reshape(Q.shape[:-1] + (-1, 3))
+    r = np.hypot(Q[..., 0], Q[..., 1])
+    if np.any((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))) or np.any(np.sum(Q * Q, axis=-1) <= 0):
+        raise ValueError("q: a link has zero length or is folded onto its own axis")
+    return _shape(Q, rest_length_m)
+
+
+def _shape(Q: Array, rest_length_m: float) -> Array:
+    """shape_from_q without checks: Q (..., K, 3) -> s (..., K, 3)."""
+    x, y, z = Q[..., 0], Q[..., 1], Q[..., 2]
+    r = np.hypot(x, y)
+    ratio = r / np.where(z > 0, z, 1.0)
+    series = (z > 0) & (ratio < 1e-4)
+    B = np.where(series, 2.0 / np.where(z > 0, z, 1.0) * (1.0 - ratio**2 / 3.0),
+                 2.0 * np.arctan2(r, z) / np.where(r > 0, r, 1.0))
+    length = 0.5 * np.sum(Q * Q, axis=-1) * B
+    return np.stack([-B * y, B * x, length - rest_length_m], axis=-1)
+
+
+def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
+    """Inverse of ``shape_from_q``: s (..., K, 3) -> q (..., 3K) [m]."""
+    S = np.asarray(s, dtype=np.float64)
+    if S.ndim < 2 or S.shape[-1] != 3:
+        raise ValueError(f"s: expected shape (..., K, 3), got {S.shape}")
+    beta = np.hypot(S[..., 0], S[..., 1])
+    length = rest_length_m + S[..., 2]
+    half = 0.5 * length * _sinc(0.5 * beta) ** 2
+    Q = np.stack([half * S[..., 1], -half * S[..., 0], length * _sinc(beta)], axis=-1)
+    return Q.reshape(S.shape[:-2] + (-1,))
+
+
+# --------------------------------------------------------------------------------------------------
+# The controller
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DriveResult:
+    """Outcome of ``ShapeController.drive``: converged flag, time spent [s], final position error [m]
+    (max over segment ends of |FK(q_measured) - FK(q_target)|), the final pressures (K, 3) [Pa]."""
+
+    converged: bool
+    time_s: float
+    error_m: float
+    pressures_pa: Array
+
+
+class ShapeController:
+    """Feedforward inverse statics/dynamics plus integral feedback on the measured shape (module docstring).
+
+    ``params``: the arm's ``ArmParams``, or a ``Simulation`` (its params, and its model for the loads).
+    ``model``: a model containing the arm; when given, the feedforward includes the chain's gravity and
+    inertial loads (MuJoCo's recursive Newton-Euler at the analytic shape); without it, only the
+    springs and dampers of the analytic statics.
+    ``integral_gain_per_s``: k_i of the feedback.
+    """
+
+    def __init__(self, params: ArmParams | Simulation, *, model: mujoco.MjModel | None = None,
+                 integral_gain_per_s: float = 4.0) -> None:
+        if isinstance(params, Simulation):
+            model = params.model if model is None else model
+            params = params.params
+        if not isinstance(params, ArmParams):
+            raise ValueError(f"params must be an ArmParams or a Simulation, got {type(params).__name__}")
+        if not (math.isfinite(integral_gain_per_s) and integral_gain_per_s >= 0):
+            raise ValueError(f"integral_gain_per_s must be >= 0, got {integral_gain_per_s!r}")
+        self.params = params
+        self.integral_gain_per_s = float(integral_gain_per_s)
+        self._C = params.chamber_matrix()
+        self._Cinv = np.linalg.inv(self._C)
+        self._S = np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
+                            params.axial_stiffness_n_per_m])
+        self._rne: _ChainLoads | None = None
+        if model is not None:
+            if not isinstance(model, mujoco.MjModel):
+                raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+            self._rne = _ChainLoads(model, params)
+        self.reset()
+
+    @property
+    def n_segments(self) -> int:
+        return self.params.n_segments
+
+    def reset(self) -> None:
+        """Clear the integral state."""
+        self._z = np.zeros((self.n_segments, 3))
+
+    def _check_q(self, q: ArrayLike, name: str = "q_target") -> Array:
+        qa = np.asarray(q, dtype=np.float64)
+        if qa.shape != (3 * self.n_segments,):
+            raise ValueError(f"{name}: expected shape ({3 * self.n_segments},), got {qa.shape}")
+        if not np.all(np.isfinite(qa)):
+            raise ValueError(f"{name}: contains NaN or inf")
+        return qa
+
+    # ---- feedforward ----------------------------------------------------------------------------------
+    def load(self, shape: ArrayLike, shape_rate: ArrayLike | None = None,
+             shape_accel: ArrayLike | None = None) -> Array:
+        """Generalized force (K, 3) [N m, N m, N] the chambers must supply to move along s(t).
+
+        Springs and Kelvin-Voigt dampers ``S (s + tau_r ds/dt)`` plus, with a model, the chain's gravity,
+        inertia and Coriolis loads (projected on the shape coordinates) and the joint armature.
+        """
+        s = np.asarray(shape, dtype=np.float64)
+        v = np.zeros_like(s) if shape_rate is None else np.asarray(shape_rate, dtype=np.float64)
+        a = np.zeros_like(s) if shape_accel is None else np.asarray(shape_accel, dtype=np.float64)
+        p = self.params
+        out = self._S * (s + p.relaxation_time_s * v + p.armature_timeconst_s**2 * a)
+        if self._rne is not None:
+            out = out + self._rne(s, v, a)
+        return out
+
+    def pressures_for_load(self, load: ArrayLike) -> tuple[Array, bool]:
+        """Pressures (K, 3) [Pa] supplying a generalized load (K, 3), clipped; and whether clipping occurred."""
+        p = np.asarray(load, dtype=np.float64) @ self._Cinv.T
+        clipped = np.clip(p, 0.0, self.params.p_max_pa)
+        return clipped, bool(np.any(np.abs(clipped - p) > 1e-9 * self.params.p_max_pa))
+
+    def feedforward(self, q_target: ArrayLike) -> Array:
+        """Open-loop pressures (K, 3) [Pa] holding target q (3K,) [m] (inverse statics, clipped to [0, p_max])."""
+        q = self._check_q(q_target)
+        return self.pressures_for_load(self.load(shape_from_q(q, self.params.rest_length_m)))[0]
+
+    def reachable(self, q_target: ArrayLike, *, margin: float = 0.0) -> bool:
+        """Whether the unclipped feedforward pressures lie within [margin, 1 - margin] p_max."""
+        q = self._check_q(q_target)
+        p = self.load(shape_from_q(q, self.params.rest_length_m)) @ self._Cinv.T
+        lo, hi = margin * self.params.p_max_pa, (1 - margin) * self.params.p_max_pa
+        return bool(np.all((p >= lo) & (p <= hi)))
+
+    # ---- feedback -------------------------------------------------------------------------------------
+    def update(self, sim: Simulation, shape_target: Array, dt_s: float, *, load: Array | None = None) -> Array:
+        """One control step: integrate the shape error over dt_s, command and return pressures (K, 3).
+
+        ``load`` (K, 3) is the feedforward generalized force for the target (default: its statics).
+        """
+        measured = sim.measured_shape()
+        ff = self.load(shape_target) if load is None else load
+        self._z += self.integral_gain_per_s * dt_s * (shape_target - measured)
+        raw = (ff + self._S * self._z) @ self._Cinv.T
+        p = np.clip(raw, 0.0, self.params.p_max_pa)
+        if (p != raw).any():  # back-calculation: keep the integral consistent with the applied pressures
+            self._z = (p @ self._C.T - ff) / self._S
+        sim._set_pressures_clipped(p)
+        return p
+
+    def track(self, sim: Simulation, q_target: ArrayLike, dt_s: float, *, q_rate: ArrayLike | None = None,
+              q_accel: ArrayLike | None = None) -> Array:
+        """Per-step tracking at control rate: command pressures toward q_target (3K,) for the next dt_s [s].
+
+        ``q_rate`` (3K,) [m/s] and ``q_accel`` [m/s^2], the target's time derivatives, feed the damping and
+        inertial terms of the feedforward (finite differences of the shape coordinates).
+        """
+        q = self._check_q(q_target)
+        L0 = self.params.rest_length_m
+        s = shape_from_q(q, L0)
+        v = a = None
+        if q_rate is not None:
+            qd = self._check_q(q_rate, "q_rate")
+            h = 1e-4 * L0 / max(float(np.max(np.abs(qd))), 1e-12)
+            plus, minus = shape_from_q(q + h * qd, L0), shape_from_q(q - h * qd, L0)
+            v = (plus - minus) / (2 * h)
+            if q_accel is not None:
+                qdd = self._check_q(q_accel, "q_accel")
+                a = (plus - 2 * s + minus) / h**2 + (shape_from_q(q + h * qdd, L0) - s) / h
+        return self.update(sim, s, dt_s, load=self.load(s, v, a))
+
+    def drive(self, sim: Simulation, q_target: ArrayLike, *, tol_m: float | None = None,
+              max_time_s: float = 6.0, control_dt_s: float = 0.01, speed_tol_m_per_s: float = 1e-3,
+              reset: bool = True) -> DriveResult:
+        """Closed loop to a fixed target: feedforward + integral feedback until the segment-end position
+        error is below tol_m (default 0.05 % of the arm length) and the arm is at rest, or max_time_s."""
+        q = self._check_q(q_target)
+        p = self.params
+        tol = 5e-4 * p.arm_length_m if tol_m is None else float(tol_m)
+        if reset:
+            self.reset()
+        s = shape_from_q(q, p.rest_length_m)
+        ff = self.load(s)
+        target_ends = p.arm.link_frames(q)[0]
+        n = max(1, round(control_dt_s / sim.timestep))
+        dt = n * sim.timestep
+        t0 = sim.time
+        prev = sim.segment_ends()
+        err = float("inf")
+        while sim.time - t0 < max_time_s:
+            pressures = self.update(sim, s, dt, load=ff)
+            sim.step(n)
+            ends = sim.segment_ends()
+            # the analytic kinematics of the measured q passes exactly through the measured ends
+            err = float(np.max(np.linalg.norm(ends - target_ends, axis=-1)))
+            speed = float(np.max(np.linalg.norm(ends - prev, axis=-1))) / dt
+            prev = ends
+            if err < tol and speed < speed_tol_m_per_s:
+                return DriveResult(True, sim.time - t0, err, pressures)
+        return DriveResult(False, sim.time - t0, err, sim.pressures())
+
+
+class _ChainLoads:
+    """Gravity, inertial and Coriolis loads of the chain moving along a uniform analytic shape s(t).
+
+    The shape is spread uniformly over the chain (hinge angles Theta / N, slides dL / (N - 1), and so their
+    rates); MuJoCo's RNE gives the generalized forces M qacc + c(q, qvel) (incl. gravity) of every joint,
+    projected on the shape coordinates by averaging over the hinge-x, hinge-y and slide joints of each
+    segment (the Galerkin projection matching the segment stiffness K_b = k_hinge / N, K_a = k_slide/(N-1)).
+    """
+
+    def __init__(self, model: mujoco.MjModel, params: ArmParams) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.params = params
+        self._hinge_qpos, self._slide_qpos, self._hinge_dof, self._slide_dof = chain_addresses(model)
+        if self._hinge_qpos.shape[:2] != (params.n_segments, params.n_bodies):
+            raise ValueError("model: its arm does not match params (n_segments, n_bodies)")
+        self._out = np.zeros(model.nv)
+
+    def __call__(self, s: Array, v: Array, a: Array) -> Array:
+        N = self.params.n_bodies
+        m, d = self.model, self.data
+        d.qpos[self._hinge_qpos] = s[:, None, :2] / N
+        d.qpos[self._slide_qpos] = s[:, 2:3] / (N - 1)
+        d.qvel[:] = 0.0
+        d.qvel[self._hinge_dof] = v[:, None, :2] / N
+        d.qvel[self._slide_dof] = v[:, 2:3] / (N - 1)
+        d.qacc[:] = 0.0
+        d.qacc[self._hinge_dof] = a[:, None, :2] / N
+        d.qacc[self._slide_dof] = a[:, 2:3] / (N - 1)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 1, self._out)
+        out = np.empty((s.shape[0], 3))
+        out[:, :2] = self._out[self._hinge_dof].mean(axis=1)
+        out[:, 2] = self._out[self._slide_dof].mean(axis=1)
+        return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Trajectory execution (physics backend)
+# --------------------------------------------------------------------------------------------------
+def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s: float, *,
+            controller: ShapeController | None = None, n_per_link: int = 10, settle_s: float = 0.6,
+            control_dt_s: float = 0.01) -> Array:
+    """Run q(t) on the physics arm and return the backbone at the T sample times: (T, K*n+1, 3) [m].
+
+    ``q_traj`` (T, 3K) holds targets at t_j = j duration_s / (T - 1). The arm is placed at the uniform
+    analytic shape of q_traj[0] and held there under closed-loop control for settle_s; then it tracks
+    q(t), interpolated linearly in shape coordinates, with the controller at control_dt_s, the
+    feedforward including the damping and inertial loads of the motion (finite differences of the
+    samples). Points are in the arm base frame. A ``Simulation`` is reset first; ``ArmParams`` builds one.
+    """
+    sim = Simulation(params=sim_or_params) if isinstance(sim_or_params, ArmParams) else sim_or_params
+    if not isinstance(sim, Simulation):
+        raise ValueError(
+            f"sim_or_params must be a Simulation or ArmParams, got {type(sim_or_params).__name__}")
+    p = sim.params
+    K = p.n_segments
+    q = np.asarray(q_traj, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 * K or q.shape[0] < 2:
+        raise ValueError(f"q_traj: expected shape (T >= 2, {3 * K}), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("q_traj: contains NaN or inf")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be positive, got {duration_s!r}")
+    if not (math.isfinite(settle_s) and settle_s >= 0):
+        raise ValueError(f"settle_s must be >= 0, got {settle_s!r}")
+    if not isinstance(n_per_link, int | np.integer) or n_per_link < 1:
+        raise ValueError(f"n_per_link must be an integer >= 1, got {n_per_link!r}")
+    ctrl = ShapeController(sim) if controller is None else controller
+    if ctrl.params.n_segments != K:
+        raise ValueError("controller: its arm has a different number of segments than the simulation")
+    T = q.shape[0]
+    L0, N = p.rest_length_m, p.n_bodies
+    shapes = shape_from_q(q, L0)  # (T, K, 3)
+    sample_dt = duration_s / (T - 1)
+    rates = np.gradient(shapes, sample_dt, axis=0)
+    accels = np.gradient(rates, sample_dt, axis=0)
+    loads = np.stack([ctrl.load(shapes[j], rates[j], accels[j]) for j in range(T)])
+    sim.reset()
+    ctrl.reset()
+    s0 = shapes[0]
+    sim.set_chain_shape(np.broadcast_to(s0[:, None, :2] / N, (K, N, 2)),
+                        np.broadcast_to(s0[:, 2:3] / (N - 1), (K, N - 1)))
+    n = max(1, round(control_dt_s / sim.timestep))
+    dt = n * sim.timestep
+    static0 = ctrl.load(s0)
+    for _ in range(round(settle_s / dt)):
+        ctrl.update(sim, s0, dt, load=static0)
+        sim.step(n)
+    # start on the trajectory: the chain already moves with the target's initial rate
+    sim.set_chain_velocity(np.broadcast_to(rates[0][:, None, :2] / N, (K, N, 2)),
+                           np.broadcast_to(rates[0][:, 2:3] / (N - 1), (K, N - 1)))
+    out = np.empty((T, K * n_per_link + 1, 3))
+    out[0] = sim.backbone(n_per_link)
+    t_local = 0.0
+    for j in range(1, T):
+        t_end = j * sample_dt
+        while t_local < t_end - 1e-9:
+            steps = min(n, max(1, round((t_end - t_local) / sim.timestep)))
+            h = steps * sim.timestep
+            w = min(1.0, (t_local + 0.5 * h - (j - 1) * sample_dt) / sample_dt)  # mid-interval target
+            target = shapes[j - 1] + w * (shapes[j] - shapes[j - 1])
+            ctrl.update(sim, target, h, load=loads[j - 1] + w * (loads[j] - loads[j - 1]))
+            sim.step(steps)
+            t_local += h
+        out[j] = sim.backbone(n_per_link)
+    return out

@@ -1,0 +1,101 @@
+"""The consistency command: physics versus the analytic model, report format, CLI behaviour."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.arm_model import ArmParams
+from stiffflop_mj.cli import main
+from stiffflop_mj.consistency import evaluate, random_configurations
+from stiffflop_mj.control import ShapeController
+from stiffflop_mj.sim import Simulation
+
+KEYS = {"n_links", "rest_length_m", "arm_length_m", "gravity", "configs", "open_loop_tip_error_pct",
+        "closed_loop_tip_error_pct", "backbone_deviation_pct", "per_config"}
+
+
+@pytest.mark.parametrize("n_segments", [1, 2, 3])
+def test_random_configurations_are_feasible_and_reachable(n_segments: int) -> None:
+    p = ArmParams(n_segments=n_segments, n_bodies=5, gravity=True)
+    ctrl = ShapeController(Simulation(params=p))
+    q = random_configurations(p, 20, np.random.default_rng(0), controller=ctrl)
+    assert q.shape == (20, 3 * n_segments)
+    assert np.all(p.arm.feasible(q))
+    assert all(ctrl.reachable(row) for row in q)
+    again = random_configurations(p, 20, np.random.default_rng(0), controller=ctrl)
+    np.testing.assert_array_equal(q, again)
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_evaluate_meets_the_targets_on_a_few_configs(gravity: bool) -> None:
+    p = ArmParams(n_segments=3, n_bodies=10, gravity=gravity)
+    ctrl = ShapeController(Simulation(params=p)) if gravity else None
+    q = random_configurations(p, 3, np.random.default_rng(42), controller=ctrl)
+    report = evaluate(q, params=p)
+    assert KEYS <= set(report)
+    assert report["configs"] == 3 and report["n_links"] == 3 and report["gravity"] is gravity
+    assert report["arm_length_m"] == pytest.approx(0.15)
+    closed = report["closed_loop_tip_error_pct"]
+    assert closed["max"] <= (0.5 if gravity else 0.2)
+    if not gravity:
+        assert report["open_loop_tip_error_pct"]["max"] <= 4.0
+        assert report["backbone_deviation_pct"]["max"] <= 2.0
+    row = report["per_config"][0]
+    np.testing.assert_allclose(row["q_over_L0"], q[0] / p.rest_length_m, atol=1e-6)
+    assert row["closed_loop_converged"]
+
+
+def test_cli_writes_json_from_a_configs_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    configs = np.array([[0.0, 0.0, 1.3], [0.3, 0.1, 1.2]])  # units of L0, K = 1
+    path = tmp_path / "configs.npy"
+    np.save(path, configs)
+    out = tmp_path / "report.json"
+    assert main(["consistency", "--configs", str(path), "--bodies", "5", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert KEYS <= set(report)
+    assert report["n_links"] == 1 and report["configs"] == 2 and report["gravity"] is False
+    assert report["closed_loop_tip_error_pct"]["max"] <= 0.2
+    printed = capsys.readouterr().out
+    assert "summary over 2 configs" in printed
+
+
+def test_cli_random_configs(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    args = ["consistency", "--n", "2", "--seed", "3", "--segments", "2", "--bodies", "5", "--gravity", "on",
+            "--json", str(out)]
+    assert main(args) == 0
+    report = json.loads(out.read_text())
+    assert report["gravity"] is True and report["seed"] == 3 and len(report["per_config"]) == 2
+
+
+def test_cli_rejects_bad_configs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad_shape = tmp_path / "bad.npy"
+    np.save(bad_shape, np.ones((3, 4)))
+    assert main(["consistency", "--configs", str(bad_shape)]) == 2
+    assert "(M, 3K)" in capsys.readouterr().err
+    infeasible = tmp_path / "infeasible.npy"
+    np.save(infeasible, np.array([[0.0, 0.0, 3.0]]))  # 200 % elongation
+    assert main(["consistency", "--configs", str(infeasible)]) == 2
+    assert "feasible" in capsys.readouterr().err
+    assert main(["consistency", "--configs", str(tmp_path / "missing.npy")]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gravity", [False, True])
+def test_issue_targets_on_100_random_configurations(gravity: bool) -> None:
+    """The issue's acceptance figures: K = 3, N = 10, 100 random feasible configurations."""
+    p = ArmParams(n_segments=3, n_bodies=10, gravity=gravity)
+    ctrl = ShapeController(Simulation(params=p)) if gravity else None
+    q = random_configurations(p, 100, np.random.default_rng(0), controller=ctrl)
+    report = evaluate(q, params=p)
+    if gravity:
+        assert report["closed_loop_tip_error_pct"]["max"] <= 0.5
+    else:
+        assert report["open_loop_tip_error_pct"]["mean"] <= 2.0
+        assert report["open_loop_tip_error_pct"]["max"] <= 4.0
+        assert report["closed_loop_tip_error_pct"]["max"] <= 0.2
+        assert report["backbone_deviation_pct"]["max"] <= 2.0

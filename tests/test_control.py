@@ -1,0 +1,161 @@
+"""Shape controller: shape coordinates, inverse statics, closed loop, tracking and trajectory execution."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.arm_model import ArmParams
+from stiffflop_mj.consistency import random_configurations
+from stiffflop_mj.control import ShapeController, execute, q_from_shape, shape_from_q
+from stiffflop_mj.kinematics import ContinuumArm, link_params
+from stiffflop_mj.sim import Simulation
+
+L0 = 0.05
+
+
+def test_shape_coordinates_match_the_paper_parameters() -> None:
+    rng = np.random.default_rng(0)
+    arm = ContinuumArm(n_links=4)
+    q = random_configurations(ArmParams(n_segments=4), 1, rng)[0]
+    s = shape_from_q(q, L0)
+    rho, alpha, beta = link_params(q.reshape(4, 3))
+    np.testing.assert_allclose(np.hypot(s[:, 0], s[:, 1]), beta, rtol=1e-12)
+    np.testing.assert_allclose(s[:, 0], -beta * np.sin(alpha), atol=1e-12)
+    np.testing.assert_allclose(s[:, 1], beta * np.cos(alpha), atol=1e-12)
+    np.testing.assert_allclose(s[:, 2] + L0, arm.lengths(q), rtol=1e-12)
+    np.testing.assert_allclose(q_from_shape(s, L0), q, atol=1e-14)
+    # smooth through the straight link
+    np.testing.assert_allclose(shape_from_q([0.0, 0.0, 0.07], L0), [[0.0, 0.0, 0.02]], atol=1e-15)
+    np.testing.assert_allclose(q_from_shape(np.zeros((1, 3)), L0), [0.0, 0.0, L0], atol=1e-15)
+    with pytest.raises(ValueError, match="q"):
+        shape_from_q(np.zeros(4), L0)
+
+
+def test_feedforward_inverts_the_linear_statics() -> None:
+    p = ArmParams(gravity=False)
+    ctrl = ShapeController(p)
+    rng = np.random.default_rng(1)
+    pressures = rng.uniform(0.0, 1.0, (3, 3)) * p.p_max_pa
+    S = np.array([p.bend_stiffness_nm_per_rad] * 2 + [p.axial_stiffness_n_per_m])
+    q = q_from_shape(pressures @ p.chamber_matrix().T / S, L0)
+    np.testing.assert_allclose(ctrl.feedforward(q), pressures, rtol=1e-9, atol=1e-6)
+    assert ctrl.reachable(q)
+    # a bend without elongation needs negative pressure: clipped, and flagged unreachable
+    bent = ContinuumArm(n_links=3).clip_to_limits(np.array([0.02, 0.0, 0.045] * 3))
+    assert not ctrl.reachable(bent)
+    assert np.all(ctrl.feedforward(bent) >= 0.0)
+
+
+@pytest.mark.parametrize("n_segments", [1, 2, 3])
+@pytest.mark.parametrize("n_bodies", [5, 10])
+@pytest.mark.parametrize("gravity", [False, True])
+def test_closed_loop_reaches_the_analytic_shape(n_segments: int, n_bodies: int, gravity: bool) -> None:
+    p = ArmParams(n_segments=n_segments, n_bodies=n_bodies, gravity=gravity)
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    rng = np.random.default_rng(100 * n_segments + n_bodies)
+    q = random_configurations(p, 1, rng, controller=ctrl)[0]
+    arm = p.arm
+    # open loop: feedforward only
+    sim.set_pressures(ctrl.feedforward(q))
+    sim.settle()
+    open_err = np.linalg.norm(sim.tip() - arm.forward(q)[0]) / p.arm_length_m
+    if not gravity:
+        assert open_err < 0.04
+    res = ctrl.drive(sim, q)
+    assert res.converged
+    tip_err = np.linalg.norm(sim.tip() - arm.forward(q)[0]) / p.arm_length_m
+    assert tip_err < (0.005 if gravity else 0.002)
+    assert tip_err < open_err
+    backbone = np.max(np.linalg.norm(sim.backbone(10) - arm.backbone(q, 10), axis=-1)) / p.arm_length_m
+    # the chain of N disks is a polygon around the arc: coarser for N = 5 (target <= 2 % is for N = 10)
+    assert backbone < (0.02 if n_bodies == 10 else 0.04) + (0.01 if gravity else 0.0)
+    np.testing.assert_allclose(sim.measured_q(), q, atol=0.005 * p.arm_length_m)
+
+
+def test_reachable_extremes_bend_and_elongation() -> None:
+    """Drive one segment to 172 deg of bend and to +78 % elongation under closed-loop control."""
+    p = ArmParams(n_segments=1, gravity=False)
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    beta = math.radians(172.0)
+    # the bend needs one chamber only, which also elongates by beta / pi * 80 % / 3
+    length = L0 * (1 + p.max_elongation / 3 * beta / math.pi + 0.05)  # + 5 %: the other chambers > 0
+    bent = q_from_shape(np.array([[0.0, -beta, length - L0]]), L0)  # away from chamber 1 (alpha = pi)
+    res = ctrl.drive(sim, bent)
+    assert res.converged
+    assert ContinuumArm(n_links=1).bends(sim.measured_q())[0] >= math.radians(170.0)
+    long = np.array([0.0, 0.0, 1.78 * L0])
+    res = ctrl.drive(sim, long)
+    assert res.converged
+    assert ContinuumArm(n_links=1).lengths(sim.measured_q())[0] >= 1.75 * L0
+
+
+def _smooth_trajectory(p: ArmParams, T: int, duration_s: float, rng: np.random.Generator) -> np.ndarray:
+    """A smooth random q(t) (T, 3K) starting at rest: pressures moving inside [0.25, 0.75] p_max, mapped
+    by the statics."""
+    t = np.linspace(0.0, duration_s, T)[:, None, None]
+    K = p.n_segments
+    mean = rng.uniform(0.35, 0.65, (K, 3))
+    amp = rng.uniform(-0.1, 0.1, (K, 3))
+    freq = rng.uniform(0.2, 0.5, (K, 3))
+    pressures = (mean + 2 * amp * np.sin(np.pi * freq * t) ** 2 - amp) * p.p_max_pa
+    S = np.array([p.bend_stiffness_nm_per_rad] * 2 + [p.axial_stiffness_n_per_m])
+    return q_from_shape(pressures @ p.chamber_matrix().T / S, p.rest_length_m)
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_execute_tracks_a_trajectory(gravity: bool) -> None:
+    p = ArmParams(n_segments=3, n_bodies=5, gravity=gravity, timestep_s=0.005)
+    sim = Simulation(params=p)
+    q = _smooth_trajectory(p, 40, 2.0, np.random.default_rng(5))
+    points = execute(sim, q, 2.0, n_per_link=6)
+    assert points.shape == (40, 3 * 6 + 1, 3)
+    ref = p.arm.backbone(q, 6)
+    tip_err = np.linalg.norm(points[:, -1] - ref[:, -1], axis=-1) / p.arm_length_m
+    assert tip_err.mean() < (0.015 if gravity else 0.01)
+    assert tip_err.max() < 0.04
+    again = execute(sim, q, 2.0, n_per_link=6)
+    np.testing.assert_array_equal(points, again)  # execute resets: same input, same output
+
+
+def test_track_follows_a_moving_target() -> None:
+    p = ArmParams(n_segments=2, n_bodies=5, gravity=False)
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    dt = 0.01
+    q = _smooth_trajectory(p, 202, 2.01, np.random.default_rng(9))
+    rate = np.gradient(q, dt, axis=0)
+    accel = np.gradient(rate, dt, axis=0)
+    assert ctrl.drive(sim, q[0]).converged
+    errs = []
+    for k in range(200):
+        ctrl.track(sim, 0.5 * (q[k] + q[k + 1]), dt, q_rate=rate[k], q_accel=accel[k])
+        sim.step(round(dt / sim.timestep))
+        errs.append(np.linalg.norm(sim.tip() - p.arm.forward(q[k + 1])[0]))
+    moving = np.linalg.norm(p.arm.forward(q[-1])[0] - p.arm.forward(q[0])[0])
+    assert moving > 0.01
+    assert np.mean(errs) < 0.01 * p.arm_length_m
+
+
+def test_bad_inputs_raise() -> None:
+    p = ArmParams(n_segments=2, n_bodies=5)
+    ctrl = ShapeController(p)
+    with pytest.raises(ValueError, match="q_target"):
+        ctrl.feedforward(np.zeros(5))
+    with pytest.raises(ValueError, match="q_target"):
+        ctrl.feedforward(np.full(6, np.nan))
+    with pytest.raises(ValueError, match="params"):
+        ShapeController("arm")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="integral_gain"):
+        ShapeController(p, integral_gain_per_s=-1.0)
+    sim = Simulation(params=p)
+    with pytest.raises(ValueError, match="q_traj"):
+        execute(sim, np.zeros((10, 9)), 1.0)
+    with pytest.raises(ValueError, match="duration_s"):
+        execute(sim, np.tile([0.0, 0.0, L0], (10, 2)), 0.0)
+    with pytest.raises(ValueError, match="sim_or_params"):
+        execute("sim", np.tile([0.0, 0.0, L0], (10, 2)), 1.0)  # type: ignore[arg-type]

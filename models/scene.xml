@@ -46,7 +46,7 @@
     <geom name="abdomen_nx" size="0.04 0.15 0.005" pos="-0.14 0 0.155" type="box" contype="0" conaffinity="0" group="1" material="abdomen"/>
     <geom name="abdomen_py" size="0.03 0.06 0.005" pos="-0.07 0.09 0.155" type="box" contype="0" conaffinity="0" group="1" material="abdomen"/>
     <geom name="abdomen_ny" size="0.03 0.06 0.005" pos="-0.07 -0.09 0.155" type="box" contype="0" conaffinity="0" group="1" material="abdomen"/>
-    <camera name="overview" quat="0.837923 0.545667 0.00629532 0.00966705" pos="0.009 -0.39 0.2325"/>
+    <camera name="overview" quat="0.862206 0.505847 0.0135801 0.023147" pos="0.018 -0.345 0.2625"/>
     <camera name="side" quat="0.360777 0.247528 0.508719 0.741468" pos="0.153 0.12 0.12" fovy="70"/>
     <light name="top" castshadow="false" pos="0 0 0.55" diffuse="0.55 0.55 0.55" specular="0.2 0.2 0.2" type="directional"/>
     <light name="fill" castshadow="false" pos="0.144 -0.12 0.135" dir="-0.539164 0.539164 -0.646997" diffuse="0.35 0.33 0.32" specular="0.1 0.1 0.1"/>
@@ -372,11 +372,11 @@
         <joint type="slide"/>
       </body>
     </body>
-    <body name="plate_balloon" pos="0.11 -0.075 0.003">
+    <body name="plate_balloon" pos="0.08 -0.075 0.003">
       <geom name="plate_balloon" size="0.0384 0.0384 0.003" type="box" material="plate"/>
       <site name="plate_balloon" size="0.0394 0.0394 0.009" pos="0 0 0.006" type="box" group="4" rgba="0.2 0.8 0.2 0.2"/>
     </body>
-    <body name="organ_balloon" pos="0.11 -0.075 0.0401">
+    <body name="organ_balloon" pos="0.08 -0.075 0.0401">
       <body name="organ_balloon_0_0_0" pos="-0.032 -0.032 -0.032">
         <inertial pos="0 0 0" mass="0.00500258" diaginertia="8.33763e-08 8.33763e-08 8.33763e-08"/>
         <joint type="slide" axis="1 0 0"/>

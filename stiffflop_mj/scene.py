@@ -146,7 +146,7 @@ def _default_organs() -> tuple[OrganParams, ...]:
         ),
         OrganParams(
             name="balloon",
-            center_xy_m=(0.11, -0.075),
+            center_xy_m=(0.08, -0.075),
             radii_m=(0.032, 0.032, 0.032),
             young_pa=8.0e3,
             poisson=0.3,
@@ -530,8 +530,8 @@ def _add_lights_and_cameras(spec: mujoco.MjSpec, info: _ArmInfo, sp: SceneParams
     world.add_light(name="fill", pos=[half_x * 0.8, -half_y * 0.8, height * 0.9], dir=[-0.5, 0.5, -0.6],
                     diffuse=[0.35, 0.33, 0.32], specular=[0.1, 0.1, 0.1], castshadow=False)
     # Overview from outside the front (-y) wall, which is translucent: a cut-away view of the cavity.
-    target = np.array([0.0, 0.0, 0.4 * height])
-    overview = np.array([0.05 * half_x, -half_y - 1.6 * height, 1.55 * height])
+    target = np.array([0.0, -0.01, 0.5 * height])
+    overview = np.array([0.1 * half_x, -half_y - 1.3 * height, 1.75 * height])
     world.add_camera(name="overview", pos=_f(overview), quat=_camera_quat(overview, target), fovy=45.0)
     # Close view from a corner inside the cavity.
     side = np.array([0.85 * half_x, 0.8 * half_y, 0.8 * height])

@@ -1,0 +1,156 @@
+"""Physics benchmark: steps/s and real-time factor of the arm and the scene, batched rollouts on 1 and 2
+threads, and the cost and accuracy of ``control.execute`` (the physics backend of the learning runs).
+
+    MUJOCO_GL=egl .venv/bin/python experiments/bench_physics.py [--quick]
+
+Single-thread figures are CPU time of this process (robust to other jobs sharing the machine); the rollout
+thread comparison is wall time, both batches measured back to back in the same run.
+Targets (issue 3): arm K=3, N=10 >= 20x real time; full scene >= 5x; 2-thread batch >= 1.7x 1-thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from stiffflop_mj.arm_model import ArmParams, build_arm_spec
+from stiffflop_mj.control import ShapeController, execute, q_from_shape
+from stiffflop_mj.sim import Simulation
+
+
+def _random_ctrl(model: mujoco.MjModel, rng: np.random.Generator, n: int) -> np.ndarray:
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    u = lo + (hi - lo) * rng.uniform(0.1, 0.9, model.nu)
+    return np.tile(u, (n, 1))
+
+
+def steps_per_second(model: mujoco.MjModel, seconds: float, rng: np.random.Generator) -> tuple[float, int]:
+    """Single-thread steps per CPU second under random constant controls; and the warning count."""
+    data = mujoco.MjData(model)
+    if model.nkey:
+        mujoco.mj_resetDataKeyframe(model, data, 0)
+    data.ctrl[:] = _random_ctrl(model, rng, 1)[0]
+    mujoco.mj_step(model, data, nstep=max(1, round(0.2 / model.opt.timestep)))
+    n = max(1, round(seconds / model.opt.timestep))
+    t0 = time.process_time()
+    mujoco.mj_step(model, data, nstep=n)
+    rate = n / (time.process_time() - t0)
+    return rate, int(sum(w.number for w in data.warning))
+
+
+def rollout_throughput(model: mujoco.MjModel, nthread: int, *, nbatch: int = 16, seconds: float = 1.0,
+                       rng: np.random.Generator) -> float:
+    """Steps per wall second of a batch of open-loop rollouts with mujoco.rollout on nthread threads."""
+    nstep = max(1, round(seconds / model.opt.timestep))
+    data = [mujoco.MjData(model) for _ in range(max(1, nthread))]
+    d0 = mujoco.MjData(model)
+    if model.nkey:
+        mujoco.mj_resetDataKeyframe(model, d0, 0)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, d0, state0, spec)
+    initial = np.tile(state0, (nbatch, 1))
+    controls = np.stack([_random_ctrl(model, rng, nstep) for _ in range(nbatch)])
+    with rollout.Rollout(nthread=nthread) as runner:
+        runner.rollout(model, data, initial[:2], controls[:2, :10])  # warm up the pool
+        t0 = time.perf_counter()
+        runner.rollout(model, data, initial, controls)
+        wall = time.perf_counter() - t0
+    return nbatch * nstep / wall
+
+
+def _trajectory(p: ArmParams, T: int, duration_s: float, rng: np.random.Generator) -> np.ndarray:
+    """A smooth random q(t) starting at rest (pressures moving inside [0.25, 0.75] p_max)."""
+    t = np.linspace(0.0, duration_s, T)[:, None, None]
+    K = p.n_segments
+    mean, amp = rng.uniform(0.35, 0.65, (K, 3)), rng.uniform(-0.1, 0.1, (K, 3))
+    freq = rng.uniform(0.2, 0.5, (K, 3))
+    pressures = (mean + 2 * amp * np.sin(np.pi * freq * t) ** 2 - amp) * p.p_max_pa
+    S = np.array([p.bend_stiffness_nm_per_rad] * 2 + [p.axial_stiffness_n_per_m])
+    return q_from_shape(pressures @ p.chamber_matrix().T / S, p.rest_length_m)
+
+
+def execute_cost(p: ArmParams, *, calls: int, control_dt_s: float, rng: np.random.Generator
+                 ) -> tuple[float, float, float, float, float]:
+    """CPU seconds per execute() call (T = 100 over 4 s) and tip / backbone errors vs the analytic model
+    [% of K L0]: (s/call, tip mean, tip max, backbone mean, backbone max)."""
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    trajs = [_trajectory(p, 100, 4.0, rng) for _ in range(calls)]
+    execute(sim, trajs[0], 4.0, controller=ctrl, control_dt_s=control_dt_s)  # warm-up
+    tips, bbs = [], []
+    t0 = time.process_time()
+    outs = [execute(sim, q, 4.0, controller=ctrl, n_per_link=10, control_dt_s=control_dt_s) for q in trajs]
+    per_call = (time.process_time() - t0) / calls
+    for q, pts in zip(trajs, outs, strict=True):
+        err = np.linalg.norm(pts - p.arm.backbone(q, 10), axis=-1) * 100 / p.arm_length_m
+        tips.append(err[:, -1])
+        bbs.append(err)
+    tip, bb = np.concatenate(tips), np.concatenate(bbs)
+    return per_call, float(tip.mean()), float(tip.max()), float(bb.mean()), float(bb.max())
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter measurements")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    seconds = 1.0 if args.quick else 3.0
+    print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} cores (load average {os.getloadavg()[0]:.2f})")
+
+    print("\n== arm alone, single thread (random constant pressures, gravity on)")
+    arm_rates = {}
+    for n_bodies, dt in ((10, 0.002), (10, 0.005), (5, 0.002), (5, 0.005)):
+        p = ArmParams(n_bodies=n_bodies, timestep_s=dt)
+        model = build_arm_spec(p).compile()
+        rate, warnings = steps_per_second(model, seconds, rng)
+        arm_rates[(n_bodies, dt)] = rate * dt
+        print(f"K=3 N={n_bodies:>2} dt={dt * 1e3:.0f} ms  nv={model.nv:>3}: {rate:8.0f} steps/s, "
+              f"{rate * dt:6.1f}x real time, warnings {warnings}")
+
+    print("\n== full scene, single thread")
+    scene_rtf = float("nan")
+    try:
+        from stiffflop_mj.scene import load_scene_model
+
+        scene = load_scene_model()
+        rate, warnings = steps_per_second(scene, seconds, rng)
+        scene_rtf = rate * scene.opt.timestep
+        print(f"scene (nv={scene.nv}, dt={scene.opt.timestep * 1e3:.0f} ms, integrator "
+              f"{mujoco.mjtIntegrator(scene.opt.integrator).name}): {rate:8.0f} steps/s, {scene_rtf:6.1f}x "
+              f"real time, warnings {warnings}")
+    except (ImportError, FileNotFoundError, ValueError) as err:
+        print(f"scene not available: {err}")
+
+    print("\n== batch of 16 open-loop rollouts with mujoco.rollout (wall time, same run)")
+    model = build_arm_spec(ArmParams()).compile()
+    one = rollout_throughput(model, 1, rng=rng, seconds=0.5 if args.quick else 1.0)
+    two = rollout_throughput(model, 2, rng=rng, seconds=0.5 if args.quick else 1.0)
+    print(f"arm K=3 N=10 dt=2 ms: 1 thread {one:8.0f} steps/s, 2 threads {two:8.0f} steps/s, "
+          f"speed-up {two / one:.2f}x")
+
+    print("\n== control.execute: T=100 samples over 4 s, K=3, gravity on, n_per_link=10 (CPU s per call)")
+    calls = 2 if args.quick else 4
+    for n_bodies, dt, cdt in ((10, 0.002, 0.01), (10, 0.005, 0.01), (5, 0.005, 0.01), (5, 0.005, 0.02)):
+        p = ArmParams(n_bodies=n_bodies, timestep_s=dt)
+        per_call, tip_mean, tip_max, bb_mean, bb_max = execute_cost(p, calls=calls, control_dt_s=cdt, rng=rng)
+        budget = 9000 * per_call / 2 / 60
+        print(f"N={n_bodies:>2} dt={dt * 1e3:.0f} ms control {cdt * 1e3:.0f} ms: {per_call:.3f} s/call "
+              f"(9000 calls on 2 cores: {budget:4.1f} min) | error vs analytic, % of K L0: tip mean "
+              f"{tip_mean:.3f} max {tip_max:.3f}, backbone mean {bb_mean:.3f} max {bb_max:.3f}")
+
+    print("\n== targets")
+    print(f"arm K=3 N=10 at the default 2 ms: {arm_rates[(10, 0.002)]:.1f}x real time (target >= 20x); "
+          f"at 5 ms: {arm_rates[(10, 0.005)]:.1f}x")
+    print(f"full scene: {scene_rtf:.1f}x real time (target >= 5x)")
+    print(f"2-thread rollout batch: {two / one:.2f}x the 1-thread batch (target >= 1.7x)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,6 +19,8 @@ Library (no side effects on import; the caller chooses the GL backend, e.g. ``MU
 from __future__ import annotations
 
 import argparse
+import collections
+import itertools
 import math
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -525,14 +527,11 @@ def run(args: argparse.Namespace) -> int:
         if not 0.0 <= at <= args.duration:
             raise ValueError(f"--at: must lie in [0, --duration], got {at}")
         index = min(total - 1, round(at * args.fps))
-        frames = iter_frames(model, states, camera=args.camera, width=args.width, height=args.height,
-                             max_frames=index + 1)
-        last = None
-        for last in frames:  # noqa: B007 - only the final frame is kept
-            pass
-        if last is None:
+        last = collections.deque(itertools.islice(states, index + 1), maxlen=1)  # simulate to the snapshot
+        if not last:
             raise ValueError("--at: no frame to render")
-        write_png(last, out)
+        frame = render_frames(model, list(last), camera=args.camera, width=args.width, height=args.height)[0]
+        write_png(frame, out)
         print(f"stiffflop render: wrote {out} (t = {index / args.fps:.2f} s, camera {args.camera})")
         return 0
 

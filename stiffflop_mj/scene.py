@@ -29,6 +29,7 @@ Regenerate the committed file with ``python -m stiffflop_mj.scene`` (writes ``mo
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import math
 import warnings
@@ -622,9 +623,15 @@ class PulsatingOrgan:
             incidence[self._tris[:, col], np.arange(snum)] = 1.0
         self._weights = weights
         self._node_tri = weights.T @ incidence  # (8, n_triangles)
+        # The shell's winding is fixed: find once whether it is outward (reference coordinates in the unit cell
+        # map to the organ by a positive scaling, which keeps the sign of the enclosed volume).
+        self._outward = 1.0
+        ref = self._cross(xi)
+        self._outward = 1.0 if np.einsum("ij,ij->", xi[self._tris[:, 0]] - xi.mean(axis=0), ref) > 0 else -1.0
         self._rng = np.random.default_rng(self.seed)
         self._knot_t = np.zeros(1)
         self._knot_level = self._rng.uniform(0.0, 1.0, size=1)
+        self._extend(0.0)
 
     def _extend(self, t: float) -> None:
         while self._knot_t[-1] <= t:
@@ -632,9 +639,24 @@ class PulsatingOrgan:
             levels = self._rng.uniform(0.0, 1.0, size=self._CHUNK)
             self._knot_t = np.concatenate([self._knot_t, self._knot_t[-1] + np.cumsum(durations)])
             self._knot_level = np.concatenate([self._knot_level, levels])
+        self._knot_list = self._knot_t.tolist()
+        self._level_list = self._knot_level.tolist()
+
+    def _pressure_scalar(self, t: float) -> float:
+        if not (t >= 0.0 and math.isfinite(t)):
+            raise ValueError(f"t: times must be finite and >= 0, got {t}")
+        if t >= self._knot_t[-1]:
+            self._extend(t)
+        i = bisect.bisect_right(self._knot_list, t) - 1
+        t0, t1 = self._knot_list[i], self._knot_list[i + 1]
+        blend = 0.5 - 0.5 * math.cos(math.pi * (t - t0) / (t1 - t0))
+        lv0, lv1 = self._level_list[i], self._level_list[i + 1]
+        return self.min_pressure_pa + (self.max_pressure_pa - self.min_pressure_pa) * (lv0 + (lv1 - lv0) * blend)
 
     def pressure_pa(self, t: float | Array) -> float | Array:
         """Gauge pressure at time(s) ``t`` [s] -> [Pa] (same shape as ``t``)."""
+        if isinstance(t, float | int) and not isinstance(t, bool):
+            return self._pressure_scalar(float(t))
         t_arr = np.asarray(t, dtype=np.float64)
         if np.any(t_arr < 0.0) or not np.all(np.isfinite(t_arr)):
             raise ValueError("t: times must be finite and >= 0")
@@ -647,14 +669,21 @@ class PulsatingOrgan:
         p = self.min_pressure_pa + (self.max_pressure_pa - self.min_pressure_pa) * level
         return float(p) if np.ndim(p) == 0 else p
 
+    def _cross(self, x: Array) -> Array:
+        """Outward cross products (b - a) x (c - a) of the surface triangles (twice their area normals)."""
+        a = x[self._tris[:, 0]]
+        e1 = x[self._tris[:, 1]] - a
+        e2 = x[self._tris[:, 2]] - a
+        cross = np.empty_like(e1)
+        cross[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+        cross[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+        cross[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        return cross if self._outward > 0 else -cross
+
     def _cross_and_volume(self, data: mujoco.MjData) -> tuple[Array, float]:
         x = data.flexvert_xpos[self._verts]
-        a, b, c = x[self._tris[:, 0]], x[self._tris[:, 1]], x[self._tris[:, 2]]
-        cross = np.cross(b - a, c - a)  # twice the area-weighted normal of each triangle
-        volume = float(np.einsum("ij,ij->", a - x.mean(axis=0), cross)) / 6.0
-        if volume < 0.0:  # orient outwards whatever the shell's winding
-            cross, volume = -cross, -volume
-        return cross, volume
+        cross = self._cross(x)
+        return cross, float(np.einsum("ij,ij->", x[self._tris[:, 0]] - x.mean(axis=0), cross)) / 6.0
 
     def volume_m3(self, data: mujoco.MjData) -> float:
         """Current volume enclosed by the organ's surface [m^3] (needs positions from mj_forward/mj_step)."""
@@ -670,7 +699,8 @@ class PulsatingOrgan:
         return (pressure_pa / 6.0) * (self._node_tri @ cross)
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        forces = self.nodal_forces(data, self.pressure_pa(float(data.time)))
+        p = self._pressure_scalar(float(data.time))
+        forces = (p / 6.0) * (self._node_tri @ self._cross(data.flexvert_xpos[self._verts]))
         data.xfrc_applied[self._node_bodies, :3] = forces
         data.xfrc_applied[self._node_bodies, 3:] = 0.0
 

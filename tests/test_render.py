@@ -199,3 +199,14 @@ def test_full_default_clip(tmp_path: Path) -> None:
     assert main(["render", "--out", str(out), "--camera", "overview,tip", "--width", "320", "--height", "240"]) == 0
     frames = imageio.mimread(str(out), memtest=False)
     assert len(frames) == 300 and frames[0].shape == (240, 640, 3)
+
+
+def test_render_trajectory_physics_mode(tmp_path: Path) -> None:
+    params = ArmParams(n_segments=2, n_bodies=5)
+    rest = ContinuumArm(n_links=2, rest_length_m=params.rest_length_m).rest_q()
+    bent = rest.copy()
+    bent[:3] = [0.015, 0.0, 0.045]
+    path = tmp_path / "physics.mp4"
+    n = render_trajectory(np.stack([rest, bent]), params, path, fps=4, duration_s=0.5, mode="physics",
+                          width=64, height=48, settle_s=0.2, insertion_m=0.12)
+    assert n == 2 and len(imageio.mimread(str(path))) == 2

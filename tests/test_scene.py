@@ -326,3 +326,20 @@ def test_bad_parameters_raise_value_error(scene_model: mujoco.MjModel) -> None:
         PulsatingOrgan(scene_model, "balloon", seed=0).pressure_pa(-1.0)
     with pytest.raises(ValueError, match="scene_params"):
         build_scene_spec(ArmParams(), replace)  # type: ignore[arg-type]
+
+
+def test_pulsating_organ_as_a_simulation_hook(scene_model: mujoco.MjModel) -> None:
+    from stiffflop_mj.sim import Simulation
+
+    hook = PulsatingOrgan(scene_model, "balloon", seed=5)
+    sim = Simulation(scene_model, hooks=(hook,))
+    assert set(organ_names(SceneParams())) <= set(sim.organ_names())
+    v0 = hook.volume_m3(sim.data)
+    sim.step(round(0.4 / sim.timestep))
+    forces = sim.contact_forces()
+    # Both plates carry their organ's weight; the arm, outside the cavity, touches nothing.
+    for organ in ("liver", "balloon"):
+        weight = _organ_mass(scene_model, "organ_" + organ) * G
+        assert forces["plate_" + organ] == pytest.approx(weight, rel=0.1)
+        assert forces["organ_" + organ] == 0.0
+    assert hook.volume_m3(sim.data) != pytest.approx(v0, rel=1e-3)  # the hook ran inside sim.step

@@ -354,6 +354,9 @@ class ClipEvent:
     what: str
 
 
+_JAMMED_RGBA = np.array([0.45, 0.55, 0.80, 1.0])
+
+
 def _smooth(u: float) -> float:
     u = min(max(u, 0.0), 1.0)
     return u * u * (3.0 - 2.0 * u)
@@ -402,9 +405,9 @@ def clip_states(
 
     Phases (fractions of ``duration_s``): 0-25 % insertion through the trocar with the controller holding
     the arm straight; 25-50 % bending over the liver to above the pulsating balloon (IK target, shape
-    controller); 50-62 % pressing into the balloon; 62-85 % all segments jammed, pressures frozen, the
-    balloon pulsating against the stiffened arm; 85-100 % unjam and back off. Phase changes are appended
-    to ``events``.
+    controller); 50-62 % pressing into the balloon; 62-85 % all segments jammed (drawn in blue), pressures
+    frozen, the balloon pulsating against the stiffened arm; 85-100 % unjam and back off. Phase changes are
+    appended to ``events``.
     """
     from stiffflop_mj.control import ShapeController
     from stiffflop_mj.sim import Simulation
@@ -431,6 +434,9 @@ def clip_states(
     dt = n_ctrl * sim.timestep
     K = params.n_segments
     marks = {"insert": 0.0, "bend": 0.25, "press": 0.50, "jam": 0.62, "release": 0.85}
+    visuals = np.array([g for g in range(model.ngeom) if model.geom(g).name.endswith("_visual")
+                        and model.geom(g).name.startswith("seg")], dtype=np.int64)
+    colours = model.geom_rgba[visuals].copy()
 
     def target(u: float) -> NDArray:
         if u < marks["bend"]:
@@ -456,9 +462,11 @@ def clip_states(
                     if now == "jam":
                         for seg in range(1, K + 1):
                             sim.jam(seg)
+                        model.geom_rgba[visuals] = _JAMMED_RGBA  # show the stiffened arm in a cooler colour
                     elif now == "release":
                         for seg in range(1, K + 1):
                             sim.unjam(seg)
+                        model.geom_rgba[visuals] = colours
                         ctrl.reset()
                     log.append(ClipEvent(sim.time, now))
                     phase = now

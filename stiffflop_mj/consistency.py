@@ -11,7 +11,8 @@ at equal arc-length fractions, after the closed loop), all in percent of the tot
 Random configurations are drawn uniformly in *pressure* space, p ~ U[margin, 1 - margin] p_max per
 chamber, mapped to shapes by the analytic statics without gravity (so every one is kinematically feasible:
 L0 <= L <= 1.8 L0, bend <= 180 deg); with gravity on, configurations whose gravity-compensated
-feedforward pressures leave [0, p_max] (the arm cannot hold them) are redrawn.
+feedforward pressures leave [0.1, 0.9] p_max are redrawn: the arm could not hold them (the projected
+gravity load of the feedforward underestimates the true one by up to ~15 %, hence the margin).
 """
 
 from __future__ import annotations
@@ -37,10 +38,12 @@ Array = NDArray[np.float64]
 
 
 def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *, margin: float = 0.05,
-                          controller: ShapeController | None = None, max_tries: int = 100) -> Array:
+                          controller: ShapeController | None = None, reach_margin: float = 0.1,
+                          max_tries: int = 1000) -> Array:
     """n random reachable targets q (n, 3K) [m], uniform in pressure space (module docstring).
 
-    With a gravity-aware ``controller``, a draw is kept only if its feedforward lies in [0, p_max].
+    With a model-based ``controller`` (gravity), a draw is kept only if its feedforward pressures lie in
+    [reach_margin, 1 - reach_margin] p_max.
     """
     if not isinstance(n, int | np.integer) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
@@ -54,7 +57,7 @@ def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *
         for _ in range(max_tries):
             p = rng.uniform(margin, 1.0 - margin, (params.n_segments, 3)) * params.p_max_pa
             q = q_from_shape((p @ C.T) / S, params.rest_length_m)
-            if controller is None or controller.reachable(q):
+            if controller is None or controller.reachable(q, margin=reach_margin):
                 break
         else:
             raise ValueError(f"no reachable configuration found in {max_tries} draws (gravity too strong?)")

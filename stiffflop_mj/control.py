@@ -184,14 +184,16 @@ class ShapeController:
         return bool(np.all((p >= lo) & (p <= hi)))
 
     # ---- feedback -------------------------------------------------------------------------------------
-    def update(self, sim: Simulation, shape_target: Array, dt_s: float, *, load: Array | None = None) -> Array:
+    def update(self, sim: Simulation, shape_target: Array, dt_s: float, *, load: Array | None = None,
+               integrate: bool = True) -> Array:
         """One control step: integrate the shape error over dt_s, command and return pressures (K, 3).
 
-        ``load`` (K, 3) is the feedforward generalized force for the target (default: its statics).
+        ``load`` (K, 3) is the feedforward generalized force for the target (default: its statics);
+        ``integrate=False`` holds the integral (conditional integration during large transients).
         """
-        measured = sim.measured_shape()
         ff = self.load(shape_target) if load is None else load
-        self._z += self.integral_gain_per_s * dt_s * (shape_target - measured)
+        if integrate:
+            self._z += self.integral_gain_per_s * dt_s * (shape_target - sim.measured_shape())
         raw = (ff + self._S * self._z) @ self._Cinv.T
         p = np.clip(raw, 0.0, self.params.p_max_pa)
         if (p != raw).any():  # back-calculation: keep the integral consistent with the applied pressures
@@ -222,9 +224,12 @@ class ShapeController:
 
     def drive(self, sim: Simulation, q_target: ArrayLike, *, tol_m: float | None = None,
               max_time_s: float = 6.0, control_dt_s: float = 0.01, speed_tol_m_per_s: float = 1e-3,
-              reset: bool = True) -> DriveResult:
+              integrate_below_m_per_s: float = 0.02, reset: bool = True) -> DriveResult:
         """Closed loop to a fixed target: feedforward + integral feedback until the segment-end position
-        error is below tol_m (default 0.05 % of the arm length) and the arm is at rest, or max_time_s."""
+        error is below tol_m (default 0.05 % of the arm length) and the arm is at rest, or max_time_s.
+
+        The integral only runs while the segment ends move slower than integrate_below_m_per_s, so the
+        large transient towards a distant target does not wind it up (and excite the arm's sway)."""
         q = self._check_q(q_target)
         p = self.params
         tol = 5e-4 * p.arm_length_m if tol_m is None else float(tol_m)
@@ -237,9 +242,9 @@ class ShapeController:
         dt = n * sim.timestep
         t0 = sim.time
         prev = sim.segment_ends()
-        err = float("inf")
+        err, speed = float("inf"), 0.0
         while sim.time - t0 < max_time_s:
-            pressures = self.update(sim, s, dt, load=ff)
+            pressures = self.update(sim, s, dt, load=ff, integrate=speed < integrate_below_m_per_s)
             sim.step(n)
             ends = sim.segment_ends()
             # the analytic kinematics of the measured q passes exactly through the measured ends

@@ -36,6 +36,7 @@ from stiffflop_mj.arm_model import ArmParams
 from stiffflop_mj.scene import PulsatingOrgan, SceneParams, build_scene_spec
 
 __all__ = [
+    "EMPTY_CAVITY",
     "ClipEvent",
     "add_arguments",
     "clip_states",
@@ -49,6 +50,8 @@ __all__ = [
 ]
 
 Frame = NDArray[np.uint8]
+
+EMPTY_CAVITY = SceneParams(organs=(), pulsating=None)  # the scene without organs (trajectory videos)
 Source = Iterable[mujoco.MjData] | Callable[[int], "mujoco.MjData | None"]
 
 
@@ -277,8 +280,9 @@ def render_trajectory(
     ``default_insertion_m``: base just inside the cavity). ``mode``: ``"kinematic"`` sets the analytic
     shape on the chain at every frame (exact, fast, no contacts); ``"physics"`` settles the arm at q_traj[0]
     for ``settle_s``, then tracks the interpolated q(t) with the ``ShapeController`` at 100 Hz in the full
-    scene (gravity, contacts, the seeded pulsating organ). Use ``scene_params=SceneParams(organs=(),
-    pulsating=None)`` for an empty cavity.
+    scene (gravity, contacts, the seeded pulsating organ if any). ``scene_params=None`` renders in the empty
+    cavity (trocar, floor and walls, no organs: ``EMPTY_CAVITY``), so that trajectories defined without the
+    organs in mind neither pass through them nor get pushed by them; pass ``SceneParams()`` for the organs.
     """
     if not isinstance(params, ArmParams):
         raise ValueError(f"params: expected ArmParams, got {type(params).__name__}")
@@ -289,7 +293,7 @@ def render_trajectory(
         raise ValueError(f"fps: must be > 0, got {fps!r}")
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s: must be > 0 or None, got {duration_s!r}")
-    sp = SceneParams() if scene_params is None else scene_params
+    sp = EMPTY_CAVITY if scene_params is None else scene_params
     depth = default_insertion_m(params, sp) if insertion_m is None else float(insertion_m)
     duration = q.shape[0] / fps if duration_s is None else float(duration_s)
     n_frames = max(1, round(duration * fps))
@@ -503,6 +507,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "instead of the default clip (MP4 only)")
     parser.add_argument("--mode", choices=("kinematic", "physics"), default="kinematic",
                         help="with --trajectory: set the shapes kinematically or drive the physics")
+    parser.add_argument("--with-organs", action="store_true",
+                        help="with --trajectory: keep the organs in the cavity (default: empty cavity)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -521,7 +527,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--trajectory renders a video: give --out FILE.mp4")
         q = np.load(args.trajectory, allow_pickle=False)
         n = render_trajectory(q, params, out, fps=args.fps, camera=args.camera, mode=args.mode,
-                              scene_params=scene_params, width=args.width, height=args.height, seed=args.seed)
+                              scene_params=scene_params if args.with_organs else EMPTY_CAVITY,
+                              width=args.width, height=args.height, seed=args.seed)
         print(f"stiffflop render: wrote {out} ({n} frames, trajectory {args.trajectory}, {args.mode})")
         return 0
     events: list[ClipEvent] = []

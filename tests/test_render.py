@@ -210,3 +210,17 @@ def test_render_trajectory_physics_mode(tmp_path: Path) -> None:
     n = render_trajectory(np.stack([rest, bent]), params, path, fps=4, duration_s=0.5, mode="physics",
                           width=64, height=48, settle_s=0.2, insertion_m=0.12)
     assert n == 2 and len(imageio.mimread(str(path))) == 2
+
+
+def test_cli_renders_a_saved_trajectory(tmp_path: Path) -> None:
+    from stiffflop_mj.cli import main
+
+    rest = ContinuumArm(n_links=2, rest_length_m=ArmParams().rest_length_m).rest_q()
+    bent = rest.copy()
+    bent[3:] = [0.0, 0.02, 0.04]
+    np.save(tmp_path / "q.npy", np.linspace(rest, bent, 4))
+    out = tmp_path / "q.mp4"
+    code = main(["render", "--trajectory", str(tmp_path / "q.npy"), "--out", str(out), "--width", "64",
+                 "--height", "48", "--fps", "4", "--segments", "2", "--bodies", "5"])
+    assert code == 0 and len(imageio.mimread(str(out))) == 4
+    assert main(["render", "--trajectory", str(tmp_path / "q.npy"), "--out", str(tmp_path / "q.png")]) == 2

@@ -79,7 +79,7 @@ class Demonstration:
             norms = np.linalg.norm(q, axis=1)
             if not np.all(np.isfinite(q)) or np.any(np.abs(norms - 1.0) > _QUAT_NORM_TOL):
                 raise ValueError("quaternions: must be finite unit quaternions (w, x, y, z)")
-            q = q / norms[:, None]
+            q = np.where(np.abs(norms - 1.0)[:, None] > 1e-12, q / norms[:, None], q)  # idempotent
             q.setflags(write=False)
         L = self.demonstrator_arm_length_m
         if L is not None:

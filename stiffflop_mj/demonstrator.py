@@ -182,7 +182,7 @@ class HandImpedance:
 
     stiffness_n_per_m: float = 6000.0
     damping_ns_per_m: float = 250.0
-    rot_stiffness_nm_per_rad: float = 8.0
+    rot_stiffness_nm_per_rad: float = 3.0
     rot_damping_nms_per_rad: float = 0.4
     posture_stiffness_nm_per_rad: float = 2.0
     posture_damping_nms_per_rad: float = 0.3
@@ -319,6 +319,13 @@ def _unit(v: Array) -> Array:
     return v / n if n > 1e-12 else v * 0.0
 
 
+def _perpendicular_part(u: Array, axis: Array) -> Array:
+    """u with its component along axis removed, normalized (u itself if that leaves nothing)."""
+    a = _unit(axis)
+    w = _unit(u - a * (u @ a))
+    return w if np.linalg.norm(w) > 0 else _unit(u)
+
+
 def _random_perpendicular(axis: Array, rng: np.random.Generator) -> Array:
     u = rng.normal(size=3)
     a = _unit(axis)
@@ -382,6 +389,14 @@ def build_reference_path(
         knots.append(best)
     knots.append(start)
     knot_p = np.asarray(knots)
+    # The hand passes each via-knot moving across its offset, so the offset is the closest approach:
+    # re-project the offsets perpendicular to the path's actual velocity there (a fixed point, few sweeps).
+    offsets = knot_p[1:-1] - via
+    mags = np.linalg.norm(offsets, axis=1)
+    for _ in range(4):
+        _, vel = evaluate_minimum_jerk(knot_t, minimum_jerk_coefficients(knot_t, knot_p), knot_t[1:-1])
+        for j in range(P):
+            knot_p[j + 1] = via[j] + mags[j] * _perpendicular_part(offsets[j], vel[j])
 
     # Smooth wobble (0.3-1.5 Hz) and tremor (8-12 Hz), amplitudes scaled by the via-point spacing.
     scale = float(np.min(spacing))
@@ -473,60 +488,120 @@ def _ik(
     target: Array,
     q0: Array,
     *,
+    posture_iters: int = 200,
     iters: int = 2000,
     tol_m: float = 1e-7,
 ) -> tuple[Array, float]:
-    """Damped least-squares position IK with a pull toward q0 in the nullspace -> (q, residual [m])."""
+    """Damped least-squares position IK -> (q, residual [m]).
+
+    The first ``posture_iters`` steps also pull toward q0 in the nullspace (so the redundant joints settle
+    near the preferred posture, away from the shoulder singularity); the rest refine the position only.
+    """
     q = q0.copy()
     jacp = np.zeros((3, model.nv))
     lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
     err = np.inf
-    for _ in range(iters):
+    for it in range(iters):
         data.qpos[:] = q
         mujoco.mj_kinematics(model, data)
         mujoco.mj_comPos(model, data)
         e = target - data.site_xpos[site]
         err = float(np.linalg.norm(e))
-        if err < tol_m:
+        if err < tol_m and it >= posture_iters:
             break
         mujoco.mj_jacSite(model, data, jacp, None, site)
         JJt = jacp @ jacp.T + 1e-4 * np.eye(3)
         dq = jacp.T @ np.linalg.solve(JJt, e)
-        null = np.eye(model.nv) - jacp.T @ np.linalg.solve(JJt, jacp)
-        if err > 1e-4:  # near the target, stop pulling toward q0: the damped nullspace is not exact
+        if it < posture_iters:
+            null = np.eye(model.nv) - jacp.T @ np.linalg.solve(JJt, jacp)
             dq += null @ (0.1 * (q0 - q))
         q = np.clip(q + dq, lo + 1e-3, hi - 1e-3)
     return q, err
 
 
-def place_task(path_m: Array, arm: DemonstratorArm, *, tool_dir_m: Array, band: float = 0.7) -> Array:
-    """Where the soft arm's base maps to in the demonstrator's base frame: (3,) [m].
+def placement_candidates(
+    path_m: Array, arm: DemonstratorArm, *, tool_dir_m: Array, band: float = 0.7, count: int = 12
+) -> Array:
+    """Candidate task origins in the demonstrator's base frame, best first by a geometric cost: (C, 3) [m].
 
-    path_m: (M, 3) the hand's path at demonstrator scale, relative to that origin. The wrist centre
-    (end-effector minus tool_dir_m, the wrist-to-tool-tip vector of the nominal posture) must stay inside
+    path_m: (M, 3) the hand's path at demonstrator scale, relative to the origin. The wrist centre
+    (end-effector minus tool_dir_m, the wrist-to-tool-tip vector of the nominal posture) should stay inside
     the reach R of upper arm + forearm without stretching out (singular), away from the shoulder (where
-    the elbow folds onto its limit) and away from the shoulder-yaw axis (singular): the origin keeping
-    every wrist distance closest to ``band`` R, and at least 0.35 R from the yaw axis, is picked on a grid
-    in front of the robot. (Turning the path about the yaw axis changes nothing, so y is searched coarsely.)
+    the elbow folds onto its limit), at least 0.35 R from the shoulder-yaw axis (singular) and no lower
+    than ~27 degrees below the shoulder (the shoulder-pitch limit). The cost is the worst deviation of
+    the wrist distance from ``band`` R plus penalties; candidates come from a grid in front of the robot,
+    at least 5 cm apart.
     """
     reach = arm.upper_arm_m + arm.forearm_m
     wrist = path_m - tool_dir_m
     wrist = wrist[:: max(1, len(wrist) // 400)]
     centre = 0.5 * (wrist.min(axis=0) + wrist.max(axis=0))
-    xs = np.linspace(0.2, 1.0, 33) * reach
-    ys = np.linspace(-0.4, 0.4, 9) * reach
-    zs = np.linspace(-0.7, 0.5, 49) * reach
+    xs = np.linspace(0.2, 1.0, 17) * reach
+    ys = np.linspace(-0.4, 0.4, 5) * reach
+    zs = np.linspace(-0.7, 0.5, 25) * reach
     cand = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1).reshape(-1, 3)  # bbox-centre spots
-    best, best_cost = cand[0], np.inf
+    costs = []
     for chunk in np.array_split(cand, max(1, len(cand) // 512)):
         rel = wrist[None] - centre[None, None] + chunk[:, None]  # (C, M, 3) relative to the shoulder
         d = np.linalg.norm(rel, axis=-1)
         horizontal = np.linalg.norm(rel[..., :2], axis=-1).min(axis=1)  # from the shoulder-yaw axis
-        cost = np.abs(d / reach - band).max(axis=1) + 10.0 * np.maximum(0.0, 0.35 - horizontal / reach)
-        i = int(np.argmin(cost))
-        if cost[i] < best_cost:
-            best, best_cost = chunk[i], float(cost[i])
-    return arm.shoulder_m + best - centre
+        low = (rel[..., 2] / d).min(axis=1)  # sine of the lowest elevation seen from the shoulder
+        costs.append(
+            np.abs(d / reach - band).max(axis=1)
+            + 10.0 * np.maximum(0.0, 0.35 - horizontal / reach)
+            + 10.0 * np.maximum(0.0, -0.45 - low)
+        )
+    order = np.argsort(np.concatenate(costs), kind="stable")
+    chosen = [cand[order[0]]]
+    for k in order[1:]:
+        if len(chosen) == count:
+            break
+        if np.min(np.linalg.norm(np.asarray(chosen) - cand[k], axis=1)) >= 0.05:
+            chosen.append(cand[k])
+    return arm.shoulder_m + np.asarray(chosen) - centre
+
+
+def rehearse(
+    model: mujoco.MjModel, data: mujoco.MjData, site: int, x_path: Array, q_start: Array, *, sweeps: int = 2
+) -> tuple[float, float, float]:
+    """Follow x_path (M, 3) [m] kinematically from q_start as the hand would (position first, orientation
+    held loosely, posture pulled toward q_start) -> (min smallest singular value of the end-effector
+    Jacobian [m/rad] (rotation rows x 0.15 m), min distance to a joint limit [rad], max position residual
+    [m])."""
+    nv = model.nv
+    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    jacp, jacr = np.zeros((3, nv)), np.zeros((3, nv))
+    quat, quat_des, e_rot = np.zeros(4), np.zeros(4), np.zeros(3)
+    q = q_start.copy()
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    mujoco.mju_mat2Quat(quat_des, data.site_xmat[site])
+    sigma, margin, residual = np.inf, np.inf, 0.0
+    for x in x_path:
+        for _ in range(sweeps):
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            mujoco.mj_jacSite(model, data, jacp, jacr, site)
+            mujoco.mju_mat2Quat(quat, data.site_xmat[site])
+            mujoco.mju_subQuat(e_rot, quat_des, quat)
+            e_rot_w = data.site_xmat[site].reshape(3, 3) @ e_rot
+            J = np.vstack([jacp, 0.05 * jacr])  # the orientation counts for little
+            e = np.concatenate([x - data.site_xpos[site], 0.05 * e_rot_w])
+            JJt = J @ J.T + 1e-4 * np.eye(6)
+            dq = J.T @ np.linalg.solve(JJt, e)
+            dq += (np.eye(nv) - J.T @ np.linalg.solve(JJt, J)) @ (0.05 * (q_start - q))
+            q = np.clip(q + dq, lo, hi)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_jacSite(model, data, jacp, jacr, site)
+        # Rotations weighted by a hand's length, so that the shoulder and wrist singularities (two joint
+        # axes aligned) show as well as the stretched-out arm.
+        sigma = min(sigma, float(np.linalg.svd(np.vstack([jacp, 0.15 * jacr]), compute_uv=False)[-1]))
+        margin = min(margin, float(np.min(np.minimum(q - lo, hi - q))))
+        residual = max(residual, float(np.linalg.norm(x - data.site_xpos[site])))
+    return sigma, margin, residual
 
 
 def record_demonstration(
@@ -572,12 +647,24 @@ def record_demonstration(
     data.qpos[:] = _NOMINAL_Q
     mujoco.mj_forward(model, data)
     tool_dir = data.site_xmat[site].reshape(3, 3)[:, 2].copy()
-    origin = place_task(scale * p_ref, arm, tool_dir_m=(arm.wrist_m + arm.tool_m) * tool_dir)
+    # Place the task where the arm stays most dexterous: rehearse the path kinematically from each of a
+    # few geometrically good origins, keep the one whose worst Jacobian conditioning is best.
+    candidates = placement_candidates(scale * p_ref, arm, tool_dir_m=(arm.wrist_m + arm.tool_m) * tool_dir)
+    stride = max(1, int(round(0.05 / arm.timestep_s)))
+    best_score, origin, q_start = -np.inf, candidates[0], _NOMINAL_Q
+    for cand in candidates:
+        q0, res0 = _ik(model, data, site, cand + scale * p_ref[0], _NOMINAL_Q)
+        if res0 > 1e-4:
+            continue
+        sigma, margin, residual = rehearse(model, data, site, cand + scale * p_ref[::stride], q0)
+        score = sigma - 10.0 * max(0.0, 0.05 - margin) - 10.0 * max(0.0, residual - 1e-3)
+        if score > best_score:
+            best_score, origin, q_start = score, cand, q0
     x_ref = origin + scale * p_ref
     xd_ref = scale * v_ref
     xdd_ref = np.gradient(xd_ref, arm.timestep_s, axis=0)
 
-    q_start, residual = _ik(model, data, site, x_ref[0], _NOMINAL_Q)
+    q_start, residual = _ik(model, data, site, x_ref[0], q_start, posture_iters=0)
     if residual > 1e-4:
         raise DemonstratorDidNotReach(residual)
     mujoco.mj_resetData(model, data)

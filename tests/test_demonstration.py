@@ -1,0 +1,156 @@
+"""Demonstration CSV files: round trip, accepted variants, refused malformed files, the demo CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stiffflop_mj import cli
+from stiffflop_mj.demonstration import MIN_ROWS, Demonstration, read_demo_csv, write_demo_csv
+
+
+def _demo(n: int = 25, *, quats: bool = True, seed: int = 0) -> Demonstration:
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.01, 0.1, n))
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return Demonstration(t=t, positions=rng.normal(size=(n, 3)), quaternions=q if quats else None,
+                         demonstrator_arm_length_m=1.0 / 3.0, metadata={"task": "x.json", "seed": "7"})
+
+
+def _lines(n: int = MIN_ROWS, header: str = "t,x,y,z") -> list[str]:
+    return [header] + [f"{0.1 * i},{i},{2 * i},{3 * i}" for i in range(n)]
+
+
+def _write(tmp_path: Path, lines: list[str]) -> Path:
+    path = tmp_path / "demo.csv"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("quats", [True, False])
+def test_round_trip_is_exact(tmp_path: Path, quats: bool) -> None:
+    demo = _demo(quats=quats)
+    write_demo_csv(demo, tmp_path / "d.csv")
+    back = read_demo_csv(tmp_path / "d.csv")
+    np.testing.assert_array_equal(back.t, demo.t)
+    np.testing.assert_array_equal(back.positions, demo.positions)
+    if quats:
+        np.testing.assert_array_equal(back.quaternions, demo.quaternions)
+    else:
+        assert back.quaternions is None
+    assert back.demonstrator_arm_length_m == demo.demonstrator_arm_length_m
+    assert back.metadata == demo.metadata
+    first = (tmp_path / "d.csv").read_text().splitlines()[0]
+    assert first == f"# demonstrator_arm_length_m: {1.0 / 3.0!r}"
+
+
+def test_rescaled_uses_ratio_of_lengths() -> None:
+    demo = _demo()
+    np.testing.assert_allclose(demo.rescaled(0.15), demo.positions * 0.15 / (1.0 / 3.0))
+    plain = Demonstration(t=demo.t, positions=demo.positions)
+    np.testing.assert_array_equal(plain.rescaled(0.15), demo.positions)
+    with pytest.raises(ValueError, match="target_arm_length_m"):
+        demo.rescaled(-1.0)
+
+
+def test_column_order_extra_columns_comments_and_blank_lines(tmp_path: Path) -> None:
+    lines = ["# a user's own recording", "# demonstrator_arm_length_m: 0.9", "", "z, t ,force,x,y"]
+    lines += [f"{3 * i},{0.1 * i},n/a,{i},{2 * i}" for i in range(12)]
+    lines.insert(8, "# a comment in the middle")
+    demo = read_demo_csv(_write(tmp_path, lines))
+    assert demo.n_samples == 12 and demo.demonstrator_arm_length_m == 0.9 and demo.quaternions is None
+    np.testing.assert_allclose(demo.positions[5], [5, 10, 15])
+    np.testing.assert_allclose(demo.t[5], 0.5)
+
+
+def test_no_length_comment_means_target_scale(tmp_path: Path) -> None:
+    demo = read_demo_csv(_write(tmp_path, _lines()))
+    assert demo.demonstrator_arm_length_m is None and demo.metadata == {}
+
+
+def _replace(lines: list[str], index: int, text: str) -> list[str]:
+    out = list(lines)
+    out[index] = text
+    return out
+
+
+@pytest.mark.parametrize(
+    ("lines", "message"),
+    [
+        (_lines()[1:], "line 1: missing header"),
+        (["# only comments"], "missing header: no column names"),
+        ([], "missing header: no column names"),
+        (_lines(header="t,x,y"), "line 1: header is missing column(s) z"),
+        (_lines(header="time,x,y,q"), "line 1: header is missing column(s) t, z"),
+        (_lines(header="t,x,x,z"), "line 1: header is missing column(s) y"),
+        (_lines(header="t,x,y,z,x"), "line 1: header has duplicate column(s) x"),
+        (_lines(header="t,x,y,z,qw,qx"), "line 1: orientation columns come as a set qw,qx,qy,qz; missing qy, qz"),
+        (_replace(_lines(), 4, "0.3,nan,6,9"), "line 5: column x: value must be finite, got nan"),
+        (_replace(_lines(), 3, "0.2,2,inf,6"), "line 4: column y: value must be finite, got inf"),
+        (_replace(_lines(), 6, "0.5,5,ten,15"), "line 7: column y: not a number: 'ten'"),
+        (_replace(_lines(), 2, "0.1,1,2"), "line 3: expected 4 values (columns t,x,y,z), got 3"),
+        (_replace(_lines(), 5, "0.3,4,8,12"), "line 6: time must be strictly increasing: t = 0.3 after t = 0.3"),
+        (_replace(_lines(), 9, "0.05,8,16,24"), "line 10: time must be strictly increasing"),
+        (_lines(MIN_ROWS - 1), f"line 1: too few rows: {MIN_ROWS - 1} data row(s), need at least {MIN_ROWS}"),
+        (["# demonstrator_arm_length_m: -2"] + _lines(), "line 1: demonstrator_arm_length_m must be a positive"),
+        (["t,x,y,z,qw,qx,qy,qz"] + [f"{i},0,0,0,1,0,0,{0.5 if i == 4 else 0}" for i in range(12)],
+         "line 6: orientation qw,qx,qy,qz is not a unit quaternion"),
+    ],
+)
+def test_malformed_files_name_line_and_problem(tmp_path: Path, lines: list[str], message: str) -> None:
+    path = _write(tmp_path, lines)
+    with pytest.raises(ValueError) as err:
+        read_demo_csv(path)
+    assert str(err.value).startswith(f"{path}: ")
+    assert message in str(err.value)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="demonstration file not found"):
+        read_demo_csv(tmp_path / "nope.csv")
+
+
+def test_dataclass_validates() -> None:
+    t = np.linspace(0, 1, 20)
+    with pytest.raises(ValueError, match="positions: expected shape"):
+        Demonstration(t=t, positions=np.zeros((20, 2)))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Demonstration(t=t[::-1], positions=np.zeros((20, 3)))
+    with pytest.raises(ValueError, match="at least"):
+        Demonstration(t=t[:3], positions=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        Demonstration(t=t, positions=np.full((20, 3), np.nan))
+    with pytest.raises(ValueError, match="unit quaternions"):
+        Demonstration(t=t, positions=np.zeros((20, 3)), quaternions=np.zeros((20, 4)))
+    with pytest.raises(ValueError, match="demonstrator_arm_length_m"):
+        Demonstration(t=t, positions=np.zeros((20, 3)), demonstrator_arm_length_m=0.0)
+    demo = Demonstration(t=t, positions=np.zeros((20, 3)))
+    with pytest.raises(ValueError):
+        demo.positions[0, 0] = 1.0  # read-only
+    np.testing.assert_allclose(demo.resampled([0.5]), [[0, 0, 0]])
+
+
+def test_demo_cli_writes_a_readable_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sub" / "demo.csv"
+    assert cli.main(["demo", "--seed", "1", "--out", str(out)]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "\n" not in line and "via-points [" in line and "irrelevant [" in line and "inside the sphere" in line
+    demo = read_demo_csv(out)
+    assert demo.n_samples == 100 and demo.demonstrator_arm_length_m == pytest.approx(1.0)
+    assert demo.quaternions is not None
+    assert demo.metadata["soft_arm_length_m"] == "0.15" and demo.metadata["seed"] == "1"
+    assert demo.metadata["task"].endswith("tip.json")
+    # At the start the end-effector is at the soft arm's rest tip, scaled up.
+    np.testing.assert_allclose(demo.rescaled(0.15)[0], [0, 0, 0.15], atol=1e-6)
+
+
+def test_demo_cli_errors_are_clean(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"via_points": []}')
+    assert cli.main(["demo", "--task", str(bad), "--out", str(tmp_path / "d.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "missing key(s)" in err and "Traceback" not in err
+    assert not (tmp_path / "d.csv").exists()

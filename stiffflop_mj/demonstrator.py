@@ -14,6 +14,12 @@ for a short time). All of it is built from the task geometry in the soft arm's f
 the demonstrator by the ratio of the two arms' lengths. The recording is in the demonstrator's frame
 relative to its task origin (the point the soft arm's base maps to), axes parallel to the soft arm's base
 frame, so a reader recovers soft-arm coordinates by multiplying by soft_arm_length / demonstrator_length.
+
+At that scale the path spans most of a metre, a large part of the WAM's workspace, so where the task sits
+in front of the robot matters: a geometric pre-selection (wrist distance from the shoulder, clear of the
+yaw axis and of the shoulder-pitch limit) proposes a few origins, a kinematic rehearsal of the path from
+each keeps the one that stays farthest from singularities and joint limits. With it the end-effector
+tracks the hand's path to ~1-5 mm (demonstrator scale) on tasks of the tip experiment's size.
 """
 
 from __future__ import annotations
@@ -91,7 +97,8 @@ class DemonstratorArm:
 
 # WAM joint limits [rad] (Barrett documentation, rounded inwards).
 _JOINT_RANGES = ((-2.6, 2.6), (-2.0, 2.0), (-2.8, 2.8), (-0.9, 3.1), (-4.7, 1.3), (-1.6, 1.6), (-3.0, 3.0))
-# A comfortable posture in front of the robot; the task is centred on its end-effector position.
+# Preferred posture (elbow bent, upper arm tilted forward, off the shoulder singularity): IK seed and
+# nullspace target when the start posture is chosen.
 _NOMINAL_Q = np.array([0.0, 0.8, 0.0, 1.6, 0.0, 0.4, 0.0])
 
 
@@ -284,7 +291,8 @@ def evaluate_minimum_jerk(knot_t: ArrayLike, coeffs: Array, t: ArrayLike) -> tup
 class ReferencePath:
     """The hand's path in the soft arm's frame and scale [m]: knots plus smooth noise.
 
-    knot_t: (m+1,) [s]; knot_p: (m+1, 3) [m]; wobble: (n_terms, 3, 3) rows (amplitude, freq_hz, phase).
+    knot_t: (m+1,) [s]; knot_p: (m+1, 3) [m]; noise_terms: (n_terms, 3, 3), per term the rows
+    (amplitude [m], frequency [Hz], phase [rad]) for x, y, z; coeffs: (m, 6, 3) minimum-jerk quintics.
     """
 
     knot_t: Array

@@ -189,9 +189,9 @@ def test_reference_path_is_suboptimal_by_design(which: str) -> None:
 @pytest.mark.parametrize(("which", "seed"), CASES)
 def test_impedance_tracks_the_hand_within_a_few_mm(which: str, seed: int) -> None:
     _, res = _record(which, seed)
-    assert res.tracking_error_rms_m < 3e-3
-    assert res.tracking_error_max_m < 10e-3
-    np.testing.assert_allclose(res.demonstration.positions, res.reference_m, atol=10e-3)
+    assert res.tracking_error_rms_m < 2.5e-3
+    assert res.tracking_error_max_m < 6e-3
+    np.testing.assert_allclose(res.demonstration.positions, res.reference_m, atol=6e-3)
 
 
 def test_recording_is_the_arm_forward_kinematics() -> None:
@@ -261,7 +261,7 @@ def test_three_via_points_at_quarters() -> None:
     y = res.demonstration.rescaled(0.15)
     t_close = res.demonstration.t[np.argmin(np.linalg.norm(y[:, None] - task.via_points_m[None], axis=-1), axis=0)]
     np.testing.assert_allclose(t_close, task.duration_s * np.array([0.25, 0.5, 0.75]), atol=0.1 * task.duration_s)
-    assert res.tracking_error_max_m < 10e-3
+    assert res.tracking_error_max_m < 6e-3
 
 
 def test_same_seed_same_csv_different_seed_different(tmp_path: Path) -> None:

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.arm_model import ArmParams
+from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.sim import Simulation, chain_addresses
 
 __all__ = [
@@ -103,20 +104,25 @@ class DriveResult:
 class ShapeController:
     """Feedforward inverse statics/dynamics plus integral feedback on the measured shape (module docstring).
 
-    ``params``: the arm's ``ArmParams``, or a ``Simulation`` (its params, and its model for the loads).
+    ``params``: the arm's ``ArmParams``, a ``Simulation`` (its params, and its model for the loads), or a
+    ``kinematics.ContinuumArm`` (default ``ArmParams`` with its K, L0 and limits).
     ``model``: a model containing the arm; when given, the feedforward includes the chain's gravity and
     inertial loads (MuJoCo's recursive Newton-Euler at the analytic shape); without it, only the
     springs and dampers of the analytic statics.
     ``integral_gain_per_s``: k_i of the feedback.
     """
 
-    def __init__(self, params: ArmParams | Simulation, *, model: mujoco.MjModel | None = None,
+    def __init__(self, params: ArmParams | Simulation | ContinuumArm, *, model: mujoco.MjModel | None = None,
                  integral_gain_per_s: float = 4.0) -> None:
         if isinstance(params, Simulation):
             model = params.model if model is None else model
             params = params.params
+        elif isinstance(params, ContinuumArm):
+            params = ArmParams(n_segments=params.n_links, rest_length_m=params.rest_length_m,
+                               max_elongation=params.max_elongation, max_bend_rad=params.max_bend_rad)
         if not isinstance(params, ArmParams):
-            raise ValueError(f"params must be an ArmParams or a Simulation, got {type(params).__name__}")
+            raise ValueError(
+                f"params must be an ArmParams, Simulation or ContinuumArm, got {type(params).__name__}")
         if not (math.isfinite(integral_gain_per_s) and integral_gain_per_s >= 0):
             raise ValueError(f"integral_gain_per_s must be >= 0, got {integral_gain_per_s!r}")
         self.params = params

@@ -150,6 +150,8 @@ def test_bad_inputs_raise() -> None:
         ctrl.feedforward(np.full(6, np.nan))
     with pytest.raises(ValueError, match="params"):
         ShapeController("arm")  # type: ignore[arg-type]
+    from_arm = ShapeController(ContinuumArm(n_links=2))
+    np.testing.assert_allclose(from_arm.feedforward(np.tile([0.0, 0.0, L0], 2)), 0.0, atol=1e-9)
     with pytest.raises(ValueError, match="integral_gain"):
         ShapeController(p, integral_gain_per_s=-1.0)
     sim = Simulation(params=p)

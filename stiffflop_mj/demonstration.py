@@ -145,7 +145,7 @@ def read_demo_csv(path: str | Path) -> Demonstration:
     """Read and validate a demonstration CSV; ValueError '<path>: line <n>: <problem>' if malformed."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text().removeprefix("\ufeff")  # tolerate a UTF-8 byte-order mark
     except FileNotFoundError:
         raise FileNotFoundError(f"demonstration file not found: {path}") from None
     except UnicodeDecodeError:

@@ -40,6 +40,14 @@ JOINT_NAMES = tuple(f"j{i}" for i in range(1, 8))
 EE_SITE = "ee"
 
 
+class DemonstratorDiverged(ValueError):
+    """The demonstrator's simulation produced non-finite states."""
+
+    def __init__(self, time_s: float) -> None:
+        super().__init__(f"demonstrator simulation diverged at t = {time_s:.3f} s")
+        self.time_s = time_s
+
+
 class DemonstratorDidNotReach(ValueError):
     """The demonstrator's IK could not place the end-effector at the start of the path."""
 
@@ -714,7 +722,7 @@ def record_demonstration(
         data.qfrc_applied[:] = tau
         mujoco.mj_step2(model, data)
         if not np.all(np.isfinite(data.qpos)):
-            raise FloatingPointError(f"demonstrator simulation diverged at t = {data.time:.3f} s")
+            raise DemonstratorDiverged(float(data.time))
 
     err = np.linalg.norm(xs - x_ref, axis=1)
     t_s = task.times_s

@@ -696,6 +696,7 @@ def record_demonstration(
     quat, e_local = np.zeros(4), np.zeros(3)
     eye = np.eye(nv)
     minv_jt = np.zeros((3, nv))
+    bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
     xs = np.empty((n_sim + 1, 3))
     quats = np.empty((n_sim + 1, 4))
     qs = np.empty((n_sim + 1, nv))
@@ -721,8 +722,9 @@ def record_demonstration(
         tau = jacp.T @ force + jacr.T @ torque + null @ (Kn * (q_start - data.qpos) - Dn * qd)
         data.qfrc_applied[:] = tau
         mujoco.mj_step2(model, data)
-        if not np.all(np.isfinite(data.qpos)):
-            raise DemonstratorDiverged(float(data.time))
+        # MuJoCo resets the state on a bad acceleration and counts a warning instead of returning NaN
+        if data.warning[bad_qacc].number or not np.all(np.isfinite(data.qpos)):
+            raise DemonstratorDiverged(float(t_sim[k + 1]))
 
     err = np.linalg.norm(xs - x_ref, axis=1)
     t_s = task.times_s

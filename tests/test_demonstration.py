@@ -154,3 +154,9 @@ def test_demo_cli_errors_are_clean(tmp_path: Path, capsys: pytest.CaptureFixture
     err = capsys.readouterr().err
     assert "missing key(s)" in err and "Traceback" not in err
     assert not (tmp_path / "d.csv").exists()
+
+
+def test_byte_order_mark_is_tolerated(tmp_path: Path) -> None:
+    path = tmp_path / "bom.csv"
+    path.write_text("\ufeff" + "\n".join(_lines()) + "\n", encoding="utf-8")
+    assert read_demo_csv(path).n_samples == MIN_ROWS

@@ -14,6 +14,7 @@ from stiffflop_mj.demonstration import read_demo_csv, write_demo_csv
 from stiffflop_mj.demonstrator import (
     EE_SITE,
     DemonstratorArm,
+    DemonstratorDiverged,
     DemonstratorResult,
     HandImpedance,
     PathStyle,
@@ -296,3 +297,9 @@ def test_bad_arguments() -> None:
         record_demonstration(task, seed=1, rng=np.random.default_rng(1))
     with pytest.raises(ValueError, match="soft_arm_length_m"):
         record_demonstration(task, soft_arm_length_m=0.0)
+
+
+def test_divergence_is_a_typed_error() -> None:
+    """An absurdly stiff explicit spring blows up the integration; that is reported, not recorded."""
+    with pytest.raises(DemonstratorDiverged, match=r"diverged at t = 0\.0\d\d s"):
+        record_demonstration(generated_task(0), hand=HandImpedance(stiffness_n_per_m=1e9, damping_ns_per_m=0.0))

@@ -1,0 +1,103 @@
+"""Execution backends behind one small interface: ``execute(q_traj (T, 3K)) -> body points (T, P, 3)``.
+
+* :class:`KinematicBackend` — the analytic constant-curvature model (fast; the configuration is clipped
+  to the arm's limits, as the real arm cannot leave them).
+* :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
+  body points are measured on the simulated chain. Built lazily, once per process.
+
+Body points are sampled ``n_per_link`` per segment, base first, in the arm base frame [m].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.kinematics import ContinuumArm
+
+Array = NDArray[np.float64]
+
+BACKENDS = ("physics", "kinematic")
+
+__all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "make_backend"]
+
+
+class Backend(Protocol):
+    """Executes a trajectory of internal variables and returns the body points over time."""
+
+    name: str
+    arm: ContinuumArm
+
+    def execute(self, q_traj: ArrayLike) -> Array: ...
+
+
+def _check_traj(arm: ContinuumArm, q_traj: ArrayLike) -> Array:
+    q = np.asarray(q_traj, dtype=float)
+    if q.ndim != 2 or q.shape[1] != arm.dof or q.shape[0] < 2:
+        raise ValueError(f"q_traj: expected shape (T >= 2, {arm.dof}), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("q_traj: contains NaN or inf")
+    return q
+
+
+@dataclass(frozen=True)
+class KinematicBackend:
+    """The analytic model as a backend: body = backbone(clip_to_limits(q))."""
+
+    arm: ContinuumArm
+    n_per_link: int = 10
+    name: str = "kinematic"
+
+    def execute(self, q_traj: ArrayLike) -> Array:
+        q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
+        return self.arm.backbone(q, self.n_per_link)
+
+
+@dataclass
+class PhysicsBackend:
+    """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (control.execute)."""
+
+    arm: ContinuumArm
+    duration_s: float
+    n_per_link: int = 10
+    n_bodies: int = 10
+    gravity: bool = True
+    name: str = "physics"
+    _sim: Any = field(default=None, init=False, repr=False)
+    _controller: Any = field(default=None, init=False, repr=False)
+
+    def _ensure(self) -> None:
+        if self._sim is None:
+            from stiffflop_mj.arm_model import ArmParams
+            from stiffflop_mj.control import ShapeController
+            from stiffflop_mj.sim import Simulation
+
+            params = ArmParams(
+                n_segments=self.arm.n_links,
+                n_bodies=self.n_bodies,
+                rest_length_m=self.arm.rest_length_m,
+                max_elongation=self.arm.max_elongation,
+                max_bend_rad=self.arm.max_bend_rad,
+                gravity=self.gravity,
+            )
+            self._sim = Simulation(params=params)
+            self._controller = ShapeController(self._sim)
+
+    def execute(self, q_traj: ArrayLike) -> Array:
+        from stiffflop_mj.control import execute
+
+        q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
+        self._ensure()
+        return execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
+
+
+def make_backend(name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10) -> Backend:
+    """Backend by name ('physics' or 'kinematic')."""
+    if name == "kinematic":
+        return KinematicBackend(arm, n_per_link=n_per_link)
+    if name == "physics":
+        return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link)
+    raise ValueError(f"backend: unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")

@@ -1,0 +1,718 @@
+"""`stiffflop experiment NAME` and `stiffflop list`: skill-transfer experiments with their files.
+
+Layout under ``--out`` (default ``out/<experiment>/``)::
+
+    config.json      everything needed to rerun (settings, seeds, task, package and MuJoCo versions)
+    demo.csv         the demonstration used
+    returns.csv      run, iteration, return (iteration 0 = the retargeted initial policy)
+    arrays.npz       mask, demonstration, initial and final motions, snapshots (allow_pickle=False)
+    summary.json     the figures of the experiment
+    runs/run_XXX/    per-run checkpoint (checkpoint.npz) and result (result.npz)
+    *.png, video.mp4 figures and the best final policy
+
+A run is a pure function of (config, seed): runs are spread over worker processes, checkpointed after
+every trial, and ``--resume`` continues them to the same result as an uninterrupted experiment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stiffflop_mj import __version__
+from stiffflop_mj.backends import BACKENDS, Backend, make_backend
+from stiffflop_mj.demonstration import Demonstration, read_demo_csv, write_demo_csv
+from stiffflop_mj.kinematics import ContinuumArm
+from stiffflop_mj.objectives import Evaluation
+from stiffflop_mj.task import Task, default_task_path, load_task
+from stiffflop_mj.transfer import (
+    Prepared,
+    RefinementConfig,
+    RunResult,
+    RunState,
+    evaluate_policy,
+    prepare,
+    run_refinement,
+)
+
+__all__ = ["EXPERIMENTS", "ExperimentSpec", "execute_experiment"]
+
+
+# --------------------------------------------------------------------------------------------------
+# The registry
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """An experiment: its default task files (one sub-experiment each), protocol and controlled point."""
+
+    name: str
+    description: str
+    tasks: tuple[str, ...]
+    runs: int
+    iterations: int
+    demo_task: str = "tip"
+    point: str = "tip"  # "tip" or "midpoint"
+
+
+EXPERIMENTS: dict[str, ExperimentSpec] = {
+    "tip": ExperimentSpec(
+        "tip",
+        "Paper §5.1: tip through two via-points, avoiding a sphere with the whole body; one irrelevant "
+        "candidate via-point.",
+        ("tip",),
+        runs=30,
+        iterations=300,
+    ),
+    "generalize": ExperimentSpec(
+        "generalize",
+        "Paper Fig. 8: the via-points moved to new positions, refined with the same settings from the "
+        "same demonstration.",
+        ("generalize_1", "generalize_2", "generalize_3"),
+        runs=30,
+        iterations=300,
+    ),
+}
+
+QUICK = {"runs": 2, "iterations": 30}
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = "experiments:\n" + "\n".join(f"  {k:<12}{v.description}" for k, v in EXPERIMENTS.items())
+    parser.add_argument("name", choices=sorted(EXPERIMENTS), metavar="NAME", help="experiment (see below)")
+    parser.add_argument("--runs", type=int, help="independent runs (default: the paper's protocol)")
+    parser.add_argument("--iterations", type=int, help="refinement trials per run")
+    parser.add_argument("--backend", choices=BACKENDS, help="physics (default) or kinematic")
+    parser.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    parser.add_argument("--out", type=Path, help="output folder (default out/<experiment>)")
+    parser.add_argument("--quick", action="store_true", help="small setting for CI: 2 runs x 30 trials, kinematic")
+    parser.add_argument("--task", type=Path, action="append", help="task JSON (repeat for several variants)")
+    parser.add_argument("--demo", type=Path, help="demonstration CSV (default: record one on the demonstrator)")
+    parser.add_argument("--n-links", type=int, default=3, help="segments of the soft arm (default 3)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
+    parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (one line per run)")
+
+
+def add_list_arguments(parser: argparse.ArgumentParser) -> None:  # noqa: ARG001 - no options
+    return None
+
+
+def run_list(args: argparse.Namespace) -> int:  # noqa: ARG001
+    for spec in EXPERIMENTS.values():
+        print(f"{spec.name:<12}{spec.runs} runs x {spec.iterations} iterations  {spec.description}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = EXPERIMENTS[args.name]
+    runs = args.runs if args.runs is not None else (QUICK["runs"] if args.quick else spec.runs)
+    iterations = (
+        args.iterations if args.iterations is not None else (QUICK["iterations"] if args.quick else spec.iterations)
+    )
+    backend = args.backend or ("kinematic" if args.quick else "physics")
+    if runs < 1:
+        raise ValueError(f"--runs: must be >= 1, got {runs}")
+    if iterations < 0:
+        raise ValueError(f"--iterations: must be >= 0, got {iterations}")
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {workers}")
+    task_paths = [Path(p) for p in args.task] if args.task else [default_task_path(t) for t in spec.tasks]
+    out = args.out or Path("out") / spec.name
+    settings = ExperimentSettings(
+        experiment=spec.name,
+        backend=backend,
+        runs=runs,
+        iterations=iterations,
+        seed=args.seed,
+        workers=workers,
+        n_links=args.n_links,
+        task_paths=tuple(str(p) for p in task_paths),
+        demo_path=None if args.demo is None else str(args.demo),
+        point=spec.point,
+        video=not args.no_video,
+        progress=not args.no_progress,
+    )
+    summary = execute_experiment(settings, out, resume=args.resume, overwrite=args.overwrite)
+    print(one_line_summary(summary))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# Orchestration
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ExperimentSettings:
+    experiment: str
+    backend: str
+    runs: int
+    iterations: int
+    seed: int
+    workers: int
+    n_links: int = 3
+    rest_length_m: float = 0.05
+    task_paths: tuple[str, ...] = ()
+    demo_path: str | None = None
+    point: str = "tip"
+    video: bool = True
+    progress: bool = True
+
+    def refinement(self) -> RefinementConfig:
+        point_s = None if self.point == "tip" else self.n_links / 2
+        return RefinementConfig(iterations=self.iterations, point_s=point_s)
+
+    def arm(self) -> ContinuumArm:
+        return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)
+
+
+def run_seeds(seed: int, runs: int) -> list[int]:
+    """Per-run seeds from SeedSequence(seed).spawn(runs) (independent of the worker count)."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(runs)]
+
+
+def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonstration:
+    """The user's CSV, or a recording on the demonstrator arm for the demonstration task (seeded)."""
+    if settings.demo_path is not None:
+        return read_demo_csv(settings.demo_path)
+    from stiffflop_mj.demonstrator import record_demonstration
+
+    rest_tip = settings.arm().forward(settings.arm().rest_q())[0]
+    return record_demonstration(demo_task, seed=settings.seed, rest_tip_m=rest_tip).demonstration
+
+
+def _config_dict(settings: ExperimentSettings, tasks: dict[str, Task]) -> dict[str, Any]:
+    import mujoco
+
+    return {
+        "experiment": settings.experiment,
+        "backend": settings.backend,
+        "runs": settings.runs,
+        "iterations": settings.iterations,
+        "seed": settings.seed,
+        "run_seeds": run_seeds(settings.seed, settings.runs),
+        "n_links": settings.n_links,
+        "rest_length_m": settings.rest_length_m,
+        "point": settings.point,
+        "task_paths": list(settings.task_paths),
+        "tasks": {k: t.to_dict() for k, t in tasks.items()},
+        "demo_path": settings.demo_path,
+        "refinement": settings.refinement().to_dict(),
+        "version": {"stiffflop_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__},
+    }
+
+
+_RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
+               "tasks", "demo_path", "refinement")  # fmt: skip
+
+
+def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: bool) -> None:
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        if resume:
+            old = json.loads(cfg_path.read_text())
+            diff = [k for k in _RERUN_KEYS if old.get(k) != config.get(k)]
+            if diff:
+                raise ValueError(
+                    f"--resume: {out} holds a different experiment (differs in {', '.join(diff)}); "
+                    "use another --out or --overwrite"
+                )
+            return
+        if not overwrite:
+            raise ValueError(f"{out} already holds an experiment; use --resume to continue it or --overwrite")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(cfg_path, config)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.integer | np.floating):
+        return x.item()
+    raise TypeError(type(x).__name__)
+
+
+def execute_experiment(
+    settings: ExperimentSettings, out: Path, *, resume: bool = False, overwrite: bool = False
+) -> dict[str, Any]:
+    """Run every sub-experiment (one per task) and write its files; returns the summary dict."""
+    t_start = time.perf_counter()
+    tasks = {Path(p).stem: load_task(p) for p in settings.task_paths}
+    if len(tasks) != len(settings.task_paths):
+        raise ValueError("--task: two task files share a name; give them distinct file names")
+    spec = EXPERIMENTS[settings.experiment]
+    demo_task = tasks[next(iter(tasks))] if len(tasks) == 1 else load_task(default_task_path(spec.demo_task))
+    config = _config_dict(settings, tasks)
+    _prepare_out(out, config, resume=resume, overwrite=overwrite)
+    demo = load_demonstration(settings, demo_task)
+    write_demo_csv(demo, out / "demo.csv")
+    arm = settings.arm()
+    rconf = settings.refinement()
+    # what is learned from the demonstration: on the demonstration's task, shared by every variant
+    prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed)
+    summaries: dict[str, Any] = {}
+    for name, task in tasks.items():
+        sub = out if len(tasks) == 1 else out / name
+        sub.mkdir(parents=True, exist_ok=True)
+        summaries[name] = _run_sub_experiment(settings, name, task, prepared, sub)
+    wall = time.perf_counter() - t_start
+    if len(tasks) == 1:
+        summary = next(iter(summaries.values()))
+        summary["wall_time_s"] = wall
+    else:
+        summary = {
+            "experiment": settings.experiment,
+            "backend": settings.backend,
+            "runs": settings.runs,
+            "iterations": settings.iterations,
+            "seed": settings.seed,
+            "wall_time_s": wall,
+            "arm_length_m": arm.length_m,
+            "variants": summaries,
+            "success_rate_min": min(s["final"]["success_rate"] for s in summaries.values()),
+        }
+    _write_json(out / "summary.json", summary)
+    return summary
+
+
+def _run_sub_experiment(
+    settings: ExperimentSettings, name: str, task: Task, prepared: Prepared, out: Path
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    arm = settings.arm()
+    rconf = settings.refinement()
+    backend = make_backend(settings.backend, arm, duration_s=task.duration_s, n_per_link=rconf.n_per_link)
+    initial, q_init, body_init = evaluate_policy(prepared, task, prepared.policy0, backend, rconf)
+    seeds = run_seeds(settings.seed, settings.runs)
+    jobs = [
+        RunJob(index=i, seed=s, task=task, prepared=prepared, config=rconf, backend=settings.backend,
+               run_dir=str(out / "runs" / f"run_{i:03d}"))
+        for i, s in enumerate(seeds)
+    ]  # fmt: skip
+    progress = Progress(len(jobs), rconf.iterations + 1, label=name, enabled=settings.progress)
+    results, failures, timing = execute_runs(jobs, settings.workers, progress)
+    progress.close()
+    figures = write_outputs(settings, name, task, prepared, initial, q_init, body_init, results, failures, out)
+    summary = summarize(settings, task, prepared, initial, results, failures, timing, time.perf_counter() - t0)
+    summary["figures"] = figures
+    _write_json(out / "summary.json", summary)
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------
+# Runs (in worker processes)
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunJob:
+    index: int
+    seed: int
+    task: Task
+    prepared: Prepared
+    config: RefinementConfig
+    backend: str
+    run_dir: str
+
+
+_BACKENDS: dict[tuple[str, int, float, float], Backend] = {}
+_QUEUE: Any = None
+
+
+def _worker_init(queue: Any) -> None:
+    global _QUEUE
+    _QUEUE = queue
+
+
+def _backend_for(job: RunJob) -> Backend:
+    arm = job.prepared.arm
+    key = (job.backend, arm.n_links, arm.rest_length_m, job.task.duration_s)
+    if key not in _BACKENDS:
+        _BACKENDS[key] = make_backend(job.backend, arm, duration_s=job.task.duration_s,
+                                      n_per_link=job.config.n_per_link)  # fmt: skip
+    return _BACKENDS[key]
+
+
+class _TimedBackend:
+    """Wraps a backend to account simulation time separately from learning time."""
+
+    def __init__(self, inner: Backend) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.arm = inner.arm
+        self.seconds = 0.0
+
+    def execute(self, q_traj: Any) -> Any:
+        t = time.perf_counter()
+        try:
+            return self.inner.execute(q_traj)
+        finally:
+            self.seconds += time.perf_counter() - t
+
+
+def _save_npz(path: Path, **arrays: Any) -> None:
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _state_to_arrays(state: RunState, sim_s: float, total_s: float) -> dict[str, Any]:
+    return {
+        "optimizer": np.array(json.dumps(state.optimizer, default=_json_default)),
+        "returns": np.asarray(state.returns, dtype=float),
+        "snapshot_iters": np.asarray(state.snapshot_iters, dtype=int),
+        "snapshot_rewards": np.asarray(state.snapshot_rewards, dtype=float),
+        "time_s": np.array([sim_s, total_s]),
+    }
+
+
+def _state_from_arrays(data: Any) -> tuple[RunState, float, float]:
+    opt = json.loads(str(data["optimizer"]))
+    state = RunState(
+        optimizer=_restore_arrays(opt),
+        returns=[float(x) for x in data["returns"]],
+        snapshot_iters=[int(x) for x in data["snapshot_iters"]],
+        snapshot_rewards=[np.asarray(x) for x in data["snapshot_rewards"]],
+    )
+    sim_s, total_s = (float(x) for x in data["time_s"])
+    return state, sim_s, total_s
+
+
+def _restore_arrays(value: Any) -> Any:
+    """JSON lists back to arrays where the optimizer expects them (from_state_dict validates)."""
+    if isinstance(value, dict):
+        return {k: _restore_arrays(v) for k, v in value.items()}
+    if isinstance(value, list) and value and all(isinstance(v, int | float | list) for v in value):
+        try:
+            arr = np.asarray(value, dtype=float)
+            return arr
+        except ValueError:
+            return value
+    return value
+
+
+def run_job(job: RunJob) -> dict[str, Any]:
+    """One run with per-trial checkpoints; returns a small dict (the arrays go to result.npz)."""
+    run_dir = Path(job.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    result_path = run_dir / "result.npz"
+    if result_path.exists():
+        with np.load(result_path, allow_pickle=False) as data:
+            return {"index": job.index, "status": "done", "time_s": data["time_s"].tolist()}
+    ckpt = run_dir / "checkpoint.npz"
+    state, sim_s, total_s = None, 0.0, 0.0
+    if ckpt.exists():
+        with np.load(ckpt, allow_pickle=False) as data:
+            state, sim_s, total_s = _state_from_arrays(data)
+    backend = _TimedBackend(_backend_for(job))
+    backend.seconds = sim_s
+    t_run = time.perf_counter() - total_s
+
+    def on_iteration(st: RunState) -> None:
+        _save_npz(ckpt, **_state_to_arrays(st, backend.seconds, time.perf_counter() - t_run))
+        if _QUEUE is not None:
+            _QUEUE.put((job.index, st.iteration, st.returns[-1]))
+
+    from stiffflop_mj.sim import SimulationDiverged
+
+    try:
+        res = run_refinement(job.prepared, job.task, job.config, job.seed, backend, state=state,
+                             on_iteration=on_iteration)  # fmt: skip
+    except SimulationDiverged as err:
+        return {"index": job.index, "status": "failed", "error": str(err)}
+    timing = np.array([backend.seconds, time.perf_counter() - t_run])
+    _save_npz(result_path, **result_arrays(res), time_s=timing)
+    return {"index": job.index, "status": "done", "time_s": timing.tolist()}
+
+
+def result_arrays(res: RunResult) -> dict[str, Any]:
+    ev = res.final
+    return {
+        "seed": np.array(res.seed),
+        "returns": res.returns,
+        "final_theta": res.final_theta,
+        "final_q": res.final_q,
+        "final_body": res.final_body,
+        "final_rewards": ev.rewards,
+        "final_return": np.array(ev.ret),
+        "final_via_m": ev.via_point_distance_m,
+        "final_irrelevant_m": ev.irrelevant_distance_m,
+        "final_violation_steps": np.array(ev.violation_steps),
+        "policy_priors": res.final_policy.priors,
+        "policy_means": res.final_policy.means,
+        "policy_covariances": res.final_policy.covariances,
+        "snapshot_iters": res.snapshot_iters,
+        "snapshot_rewards": res.snapshot_rewards,
+    }
+
+
+def execute_runs(
+    jobs: list[RunJob], workers: int, progress: Progress
+) -> tuple[dict[int, dict[str, np.ndarray]], dict[int, str], np.ndarray]:
+    """Run the jobs (in-process for one worker, else a spawn process pool); load their results."""
+    failures: dict[int, str] = {}
+    timing = np.zeros(2)
+    if workers == 1 or len(jobs) == 1:
+        global _QUEUE
+        _QUEUE = progress
+        try:
+            outcomes = [run_job(j) for j in jobs]
+        finally:
+            _QUEUE = None
+        for o in outcomes:
+            progress.run_done(o)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
+                                     initargs=(queue,)) as pool:  # fmt: skip
+                pending: set[Future[dict[str, Any]]] = {pool.submit(run_job, j) for j in jobs}
+                outcomes = []
+                while pending:
+                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                    progress.drain(queue)
+                    for f in done:
+                        o = f.result()
+                        outcomes.append(o)
+                        progress.run_done(o)
+                progress.drain(queue)
+    results: dict[int, dict[str, np.ndarray]] = {}
+    for o in outcomes:
+        if o["status"] == "failed":
+            failures[o["index"]] = o["error"]
+            continue
+        timing += np.asarray(o["time_s"])
+        job = jobs[o["index"]]
+        with np.load(Path(job.run_dir) / "result.npz", allow_pickle=False) as data:
+            results[o["index"]] = {k: data[k] for k in data.files}
+    return dict(sorted(results.items())), failures, timing
+
+
+class Progress:
+    """A one-line progress bar on stderr: runs and trials done, current mean return over runs."""
+
+    def __init__(self, n_runs: int, trials_per_run: int, *, label: str, enabled: bool = True) -> None:
+        self.n_runs, self.per_run, self.label = n_runs, trials_per_run, label
+        self.enabled = enabled and sys.stderr.isatty() or enabled and os.environ.get("STIFFFLOP_PROGRESS") == "1"
+        self.iters: dict[int, int] = {}
+        self.last: dict[int, float] = {}
+        self.done = 0
+        self.t0 = time.perf_counter()
+        self._last_print = 0.0
+
+    def put(self, item: tuple[int, int, float]) -> None:  # the in-process "queue"
+        run, it, ret = item
+        self.iters[run] = it
+        self.last[run] = ret
+        self._render()
+
+    def drain(self, queue: Any) -> None:
+        while True:
+            try:
+                item = queue.get_nowait()
+            except Exception:  # noqa: BLE001 - queue.Empty from a manager proxy
+                break
+            self.put(item)
+
+    def run_done(self, outcome: dict[str, Any]) -> None:
+        self.done += 1
+        self.iters[outcome["index"]] = self.per_run
+        if not self.enabled:
+            status = outcome["status"]
+            print(f"[{self.label}] run {outcome['index']} {status} ({self.done}/{self.n_runs})", file=sys.stderr)
+        self._render(force=True)
+
+    def _render(self, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self._last_print < 0.2:
+            return
+        self._last_print = now
+        total = self.n_runs * self.per_run
+        done = sum(self.iters.values())
+        frac = done / max(total, 1)
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        mean = np.mean(list(self.last.values())) if self.last else float("nan")
+        elapsed = now - self.t0
+        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
+        sys.stderr.write(
+            f"\r[{self.label}] {bar} runs {self.done}/{self.n_runs}  trials {done}/{total}  "
+            f"mean return {mean:7.2f}  {elapsed:5.0f}s elapsed, ~{eta:4.0f}s left "
+        )
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+# --------------------------------------------------------------------------------------------------
+# Summary and files
+# --------------------------------------------------------------------------------------------------
+def summarize(
+    settings: ExperimentSettings,
+    task: Task,
+    prepared: Prepared,
+    initial: Evaluation,
+    results: dict[int, dict[str, np.ndarray]],
+    failures: dict[int, str],
+    timing: np.ndarray,
+    wall_s: float,
+) -> dict[str, Any]:
+    arm = prepared.arm
+    ok = list(results.values())
+    final_ret = np.array([float(r["final_return"]) for r in ok])
+    via = np.array([r["final_via_m"] for r in ok]).reshape(len(ok), -1)
+    irr = np.array([r["final_irrelevant_m"] for r in ok]).reshape(len(ok), -1)
+    viol = np.array([int(r["final_violation_steps"]) for r in ok])
+    success = np.all(via <= 0.02 * arm.length_m, axis=1) & (viol == 0) if ok else np.zeros(0, bool)
+    mask_irr = prepared.mask[:, len(task.via_points_m) : len(task.via_points_m) + len(task.irrelevant_m)]
+    sim_s, total_s = (float(x) for x in timing)
+
+    def mean(a: np.ndarray, axis: int | None = 0) -> Any:
+        return np.mean(a, axis=axis).tolist() if len(a) else None
+
+    return {
+        "experiment": settings.experiment,
+        "backend": settings.backend,
+        "runs": settings.runs,
+        "iterations": settings.iterations,
+        "seed": settings.seed,
+        "wall_time_s": wall_s,
+        "arm_length_m": arm.length_m,
+        "task": task.to_dict(),
+        "candidates": prepared.names,
+        "mask": {
+            "n_components": prepared.mask_gmm.n_components,
+            "max": prepared.mask.max(axis=0).tolist(),
+            "irrelevant_max": float(mask_irr.max()) if mask_irr.size else None,
+        },
+        "policy": {"n_components": prepared.policy0.n_components, "n_params": prepared.policy0.n_params},
+        "demo": {
+            "return": initial.ret,
+            "via_point_distance_m": initial.via_point_distance_m.tolist(),
+            "irrelevant_distance_m": initial.irrelevant_distance_m.tolist(),
+            "violation_steps": initial.violation_steps,
+            "retarget_error_m_max": float(prepared.retarget_error_m.max()),
+        },
+        "final": {
+            "return_mean": mean(final_ret, None),
+            "return_std": float(np.std(final_ret)) if len(ok) else None,
+            "via_point_distance_m_mean": mean(via),
+            "via_point_distance_m_max": via.max(axis=0).tolist() if len(ok) else None,
+            "irrelevant_distance_m_mean": mean(irr),
+            "violation_steps_mean": mean(viol, None),
+            "success_rate": float(np.mean(success)) if len(ok) else 0.0,
+            "return_ratio_to_demo_min": float(final_ret.min() / initial.ret) if len(ok) and initial.ret > 0 else None,
+            "runs_better_than_demo": int(np.sum(final_ret > initial.ret)),
+        },
+        "failed_runs": {str(k): v for k, v in failures.items()},
+        "time": {
+            "simulation_s": sim_s,
+            "learning_s": max(total_s - sim_s, 0.0),
+            "simulation_share": sim_s / total_s if total_s > 0 else None,
+        },
+    }
+
+
+def one_line_summary(summary: dict[str, Any]) -> str:
+    if "variants" in summary:
+        parts = [f"{k}: success {v['final']['success_rate']:.2f}" for k, v in summary["variants"].items()]
+        return (
+            f"{summary['experiment']} ({summary['backend']}): "
+            + ", ".join(parts)
+            + (f" | {summary['wall_time_s']:.0f}s")
+        )
+    f, d = summary["final"], summary["demo"]
+    via = ", ".join(f"{x * 1e3:.1f}" for x in (f["via_point_distance_m_mean"] or []))
+    demo_via = ", ".join(f"{x * 1e3:.1f}" for x in d["via_point_distance_m"])
+    ret = f["return_mean"] if f["return_mean"] is not None else math.nan
+    return (
+        f"{summary['experiment']} ({summary['backend']}, {summary['runs']} x {summary['iterations']}): "
+        f"return {d['return']:.2f} -> {ret:.2f}, via distance [{demo_via}] -> [{via}] mm, "
+        f"violations {f['violation_steps_mean']}, success {f['success_rate']:.2f}, "
+        f"{len(summary['failed_runs'])} failed, {summary['wall_time_s']:.0f}s"
+    )
+
+
+def write_outputs(
+    settings: ExperimentSettings,
+    name: str,
+    task: Task,
+    prepared: Prepared,
+    initial: Evaluation,
+    q_init: np.ndarray,
+    body_init: np.ndarray,
+    results: dict[int, dict[str, np.ndarray]],
+    failures: dict[int, str],
+    out: Path,
+) -> list[str]:
+    """returns.csv, arrays.npz, figures and the video; returns the written figure names."""
+    runs = sorted(results)
+    with open(out / "returns.csv", "w") as f:
+        f.write("run,iteration,return\n")
+        for i in runs:
+            for it, r in enumerate(results[i]["returns"]):
+                f.write(f"{i},{it},{float(r)!r}\n")
+    arrays: dict[str, Any] = {
+        "times_s": prepared.times_s,
+        "mask": prepared.mask,
+        "demo_path": prepared.demo_path_m,
+        "demo_rewards": prepared.demo_rewards,
+        "initial_q": q_init,
+        "initial_body": body_init,
+        "initial_rewards": initial.rewards,
+        "runs": np.array(runs, dtype=int),
+    }
+    if runs:
+        for key in ("returns", "final_q", "final_body", "final_rewards", "final_theta", "snapshot_iters",
+                    "snapshot_rewards"):  # fmt: skip
+            arrays[key] = np.stack([results[i][key] for i in runs])
+    np.savez_compressed(out / "arrays.npz", **arrays)
+    from stiffflop_mj import plots
+
+    rconf = settings.refinement()
+    point_index = -1 if rconf.point_s is None else int(round(rconf.point_s * rconf.n_per_link))
+    figures = plots.experiment_figures(task, prepared, initial, q_init, body_init, results, out,
+                                       point_index=point_index)  # fmt: skip
+    if settings.video and runs:
+        best = max(runs, key=lambda i: float(results[i]["final_return"]))
+        try:
+            write_video(settings, task, results[best]["final_q"], out / "video.mp4")
+            figures.append("video.mp4")
+        except Exception as err:  # noqa: BLE001 - a missing GL backend must not lose the results
+            print(f"warning: video not written ({err})", file=sys.stderr)
+    return figures
+
+
+def write_video(settings: ExperimentSettings, task: Task, q: np.ndarray, path: Path) -> None:
+    from stiffflop_mj.arm_model import ArmParams
+    from stiffflop_mj.render import render_trajectory
+
+    params = ArmParams(n_segments=settings.n_links, rest_length_m=settings.rest_length_m)
+    render_trajectory(q, params, path, fps=25, duration_s=task.duration_s, camera="overview", width=480,
+                      height=360)  # fmt: skip

@@ -1,0 +1,288 @@
+"""Skill transfer (paper §3 and §5): from a demonstration to a refined policy on the soft arm.
+
+1. ``prepare``: candidate objectives on the (rescaled) demonstration -> GMM Omega^r on [t, r] (BIC) ->
+   mask mu^r(t) by GMR; retarget the demonstration (rescale by the ratio of arm lengths, least-squares
+   IK with a fixed tip axis) -> q(t) -> GMM Omega^q on [t, q] (BIC) = the initial policy.
+2. ``run_refinement``: reward-weighted EM over Theta = {mu_i^q, a_i,1}; each trial's q(t) is read out by
+   GMR, executed by a backend and scored by R = sum_n sum_j mu^r_jn r_jn. One run is a pure function of
+   (prepared, task, config, seed); its state can be checkpointed and resumed to the same result.
+
+Scales: the GMMs live on normalized coordinates — time as t / duration in [0, 1] and internal variables
+in units of the rest length L0 (the paper's "robot links of unit length") — so one exploration scale fits
+every dimension. Files are read and written elsewhere (the experiment layer).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stiffflop_mj.backends import Backend
+from stiffflop_mj.demonstration import Demonstration
+from stiffflop_mj.gmm import GMM, select_n_components
+from stiffflop_mj.ik import TipTask, solve_position, track
+from stiffflop_mj.kinematics import ContinuumArm
+from stiffflop_mj.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
+from stiffflop_mj.policy import GMMPolicy
+from stiffflop_mj.rwem import RewardWeightedEM
+from stiffflop_mj.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = ["Prepared", "RefinementConfig", "RunResult", "prepare", "retarget", "run_refinement"]
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """Settings of the learning pipeline (dimensionless exploration in normalized Theta units).
+
+    iterations: refinement trials after the initial policy; n_best: M of Eq. 3; n_initial: trials drawn
+    from the initial distribution before the first update (PbDlib's protocol); init_std: initial
+    exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; cov_around: "new" (paper) or "old";
+    mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
+    point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
+    intermediate trials are stored for the figures.
+    """
+
+    iterations: int = 300
+    n_best: int = 5
+    n_initial: int = 10
+    init_std: float = 0.05
+    min_std: float = 0.01
+    cov_around: str = "new"
+    mask_components: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
+    policy_components: tuple[int, ...] = (1, 2, 3, 4, 5)
+    n_per_link: int = 10
+    point_s: float | None = None
+    snapshots: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "n_best", "n_initial", "n_per_link", "snapshots"):
+            v = getattr(self, name)
+            if not isinstance(v, int | np.integer) or v < (0 if name in ("iterations", "snapshots") else 1):
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        for name in ("init_std", "min_std"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be positive, got {v!r}")
+        if self.cov_around not in ("new", "old"):
+            raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")
+        if not self.mask_components or not self.policy_components:
+            raise ValueError("mask_components / policy_components: give at least one candidate")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["mask_components"] = list(self.mask_components)
+        d["policy_components"] = list(self.policy_components)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """Everything learned from the demonstration; identical for every run.
+
+    times_s (T,); demo_path_m (T, 3) the rescaled demonstration; demo_rewards (T, J) its candidates;
+    mask_gmm on [t/duration, r]; mask (T, J) = GMR mean of r given t (clipped at 0); q_retarget (T, 3K)
+    the IK of the demonstration; policy0 the initial GMM policy on [t/duration, q/L0].
+    """
+
+    arm: ContinuumArm
+    task: Task
+    names: list[str]
+    times_s: Array
+    demo_path_m: Array
+    demo_rewards: Array
+    mask_gmm: GMM
+    mask: Array
+    q_retarget: Array
+    retarget_error_m: Array
+    policy0: GMMPolicy
+
+    @property
+    def t_norm(self) -> Array:
+        return self.times_s / self.task.duration_s
+
+
+def _point_path(arm: ContinuumArm, body: Array, point_s: float | None, n_per_link: int) -> Array:
+    """The controlled point's path from the sampled body (T, P, 3): tip, or the sample at s."""
+    if point_s is None:
+        return body[:, -1, :]
+    idx = int(round(point_s * n_per_link))
+    if abs(idx - point_s * n_per_link) > 1e-9:
+        raise ValueError(f"point_s: {point_s} is not on the body sampling grid (1/{n_per_link} per link)")
+    return body[:, idx, :]
+
+
+def retarget(arm: ContinuumArm, path_m: Array, *, direction: Array | None = None) -> tuple[Array, Array]:
+    """Least-squares IK of a tip path (T, 3) with a fixed tip axis (default the base e3).
+
+    Returns q (T, 3K) and the tip position error (T,) [m]; unreachable parts are matched in the
+    least-squares sense (damped, within the arm's limits).
+    """
+    axis = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, dtype=float)
+    try:
+        q0 = solve_position(arm, path_m[0], direction=axis, tol_m=1e-6 * arm.length_m)
+    except Exception:  # noqa: BLE001 - an unreachable start is matched in the least-squares sense below
+        q0 = arm.rest_q()
+    res = track(arm, q0, [TipTask(path_m, directions=axis)], iters_per_step=4)
+    err = np.linalg.norm(arm.forward(res.q)[0] - path_m, axis=-1)
+    return res.q, err
+
+
+def prepare(
+    arm: ContinuumArm,
+    task: Task,
+    demo: Demonstration,
+    config: RefinementConfig,
+    *,
+    seed: int = 0,
+) -> Prepared:
+    """Learn the mask and the initial policy from one demonstration (deterministic given seed)."""
+    times = task.times_s
+    # the demonstration's own time span is mapped onto the task's duration
+    t_demo = demo.t[0] + (times / task.duration_s) * demo.duration_s
+    scaled = Demonstration(demo.t, demo.rescaled(arm.length_m))
+    path = scaled.resampled(t_demo)
+    # 1. candidate objectives on the demonstration and the context-reward model
+    rewards = candidate_rewards(task, path, path[:, None, :])
+    t_norm = times / task.duration_s
+    rng = np.random.default_rng(seed)
+    mask_gmm = select_n_components(
+        np.column_stack([t_norm, rewards]), [k for k in config.mask_components if k <= len(times)], rng=rng
+    )
+    mask, _ = mask_gmm.condition([0], t_norm[:, None], cov=None)
+    mask = np.clip(mask, 0.0, None)
+    # 2. retarget and the initial policy
+    q, err = retarget(arm, path)
+    data = np.column_stack([t_norm, q / arm.rest_length_m])
+    policy_gmm = select_n_components(data, [k for k in config.policy_components if k <= len(times)], rng=rng)
+    policy0 = GMMPolicy.from_gmm(policy_gmm)
+    return Prepared(
+        arm=arm,
+        task=task,
+        names=candidate_names(task),
+        times_s=times,
+        demo_path_m=path,
+        demo_rewards=rewards,
+        mask_gmm=mask_gmm,
+        mask=mask,
+        q_retarget=q,
+        retarget_error_m=err,
+        policy0=policy0,
+    )
+
+
+def policy_trajectory(prepared: Prepared, policy: GMMPolicy) -> Array:
+    """q(t) (T, 3K) [m] read out of a policy by GMR at the task's sample times."""
+    return policy.predict(prepared.t_norm) * prepared.arm.rest_length_m
+
+
+def evaluate_policy(
+    prepared: Prepared, task: Task, policy: GMMPolicy, backend: Backend, config: RefinementConfig
+) -> tuple[Evaluation, Array, Array]:
+    """Execute a policy and score it: (evaluation, q (T, 3K), body (T, P, 3))."""
+    q = policy_trajectory(prepared, policy)
+    body = backend.execute(q)
+    path = _point_path(prepared.arm, body, config.point_s, config.n_per_link)
+    return evaluate_motion(task, prepared.mask, path, body), q, body
+
+
+@dataclass
+class RunState:
+    """Resumable state of one refinement run (arrays only; JSON/npz friendly)."""
+
+    optimizer: dict[str, Any]
+    returns: list[float] = field(default_factory=list)
+    snapshot_iters: list[int] = field(default_factory=list)
+    snapshot_rewards: list[Array] = field(default_factory=list)
+
+    @property
+    def iteration(self) -> int:
+        """Trials done so far, the initial policy included."""
+        return len(self.returns)
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """Outcome of one run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
+    policy (the search mean) with its evaluation, q (T, 3K) and body (T, P, 3), and the snapshots."""
+
+    seed: int
+    returns: Array
+    final_theta: Array
+    final: Evaluation
+    final_q: Array
+    final_body: Array
+    final_policy: GMMPolicy
+    snapshot_iters: Array
+    snapshot_rewards: Array
+
+
+def _snapshot_schedule(config: RefinementConfig) -> set[int]:
+    if config.snapshots == 0 or config.iterations == 0:
+        return set()
+    return {int(round(x)) for x in np.linspace(1, config.iterations, config.snapshots)}
+
+
+def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> RunState:
+    theta0 = prepared.policy0.to_theta()
+    opt = RewardWeightedEM(
+        theta0,
+        config.init_std**2 * np.eye(theta0.size),
+        n_best=config.n_best,
+        min_cov=config.min_std**2,
+        n_initial=config.n_initial,
+        cov_around=config.cov_around,  # type: ignore[arg-type]
+        rng=np.random.default_rng(seed),
+    )
+    return RunState(optimizer=opt.state_dict())
+
+
+def run_refinement(
+    prepared: Prepared,
+    task: Task,
+    config: RefinementConfig,
+    seed: int,
+    backend: Backend,
+    *,
+    state: RunState | None = None,
+    on_iteration: Callable[[RunState], None] | None = None,
+) -> RunResult:
+    """One refinement run (paper Eq. 3): trial 0 is the initial policy, then ``config.iterations`` trials
+    sampled by reward-weighted EM. ``state`` resumes a checkpoint; ``on_iteration(state)`` is called
+    after every trial (the experiment layer checkpoints and reports progress there)."""
+    state = new_run_state(prepared, config, seed) if state is None else state
+    opt = RewardWeightedEM.from_state_dict(state.optimizer)
+    schedule = _snapshot_schedule(config)
+    base = prepared.policy0
+    while state.iteration <= config.iterations:
+        it = state.iteration
+        theta = base.to_theta() if it == 0 else opt.ask()
+        ev, _, _ = evaluate_policy(prepared, task, base.with_theta(theta), backend, config)
+        opt.tell(theta, ev.ret)
+        state.returns.append(ev.ret)
+        if it in schedule:
+            state.snapshot_iters.append(it)
+            state.snapshot_rewards.append(ev.rewards)
+        state.optimizer = opt.state_dict()
+        if on_iteration is not None:
+            on_iteration(state)
+    final_policy = base.with_theta(opt.mean)
+    final, q, body = evaluate_policy(prepared, task, final_policy, backend, config)
+    n_snap = len(state.snapshot_rewards)
+    snaps = np.stack(state.snapshot_rewards) if n_snap else np.zeros((0,) + prepared.mask.shape)
+    return RunResult(
+        seed=seed,
+        returns=np.asarray(state.returns),
+        final_theta=opt.mean,
+        final=final,
+        final_q=q,
+        final_body=body,
+        final_policy=final_policy,
+        snapshot_iters=np.asarray(state.snapshot_iters, dtype=int),
+        snapshot_rewards=snaps,
+    )

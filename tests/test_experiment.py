@@ -1,0 +1,129 @@
+"""The experiment layer: files, determinism across worker counts, resume, bad input, the CLI."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from stiffflop_mj import experiment as ex
+from stiffflop_mj.cli import main
+from stiffflop_mj.demonstration import write_demo_csv
+from stiffflop_mj.demonstrator import record_demonstration
+from stiffflop_mj.task import default_task_path, load_task
+
+
+@pytest.fixture(scope="module")
+def demo_csv(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demo") / "demo.csv"
+    write_demo_csv(record_demonstration(load_task(default_task_path("tip")), seed=3).demonstration, path)
+    return path
+
+
+def settings(demo_csv, **kw):
+    base = dict(
+        experiment="tip",
+        backend="kinematic",
+        runs=2,
+        iterations=12,
+        seed=5,
+        workers=1,
+        task_paths=(str(default_task_path("tip")),),
+        demo_path=str(demo_csv),
+        video=False,
+        progress=False,
+    )
+    base.update(kw)
+    return ex.ExperimentSettings(**base)
+
+
+def load_returns(out):
+    with open(out / "returns.csv") as f:
+        rows = list(csv.DictReader(f))
+    return np.array([[int(r["run"]), int(r["iteration"]), float(r["return"])] for r in rows])
+
+
+def test_files_and_summary(demo_csv, tmp_path):
+    s = settings(demo_csv)
+    summary = ex.execute_experiment(s, tmp_path)
+    for name in ("config.json", "returns.csv", "arrays.npz", "summary.json", "demo.csv", "returns.png",
+                 "rewards.png", "policy.png", "paths.png"):  # fmt: skip
+        assert (tmp_path / name).exists(), name
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("experiment", "backend", "runs", "iterations", "seed", "wall_time_s", "arm_length_m", "task"):
+        assert key in on_disk
+    assert set(on_disk["demo"]) >= {"return", "via_point_distance_m", "irrelevant_distance_m", "violation_steps"}
+    assert set(on_disk["final"]) >= {"return_mean", "return_std", "via_point_distance_m_mean",
+                                     "irrelevant_distance_m_mean", "violation_steps_mean", "success_rate"}  # fmt: skip
+    rows = load_returns(tmp_path)
+    assert rows.shape == (2 * 13, 3)
+    # trial 0 is the initial policy: the same return in every run, equal to the demo entry
+    first = rows[rows[:, 1] == 0][:, 2]
+    np.testing.assert_allclose(first, summary["demo"]["return"])
+    # the refined policy is never scored below the best-so-far logic allows: the best trial >= trial 0
+    for run in (0, 1):
+        assert rows[rows[:, 0] == run][:, 2].max() >= first[0]
+    with np.load(tmp_path / "arrays.npz", allow_pickle=False) as data:
+        assert data["mask"].shape == (100, 4)
+        assert data["final_q"].shape == (2, 100, 9)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["run_seeds"] == ex.run_seeds(5, 2) and "mujoco" in cfg["version"]
+
+
+def test_results_do_not_depend_on_worker_count(demo_csv, tmp_path):
+    ex.execute_experiment(settings(demo_csv, workers=1), tmp_path / "one")
+    ex.execute_experiment(settings(demo_csv, workers=2), tmp_path / "two")
+    np.testing.assert_array_equal(load_returns(tmp_path / "one"), load_returns(tmp_path / "two"))
+
+
+class _Interrupt:
+    """Stands in for the progress queue and interrupts the run after a number of trials."""
+
+    def __init__(self, after):
+        self.after = after
+
+    def put(self, item):
+        if item[1] >= self.after:
+            raise KeyboardInterrupt
+
+
+def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
+    s = settings(demo_csv, runs=1)
+    ex.execute_experiment(s, tmp_path / "full")
+    original = ex.execute_runs
+
+    def interrupted(jobs, workers, progress):
+        return original(jobs, workers, _Interrupt(after=7))
+
+    monkeypatch.setattr(ex, "execute_runs", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ex.execute_experiment(s, tmp_path / "cut")
+    assert (tmp_path / "cut" / "runs" / "run_000" / "checkpoint.npz").exists()
+    monkeypatch.setattr(ex, "execute_runs", original)
+    with pytest.raises(ValueError, match="--resume"):
+        ex.execute_experiment(s, tmp_path / "cut")  # refuses to overwrite silently
+    ex.execute_experiment(s, tmp_path / "cut", resume=True)
+    np.testing.assert_array_equal(load_returns(tmp_path / "full"), load_returns(tmp_path / "cut"))
+    with pytest.raises(ValueError, match="differs in iterations"):
+        ex.execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
+
+
+def test_cli_quick_and_list(demo_csv, tmp_path, capsys):
+    assert main(["list"]) == 0
+    assert "tip" in capsys.readouterr().out
+    code = main(["experiment", "tip", "--quick", "--iterations", "4", "--workers", "1", "--no-video",
+                 "--no-progress", "--demo", str(demo_csv), "--out", str(tmp_path / "q")])  # fmt: skip
+    assert code == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("tip (kinematic, 2 x 4)") and "success" in line
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y\n0,0,0\n")
+    code = main(["experiment", "tip", "--quick", "--demo", str(bad), "--out", str(tmp_path / "o")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "error" in err and "z" in err
+    assert main(["experiment", "tip", "--quick", "--runs", "0", "--out", str(tmp_path / "o2")]) == 2
+    assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2

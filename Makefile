@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/stiffflop demo-main
+	MUJOCO_GL=egl $(BIN)/stiffflop experiment tip --backend kinematic --overwrite
 
 test: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest

@@ -165,7 +165,9 @@ class SceneParams:
     points into the cavity, tilted by ``port_tilt_rad`` from the downward vertical towards +x. At insertion
     0 the arm's tip is at the outer mouth of the cannula (``base_standoff_m=None``) or the base is
     ``base_standoff_m`` outside the port centre. ``pulsating`` names the organ meant to be driven by
-    ``PulsatingOrgan`` (it only sets its colour and the default of the render command).
+    ``PulsatingOrgan`` (used by the render command). ``timestep_s`` overrides the arm's timestep in the
+    scene (None keeps ``ArmParams.timestep_s``); the scene is stable at 4-8 ms and its cost per step hardly
+    changes, so a larger step buys real-time factor at some accuracy (see the notes on timestep accuracy).
     """
 
     cavity_size_m: tuple[float, float] = (0.36, 0.30)
@@ -183,6 +185,7 @@ class SceneParams:
     organs: tuple[OrganParams, ...] = field(default_factory=_default_organs)
     pulsating: str | None = "balloon"
     offscreen_size_px: tuple[int, int] = (1280, 960)
+    timestep_s: float | None = None
 
     def __post_init__(self) -> None:
         cavity = _check_vec(self.cavity_size_m, 2, "cavity_size_m", positive=True)
@@ -197,6 +200,8 @@ class SceneParams:
             raise ValueError(f"port_tilt_rad: must be in [0, 75 deg), got {self.port_tilt_rad}")
         if int(self.trocar_staves) != self.trocar_staves or self.trocar_staves < 6:
             raise ValueError(f"trocar_staves: must be an integer >= 6, got {self.trocar_staves}")
+        if self.timestep_s is not None and not (math.isfinite(self.timestep_s) and 0.0 < self.timestep_s <= 0.01):
+            raise ValueError(f"timestep_s: must be in (0, 0.01] s or None, got {self.timestep_s}")
         if self.base_standoff_m is not None and not self.base_standoff_m >= 0.0:
             raise ValueError(f"base_standoff_m: must be >= 0 or None, got {self.base_standoff_m}")
         if not self.plate_margin >= 1.0:
@@ -390,6 +395,8 @@ def build_scene_spec(
     spec.modelname = "stiffflop_scene"
     spec.comment = GENERATED_HEADER
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_DISCRETE  # required by flex elasticity
+    if sp.timestep_s is not None:
+        spec.option.timestep = sp.timestep_s
     spec.visual.global_.offwidth = sp.offscreen_size_px[0]
     spec.visual.global_.offheight = sp.offscreen_size_px[1]
     spec.visual.map.znear = 0.002

@@ -59,10 +59,16 @@ def scene_model() -> mujoco.MjModel:
     return load_scene_model()
 
 
-@pytest.mark.parametrize("n_segments", [1, 2, 3])
-@pytest.mark.parametrize("n_bodies", [5, 10])
-def test_scene_simulates_one_second_of_random_pressures(n_segments: int, n_bodies: int) -> None:
-    model = load_scene_model(ArmParams(n_segments=n_segments, n_bodies=n_bodies))
+@pytest.mark.parametrize(
+    ("n_segments", "n_bodies", "timestep_s"),
+    [(1, 5, None), (2, 5, None), (3, 5, None), (1, 10, None), (2, 10, None), (3, 10, None), (3, 10, 0.004),
+     (3, 10, 0.008)],
+)
+def test_scene_simulates_one_second_of_random_pressures(n_segments: int, n_bodies: int,
+                                                        timestep_s: float | None) -> None:
+    model = load_scene_model(ArmParams(n_segments=n_segments, n_bodies=n_bodies),
+                             SceneParams(timestep_s=timestep_s))
+    assert model.opt.timestep == (ArmParams().timestep_s if timestep_s is None else timestep_s)
     data = _data(model)
     rng = np.random.default_rng(n_segments * 10 + n_bodies)
     chambers = _chamber_actuators(model)
@@ -70,13 +76,14 @@ def test_scene_simulates_one_second_of_random_pressures(n_segments: int, n_bodie
     hook = PulsatingOrgan(model, "balloon", seed=3)
     insertion = model.actuator("insertion").id
     steps_per_change = int(round(0.1 / model.opt.timestep))
-    for _ in range(10):
-        lo, hi = model.actuator_ctrlrange[chambers].T
-        data.ctrl[chambers] = rng.uniform(lo, hi)
-        data.ctrl[insertion] = rng.uniform(*model.actuator_ctrlrange[insertion])
-        for _ in range(steps_per_change):
-            hook(model, data)
-            mujoco.mj_step(model, data)
+    n_steps = int(round(1.0 / model.opt.timestep))
+    lo, hi = model.actuator_ctrlrange[chambers].T
+    for i in range(n_steps):
+        if i % steps_per_change == 0:
+            data.ctrl[chambers] = rng.uniform(lo, hi)
+            data.ctrl[insertion] = rng.uniform(*model.actuator_ctrlrange[insertion])
+        hook(model, data)
+        mujoco.mj_step(model, data)
     assert data.time == pytest.approx(1.0)
     assert [w.number for w in data.warning] == [0] * len(data.warning)
     assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
@@ -302,6 +309,8 @@ def test_committed_scene_xml_loads_like_the_spec(scene_model: mujoco.MjModel) ->
 def test_bad_parameters_raise_value_error(scene_model: mujoco.MjModel) -> None:
     with pytest.raises(ValueError, match="port_tilt_rad"):
         SceneParams(port_tilt_rad=math.radians(80))
+    with pytest.raises(ValueError, match="timestep_s"):
+        SceneParams(timestep_s=0.0)
     with pytest.raises(ValueError, match="cavity_height_m"):
         SceneParams(cavity_height_m=-0.1)
     with pytest.raises(ValueError, match="pulsating"):

@@ -8,12 +8,14 @@ human-like path: a minimum-jerk trajectory (Flash & Hogan) through via-knots, wi
 seeded wobble and tremor on top.
 
 The path is deliberately sub-optimal, as in the paper (section 5.1): it passes *near* each relevant
-via-point (offset by 15-35% of the distance to the nearest other via-point), keeps away from the
-irrelevant candidates, and grazes the proscribed sphere (closest approach 8-20% of the radius inside it,
-for a short time). All of it is built from the task geometry in the soft arm's frame, then scaled up to
-the demonstrator by the ratio of the two arms' lengths. The recording is in the demonstrator's frame
-relative to its task origin (the point the soft arm's base maps to), axes parallel to the soft arm's base
-frame, so a reader recovers soft-arm coordinates by multiplying by soft_arm_length / demonstrator_length.
+via-point (offset by 15-35% of the distance to the nearest other via-point, across the path and never
+toward an irrelevant candidate; the route is not otherwise steered, so an irrelevant candidate placed on
+the route between via-points would be passed closely), and grazes the proscribed sphere (closest
+approach 8-20% of the radius inside it, for a short time). All of it is built from the task geometry in
+the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
+recording is in the demonstrator's frame relative to its task origin (the point the soft arm's base maps
+to), axes parallel to the soft arm's base frame, so a reader recovers soft-arm coordinates by multiplying
+by soft_arm_length / demonstrator_length.
 
 At that scale the path spans most of a metre, a large part of the WAM's workspace, so where the task sits
 in front of the robot matters: a geometric pre-selection (wrist distance from the shoulder, clear of the

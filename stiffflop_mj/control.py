@@ -33,6 +33,7 @@ __all__ = [
     "DriveResult",
     "ShapeController",
     "execute",
+    "fast_execute_params",
     "q_from_shape",
     "shape_from_q",
 ]
@@ -304,6 +305,18 @@ class _ChainLoads:
 # --------------------------------------------------------------------------------------------------
 # Trajectory execution (physics backend)
 # --------------------------------------------------------------------------------------------------
+def fast_execute_params(**overrides: object) -> ArmParams:
+    """ArmParams for many fast rollouts: N = 5 bodies per segment and a 5 ms step (``overrides`` win).
+
+    With K = 3 and gravity, ``execute`` of T = 100 samples over 4 s costs ~0.13 s of CPU instead of ~0.47 s
+    (N = 10, 2 ms), for a tip error vs the analytic model of ~0.13 % (max ~0.6 %) of K L0 instead of ~0.11 %
+    (max ~0.3 %) on smooth trajectories (experiments/bench_physics.py).
+    """
+    kwargs: dict[str, object] = {"n_bodies": 5, "timestep_s": 0.005}
+    kwargs.update(overrides)
+    return ArmParams(**kwargs)  # type: ignore[arg-type]
+
+
 def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s: float, *,
             controller: ShapeController | None = None, n_per_link: int = 10, settle_s: float = 0.6,
             control_dt_s: float = 0.01) -> Array:

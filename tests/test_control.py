@@ -9,7 +9,7 @@ import pytest
 
 from stiffflop_mj.arm_model import ArmParams
 from stiffflop_mj.consistency import random_configurations
-from stiffflop_mj.control import ShapeController, execute, q_from_shape, shape_from_q
+from stiffflop_mj.control import ShapeController, execute, fast_execute_params, q_from_shape, shape_from_q
 from stiffflop_mj.kinematics import ContinuumArm, link_params
 from stiffflop_mj.sim import Simulation
 
@@ -109,7 +109,8 @@ def _smooth_trajectory(p: ArmParams, T: int, duration_s: float, rng: np.random.G
 
 @pytest.mark.parametrize("gravity", [False, True])
 def test_execute_tracks_a_trajectory(gravity: bool) -> None:
-    p = ArmParams(n_segments=3, n_bodies=5, gravity=gravity, timestep_s=0.005)
+    p = fast_execute_params(gravity=gravity)
+    assert (p.n_bodies, p.timestep_s, p.n_segments) == (5, 0.005, 3)
     sim = Simulation(params=p)
     q = _smooth_trajectory(p, 40, 2.0, np.random.default_rng(5))
     points = execute(sim, q, 2.0, n_per_link=6)

@@ -98,6 +98,7 @@ def execute_cost(p: ArmParams, *, calls: int, control_dt_s: float, rng: np.rando
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter measurements")
+    parser.add_argument("--accuracy", action="store_true", help="also compare timesteps (slow, ~1 min)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     seconds = 1.0 if args.quick else 3.0
@@ -143,6 +144,21 @@ def main() -> int:
         print(f"N={n_bodies:>2} dt={dt * 1e3:.0f} ms control {cdt * 1e3:.0f} ms: {per_call:.3f} s/call "
               f"(9000 calls on 2 cores: {budget:4.1f} min) | error vs analytic, % of K L0: tip mean "
               f"{tip_mean:.3f} max {tip_max:.3f}, backbone mean {bb_mean:.3f} max {bb_max:.3f}")
+
+    if args.accuracy:
+        print("\n== timestep accuracy: execute() backbone vs the same run at 0.5 ms (max over 2 trajectories)")
+        trajs = [_trajectory(ArmParams(), 100, 4.0, rng) for _ in range(2)]
+        for n_bodies in (10, 5):
+            outs = {}
+            for dt in (0.0005, 0.002, 0.005, 0.01):
+                p = ArmParams(n_bodies=n_bodies, timestep_s=dt)
+                sim = Simulation(params=p)
+                ctrl = ShapeController(sim)
+                outs[dt] = [execute(sim, q, 4.0, controller=ctrl) for q in trajs]
+            for dt in (0.002, 0.005, 0.01):
+                dev = max(float(np.max(np.linalg.norm(a - b, axis=-1)))
+                          for a, b in zip(outs[dt], outs[0.0005], strict=True)) * 100 / p.arm_length_m
+                print(f"N={n_bodies:>2} dt={dt * 1e3:4.1f} ms: max deviation {dev:.3f} % of K L0")
 
     print("\n== targets")
     print(f"arm K=3 N=10 at the default 2 ms: {arm_rates[(10, 0.002)]:.1f}x real time (target >= 20x); "

@@ -359,6 +359,7 @@ class ClipEvent:
 
 
 _JAMMED_RGBA = np.array([0.45, 0.55, 0.80, 1.0])
+_ZERO_G_TETHER = 50.0  # [N/m] organ node tether of the zero-gravity clip
 
 
 def _smooth(u: float) -> float:
@@ -368,7 +369,7 @@ def _smooth(u: float) -> float:
 
 def _clip_targets(sim: Any, params: ArmParams, sp: SceneParams, depth: float) -> tuple[NDArray, NDArray]:
     """IK targets (base frame) above and pressing into the pulsating organ (or the first organ)."""
-    from stiffflop_mj.ik import solve_position
+    from stiffflop_mj.ik import IKDidNotConverge, solve_position
 
     m, d = sim.model, sim.data
     name = sp.pulsating if sp.pulsating is not None else sp.organs[0].name
@@ -391,8 +392,20 @@ def _clip_targets(sim: Any, params: ArmParams, sp: SceneParams, depth: float) ->
     above = surface + 0.025 * approach
     press = surface - 0.006 * approach
     arm = params.arm
-    q_above = solve_position(arm, base_rot.T @ (above - base_pos))
-    q_press = solve_position(arm, base_rot.T @ (press - base_pos), q0=q_above)
+
+    def reach(target: NDArray, q0: NDArray | None) -> NDArray:
+        # A short arm may not reach the organ from the default insertion: aim at the nearest reachable
+        # point on the way to it (the target pulled towards the base) instead.
+        local = base_rot.T @ (target - base_pos)
+        for pull in np.linspace(1.0, 0.3, 8):
+            try:
+                return solve_position(arm, pull * local, q0=q0)
+            except IKDidNotConverge:
+                continue
+        return arm.rest_q()
+
+    q_above = reach(above, None)
+    q_press = reach(press, q_above)
     return q_above, q_press
 
 
@@ -521,7 +534,8 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise ValueError(f"--fps: must be > 0, got {args.fps}")
     params = ArmParams(n_segments=args.segments, n_bodies=args.bodies, gravity=args.gravity == "on")
-    scene_params = SceneParams()
+    # Without gravity nothing holds the organs on their plates: tether them like connective tissue.
+    scene_params = SceneParams() if params.gravity else SceneParams(organ_tether_n_per_m=_ZERO_G_TETHER)
     if args.trajectory is not None:
         if suffix != ".mp4":
             raise ValueError("--trajectory renders a video: give --out FILE.mp4")

@@ -168,6 +168,10 @@ class SceneParams:
     ``PulsatingOrgan`` (used by the render command). ``timestep_s`` overrides the arm's timestep in the
     scene (None keeps ``ArmParams.timestep_s``); the scene is stable at 4-8 ms and its cost per step hardly
     changes, so a larger step buys real-time factor at some accuracy (see the notes on timestep accuracy).
+    ``organ_tether_n_per_m`` > 0 ties every organ node to its rest position with a spring (MuJoCo allows
+    no joint damping on flex nodes), like connective tissue: needed to keep the organs in place when
+    gravity is off (then nothing holds them on their plates); with gravity on it takes a small part of the
+    weight off the plates.
     """
 
     cavity_size_m: tuple[float, float] = (0.36, 0.30)
@@ -186,6 +190,7 @@ class SceneParams:
     pulsating: str | None = "balloon"
     offscreen_size_px: tuple[int, int] = (1280, 960)
     timestep_s: float | None = None
+    organ_tether_n_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         cavity = _check_vec(self.cavity_size_m, 2, "cavity_size_m", positive=True)
@@ -200,6 +205,8 @@ class SceneParams:
             raise ValueError(f"port_tilt_rad: must be in [0, 75 deg), got {self.port_tilt_rad}")
         if int(self.trocar_staves) != self.trocar_staves or self.trocar_staves < 6:
             raise ValueError(f"trocar_staves: must be an integer >= 6, got {self.trocar_staves}")
+        if not (math.isfinite(self.organ_tether_n_per_m) and self.organ_tether_n_per_m >= 0.0):
+            raise ValueError(f"organ_tether_n_per_m: must be a finite number >= 0, got {self.organ_tether_n_per_m}")
         if self.timestep_s is not None and not (math.isfinite(self.timestep_s) and 0.0 < self.timestep_s <= 0.01):
             raise ValueError(f"timestep_s: must be in (0, 0.01] s or None, got {self.timestep_s}")
         if self.base_standoff_m is not None and not self.base_standoff_m >= 0.0:
@@ -525,6 +532,10 @@ def _add_organ(spec: mujoco.MjSpec, organ: OrganParams, sp: SceneParams) -> int:
     flex.selfcollide = mujoco.mjtFlexSelf.mjFLEXSELF_NONE
     flex.rgba = list(organ.rgba)
     flex.friction = [0.8, 0.005, 0.0001]
+    if sp.organ_tether_n_per_m > 0.0:
+        for node in body.bodies:
+            for joint in node.joints:
+                joint.stiffness = [sp.organ_tether_n_per_m, 0.0, 0.0]  # (linear, higher-order terms)
     return 3 * _TRILINEAR_NODES
 
 

@@ -352,3 +352,22 @@ def test_pulsating_organ_as_a_simulation_hook(scene_model: mujoco.MjModel) -> No
         assert forces["plate_" + organ] == pytest.approx(weight, rel=0.1)
         assert forces["organ_" + organ] == 0.0
     assert hook.volume_m3(sim.data) != pytest.approx(v0, rel=1e-3)  # the hook ran inside sim.step
+
+
+def test_tethered_organs_stay_in_place_without_gravity() -> None:
+    model = load_scene_model(ArmParams(gravity=False), SceneParams(organ_tether_n_per_m=50.0))
+    assert not np.any(model.opt.gravity)
+    data = _data(model)
+    hook = PulsatingOrgan(model, "balloon", seed=1)
+    nodes = np.array([b for b in range(model.nbody) if model.body(b).name.startswith("organ_")
+                      and model.body_parentid[b] != 0])
+    start = data.xpos[nodes].copy()
+    insertion = model.actuator("insertion").id
+    for depth in np.linspace(0.0, 0.17, 50):  # the straight arm is pushed onto the liver
+        data.ctrl[insertion] = depth
+        _run(model, data, 0.02, hooks=(hook,))
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    moved = np.linalg.norm(data.xpos[nodes] - start, axis=1)
+    assert moved.max() < 0.01  # held by the tethers (untethered they are pushed ~9 cm away here)
+    with pytest.raises(ValueError, match="organ_tether_n_per_m"):
+        SceneParams(organ_tether_n_per_m=-1.0)

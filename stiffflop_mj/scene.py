@@ -14,9 +14,10 @@
 * lights, and cameras ``overview``, ``side`` (world) and ``tip`` (on the arm's tip body, looking along the
   arm axis, with a spot light like an endoscope).
 
-Flex elasticity needs ``integrator="discrete"``, so the scene uses it (the arm's own timestep and gravity
-are kept). MuJoCo has no shell pressure, so an organ's inflation is emulated by ``PulsatingOrgan``, a
-simulation hook that applies the generalized forces of a uniform internal pressure on the organ's surface.
+Flex elasticity needs ``integrator="discrete"``, so the scene uses it (the arm's gravity is kept, and its
+timestep unless ``SceneParams.timestep_s`` overrides it). MuJoCo has no shell pressure, so an organ's
+inflation is emulated by ``PulsatingOrgan``, a simulation hook that applies the generalized forces of a
+uniform internal pressure on the organ's surface.
 
 Why no ``MjSpec.attach``: attaching with an empty prefix cannot be saved to XML once both specs have
 default classes, and a prefix would rename every arm element the simulation looks up by name. The scene is

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("stiffflop_mj.demonstration", "Record a demonstration on the rigid 7-DOF arm to CSV."),
     "experiment": ("stiffflop_mj.experiment", "Run a skill-transfer experiment (tip, generalize, ...)."),
     "list": ("stiffflop_mj.experiment", "List the available experiments."),
+    "teleop": ("stiffflop_mj.teleop", "Drive the tip live (keyboard, scripted or replayed input); record to CSV."),
 }
 
 

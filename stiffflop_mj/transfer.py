@@ -45,7 +45,11 @@ class RefinementConfig:
     exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
     point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
-    intermediate trials are stored for the figures.
+    intermediate trials are stored for the figures; explore_time: also search the time coordinates of
+    mu_i and a_i,1. Off by default: with the time coordinates fixed, every component keeps its phase, the
+    GMR weights h_i(t) stay fixed and q(t) is linear in Theta — smooth motions a pneumatic arm can track,
+    and a better-conditioned search (trials that move components across each other in time make q(t)
+    jump).
     """
 
     iterations: int = 300
@@ -59,6 +63,7 @@ class RefinementConfig:
     n_per_link: int = 10
     point_s: float | None = None
     snapshots: int = 8
+    explore_time: bool = False
 
     def __post_init__(self) -> None:
         for name in ("iterations", "n_best", "n_initial", "n_per_link", "snapshots"):
@@ -160,7 +165,7 @@ def prepare(
     q, err = retarget(arm, path)
     data = np.column_stack([t_norm, q / arm.rest_length_m])
     policy_gmm = select_n_components(data, [k for k in config.policy_components if k <= len(times)], rng=rng)
-    policy0 = GMMPolicy.from_gmm(policy_gmm)
+    policy0 = GMMPolicy.from_gmm(policy_gmm, explore_context=config.explore_time)
     return Prepared(
         arm=arm,
         task=task,

@@ -31,6 +31,7 @@ from stiffflop_mj.sim import Simulation, chain_addresses
 
 __all__ = [
     "DriveResult",
+    "clip_to_actuation",
     "ShapeController",
     "execute",
     "fast_execute_params",
@@ -86,6 +87,22 @@ def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
     half = 0.5 * length * _sinc(0.5 * beta) ** 2
     Q = np.stack([half * S[..., 1], -half * S[..., 0], length * _sinc(beta)], axis=-1)
     return Q.reshape(S.shape[:-2] + (-1,))
+
+
+def clip_to_actuation(params: ArmParams, q: ArrayLike) -> Array:
+    """Configurations the chambers can hold without gravity: q (..., 3K) -> (..., 3K) [m].
+
+    The pneumatic arm reaches much less than the kinematic limits: inflation always elongates, so a bend
+    beta needs an elongation of at least (max_elongation / 3) (beta / max_bend) L0 away from a chamber and
+    twice that between two chambers. The pressures of the analytic statics are clipped to [0, p_max]
+    and mapped back (reachable q are returned unchanged; others lose bend and/or gain length).
+    """
+    S = np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
+                  params.axial_stiffness_n_per_m])
+    C = params.chamber_matrix()
+    s = shape_from_q(q, params.rest_length_m)
+    p = np.clip((S * s) @ np.linalg.inv(C).T, 0.0, params.p_max_pa)
+    return q_from_shape((p @ C.T) / S, params.rest_length_m)
 
 
 # --------------------------------------------------------------------------------------------------

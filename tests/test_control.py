@@ -9,7 +9,14 @@ import pytest
 
 from stiffflop_mj.arm_model import ArmParams
 from stiffflop_mj.consistency import random_configurations
-from stiffflop_mj.control import ShapeController, execute, fast_execute_params, q_from_shape, shape_from_q
+from stiffflop_mj.control import (
+    ShapeController,
+    clip_to_actuation,
+    execute,
+    fast_execute_params,
+    q_from_shape,
+    shape_from_q,
+)
 from stiffflop_mj.kinematics import ContinuumArm, link_params
 from stiffflop_mj.sim import Simulation
 
@@ -47,6 +54,26 @@ def test_feedforward_inverts_the_linear_statics() -> None:
     bent = ContinuumArm(n_links=3).clip_to_limits(np.array([0.02, 0.0, 0.045] * 3))
     assert not ctrl.reachable(bent)
     assert np.all(ctrl.feedforward(bent) >= 0.0)
+
+
+def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
+    p = ArmParams(gravity=False)
+    ctrl = ShapeController(p)
+    rng = np.random.default_rng(2)
+    reachable = random_configurations(p, 5, rng)
+    np.testing.assert_allclose(clip_to_actuation(p, reachable), reachable, atol=1e-12)
+    arm = ContinuumArm(n_links=3)
+    wild = arm.clip_to_limits(arm.rest_q() + rng.normal(0.0, 0.03, (20, 9)))
+    clipped = clip_to_actuation(p, wild)
+    assert clipped.shape == wild.shape
+    assert all(ctrl.reachable(row, margin=-1e-9) for row in clipped)
+    assert not all(ctrl.reachable(row) for row in wild)
+    # a bend away from chamber 1 without elongation: chamber 1 alone, so dL = (80 % / 3) (beta / pi) L0
+    one = ContinuumArm(n_links=1)
+    q1 = clip_to_actuation(ArmParams(n_segments=1), q_from_shape(np.array([[0.0, -math.pi / 2, 0.0]]), L0))
+    beta = one.bends(q1)[0]
+    assert beta > 0.3
+    assert one.lengths(q1)[0] == pytest.approx(L0 * (1 + 0.8 / 3 * beta / math.pi))
 
 
 @pytest.mark.parametrize("n_segments", [1, 2, 3])

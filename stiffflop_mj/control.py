@@ -207,6 +207,32 @@ class ShapeController:
         lo, hi = margin * self.params.p_max_pa, (1 - margin) * self.params.p_max_pa
         return bool(np.all((p >= lo) & (p <= hi)))
 
+    def clip_to_reachable(self, q: ArrayLike, *, iterations: int = 10, relaxation: float = 0.6) -> Array:
+        """Like ``clip_to_actuation`` but with the model's static loads (gravity): q (..., 3K) -> (..., 3K).
+
+        Per configuration, the feedforward pressures are clipped to [0, p_max] and the shape they hold is
+        solved by a relaxed fixed-point iteration on the load (approximate: the projected load of the
+        uniform shape; ~2 ms per clipped configuration).
+        """
+        qa = np.asarray(q, dtype=np.float64)
+        flat = qa.reshape(-1, qa.shape[-1]) if qa.ndim > 1 else qa[None]
+        if flat.shape[-1] != 3 * self.n_segments:
+            raise ValueError(f"q: expected a trailing dimension {3 * self.n_segments}, got shape {qa.shape}")
+        L0 = self.params.rest_length_m
+        out = np.empty_like(flat)
+        for i, row in enumerate(flat):
+            s = shape_from_q(row, L0)
+            raw = self.load(s) @ self._Cinv.T
+            p = np.clip(raw, 0.0, self.params.p_max_pa)
+            if np.array_equal(p, raw):
+                out[i] = row
+                continue
+            for _ in range(iterations):  # C p = S s + R(s), R the chain's static (gravity) load
+                s_next = (p @ self._C.T - (self.load(s) - self._S * s)) / self._S
+                s = s + relaxation * (s_next - s)
+            out[i] = q_from_shape(s, L0)
+        return out.reshape(qa.shape)
+
     # ---- feedback -------------------------------------------------------------------------------------
     def update(self, sim: Simulation, shape_target: Array, dt_s: float, *, load: Array | None = None,
                integrate: bool = True) -> Array:

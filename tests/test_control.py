@@ -68,6 +68,13 @@ def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
     assert clipped.shape == wild.shape
     assert all(ctrl.reachable(row, margin=-1e-9) for row in clipped)
     assert not all(ctrl.reachable(row) for row in wild)
+    # with gravity, the model-based projection holds the arm inside the pressure range too
+    sim = Simulation(params=ArmParams(gravity=True))
+    heavy = ShapeController(sim)
+    projected = heavy.clip_to_reachable(wild[:5])
+    assert projected.shape == (5, 9)
+    assert all(heavy.reachable(row, margin=-0.01) for row in projected)
+    np.testing.assert_array_equal(heavy.clip_to_reachable(projected[0]), projected[0])
     # a bend away from chamber 1 without elongation: chamber 1 alone, so dL = (80 % / 3) (beta / pi) L0
     one = ContinuumArm(n_links=1)
     q1 = clip_to_actuation(ArmParams(n_segments=1), q_from_shape(np.array([[0.0, -math.pi / 2, 0.0]]), L0))

@@ -74,7 +74,8 @@ def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
     projected = heavy.clip_to_reachable(wild[:5])
     assert projected.shape == (5, 9)
     assert all(heavy.reachable(row, margin=-0.01) for row in projected)
-    np.testing.assert_array_equal(heavy.clip_to_reachable(projected[0]), projected[0])
+    inside = random_configurations(ArmParams(gravity=True), 2, rng, controller=heavy)
+    np.testing.assert_array_equal(heavy.clip_to_reachable(inside), inside)
     # a bend away from chamber 1 without elongation: chamber 1 alone, so dL = (80 % / 3) (beta / pi) L0
     one = ContinuumArm(n_links=1)
     q1 = clip_to_actuation(ArmParams(n_segments=1), q_from_shape(np.array([[0.0, -math.pi / 2, 0.0]]), L0))

@@ -71,6 +71,10 @@ class InsertionContractTest(_ContractMixin, absltest.TestCase):
     options = {"insertion": True, "n_bodies": 5, "pressure_noise_pa": 2000.0}
 
 
+class SceneShapeContractTest(_ContractMixin, absltest.TestCase):
+    options = {"scene": True, "action": "shape", "n_bodies": 5}
+
+
 # --------------------------------------------------------------------------------------------------
 # Specs, time alignment, finiteness
 # --------------------------------------------------------------------------------------------------

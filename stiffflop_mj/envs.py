@@ -28,8 +28,8 @@ bounds the physical arm does not reach): ``backbone`` (K n_per_link + 1, 3), ``t
 (3,) (s = K/2), ``q`` (3K,) the measured internal variables (``Simulation.measured_q``), ``pressures``
 (3K,) commanded, as fractions of p_max, ``insertion`` (1,) [m] (only with the insertion base),
 ``contact_forces`` (n_organs,) [N] the normal force of the arm on each organ (sorted organ names; zeros
-of the default scene's size without a scene), ``time`` (1,) [s] and ``phase`` (1,) = time / episode
-length in [0, 1].
+of the default scene's size without a scene; at most ``contact_force_limit_n``), ``time`` (1,) [s] and
+``phase`` (1,) = time / episode length in [0, 1].
 
 Reward at step k (controlled point y = tip, or the mid-point with ``point="midpoint"``): with a
 demonstration, ``sum_j mask[k, j] r_j`` over the task's candidate objectives
@@ -150,9 +150,10 @@ class EnvOptions:
 class ArmPhysics(engine.Physics):
     """dm_control ``Physics`` over a ``Simulation``'s model and data: steps through ``Simulation.step``.
 
-    ``substep(dt_s)``, when set, is called before every chunk of about ``substep_dt_s`` of physics (the
-    shape controller's update). After stepping, ``mj_forward`` brings every position-dependent field
-    (site positions, contacts) up to date with the new state, so the readouts describe it.
+    Build it with ``from_simulation``. ``substep(dt_s)``, when set, is called before every chunk of about
+    ``substep_dt_s`` of physics (the shape controller's update). After stepping, ``mj_forward`` brings
+    every position-dependent field (site positions, contacts) up to date with the new state, so the
+    readouts describe it.
     """
 
     simulation: Simulation
@@ -165,6 +166,9 @@ class ArmPhysics(engine.Physics):
         physics.substep = None
         physics.substep_dt_s = 0.01
         return physics
+
+    def copy(self, share_model: bool = False) -> ArmPhysics:
+        raise NotImplementedError("ArmPhysics steps through its Simulation and cannot be copied; load a new env")
 
     def step(self, nstep: int = 1) -> None:
         sim = self.simulation
@@ -199,7 +203,7 @@ class SoftArmTask(base.Task):
 
     def __init__(self, task: Task, options: EnvOptions, sim: Simulation, *, n_steps: int, control_dt_s: float,
                  prepared: Any | None = None) -> None:
-        super().__init__(random=options.seed)
+        super().__init__(random=int(options.seed) % 2**32)
         self.task = task
         self.options = options
         self.simulation = sim

@@ -662,7 +662,7 @@ def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | N
     withdraw. With a task that has a ``cut`` polyline the cut follows it (approach to its first point,
     forth and back, withdraw 1 cm back along the approach); otherwise a generic path relative to the
     start tip ``tip0_m``: up and sideways to A (marked at 30% of the time), down to B, cut B <-> C twice
-    (3 cm), withdraw 1.4 cm."""
+    (2 cm), withdraw 1.4 cm; at the default 5 s the tip speed stays below 5 cm/s."""
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s: must be > 0, got {duration_s!r}")
     tip0 = np.asarray(tip0_m, dtype=float)
@@ -680,7 +680,7 @@ def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | N
         return ScriptedInput(times, np.asarray(path), mark_times_s=[0.15 * D])
     A = tip0 + np.array([0.03, 0.0, 0.02])
     B = tip0 + np.array([0.06, 0.02, -0.01])
-    C = B + np.array([0.0, 0.03, 0.0])
+    C = B + np.array([0.0, 0.02, 0.0])
     W = C + np.array([-0.01, 0.0, 0.01])
     times = np.array([0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 1.0]) * D
     return ScriptedInput(times, np.stack([tip0, A, B, C, B, C, W]), mark_times_s=[0.3 * D])

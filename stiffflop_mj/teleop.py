@@ -75,6 +75,7 @@ __all__ = [
     "TeleopParams",
     "add_arguments",
     "default_script",
+    "physics_check",
     "run",
     "run_session",
     "session_demonstration",
@@ -661,8 +662,10 @@ def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | N
     """The scripted surgeon of ``--input scripted``: approach, mark a via-point, a back-and-forth cut,
     withdraw. With a task that has a ``cut`` polyline the cut follows it (approach to its first point,
     forth and back, withdraw 1 cm back along the approach); otherwise a generic path relative to the
-    start tip ``tip0_m``: up and sideways to A (marked at 30% of the time), down to B, cut B <-> C twice
-    (2 cm), withdraw 1.4 cm; at the default 5 s the tip speed stays below 5 cm/s."""
+    start tip ``tip0_m``: forward and sideways to A (marked at 30% of the time), on in about the same
+    heading to B (the body follows through A), cut B <-> C twice (1.5 cm across), withdraw 1 cm. At the
+    default 5 s the tip speed stays below 5 cm/s, and the shapes stay mostly within what the pneumatic
+    chambers can produce (``--physics`` tracks them to ~0.6 mm mean tip error)."""
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s: must be > 0, got {duration_s!r}")
     tip0 = np.asarray(tip0_m, dtype=float)
@@ -678,12 +681,74 @@ def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | N
         m = len(cut)
         times = [0.0, 0.15 * D, 0.3 * D, *np.linspace(0.3 * D, 0.85 * D, 2 * m - 1)[1:], D]
         return ScriptedInput(times, np.asarray(path), mark_times_s=[0.15 * D])
-    A = tip0 + np.array([0.03, 0.0, 0.02])
-    B = tip0 + np.array([0.06, 0.02, -0.01])
-    C = B + np.array([0.0, 0.02, 0.0])
-    W = C + np.array([-0.01, 0.0, 0.01])
+    A = tip0 + np.array([0.02, 0.0, 0.02])
+    B = A + np.array([0.02, 0.0, 0.015])
+    C = B + np.array([0.0, 0.015, 0.0])
+    W = C + np.array([-0.005, 0.0, -0.008])
     times = np.array([0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 1.0]) * D
     return ScriptedInput(times, np.stack([tip0, A, B, C, B, C, W]), mark_times_s=[0.3 * D])
+
+
+def physics_check(log: SessionLog, *, n_bodies: int = 10, gravity: bool = True) -> dict[str, Any]:
+    """Execute the session's link motion on the MuJoCo arm and measure the same things on the physics.
+
+    The links' part q[6:] of every logged step is tracked by the ``ShapeController`` (``control.execute``:
+    feedforward of gravity, damping and inertial loads, plus feedback), in the arm's base frame; the base
+    motion (eta0, Q0) is taken as executed exactly (a rigid robot holds the base outside the patient).
+    The physics backbone is mapped to the task frame with the logged base pose and scored like the
+    kinematic one. Returns {"tip_error_m": {"mean", "max"} (vs the target), "tip_vs_kinematic_m": {"mean", "max"},
+    "trocar_error_m_max", "sphere_clearance_m_min", "via_distance_m_max"} [m].
+    """
+    from stiffflop_mj.arm_model import ArmParams
+    from stiffflop_mj.control import execute
+
+    p = log.params
+    if log.n_steps < 2:
+        raise ValueError("log: need at least 2 steps for a physics check")
+    params = ArmParams(
+        n_segments=p.n_links, n_bodies=n_bodies, rest_length_m=p.rest_length_m,
+        max_elongation=p.max_elongation, gravity=gravity,
+    )  # fmt: skip
+    n_per_link = 4 * p.n_search
+    body_local = execute(params, log.q[:, 6:], float(log.t_s[-1] - log.t_s[0]), n_per_link=n_per_link)
+    R0 = np.stack([_euler_zyx(q[:3])[0] for q in log.q])
+    body = log.q[:, None, 3:6] + np.einsum("tij,tnj->tni", R0, body_local)
+    tip = body[:, -1]
+    port = np.asarray(p.port_m)
+    out: dict[str, Any] = {
+        "tip_error_m": {
+            "mean": float(np.mean(np.linalg.norm(tip - log.target_m, axis=1))),
+            "max": float(np.max(np.linalg.norm(tip - log.target_m, axis=1))),
+        },
+        "tip_vs_kinematic_m": {
+            "mean": float(np.mean(np.linalg.norm(tip - log.tip_m, axis=1))),
+            "max": float(np.max(np.linalg.norm(tip - log.tip_m, axis=1))),
+        },
+        "trocar_error_m_max": float(np.max(np.min(np.linalg.norm(body - port, axis=-1), axis=1))),
+        "sphere_clearance_m_min": math.inf,
+        "via_distance_m_max": [],
+    }
+    if p.has_sphere:
+        d = np.linalg.norm(body - np.asarray(p.sphere_center_m), axis=-1).min(axis=1)
+        out["sphere_clearance_m_min"] = float(d.min() - float(p.sphere_radius_m))  # type: ignore[arg-type]
+    for v, tm in zip(log.via_points_m, log.marks_t_s, strict=True):
+        after = log.t_s >= (tm if math.isfinite(tm) else -math.inf)
+        d = np.linalg.norm(body[after] - v, axis=-1).min(axis=1)
+        out["via_distance_m_max"].append(float(d.max()))
+    return out
+
+
+def physics_line(check: dict[str, Any]) -> str:
+    """One-line summary of ``physics_check``."""
+    via = ", ".join(f"{1e3 * d:.2f}" for d in check["via_distance_m_max"]) or "none"
+    clear = check["sphere_clearance_m_min"]
+    return (
+        f"tip error mean {1e3 * check['tip_error_m']['mean']:.2f} max {1e3 * check['tip_error_m']['max']:.2f} mm "
+        f"(vs kinematic: max {1e3 * check['tip_vs_kinematic_m']['max']:.2f} mm); trocar error max "
+        f"{1e3 * check['trocar_error_m_max']:.2f} mm; sphere clearance min "
+        f"{'no sphere' if not math.isfinite(clear) else f'{1e3 * clear:.1f} mm'}; via-point body distance max "
+        f"[{via}] mm"
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -839,6 +904,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--http-port", type=int, default=0, help="Studio web viewer port (--input studio; 0 = first free port >= 8080)"
     )
+    parser.add_argument(
+        "--physics",
+        action="store_true",
+        help="after the session, execute its link motion on the MuJoCo arm (shape controller, gravity) "
+        "and report the same errors on the physics",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -901,9 +972,14 @@ def run(args: argparse.Namespace) -> int:
         log = _run_studio(controller, source, duration, args.http_port)
 
     summary = log.summary()
+    check = physics_check(log) if args.physics else None
+    if check is not None:
+        summary["physics"] = check
     if args.json:
         print(json.dumps(summary, indent=2))
     print(f"teleop ({args.input}): {log.summary_line()}")
+    if check is not None:
+        print(f"physics (MuJoCo arm, shape controller): {physics_line(check)}")
     if args.record is not None:
         args.record.parent.mkdir(parents=True, exist_ok=True)
         extra = {"task": str(args.task)} if task is not None else {}

@@ -99,7 +99,10 @@ class TeleopParams:
     sphere_center_m / sphere_radius_m: the proscribed sphere (None: none); sphere_margin_m: the body is
     pushed out once closer than radius + margin; gains are fractions of the error corrected per control
     step (1 = full Gauss-Newton step); iters_per_step: DLS corrections per control step; n_search:
-    backbone samples per link for the nearest-point searches.
+    backbone samples per link for the nearest-point searches. actuation_limits: keep every link's shape
+    within what its three chambers can hold (static, no gravity) with pressures in [0, 1 -
+    pressure_margin] p_max — much tighter than the length/bend box (inflation always elongates: a link
+    cannot bend far and stay short), and what the physics arm can actually do.
     """
 
     n_links: int = 3
@@ -123,6 +126,8 @@ class TeleopParams:
     use_trocar: bool = True
     use_sphere: bool = True
     use_via_points: bool = True
+    actuation_limits: bool = True
+    pressure_margin: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_links, int) or self.n_links < 1:
@@ -141,6 +146,8 @@ class TeleopParams:
                 f"standoff_m: must be < rest_length_m ({self.rest_length_m}) so the port lies on the first "
                 f"link, got {self.standoff_m}"
             )
+        if not 0 <= self.pressure_margin < 0.5:
+            raise ValueError(f"pressure_margin: must lie in [0, 0.5), got {self.pressure_margin!r}")
         if not 0 < self.via_gain <= 1:
             raise ValueError(f"via_gain: must lie in (0, 1], got {self.via_gain!r}")
         if not isinstance(self.iters_per_step, int) or self.iters_per_step < 1:
@@ -228,6 +235,19 @@ def _euler_zyx(eta: Array) -> tuple[Array, Array]:
     return Rz @ RyRx, np.stack([dRz @ RyRx, Rz @ dRy @ Rx, Rz @ Ry @ dRx])
 
 
+_U_LO = 0.02  # lowest normalized chamber pressure the actuation task keeps (a slightly pre-inflated arm)
+
+
+def _pressure_map(params: TeleopParams) -> Array:
+    """(3, 3) map of a link's shape (Theta_x, Theta_y [rad], dL [m]) to its normalized static chamber
+    pressures p / p_max: C^-1 S / p_max of the physics arm (``arm_model``, ``control``)."""
+    from stiffflop_mj.arm_model import ArmParams
+
+    ap = ArmParams(n_segments=params.n_links, rest_length_m=params.rest_length_m, max_elongation=params.max_elongation)
+    S = np.diag([ap.bend_stiffness_nm_per_rad, ap.bend_stiffness_nm_per_rad, ap.axial_stiffness_n_per_m])
+    return np.linalg.inv(ap.chamber_matrix()) @ S / ap.p_max_pa
+
+
 class _Pose:
     """Kinematics of one configuration q = [eta0, Q0, Q1..QK] of the arm with base, in the task frame.
 
@@ -312,6 +332,9 @@ class TeleopController:
         self._lam = p.damping * self.arm.length_m
         self._step_cap = p.max_step * p.rest_length_m
         K = self.arm.n_links
+        self._u_map: Array | None = None
+        if p.actuation_limits:
+            self._u_map = _pressure_map(p)
         self._grid = np.linspace(0.0, K, K * p.n_search + 1)
         self._dense = np.linspace(0.0, K, K * 4 * p.n_search + 1)
         self._s_min = 0.1  # the port stays at least 0.1 link past the base (the base cannot pass it)
@@ -394,6 +417,8 @@ class TeleopController:
         J = pose.jacobians(np.array([r[2] for r in rows] + [float(self.arm.n_links)]))
         stack = [(e, basis @ J[k]) for k, (e, basis, _) in enumerate(rows)]
         stack.insert(n_high, (target - pose.tip(), J[-1]))
+        if self._u_map is not None:
+            stack[n_high + 1 : n_high + 1] = self._actuation_rows(q)
         return stack
 
     def _solve(self, q: Array, target: Array) -> Array:
@@ -421,6 +446,44 @@ class TeleopController:
                 break
             active += new
         return arm.clip_to_limits(q + dq)
+
+    # ---- actuation limits -------------------------------------------------------------------------
+    def pressures(self, q: ArrayLike | None = None) -> Array:
+        """Normalized chamber pressures p / p_max (K, 3) holding q's link shapes statically (no gravity)."""
+        from stiffflop_mj.control import shape_from_q
+
+        qa = self.q if q is None else np.asarray(q, dtype=float)
+        M = _pressure_map(self.params) if self._u_map is None else self._u_map
+        return np.einsum("jc,kc->kj", M, shape_from_q(qa[6:], self.params.rest_length_m))
+
+    def _actuation_rows(self, q: Array) -> list[tuple[Array, Array]]:
+        """Inequality rows (1, dof) for the chambers near or beyond their pressure bounds: each is pushed
+        back to [u_lo, 1 - margin - u_lo] (u_lo = 0.02: a slightly pre-inflated arm), rows scaled to
+        meters by L0; Jacobian of the link's closed-form shape map by central differences."""
+        from stiffflop_mj.control import shape_from_q
+
+        assert self._u_map is not None
+        p = self.params
+        L0 = p.rest_length_m
+        lo, hi = _U_LO, 1.0 - p.pressure_margin - _U_LO
+        Q = q[6:].reshape(-1, 3)
+        u = shape_from_q(Q, L0)[..., 0, :] @ self._u_map.T  # (K, 3)
+        rows: list[tuple[Array, Array]] = []
+        h = 1e-7 * L0
+        for i in np.flatnonzero(np.any((u < lo) | (u > hi), axis=1)):
+            du = np.empty((3, 3))  # du_j / dQ_i,c
+            for c in range(3):
+                Qp, Qm = Q[i].copy(), Q[i].copy()
+                Qp[c] += h
+                Qm[c] -= h
+                du[:, c] = (shape_from_q(Qp, L0)[0] - shape_from_q(Qm, L0)[0]) @ self._u_map.T / (2 * h)
+            for j in range(3):
+                if lo <= u[i, j] <= hi:
+                    continue
+                J = np.zeros((1, self.arm.dof))
+                J[0, 6 + 3 * i : 9 + 3 * i] = du[j] * L0
+                rows.append((np.array([((lo if u[i, j] < lo else hi) - u[i, j]) * L0]), J))
+        return rows
 
     def clamp_target(self, target_m: ArrayLike) -> Array:
         """The tip target kept out of the sphere (virtual fixture) when ``tip_fixture`` is on: (3,) [m]."""

@@ -126,6 +126,37 @@ def test_physics_check_of_the_default_session(marked_session):
     assert len(check["via_distance_m_max"]) == 1
 
 
+def test_pressures_match_the_shape_controller():
+    """The actuation task's static pressure map is the shape controller's inverse statics (no gravity)."""
+    from stiffflop_mj.arm_model import ArmParams
+    from stiffflop_mj.control import ShapeController
+
+    ctrl = TeleopController(TeleopParams())
+    sc = ShapeController(ArmParams())
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        q = ctrl.q.copy()
+        q[6:] += rng.normal(0.0, 0.004, 9)
+        q[8::3] += 0.01  # elongated enough for every chamber to push
+        u = ctrl.pressures(q)
+        assert np.all((u > 0) & (u < 1))  # inside the box, where the feedforward is not clipped
+        np.testing.assert_allclose(u * ArmParams().p_max_pa, sc.feedforward(q[6:]), rtol=1e-9)
+
+
+def test_actuation_limits_keep_shapes_holdable():
+    """Reaching far sideways and down: without the actuation task the links bend without the elongation
+    the chambers need (negative pressures); with it they stay in the pressure box, the tip unaffected."""
+    res = {}
+    for act in (True, False):
+        ctrl = TeleopController(TeleopParams(actuation_limits=act))
+        tip0 = ctrl.tip_m
+        log = run_session(ctrl, ScriptedInput([0.0, 2.0], [tip0, tip0 + [0.08, 0.0, -0.05]]), duration_s=2.2)
+        assert log.tip_error_m.max() < TIP_TOL_M and log.trocar_error_m.max() < TROCAR_TOL_M
+        res[act] = np.array([ctrl.pressures(q) for q in log.q])
+    assert res[False].min() < -0.05
+    assert res[True].min() > -0.02 and res[True].max() < 0.92
+
+
 def test_tip_fixture_keeps_the_target_out_of_the_sphere():
     p = TeleopParams(sphere_center_m=(0.0, 0.0, 0.2), sphere_radius_m=0.02)
     ctrl = TeleopController(p)

@@ -18,6 +18,10 @@ singularity-robust damped least squares, in priority order:
    ``ik.TrocarTask``), and the base may not pass the port (1-D inequality: the port stays at least
    0.1 link past the base);
 3. the tip follows the command (3-D);
+3b. the actuation (``actuation_limits``), an inequality task: every chamber's static pressure stays in
+   [0.02, 1 - ``pressure_margin`` - 0.02] p_max (the shape controller's inverse statics, no gravity), so
+   that the shapes are ones the pneumatic links can hold; the length/bend box of 1. is far wider (a link
+   cannot bend without elongating). Below the tip: where the command asks for more, the tip wins;
 4. the proscribed sphere, an inequality task: when the body point nearest to the centre comes closer
    than ``radius + sphere_margin_m`` it is pushed outward (1-D, inactive otherwise). It is ranked above
    the via-points: a vital organ overrides a guide point;
@@ -33,8 +37,12 @@ singularity-robust damped least squares, in priority order:
 6. a posture pull towards the start configuration in the remaining nullspace (keeps the redundant base
    from drifting).
 
-The tip command is rate-limited to ``max_tip_speed_m_per_s`` and, with ``tip_fixture``, kept out of the
-sphere (a virtual fixture: the tip itself is the surgeon's, the nullspace cannot move it out).
+The tip command is rate-limited to ``max_tip_speed_m_per_s``, kept within 0.2 L0 of the actual tip (no
+wind-up when the arm cannot follow) and, with ``tip_fixture``, out of the sphere (a virtual fixture: the
+tip itself is the surgeon's, the nullspace cannot move it out).
+
+``physics_check`` executes a logged session's link motion on the MuJoCo arm with the shape controller
+(``control.execute``) and scores the physics backbone like the kinematic one (``--physics``).
 
 ``run_session`` is the headless loop (input -> controller -> log); the ``stiffflop teleop`` subcommand
 adds the viewers (MuJoCo passive viewer with keyboard, MuJoCo Studio web viewer) and the CSV recording.
@@ -99,10 +107,9 @@ class TeleopParams:
     sphere_center_m / sphere_radius_m: the proscribed sphere (None: none); sphere_margin_m: the body is
     pushed out once closer than radius + margin; gains are fractions of the error corrected per control
     step (1 = full Gauss-Newton step); iters_per_step: DLS corrections per control step; n_search:
-    backbone samples per link for the nearest-point searches. actuation_limits: keep every link's shape
-    within what its three chambers can hold (static, no gravity) with pressures in [0, 1 -
-    pressure_margin] p_max — much tighter than the length/bend box (inflation always elongates: a link
-    cannot bend far and stay short), and what the physics arm can actually do.
+    backbone samples per link for the nearest-point searches; use_*: switch the trocar, sphere and
+    via-point tasks (for comparisons); actuation_limits / pressure_margin: the actuation task (module
+    docstring, 3b).
     """
 
     n_links: int = 3
@@ -567,8 +574,15 @@ class SessionLog:
     def n_steps(self) -> int:
         return int(self.t_s.size)
 
+    def chamber_pressures(self) -> Array:
+        """Static chamber pressures p / p_max holding the logged link shapes (no gravity): (T, K, 3)."""
+        from stiffflop_mj.control import shape_from_q
+
+        return shape_from_q(self.q[:, 6:], self.params.rest_length_m) @ _pressure_map(self.params).T
+
     def summary(self) -> dict[str, Any]:
         """Headline figures (JSON-ready)."""
+        u = self.chamber_pressures()
         vd = self.via_distances_m
         bound = np.isfinite(vd)
         via_max = [float(np.max(vd[bound[:, k], k])) if bound[:, k].any() else None for k in range(vd.shape[1])]
@@ -585,6 +599,7 @@ class SessionLog:
                 "p95": 1e3 * float(np.percentile(self.solve_time_s, 95)),
             },
             "rate_hz": float(1.0 / max(np.mean(self.solve_time_s), 1e-9)),
+            "chamber_pressure_fraction": {"min": float(u.min()), "max": float(u.max())},
         }
 
     def summary_line(self) -> str:
@@ -596,6 +611,8 @@ class SessionLog:
             f"{s['steps']} steps over {s['duration_s']:.2f} s; tip error mean {1e3 * s['tip_error_m']['mean']:.3f} "
             f"max {1e3 * s['tip_error_m']['max']:.3f} mm; trocar error max {1e3 * s['trocar_error_m_max']:.4f} mm; "
             f"sphere clearance min {clear_txt}; {s['via_points']} via-point(s), body distance max [{via}] mm; "
+            f"chamber pressures [{s['chamber_pressure_fraction']['min']:.2f}, "
+            f"{s['chamber_pressure_fraction']['max']:.2f}] p_max; "
             f"controller {s['solve_time_ms']['mean']:.2f} ms/step ({s['rate_hz']:.0f} Hz)"
         )
 
@@ -940,6 +957,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-sphere", action="store_true", help="ignore the task's proscribed sphere")
     parser.add_argument(
+        "--sphere",
+        type=float,
+        nargs=4,
+        metavar=("X", "Y", "Z", "R"),
+        help="proscribed sphere centre and radius [m] (instead of the task's)",
+    )
+    parser.add_argument(
         "--task-via-points",
         action="store_true",
         help="preset the task's via-points as body via-points (besides the marked ones)",
@@ -1017,7 +1041,10 @@ def run(args: argparse.Namespace) -> int:
     }  # fmt: skip
     if args.no_nullspace:
         overrides.update(use_sphere=False, use_via_points=False)
-    if task is None or args.no_sphere:
+    if args.sphere is not None:
+        x, y, z, r = args.sphere
+        params = TeleopParams(sphere_center_m=(x, y, z), sphere_radius_m=r, **overrides)
+    elif task is None or args.no_sphere:
         params = TeleopParams(**overrides)
     else:
         params = TeleopParams.from_task(task, **overrides)

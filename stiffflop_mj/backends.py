@@ -3,7 +3,12 @@
 * :class:`KinematicBackend` — the analytic constant-curvature model (fast; the configuration is clipped
   to the arm's limits, as the real arm cannot leave them).
 * :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
-  body points are measured on the simulated chain. Built lazily, once per process.
+  body points are measured on the simulated chain. Built lazily, once per process. For the thousands
+  of rollouts of an experiment it uses ``control.fast_execute_params`` (N = 5 bodies per segment, 5 ms
+  step: ~3.5x faster than N = 10 at 2 ms for ~0.13 % vs ~0.11 % mean tip error against the analytic
+  model, measured by experiments/bench_physics.py), and the commanded q(t) is first projected onto what
+  the chambers can hold (``control.clip_to_actuation``: inflation always elongates, so a bend needs
+  length the kinematic limits alone would not ask for).
 
 Body points are sampled ``n_per_link`` per segment, base first, in the arm base frame [m].
 """
@@ -63,10 +68,12 @@ class PhysicsBackend:
     arm: ContinuumArm
     duration_s: float
     n_per_link: int = 10
-    n_bodies: int = 10
+    n_bodies: int = 5
+    timestep_s: float = 0.005
     gravity: bool = True
     name: str = "physics"
     _sim: Any = field(default=None, init=False, repr=False)
+    _params: Any = field(default=None, init=False, repr=False)
     _controller: Any = field(default=None, init=False, repr=False)
 
     def _ensure(self) -> None:
@@ -78,19 +85,22 @@ class PhysicsBackend:
             params = ArmParams(
                 n_segments=self.arm.n_links,
                 n_bodies=self.n_bodies,
+                timestep_s=self.timestep_s,
                 rest_length_m=self.arm.rest_length_m,
                 max_elongation=self.arm.max_elongation,
                 max_bend_rad=self.arm.max_bend_rad,
                 gravity=self.gravity,
             )
+            self._params = params
             self._sim = Simulation(params=params)
             self._controller = ShapeController(self._sim)
 
     def execute(self, q_traj: ArrayLike) -> Array:
-        from stiffflop_mj.control import execute
+        from stiffflop_mj.control import clip_to_actuation, execute
 
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         self._ensure()
+        q = clip_to_actuation(self._params, q)
         return execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
 
 

@@ -62,7 +62,7 @@ class ExperimentSpec:
     tasks: tuple[str, ...]
     runs: int
     iterations: int
-    demo_task: str = "tip"
+    demo_task: str | None = "tip"  # the task the demonstration is recorded on (None: the experiment's own)
     point: str = "tip"  # "tip" or "midpoint"
 
 
@@ -74,6 +74,7 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
         ("tip",),
         runs=30,
         iterations=300,
+        demo_task=None,
     ),
     "generalize": ExperimentSpec(
         "generalize",
@@ -82,6 +83,15 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
         ("generalize_1", "generalize_2", "generalize_3"),
         runs=30,
         iterations=300,
+    ),
+    "midpoint": ExperimentSpec(
+        "midpoint",
+        "Paper §5.2: the surgeon's cut at the tip; the mid-point learns to pass via-points in the nullspace "
+        "while the body avoids a sphere (same demonstration as tip).",
+        ("midpoint",),
+        runs=20,
+        iterations=850,
+        point="midpoint",
     ),
 }
 
@@ -265,7 +275,10 @@ def execute_experiment(
     if len(tasks) != len(settings.task_paths):
         raise ValueError("--task: two task files share a name; give them distinct file names")
     spec = EXPERIMENTS[settings.experiment]
-    demo_task = tasks[next(iter(tasks))] if len(tasks) == 1 else load_task(default_task_path(spec.demo_task))
+    if spec.demo_task is None:
+        demo_task = tasks[next(iter(tasks))] if len(tasks) == 1 else load_task(default_task_path("tip"))
+    else:
+        demo_task = load_task(default_task_path(spec.demo_task))
     config = _config_dict(settings, tasks)
     _prepare_out(out, config, resume=resume, overwrite=overwrite)
     demo = load_demonstration(settings, demo_task)
@@ -273,12 +286,20 @@ def execute_experiment(
     arm = settings.arm()
     rconf = settings.refinement()
     # what is learned from the demonstration: on the demonstration's task, shared by every variant
-    prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed)
+    prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed) if settings.point == "tip" else None
     summaries: dict[str, Any] = {}
     for name, task in tasks.items():
         sub = out if len(tasks) == 1 else out / name
         sub.mkdir(parents=True, exist_ok=True)
-        summaries[name] = _run_sub_experiment(settings, name, task, prepared, sub)
+        collab = None
+        if prepared is None:  # mid-point control: the mask and policy depend on the task's cut
+            from stiffflop_mj.collaborative import prepare_midpoint
+
+            prep, tip, q_ref = prepare_midpoint(arm, task, demo, rconf, seed=settings.seed)
+            collab = (tip, q_ref)
+        else:
+            prep = prepared
+        summaries[name] = _run_sub_experiment(settings, name, task, prep, sub, collab)
     wall = time.perf_counter() - t_start
     if len(tasks) == 1:
         summary = next(iter(summaries.values()))
@@ -300,24 +321,33 @@ def execute_experiment(
 
 
 def _run_sub_experiment(
-    settings: ExperimentSettings, name: str, task: Task, prepared: Prepared, out: Path
+    settings: ExperimentSettings,
+    name: str,
+    task: Task,
+    prepared: Prepared,
+    out: Path,
+    collab: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
-    arm = settings.arm()
     rconf = settings.refinement()
-    backend = make_backend(settings.backend, arm, duration_s=task.duration_s, n_per_link=rconf.n_per_link)
-    initial, q_init, body_init = evaluate_policy(prepared, task, prepared.policy0, backend, rconf)
     seeds = run_seeds(settings.seed, settings.runs)
     jobs = [
         RunJob(index=i, seed=s, task=task, prepared=prepared, config=rconf, backend=settings.backend,
-               run_dir=str(out / "runs" / f"run_{i:03d}"))
+               run_dir=str(out / "runs" / f"run_{i:03d}"),
+               tip_m=None if collab is None else collab[0], q_ref=None if collab is None else collab[1])
         for i, s in enumerate(seeds)
     ]  # fmt: skip
+    backend = _backend_for(jobs[0])
+    initial, q_init, body_init = evaluate_policy(prepared, task, prepared.policy0, backend, rconf)
     progress = Progress(len(jobs), rconf.iterations + 1, label=name, enabled=settings.progress)
     results, failures, timing = execute_runs(jobs, settings.workers, progress)
     progress.close()
-    figures = write_outputs(settings, name, task, prepared, initial, q_init, body_init, results, failures, out)
+    planner = None if collab is None else _backend_for(jobs[0])
+    figures = write_outputs(settings, name, task, prepared, initial, q_init, body_init, results, failures, out,
+                            planner=planner)  # fmt: skip
     summary = summarize(settings, task, prepared, initial, results, failures, timing, time.perf_counter() - t0)
+    if collab is not None:
+        summary.update(collaborative_figures(results, collab[0]))
     summary["figures"] = figures
     _write_json(out / "summary.json", summary)
     return summary
@@ -335,6 +365,8 @@ class RunJob:
     config: RefinementConfig
     backend: str
     run_dir: str
+    tip_m: np.ndarray | None = None  # mid-point control: the surgeon's tip command (T, 3)
+    q_ref: np.ndarray | None = None  # and the reference solution the nullspace solve starts from
 
 
 _BACKENDS: dict[tuple[str, int, float, float], Backend] = {}
@@ -352,7 +384,11 @@ def _backend_for(job: RunJob) -> Backend:
     if key not in _BACKENDS:
         _BACKENDS[key] = make_backend(job.backend, arm, duration_s=job.task.duration_s,
                                       n_per_link=job.config.n_per_link)  # fmt: skip
-    return _BACKENDS[key]
+    if job.tip_m is None or job.q_ref is None or job.config.point_s is None:
+        return _BACKENDS[key]
+    from stiffflop_mj.collaborative import CollaborativeBackend
+
+    return CollaborativeBackend(_BACKENDS[key], job.tip_m, job.q_ref, job.config.point_s)
 
 
 class _TimedBackend:
@@ -639,6 +675,19 @@ def summarize(
     }
 
 
+def collaborative_figures(results: dict[int, dict[str, np.ndarray]], tip_m: np.ndarray) -> dict[str, Any]:
+    """Mid-point experiment extras: how far the measured tip strayed from the surgeon's command, and the
+    distance of the measured backbone from the trocar port (the base point, held during the cut)."""
+    if not results:
+        return {"tip_tracking_error_m": {"mean": None, "max": None}, "trocar_error_m_max": None}
+    tip_err = np.stack([np.linalg.norm(r["final_body"][:, -1, :] - tip_m, axis=-1) for r in results.values()])
+    trocar = max(float(np.linalg.norm(r["final_body"][:, 0, :], axis=-1).max()) for r in results.values())
+    return {
+        "tip_tracking_error_m": {"mean": float(tip_err.mean()), "max": float(tip_err.max())},
+        "trocar_error_m_max": trocar,
+    }
+
+
 def one_line_summary(summary: dict[str, Any]) -> str:
     if "variants" in summary:
         parts = [f"{k}: success {v['final']['success_rate']:.2f}" for k, v in summary["variants"].items()]
@@ -670,8 +719,11 @@ def write_outputs(
     results: dict[int, dict[str, np.ndarray]],
     failures: dict[int, str],
     out: Path,
+    *,
+    planner: Any = None,
 ) -> list[str]:
-    """returns.csv, arrays.npz, figures and the video; returns the written figure names."""
+    """returns.csv, arrays.npz, figures and the video; returns the written figure names. ``planner``
+    (mid-point control) turns a policy output into q(t) for the video."""
     runs = sorted(results)
     with open(out / "returns.csv", "w") as f:
         f.write("run,iteration,return\n")
@@ -697,12 +749,16 @@ def write_outputs(
 
     rconf = settings.refinement()
     point_index = -1 if rconf.point_s is None else int(round(rconf.point_s * rconf.n_per_link))
+    tip_command = None if planner is None else planner.tip_m
     figures = plots.experiment_figures(task, prepared, initial, q_init, body_init, results, out,
-                                       point_index=point_index)  # fmt: skip
+                                       point_index=point_index, tip_command=tip_command)  # fmt: skip
     if settings.video and runs:
         best = max(runs, key=lambda i: float(results[i]["final_return"]))
         try:
-            write_video(settings, task, results[best]["final_q"], out / "video.mp4")
+            q_best = results[best]["final_q"]
+            if planner is not None:
+                q_best = planner.plan(q_best)
+            write_video(settings, task, q_best, out / "video.mp4")
             figures.append("video.mp4")
         except Exception as err:  # noqa: BLE001 - a missing GL backend must not lose the results
             print(f"warning: video not written ({err})", file=sys.stderr)

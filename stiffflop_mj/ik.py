@@ -34,6 +34,7 @@ __all__ = [
     "TrackResult",
     "TrocarTask",
     "solve_position",
+    "solve_trajectory",
     "track",
 ]
 
@@ -401,3 +402,130 @@ def track(
         out[n] = q
         errs[n] = [np.linalg.norm(task.error_jacobian(arm, q, n)[0]) for task in tasks]
     return TrackResult(q=out, errors=errs)
+
+
+# --------------------------------------------------------------------------------------------------
+# Batched trajectory solve (every sample at once)
+# --------------------------------------------------------------------------------------------------
+def _batched_pinv(J: Array, damping: float, *, eps: float = 0.05, max_damping: float = 0.05) -> Array:
+    """Singularity-robust pseudo-inverse of a stack of Jacobians (..., m, n) -> (..., n, m) (see _dls)."""
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    smin = sv[..., -1:]
+    lam2 = damping**2 + np.clip(1.0 - (smin / eps) ** 2, 0.0, None) * max_damping**2
+    return np.swapaxes(Vt, -1, -2) @ ((sv / (sv * sv + lam2))[..., :, None] * np.swapaxes(U, -1, -2))
+
+
+def _cap(dq: Array, cap: float) -> Array:
+    """Scale each row of dq (T, n) down to a norm of at most ``cap``."""
+    norm = np.linalg.norm(dq, axis=-1, keepdims=True)
+    return dq * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
+
+
+_LIMIT_BUFFER = 1e-3  # how far inside a limit a held limit is kept (x L0 for lengths, rad for bends)
+
+
+def _limit_rows(arm: ContinuumArm, q: Array) -> tuple[Array, Array]:
+    """Limit margins (T, K, 3) and their gradients w.r.t. each link's Q (T, K, 3, 3), by central
+    differences (a link's margins depend on its own Q only, so all links are perturbed at once)."""
+    off = arm.dof - 3 * arm.n_links
+    h = 1e-7 * arm.rest_length_m
+    margins = _limit_values(arm, q)
+    grads = np.empty(margins.shape + (3,))
+    for c in range(3):
+        qp, qm = q.copy(), q.copy()
+        qp[:, off + c :: 3] += h
+        qm[:, off + c :: 3] -= h
+        grads[..., c] = (_limit_values(arm, qp) - _limit_values(arm, qm)) / (2 * h)
+    scale = np.array([1.0, 1.0, arm.rest_length_m])  # bends in meters at the link scale
+    return margins * scale, grads * scale[:, None]
+
+
+def solve_trajectory(
+    arm: ContinuumArm,
+    q_init: ArrayLike,
+    tip_m: ArrayLike,
+    *,
+    points: Sequence[tuple[float, ArrayLike]] = (),
+    iters: int = 8,
+    damping: float = 1e-3,
+    hold_limits: bool = False,
+    repair_tol_m: float | None = 1e-6,
+) -> TrackResult:
+    """Tip on ``tip_m`` (T, 3) first, then backbone points P(s) on their paths in its nullspace, at every
+    sample at once (batched Gauss-Newton from ``q_init`` (T, dof), e.g. the previous solution).
+
+    The fast counterpart of :func:`track` for many rollouts of the same kind: samples are solved
+    independently from a smooth initial guess, so the result is as smooth as the guess and the targets.
+    Each correction is clipped to the limits; with ``hold_limits`` the limits reached are also held as
+    top-priority equality tasks (exact where limits are active, but a limit switching on between two
+    neighbouring samples can make the redundant solution jump there). Samples whose tip residual is
+    still above ``repair_tol_m`` (typically where limits are active) are then re-solved one by one with
+    the active-set limit handling of :func:`track` (None: no repair). Errors: (T, 1 + len(points))
+    residual norms [m].
+    """
+    q = arm.clip_to_limits(_finite(q_init, "q_init", (arm.dof,)))
+    tip = _finite(tip_m, "tip_m", (3,))
+    if q.ndim != 2 or tip.shape != (q.shape[0], 3):
+        raise ValueError(f"tip_m: expected shape ({q.shape[0]}, 3) matching q_init, got {tip.shape}")
+    pts = [(float(s), _finite(p, "points", (3,))) for s, p in points]
+    for s, p in pts:
+        if p.shape != tip.shape:
+            raise ValueError(f"points: path for s = {s} must have shape {tip.shape}, got {p.shape}")
+    lam = damping * arm.length_m
+    eye = np.eye(arm.dof)
+    step_cap = 0.2 * arm.rest_length_m
+    off = arm.dof - 3 * arm.n_links
+    T = q.shape[0]
+    for _ in range(iters):
+        # limits first: each link limit within a small buffer becomes a 1-row equality task that holds
+        # it at the buffer (inactive rows are zero), so the tip and points use the remaining freedom
+        dq = np.zeros((T, arm.dof))
+        N = np.broadcast_to(eye, (T, arm.dof, arm.dof)).copy()
+        margins, grads = _limit_rows(arm, q) if hold_limits else (None, None)
+        for i in range(arm.n_links if hold_limits else 0):
+            for k in range(3):
+                buf = _LIMIT_BUFFER * arm.rest_length_m
+                active = margins[:, i, k] < buf
+                if not np.any(active):
+                    continue
+                row = np.zeros((T, arm.dof))
+                row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
+                e_row = np.where(active, buf - margins[:, i, k], 0.0)
+                rN = np.einsum("tj,tjk->tk", row, N)
+                pinv_row = rN / (np.sum(rN * rN, axis=-1, keepdims=True) + 1e-12)
+                dq = dq + pinv_row * (e_row - np.sum(row * dq, axis=-1))[:, None]
+                N = N - pinv_row[:, :, None] * rN[:, None, :]
+        e = tip - arm.forward(q)[0]
+        J = arm.jacobian(q)
+        JN = J @ N
+        pinv = _batched_pinv(JN, lam)
+        dq = dq + np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
+        N = N - pinv @ JN
+        dq_sec = np.zeros_like(dq)
+        for s, p in pts:
+            e2 = p - arm.point(q, s)
+            J2 = arm.jacobian(q, s)
+            J2N = J2 @ N
+            pinv2 = _batched_pinv(J2N, lam)
+            dq_sec = dq_sec + np.einsum("tij,tj->ti", pinv2, e2 - np.einsum("tij,tj->ti", J2, dq + dq_sec))
+            N = N - pinv2 @ J2N
+        dq = _cap(dq, step_cap)
+        # the secondary tasks may not push the arm into a limit: take the largest fraction of their step
+        # (1, 1/2, ... 0) that keeps every link within its limits, so the clip never spoils the tip
+        dq_sec = _cap(dq_sec, step_cap)
+        # (a violation below 1e-4 L0 is allowed: the clip then moves the tip by micrometres at most)
+        frac = np.zeros(T)
+        tol = -1e-4 * arm.rest_length_m
+        for f in (1.0, 0.5, 0.25, 0.125):
+            ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec) >= tol, axis=(-1, -2))
+            frac[ok] = f
+        q = arm.clip_to_limits(q + dq + frac[:, None] * dq_sec)
+    tip_err = np.linalg.norm(tip - arm.forward(q)[0], axis=-1)
+    if repair_tol_m is not None:
+        for n in np.nonzero(tip_err > repair_tol_m)[0]:
+            tasks: list[Task] = [TipTask(tip[n : n + 1])]
+            tasks += [PointTask(s, p[n : n + 1]) for s, p in pts]
+            q[n] = track(arm, q[n], tasks, iters_per_step=iters, damping=damping).q[0]
+    errs = [np.linalg.norm(tip - arm.forward(q)[0], axis=-1)]
+    errs += [np.linalg.norm(p - arm.point(q, s), axis=-1) for s, p in pts]
+    return TrackResult(q=q, errors=np.stack(errs, axis=-1))

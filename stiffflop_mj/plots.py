@@ -112,10 +112,12 @@ def plot_rewards(
 
 
 def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.ndarray, path: Path) -> None:
-    """Fig. 6c: internal variables q(t) (units of L0) with the initial (green) and refined (gray) GMMs."""
+    """Fig. 6c: the policy's outputs over time (internal variables q, or the mid-point path, in units of
+    L0) with the initial (green) and refined (gray) GMMs."""
     plt = _plt()
     arm = prepared.arm
-    D = arm.dof
+    D = prepared.policy0.n_outputs
+    mid = D != arm.dof  # the mid-point experiment's policy outputs P_mid (3)
     cols = 3
     rows = int(np.ceil(D / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(9, 1.9 * rows + 0.4), sharex=True, squeeze=False)
@@ -130,10 +132,13 @@ def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.nd
                      scale=(dur, 1.0))  # fmt: skip
             _ellipse(ax, final["policy_means"][k, idx], final["policy_covariances"][k][np.ix_(idx, idx)],
                      color="0.3", alpha=0.2, scale=(dur, 1.0))  # fmt: skip
-        ax.plot(t, prepared.q_retarget[:, d] / L0, color="tab:blue", lw=0.8, ls=":", label="retargeted demo")
+        demo = prepared.demo_path_m if mid else prepared.q_retarget
+        ax.plot(
+            t, demo[:, d] / L0, color="tab:blue", lw=0.8, ls=":", label="demonstration" if mid else "retargeted demo"
+        )
         ax.plot(t, q0[:, d], color="tab:green", lw=1.2, label="initial policy")
         ax.plot(t, final_q[:, d] / L0, color="k", lw=1.2, label="refined policy")
-        ax.set_ylabel(f"Q{d // 3 + 1},{'xyz'[d % 3]} [L0]")
+        ax.set_ylabel(f"P_mid,{'xyz'[d]} [L0]" if mid else f"Q{d // 3 + 1},{'xyz'[d % 3]} [L0]")
     axes[0, 0].legend(fontsize=6)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
@@ -162,6 +167,7 @@ def plot_paths(
     path: Path,
     *,
     title: str,
+    tip_command: np.ndarray | None = None,
 ) -> None:
     """Figs. 5 and 8: demonstration, initial and refined paths of the controlled point, via-points and
     the proscribed sphere; the best final body at a few instants."""
@@ -179,6 +185,8 @@ def plot_paths(
         if best_body is not None:
             for n in np.linspace(0, len(best_body) - 1, 6).astype(int):
                 ax.plot(*best_body[n].T, color="tab:orange", lw=1.0, alpha=0.7)
+        if tip_command is not None:
+            ax.plot(*tip_command.T, color="magenta", lw=1.4, label="surgeon's tip command")
         ax.scatter(*task.via_points_m.T, color="darkred", marker="x", s=60, label="via-points")
         if len(task.irrelevant_m):
             ax.scatter(*task.irrelevant_m.T, color="lightcoral", marker="x", s=60, label="irrelevant")
@@ -204,6 +212,7 @@ def experiment_figures(
     out: Path,
     *,
     point_index: int = -1,
+    tip_command: np.ndarray | None = None,
 ) -> list[str]:
     """Write returns.png, rewards.png, policy.png and paths.png; returns their names.
 
@@ -220,5 +229,5 @@ def experiment_figures(
     order = [best] + [r for r in runs if r != best]
     final_paths = [results[i]["final_body"][:, point_index, :] for i in order]
     plot_paths(task, prepared, initial.point_path, final_paths, results[best]["final_body"], out / "paths.png",
-               title="demonstration, initial and refined paths")  # fmt: skip
+               title="demonstration, initial and refined paths", tip_command=tip_command)  # fmt: skip
     return ["returns.png", "rewards.png", "policy.png", "paths.png"]

@@ -740,27 +740,25 @@ def session_demonstration(log: SessionLog, *, every: int = 1, extra: dict[str, s
 
 def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | None = None) -> ScriptedInput:
     """The scripted surgeon of ``--input scripted``: approach, mark a via-point, a back-and-forth cut,
-    withdraw. With a task that has a ``cut`` polyline the cut follows it (approach to its first point,
-    forth and back, withdraw 1 cm back along the approach); otherwise a generic path relative to the
-    start tip ``tip0_m``: forward and sideways to A (marked at 30% of the time), on in about the same
-    heading to B (the body follows through A), cut B <-> C twice (1.5 cm across), withdraw 1 cm. At the
-    default 5 s the tip speed stays below 5 cm/s, and the shapes stay mostly within what the pneumatic
-    chambers can produce (``--physics`` tracks them to ~0.6 mm mean tip error)."""
+    withdraw. With a task that has a ``cut`` polyline (the whole cutting motion, as in
+    ``experiments/tasks/midpoint.json``): approach from ``tip0_m`` to its first point in 30% of the time
+    (the half-way point is marked as a via-point), then the polyline at constant speed. Otherwise a
+    generic path relative to the start tip ``tip0_m``: forward and sideways to A (marked at 30% of the
+    time), on in about the same heading to B (the body follows through A), cut B <-> C twice (1.5 cm
+    across), withdraw 1 cm. At the default 5 s the tip speed stays below 5 cm/s, and the shapes stay
+    within what the pneumatic chambers can produce (``--physics`` tracks them to ~0.6 mm mean tip error).
+    """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s: must be > 0, got {duration_s!r}")
     tip0 = np.asarray(tip0_m, dtype=float)
     D = float(duration_s)
     if task is not None and task.cut_m is not None:
         cut = np.asarray(task.cut_m, dtype=float)
-        start = cut[0]
-        approach = start - tip0
-        n = np.linalg.norm(approach)
-        back = start - (0.01 * approach / n if n > 1e-9 else np.array([0.0, 0.0, 0.01]))
-        mid = tip0 + 0.5 * approach
-        path = [tip0, mid, start, *cut[1:], *cut[-2::-1], back]
-        m = len(cut)
-        times = [0.0, 0.15 * D, 0.3 * D, *np.linspace(0.3 * D, 0.85 * D, 2 * m - 1)[1:], D]
-        return ScriptedInput(times, np.asarray(path), mark_times_s=[0.15 * D])
+        seg = np.linalg.norm(np.diff(cut, axis=0), axis=1)
+        frac = np.concatenate([[0.0], np.cumsum(seg)]) / max(float(seg.sum()), 1e-12)
+        times = np.concatenate([[0.0], 0.3 * D + 0.7 * D * frac])
+        times[1:] += np.arange(cut.shape[0]) * 1e-9  # strictly increasing even for repeated vertices
+        return ScriptedInput(times, np.concatenate([tip0[None], cut]), mark_times_s=[0.15 * D])
     A = tip0 + np.array([0.02, 0.0, 0.02])
     B = A + np.array([0.02, 0.0, 0.015])
     C = B + np.array([0.0, 0.015, 0.0])

@@ -158,21 +158,19 @@ def test_actuation_limits_keep_shapes_holdable():
 
 
 def test_default_script_follows_a_task_cut():
-    """With a task 'cut' polyline the script approaches its first point, cuts forth and back, withdraws."""
+    """With a task 'cut' polyline the script approaches its first point, then follows it at constant speed."""
     from stiffflop_mj.task import Task
 
-    cut = [[0.02, 0.0, 0.15], [0.02, 0.02, 0.15], [0.03, 0.03, 0.15]]
+    cut = [[0.02, 0.0, 0.15], [0.02, 0.02, 0.15], [0.02, 0.0, 0.15], [0.04, 0.0, 0.15]]
     task = Task([[0.0, 0.0, 0.1]], [], [0.1, 0.1, 0.0], 0.01, 50.0, 4.0, 10, cut_m=cut)
     tip0 = np.array([0.0, 0.0, 0.13])
     script = default_script(tip0, duration_s=4.0, task=task)
     script.start(tip0)
     np.testing.assert_allclose(script.position(0.0), tip0)
-    np.testing.assert_allclose(script.position(0.3 * 4.0), cut[0])
-    path = np.array([script.position(t) for t in np.linspace(0.0, 4.0, 801)])
-    for point in cut:  # every cut vertex is visited (forth and back)
-        assert np.linalg.norm(path - point, axis=1).min() < 1e-3
+    np.testing.assert_allclose(script.position(0.3 * 4.0), cut[0], atol=1e-6)
+    np.testing.assert_allclose(script.position(4.0), cut[-1])
+    np.testing.assert_allclose(script.position(0.3 * 4.0 + 0.7 * 4.0 / 6), [0.02, 0.01, 0.15], atol=1e-6)
     assert script.mark_times_s.tolist() == [pytest.approx(0.6)]
-    assert np.linalg.norm(script.position(4.0) - cut[0]) == pytest.approx(0.01)
 
 
 def test_tip_fixture_keeps_the_target_out_of_the_sphere():

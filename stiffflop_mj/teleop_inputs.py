@@ -155,7 +155,8 @@ class ReplayInput(ScriptedInput):
         raw = demo.metadata.get(MARKS_KEY)
         if raw:
             try:
-                marks = [float(x) for x in json.loads(raw)]
+                # null entries are via-points preset before the session (not marked live): not replayed
+                marks = [float(x) for x in json.loads(raw) if x is not None]
             except (ValueError, TypeError) as err:
                 raise ValueError(f"metadata {MARKS_KEY}: expected a JSON list of times, got {raw!r}") from err
         t0 = float(demo.t[0])

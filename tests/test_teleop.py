@@ -199,9 +199,21 @@ def test_recorded_session_round_trips_and_replays(marked_session, tmp_path):
     assert log2.n_steps == log.n_steps
     assert np.linalg.norm(log2.tip_m - log.tip_m, axis=1).max() < 2 * TIP_TOL_M
     np.testing.assert_allclose(log2.via_points_m, log.via_points_m, atol=1e-3)
+    # via-points preset before the session are recorded with a null mark time and not replayed
+    ctrl = TeleopController(TeleopParams())
+    ctrl.mark([0.0, 0.0, 0.1])
+    preset = run_session(ctrl, ReplayInput(demo), duration_s=2.0)
+    assert np.isnan(preset.marks_t_s[0]) and len(preset.via_points_m) == 2
+    again = read_demo_csv(_write(session_demonstration(preset), tmp_path / "preset.csv"))
+    np.testing.assert_allclose(ReplayInput(again).mark_times_s, [log.marks_t_s[0]])
     # decimated recording keeps the last sample
     sparse = session_demonstration(log, every=7)
     assert sparse.t[-1] == log.t_s[-1] and sparse.n_samples == len(range(0, log.n_steps, 7)) + 1
+
+
+def _write(demo, path):
+    write_demo_csv(demo, path)
+    return path
 
 
 def test_keyboard_input_steps_marks_and_quits():

@@ -25,7 +25,7 @@ import shutil
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -266,11 +266,35 @@ def _json_default(x: Any) -> Any:
     raise TypeError(type(x).__name__)
 
 
-def execute_experiment(
-    settings: ExperimentSettings, out: Path, *, resume: bool = False, overwrite: bool = False
-) -> dict[str, Any]:
-    """Run every sub-experiment (one per task) and write its files; returns the summary dict."""
+@dataclass
+class SubPlan:
+    """One sub-experiment (one task) ready to run: its jobs and the initial policy's evaluation."""
+
+    name: str
+    task: Task
+    prepared: Prepared
+    out: Path
+    jobs: list[RunJob]
+    initial: Evaluation
+    q_init: np.ndarray
+    body_init: np.ndarray
+    collab: tuple[np.ndarray, np.ndarray] | None = None
+
+
+@dataclass
+class Plan:
+    settings: ExperimentSettings
+    out: Path
+    subs: list[SubPlan]
+    t_start: float
+
+
+def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = False, overwrite: bool = False) -> Plan:
+    """Everything before the runs: the output folder, the demonstration, what is learned from it, and the
+    jobs of every sub-experiment (one per task)."""
     t_start = time.perf_counter()
+    if settings.point not in ("tip", "midpoint"):
+        raise ValueError(f"point: 'tip' or 'midpoint', got {settings.point!r}")
     tasks = {Path(p).stem: load_task(p) for p in settings.task_paths}
     if len(tasks) != len(settings.task_paths):
         raise ValueError("--task: two task files share a name; give them distinct file names")
@@ -287,10 +311,11 @@ def execute_experiment(
     rconf = settings.refinement()
     # what is learned from the demonstration: on the demonstration's task, shared by every variant
     prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed) if settings.point == "tip" else None
-    summaries: dict[str, Any] = {}
+    seeds = run_seeds(settings.seed, settings.runs)
+    subs = []
     for name, task in tasks.items():
-        sub = out if len(tasks) == 1 else out / name
-        sub.mkdir(parents=True, exist_ok=True)
+        sub_out = out if len(tasks) == 1 else out / name
+        sub_out.mkdir(parents=True, exist_ok=True)
         collab = None
         if prepared is None:  # mid-point control: the mask and policy depend on the task's cut
             from stiffflop_mj.collaborative import prepare_midpoint
@@ -299,9 +324,41 @@ def execute_experiment(
             collab = (tip, q_ref)
         else:
             prep = prepared
-        summaries[name] = _run_sub_experiment(settings, name, task, prep, sub, collab)
-    wall = time.perf_counter() - t_start
-    if len(tasks) == 1:
+        jobs = [
+            RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend=settings.backend,
+                   run_dir=str(sub_out / "runs" / f"run_{i:03d}"),
+                   tip_m=None if collab is None else collab[0], q_ref=None if collab is None else collab[1])
+            for i, sd in enumerate(seeds)
+        ]  # fmt: skip
+        initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, _backend_for(jobs[0]), rconf)
+        subs.append(SubPlan(name, task, prep, sub_out, jobs, initial, q_init, body_init, collab))
+    return Plan(settings, out, subs, t_start)
+
+
+def finish_sub_experiment(
+    settings: ExperimentSettings,
+    sub: SubPlan,
+    results: dict[int, dict[str, np.ndarray]],
+    failures: dict[int, str],
+    timing: np.ndarray,
+    wall_s: float,
+) -> dict[str, Any]:
+    """Files, figures and the summary of one sub-experiment from its run results."""
+    planner = None if sub.collab is None else _backend_for(sub.jobs[0])
+    figures = write_outputs(settings, sub.name, sub.task, sub.prepared, sub.initial, sub.q_init, sub.body_init,
+                            results, failures, sub.out, planner=planner)  # fmt: skip
+    summary = summarize(settings, sub.task, sub.prepared, sub.initial, results, failures, timing, wall_s)
+    if sub.collab is not None:
+        summary.update(collaborative_figures(results, sub.collab[0]))
+    summary["figures"] = figures
+    _write_json(sub.out / "summary.json", summary)
+    return summary
+
+
+def finish_experiment(plan: Plan, summaries: dict[str, Any]) -> dict[str, Any]:
+    settings = plan.settings
+    wall = time.perf_counter() - plan.t_start
+    if len(summaries) == 1:
         summary = next(iter(summaries.values()))
         summary["wall_time_s"] = wall
     else:
@@ -312,45 +369,35 @@ def execute_experiment(
             "iterations": settings.iterations,
             "seed": settings.seed,
             "wall_time_s": wall,
-            "arm_length_m": arm.length_m,
+            "arm_length_m": settings.arm().length_m,
             "variants": summaries,
             "success_rate_min": min(s["final"]["success_rate"] for s in summaries.values()),
         }
-    _write_json(out / "summary.json", summary)
+    _write_json(plan.out / "summary.json", summary)
     return summary
 
 
-def _run_sub_experiment(
+def execute_experiment(
     settings: ExperimentSettings,
-    name: str,
-    task: Task,
-    prepared: Prepared,
     out: Path,
-    collab: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    executor: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    t0 = time.perf_counter()
-    rconf = settings.refinement()
-    seeds = run_seeds(settings.seed, settings.runs)
-    jobs = [
-        RunJob(index=i, seed=s, task=task, prepared=prepared, config=rconf, backend=settings.backend,
-               run_dir=str(out / "runs" / f"run_{i:03d}"),
-               tip_m=None if collab is None else collab[0], q_ref=None if collab is None else collab[1])
-        for i, s in enumerate(seeds)
-    ]  # fmt: skip
-    backend = _backend_for(jobs[0])
-    initial, q_init, body_init = evaluate_policy(prepared, task, prepared.policy0, backend, rconf)
-    progress = Progress(len(jobs), rconf.iterations + 1, label=name, enabled=settings.progress)
-    results, failures, timing = execute_runs(jobs, settings.workers, progress)
-    progress.close()
-    planner = None if collab is None else _backend_for(jobs[0])
-    figures = write_outputs(settings, name, task, prepared, initial, q_init, body_init, results, failures, out,
-                            planner=planner)  # fmt: skip
-    summary = summarize(settings, task, prepared, initial, results, failures, timing, time.perf_counter() - t0)
-    if collab is not None:
-        summary.update(collaborative_figures(results, collab[0]))
-    summary["figures"] = figures
-    _write_json(out / "summary.json", summary)
-    return summary
+    """Run every sub-experiment (one per task) and write its files; returns the summary dict."""
+    plan = plan_experiment(settings, out, resume=resume, overwrite=overwrite)
+    summaries: dict[str, Any] = {}
+    for sub in plan.subs:
+        t0 = time.perf_counter()
+        progress = Progress(len(sub.jobs), settings.iterations + 1, label=sub.name, enabled=settings.progress)
+        results, failures, timing = execute_runs(sub.jobs, settings.workers, progress, executor=executor,
+                                                 address=address)  # fmt: skip
+        progress.close()
+        summaries[sub.name] = finish_sub_experiment(settings, sub, results, failures, timing,
+                                                    time.perf_counter() - t0)  # fmt: skip
+    return finish_experiment(plan, summaries)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -367,6 +414,7 @@ class RunJob:
     run_dir: str
     tip_m: np.ndarray | None = None  # mid-point control: the surgeon's tip command (T, 3)
     q_ref: np.ndarray | None = None  # and the reference solution the nullspace solve starts from
+    key: int = 0  # identifies the run among those of one call to execute_runs (progress, results)
 
 
 _BACKENDS: dict[tuple[str, int, float, float], Backend] = {}
@@ -456,7 +504,8 @@ def run_job(job: RunJob) -> dict[str, Any]:
     result_path = run_dir / "result.npz"
     if result_path.exists():
         with np.load(result_path, allow_pickle=False) as data:
-            return {"index": job.index, "status": "done", "time_s": data["time_s"].tolist()}
+            arrays = {k: data[k] for k in data.files}
+        return {"key": job.key, "status": "done", "time_s": arrays.pop("time_s").tolist(), "arrays": arrays}
     ckpt = run_dir / "checkpoint.npz"
     state, sim_s, total_s = None, 0.0, 0.0
     if ckpt.exists():
@@ -469,7 +518,7 @@ def run_job(job: RunJob) -> dict[str, Any]:
     def on_iteration(st: RunState) -> None:
         _save_npz(ckpt, **_state_to_arrays(st, backend.seconds, time.perf_counter() - t_run))
         if _QUEUE is not None:
-            _QUEUE.put((job.index, st.iteration, st.returns[-1]))
+            _QUEUE.put((job.key, st.iteration, st.returns[-1]))
 
     from stiffflop_mj.sim import SimulationDiverged
 
@@ -477,10 +526,11 @@ def run_job(job: RunJob) -> dict[str, Any]:
         res = run_refinement(job.prepared, job.task, job.config, job.seed, backend, state=state,
                              on_iteration=on_iteration)  # fmt: skip
     except SimulationDiverged as err:
-        return {"index": job.index, "status": "failed", "error": str(err)}
+        return {"key": job.key, "status": "failed", "error": str(err)}
     timing = np.array([backend.seconds, time.perf_counter() - t_run])
-    _save_npz(result_path, **result_arrays(res), time_s=timing)
-    return {"index": job.index, "status": "done", "time_s": timing.tolist()}
+    arrays = result_arrays(res)
+    _save_npz(result_path, **arrays, time_s=timing)
+    return {"key": job.key, "status": "done", "time_s": timing.tolist(), "arrays": arrays}
 
 
 def result_arrays(res: RunResult) -> dict[str, Any]:
@@ -504,47 +554,91 @@ def result_arrays(res: RunResult) -> dict[str, Any]:
     }
 
 
+EXECUTORS = ("local", "ray")
+
+
 def execute_runs(
-    jobs: list[RunJob], workers: int, progress: Progress
+    jobs: list[RunJob],
+    workers: int,
+    progress: Progress,
+    *,
+    executor: str = "local",
+    address: str | None = None,
 ) -> tuple[dict[int, dict[str, np.ndarray]], dict[int, str], np.ndarray]:
-    """Run the jobs (in-process for one worker, else a spawn process pool); load their results."""
-    failures: dict[int, str] = {}
-    timing = np.zeros(2)
-    if workers == 1 or len(jobs) == 1:
+    """Run whole runs as work units: in-process (one worker), a spawn process pool, or Ray.
+
+    Returns (results by position in ``jobs``, failures by position, summed [simulation, total] seconds).
+    Each run is a pure function of its job, so the results do not depend on the executor or worker count.
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor: one of {', '.join(EXECUTORS)}, got {executor!r}")
+    keyed = [replace(j, key=pos) for pos, j in enumerate(jobs)]
+    outcomes: list[dict[str, Any]] = []
+    if executor == "ray":
+        outcomes = _execute_ray(keyed, workers, progress, address)
+    elif workers == 1 or len(keyed) == 1:
         global _QUEUE
         _QUEUE = progress
         try:
-            outcomes = [run_job(j) for j in jobs]
+            for j in keyed:
+                outcomes.append(run_job(j))
+                progress.run_done(outcomes[-1])
         finally:
             _QUEUE = None
-        for o in outcomes:
-            progress.run_done(o)
     else:
         ctx = mp.get_context("spawn")
         with ctx.Manager() as manager:
             queue = manager.Queue()
-            with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
+            with ProcessPoolExecutor(min(workers, len(keyed)), mp_context=ctx, initializer=_worker_init,
                                      initargs=(queue,)) as pool:  # fmt: skip
-                pending: set[Future[dict[str, Any]]] = {pool.submit(run_job, j) for j in jobs}
-                outcomes = []
+                pending: set[Future[dict[str, Any]]] = {pool.submit(run_job, j) for j in keyed}
                 while pending:
                     done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
                     progress.drain(queue)
                     for f in done:
-                        o = f.result()
-                        outcomes.append(o)
-                        progress.run_done(o)
+                        outcomes.append(f.result())
+                        progress.run_done(outcomes[-1])
                 progress.drain(queue)
     results: dict[int, dict[str, np.ndarray]] = {}
+    failures: dict[int, str] = {}
+    timing = np.zeros(2)
     for o in outcomes:
         if o["status"] == "failed":
-            failures[o["index"]] = o["error"]
+            failures[o["key"]] = o["error"]
             continue
         timing += np.asarray(o["time_s"])
-        job = jobs[o["index"]]
-        with np.load(Path(job.run_dir) / "result.npz", allow_pickle=False) as data:
-            results[o["index"]] = {k: data[k] for k in data.files}
-    return dict(sorted(results.items())), failures, timing
+        results[o["key"]] = o["arrays"]
+    return dict(sorted(results.items())), dict(sorted(failures.items())), timing
+
+
+def _execute_ray(jobs: list[RunJob], workers: int, progress: Progress, address: str | None) -> list[dict[str, Any]]:
+    """Whole runs as Ray tasks (one CPU each): ``address`` joins an existing cluster, else a local Ray with
+    ``workers`` CPUs is started (and shut down afterwards). Run folders must be on a shared file system for
+    checkpoints to survive a node; results travel back in memory."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ValueError("executor 'ray' needs Ray: pip install 'stiffflop-mj[distributed]'") from err
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_job)
+        pending = [remote.remote(j) for j in jobs]
+        outcomes = []
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            for ref in done:
+                outcomes.append(ray.get(ref))
+                progress.run_done(outcomes[-1])
+        return outcomes
+    finally:
+        if started:
+            ray.shutdown()
 
 
 class Progress:
@@ -575,10 +669,10 @@ class Progress:
 
     def run_done(self, outcome: dict[str, Any]) -> None:
         self.done += 1
-        self.iters[outcome["index"]] = self.per_run
+        self.iters[outcome["key"]] = self.per_run
         if not self.enabled:
             status = outcome["status"]
-            print(f"[{self.label}] run {outcome['index']} {status} ({self.done}/{self.n_runs})", file=sys.stderr)
+            print(f"[{self.label}] run {outcome['key']} {status} ({self.done}/{self.n_runs})", file=sys.stderr)
         self._render(force=True)
 
     def _render(self, force: bool = False) -> None:

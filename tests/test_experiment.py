@@ -92,8 +92,8 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
     ex.execute_experiment(s, tmp_path / "full")
     original = ex.execute_runs
 
-    def interrupted(jobs, workers, progress):
-        return original(jobs, workers, _Interrupt(after=7))
+    def interrupted(jobs, workers, progress, **kw):
+        return original(jobs, workers, _Interrupt(after=7), **kw)
 
     monkeypatch.setattr(ex, "execute_runs", interrupted)
     with pytest.raises(KeyboardInterrupt):

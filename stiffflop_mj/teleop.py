@@ -219,6 +219,12 @@ class StepInfo:
     solve_time_s: float
 
 
+def _clamp_norm(e: Array, cap: float) -> Array:
+    """e scaled down to a norm of at most cap."""
+    n = float(np.linalg.norm(e))
+    return e if n <= cap else e * (cap / n)
+
+
 def _cross_basis(t: Array) -> Array:
     """Two unit vectors (2, 3) orthogonal to the unit tangent t."""
     a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -338,6 +344,9 @@ class TeleopController:
         self._center = None if p.sphere_center_m is None else np.asarray(p.sphere_center_m)
         self._lam = p.damping * self.arm.length_m
         self._step_cap = p.max_step * p.rest_length_m
+        # the body tasks correct at most 1 mm per step (10 cm/s): a far via-point (preset, or after a
+        # conflict) or a deep sphere intrusion is approached smoothly instead of in one jump
+        self._task_step = 0.02 * p.rest_length_m
         K = self.arm.n_links
         self._u_map: Array | None = None
         if p.actuation_limits:
@@ -415,12 +424,13 @@ class TeleopController:
             i = int(np.argmin(d2))
             if d2[i] < r_out**2:
                 d = max(math.sqrt(float(d2[i])), 1e-12)
-                rows.append((np.array([r_out - d]), ((pts[i] - self._center) / d)[None, :], float(self._grid[i])))
+                e = _clamp_norm(np.array([r_out - d]), self._task_step)
+                rows.append((e, ((pts[i] - self._center) / d)[None, :], float(self._grid[i])))
         if p.use_via_points:
             for v in self.via_points:
                 s = min(self._nearest(pose, v, self._grid, pts), self._s_via_max)
                 e, basis, _ = self._across(pose, v, s)
-                rows.append((p.via_gain * e, basis, s))
+                rows.append((_clamp_norm(p.via_gain * e, self._task_step), basis, s))
         J = pose.jacobians(np.array([r[2] for r in rows] + [float(self.arm.n_links)]))
         stack = [(e, basis @ J[k]) for k, (e, basis, _) in enumerate(rows)]
         stack.insert(n_high, (target - pose.tip(), J[-1]))

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("stiffflop_mj.demonstration", "Record a demonstration on the rigid 7-DOF arm to CSV."),
     "experiment": ("stiffflop_mj.experiment", "Run a skill-transfer experiment (tip, generalize, ...)."),
     "list": ("stiffflop_mj.experiment", "List the available experiments."),
+    "sweep": ("stiffflop_mj.sweep", "Grid of experiments (arm segments x tasks x seeds), local pool or Ray."),
     "teleop": ("stiffflop_mj.teleop", "Drive the tip live (keyboard, scripted or replayed input); record to CSV."),
 }
 

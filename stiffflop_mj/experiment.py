@@ -505,7 +505,7 @@ def run_job(job: RunJob) -> dict[str, Any]:
     if result_path.exists():
         with np.load(result_path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-        return {"key": job.key, "status": "done", "time_s": arrays.pop("time_s").tolist(), "arrays": arrays}
+        return {"key": job.key, "status": "done", "time_s": arrays["time_s"].tolist(), "arrays": arrays}
     ckpt = run_dir / "checkpoint.npz"
     state, sim_s, total_s = None, 0.0, 0.0
     if ckpt.exists():
@@ -528,8 +528,8 @@ def run_job(job: RunJob) -> dict[str, Any]:
     except SimulationDiverged as err:
         return {"key": job.key, "status": "failed", "error": str(err)}
     timing = np.array([backend.seconds, time.perf_counter() - t_run])
-    arrays = result_arrays(res)
-    _save_npz(result_path, **arrays, time_s=timing)
+    arrays = {**result_arrays(res), "time_s": timing}
+    _save_npz(result_path, **arrays)
     return {"key": job.key, "status": "done", "time_s": timing.tolist(), "arrays": arrays}
 
 

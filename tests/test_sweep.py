@@ -1,0 +1,58 @@
+"""Sweeps: the grid, identical results across executors and worker counts, resume, the CLI."""
+
+import importlib.util
+import json
+
+import pytest
+
+from stiffflop_mj.cli import main
+from stiffflop_mj.demonstration import write_demo_csv
+from stiffflop_mj.demonstrator import record_demonstration
+from stiffflop_mj.sweep import execute_sweep, sweep_cells
+from stiffflop_mj.task import default_task_path, load_task
+
+
+@pytest.fixture(scope="module")
+def demo_csv(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demo") / "demo.csv"
+    write_demo_csv(record_demonstration(load_task(default_task_path("tip")), seed=1).demonstration, path)
+    return path
+
+
+def cells(demo_csv, workers=1):
+    return sweep_cells("tip", n_links=[2, 3], task_paths=[default_task_path("tip")], seeds=[0], runs=2,
+                       iterations=4, backend="kinematic", workers=workers, demo_path=demo_csv)  # fmt: skip
+
+
+def files(out):
+    names = ["sweep.csv"] + [f"{c}/returns.csv" for c in ("K2_tip_s0", "K3_tip_s0")]
+    return {n: (out / n).read_bytes() for n in names}
+
+
+def test_grid_names_and_arm_lengths(demo_csv, tmp_path):
+    grid = cells(demo_csv)
+    assert [name for name, _ in grid] == ["K2_tip_s0", "K3_tip_s0"]
+    rows = execute_sweep(grid, tmp_path, workers=1)
+    assert [r["n_links"] for r in rows] == [2, 3]
+    assert [round(r["arm_length_m"], 6) for r in rows] == [0.1, 0.15]  # one demonstration, two embodiments
+    assert (tmp_path / "sweep.png").exists()
+    summary = json.loads((tmp_path / "K2_tip_s0" / "summary.json").read_text())
+    assert summary["runs"] == 2 and summary["iterations"] == 4
+    # workers do not change the results; resume skips the finished cells and gives the same files
+    other = tmp_path.parent / (tmp_path.name + "_w2")
+    execute_sweep(cells(demo_csv, workers=2), other, workers=2)
+    assert files(tmp_path) == files(other)
+    execute_sweep(grid, tmp_path, workers=1, resume=True)
+    assert files(tmp_path) == files(other)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (extra 'distributed')")
+def test_ray_executor_matches_local_byte_for_byte(demo_csv, tmp_path):
+    execute_sweep(cells(demo_csv), tmp_path / "local", workers=2)
+    execute_sweep(cells(demo_csv), tmp_path / "ray", workers=2, executor="ray")  # a local Ray with 2 CPUs
+    assert files(tmp_path / "local") == files(tmp_path / "ray")
+
+
+def test_cli_errors(tmp_path):
+    assert main(["sweep", "--n-links", "0", "--out", str(tmp_path)]) == 2
+    assert main(["sweep", "--runs", "0", "--out", str(tmp_path)]) == 2

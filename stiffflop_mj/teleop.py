@@ -1108,13 +1108,26 @@ def _run_keyboard(controller: TeleopController, source: Any, duration: float | N
     view = SessionView(controller.params)
     view.show(controller.q, controller.tip_m, controller.via_points)
     print(KEY_HELP)
-    with mujoco.viewer.launch_passive(view.model, view.data, key_callback=source.key_callback) as viewer:
+    with mujoco.viewer.launch_passive(
+        view.model, view.data, key_callback=source.key_callback, show_left_ui=False, show_right_ui=False
+    ) as viewer:
+        with viewer.lock():  # look at the arm (Tab / Shift+Tab bring the viewer's panels back)
+            L = controller.params.n_links * controller.params.rest_length_m
+            viewer.cam.lookat[:] = np.asarray(controller.params.port_m) + [0.02, 0.0, 0.6 * L]
+            viewer.cam.distance, viewer.cam.azimuth, viewer.cam.elevation = 3.5 * L, 120.0, -15.0
+        grid = mujoco.mjtGridPos.mjGRID_BOTTOMLEFT
+        help_text = "\n".join(("Right/Left  Up/Down  PgUp/PgDn", "Insert", "Delete", "Home", "End"))
+        help_what = "\n".join(("tip x / y / z", "mark via-point", "drop last via-point", "back to start", "quit"))
 
         def on_step(t: float, info: StepInfo) -> bool:
             if not viewer.is_running():
                 return False
             with viewer.lock():
                 view.show(info.q, info.target_m, controller.via_points)
+            if round(t * controller.params.control_rate_hz) % 10 == 0:
+                status = _viewer_status(controller, info).replace(" | ", "\n")
+                viewer.set_texts([(None, grid, help_text, help_what), (None, mujoco.mjtGridPos.mjGRID_TOPRIGHT,
+                                  f"t = {t:.1f} s", status)])  # fmt: skip
             viewer.sync()
             return True
 

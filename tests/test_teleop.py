@@ -390,3 +390,48 @@ def test_studio_web_viewer_serves_a_page():
         assert port is not None and b"<!doctype html>" in page.lower()
     finally:
         handle.close()
+
+
+_KEYBOARD_SCRIPT = """
+import sys, threading, time
+import stiffflop_mj.teleop_inputs as ti
+from stiffflop_mj.cli import main
+made = []
+init = ti.KeyboardInput.__init__
+def record(self, *a, **k):
+    init(self, *a, **k)
+    made.append(self)
+ti.KeyboardInput.__init__ = record
+def press():  # GLFW key codes into the viewer's key_callback, as the viewer thread would
+    while not made:
+        time.sleep(0.05)
+    time.sleep(1.5)
+    for code in [262] * 5 + [260] + [265] * 3:
+        made[0].key_callback(code)
+        time.sleep(0.05)
+    time.sleep(1.0)
+    made[0].key_callback(269)
+threading.Thread(target=press, daemon=True).start()
+sys.exit(main(["teleop", "--input", "keyboard", "--record", sys.argv[1]]))
+"""
+
+
+@pytest.mark.slow
+def test_keyboard_viewer_under_xvfb(tmp_path):
+    """The MuJoCo passive viewer opens on a virtual display and the key callback drives the tip."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("xvfb-run") is None:
+        pytest.skip("xvfb-run is not installed")
+    out = tmp_path / "kbd.csv"
+    proc = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 1024x768x24", sys.executable, "-c", _KEYBOARD_SCRIPT, str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "teleop (keyboard):" in proc.stdout
+    demo = read_demo_csv(out)
+    assert np.ptp(demo.positions[:, 0]) == pytest.approx(0.015, abs=1e-3)  # 5 presses of 3 mm in +x
+    assert len(json.loads(demo.metadata["via_points_m"])) == 1

@@ -48,6 +48,17 @@ tip itself is the surgeon's, the nullspace cannot move it out).
 adds the viewers (MuJoCo passive viewer with keyboard, MuJoCo Studio web viewer) and the CSV recording.
 A recorded session is a ``Demonstration`` (t, x, y, z of the tip, plus metadata) usable by
 ``stiffflop experiment --demo``.
+
+Interactive use::
+
+    stiffflop teleop --input keyboard --record session.csv     # MuJoCo viewer (needs a display)
+    stiffflop teleop --input studio --http-port 8080            # headless: open http://localhost:8080/
+    stiffflop teleop --input replay --replay session.csv         # play a recorded session back
+
+Keyboard (in the viewer window): arrows move the tip in x / y, Page Up / Page Down in z (3 mm per press,
+``--step-mm``; keypad 4/6, 8/2, 9/3 too), Insert (or keypad Enter / 0) marks the tip position as a
+via-point, Delete drops the last one, Home returns to the start, End (or closing the window) ends the
+session. Studio: the same actions are buttons of the "STIFF-FLOP teleop" panel in the browser page.
 """
 
 from __future__ import annotations
@@ -59,7 +70,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -578,7 +589,6 @@ class SessionLog:
     marks_t_s: Array
     solve_time_s: Array
     input_name: str = ""
-    metadata: dict[str, str] = field(default_factory=dict)
 
     @property
     def n_steps(self) -> int:

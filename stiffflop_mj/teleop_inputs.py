@@ -13,7 +13,9 @@ Sources:
 * ``KeyboardInput`` — key presses: each press of a motion key moves the tip target by ``step_m``. Its
   ``key_callback`` plugs into ``mujoco.viewer.launch_passive(..., key_callback=...)`` (GLFW key codes,
   see ``KEYMAP``); ``press(action)`` is the same entry point for any other front end, e.g. the buttons of
-  the MuJoCo Studio panel (``studio_panel``), which works in Studio's headless web mode.
+  the MuJoCo Studio panel (``studio_panel``). Studio's web mode (``mujoco.studio.launch_web``) needs no
+  display: it serves the viewer at http://localhost:PORT/ and streams the scene and the panel to the
+  browser (the panel is built only while a browser is connected).
 
 Lengths in meters, in the task frame (see ``stiffflop_mj.teleop``).
 """

@@ -571,7 +571,7 @@ class SessionLog:
 
     t_s (T,); command_m (T, 3) the input's target; target_m (T, 3) after the speed limit and fixture;
     tip_m (T, 3); q (T, dof); tip_error_m, trocar_error_m, sphere_clearance_m (T,); via_distances_m
-    (T, V) (nan before a via-point exists or is bound); via_points_m (V, 3); marks_t_s (V,) the times the
+    (T, V) (nan before a via-point exists); via_points_m (V, 3); marks_t_s (V,) the times the
     via-points were marked (nan for preset ones); solve_time_s (T,) controller time per step.
     """
 
@@ -710,8 +710,8 @@ def run_session(
         raise ValueError("the session ended before its first step (the input quit at once)")
     V = len(controller.via_points)
     vd = np.full((n, V), np.nan)
-    for i, row in enumerate(rows["vd"]):
-        vd[i, : row.size] = row
+    for i, row in enumerate(rows["vd"]):  # columns of via-points dropped later (unmark) are left out
+        vd[i, : min(row.size, V)] = row[:V]
     return SessionLog(
         params=p,
         t_s=np.asarray(rows["t"]),

@@ -256,6 +256,24 @@ def test_keyboard_input_steps_marks_and_quits():
     assert log.t_s[-1] == pytest.approx(0.49)
     np.testing.assert_allclose(log.tip_m[-1], ctrl.params.start_q()[3:6] + [0.01, 0.0, 0.15], atol=2e-4)
     assert len(log.via_points_m) == 1
+    # mark twice, drop the last one: one via-point left, its column kept
+    ctrl = TeleopController(TeleopParams())
+    src = KeyboardInput()
+    script = iter(["mark", "+x", "mark", "unmark"])
+
+    class Actions:
+        def start(self, tip):
+            src.start(tip)
+
+        def poll(self, t):
+            action = next(script, None)
+            if action is not None:
+                src.press(action)
+            return src.poll(t)
+
+    log = run_session(ctrl, Actions(), duration_s=0.2)
+    assert len(log.via_points_m) == 1 and log.marks_t_s.tolist() == [0.0]
+    assert log.via_distances_m.shape == (log.n_steps, 1) and np.isfinite(log.via_distances_m).all()
 
 
 def test_velocity_commands_and_speed_limit():

@@ -463,38 +463,30 @@ def _save_npz(path: Path, **arrays: Any) -> None:
 
 
 def _state_to_arrays(state: RunState, sim_s: float, total_s: float) -> dict[str, Any]:
-    return {
-        "optimizer": np.array(json.dumps(state.optimizer, default=_json_default)),
-        "returns": np.asarray(state.returns, dtype=float),
-        "snapshot_iters": np.asarray(state.snapshot_iters, dtype=int),
-        "snapshot_rewards": np.asarray(state.snapshot_rewards, dtype=float),
-        "time_s": np.array([sim_s, total_s]),
-    }
+    """A run's state as flat npz arrays (the optimizer's state dict is arrays, ints and strings)."""
+    arrays: dict[str, Any] = {f"opt_{k}": np.asarray(v) for k, v in state.optimizer.items()}
+    arrays.update(
+        returns=np.asarray(state.returns, dtype=float),
+        snapshot_iters=np.asarray(state.snapshot_iters, dtype=int),
+        snapshot_rewards=np.asarray(state.snapshot_rewards, dtype=float),
+        time_s=np.array([sim_s, total_s]),
+    )
+    return arrays
 
 
 def _state_from_arrays(data: Any) -> tuple[RunState, float, float]:
-    opt = json.loads(str(data["optimizer"]))
+    opt = {k[4:]: data[k] for k in data.files if k.startswith("opt_")}
+    for k, v in opt.items():
+        if v.ndim == 0:
+            opt[k] = v.item()
     state = RunState(
-        optimizer=_restore_arrays(opt),
+        optimizer=opt,
         returns=[float(x) for x in data["returns"]],
         snapshot_iters=[int(x) for x in data["snapshot_iters"]],
         snapshot_rewards=[np.asarray(x) for x in data["snapshot_rewards"]],
     )
     sim_s, total_s = (float(x) for x in data["time_s"])
     return state, sim_s, total_s
-
-
-def _restore_arrays(value: Any) -> Any:
-    """JSON lists back to arrays where the optimizer expects them (from_state_dict validates)."""
-    if isinstance(value, dict):
-        return {k: _restore_arrays(v) for k, v in value.items()}
-    if isinstance(value, list) and value and all(isinstance(v, int | float | list) for v in value):
-        try:
-            arr = np.asarray(value, dtype=float)
-            return arr
-        except ValueError:
-            return value
-    return value
 
 
 def run_job(job: RunJob) -> dict[str, Any]:

@@ -417,6 +417,7 @@ class RunJob:
     key: int = 0  # identifies the run among those of one call to execute_runs (progress, results)
 
 
+CHECKPOINT_INTERVAL_S = 0.1
 _BACKENDS: dict[tuple[str, int, float, float], Backend] = {}
 _QUEUE: Any = None
 
@@ -507,8 +508,15 @@ def run_job(job: RunJob) -> dict[str, Any]:
     backend.seconds = sim_s
     t_run = time.perf_counter() - total_s
 
+    last_save = [0.0]
+
     def on_iteration(st: RunState) -> None:
-        _save_npz(ckpt, **_state_to_arrays(st, backend.seconds, time.perf_counter() - t_run))
+        # checkpoint after every trial, but at most every CHECKPOINT_INTERVAL_S: a physics trial takes
+        # longer than that (so it loses at most the trial in flight); fast kinematic trials lose < 0.1 s
+        now = time.perf_counter()
+        if now - last_save[0] >= CHECKPOINT_INTERVAL_S or st.iteration > job.config.iterations:
+            _save_npz(ckpt, **_state_to_arrays(st, backend.seconds, now - t_run))
+            last_save[0] = now
         if _QUEUE is not None:
             _QUEUE.put((job.key, st.iteration, st.returns[-1]))
 

@@ -35,6 +35,7 @@ __all__ = [
     "TrocarTask",
     "solve_position",
     "solve_trajectory",
+    "step_tasks",
     "track",
 ]
 
@@ -334,6 +335,47 @@ def _limit_task(
     return e * scale, J * scale[:, None]
 
 
+def step_tasks(
+    arm: ContinuumArm,
+    q: Array,
+    stack: Sequence[tuple[Array, Array]],
+    *,
+    damping: float,
+    max_step_m: float,
+    posture_gain: float = 0.0,
+    q_posture: Array | None = None,
+) -> Array:
+    """One prioritized damped least-squares correction of q (dof,) with active length/bend limits.
+
+    ``stack``: (error (m,), Jacobian (m, dof)) per task, highest priority first; each level is solved in
+    the nullspace of the ones before. Limits that the step would cross become top-priority equality
+    tasks (active set, a few passes), an optional posture pull acts in the remaining nullspace, the step
+    is capped at ``max_step_m``, and the result is clipped to the limits. Returns the new q.
+    """
+    eye = np.eye(arm.dof)
+    active: list[tuple[int, int]] = []
+    dq = np.zeros(arm.dof)
+    for _attempt in range(1 + 2 * arm.n_links):
+        levels = ([_limit_task(arm, q, active)] if active else []) + list(stack)
+        dq = np.zeros(arm.dof)
+        N = eye
+        for e, J in levels:
+            JN = J @ N
+            pinv = _dls(JN, damping)
+            dq = dq + pinv @ (e - J @ dq)
+            N = N - pinv @ JN
+        if posture_gain > 0.0 and q_posture is not None:
+            dq = dq + N @ (posture_gain * (q_posture - q))
+        norm = float(np.linalg.norm(dq))
+        if norm > max_step_m:
+            dq *= max_step_m / norm
+        new = [c for c in _violated_limits(arm, q + dq) if c not in active]
+        if not new:
+            break
+        active += new
+    return arm.clip_to_limits(q + dq)
+
+
 @dataclass(frozen=True)
 class TrackResult:
     """q (T, dof) along the trajectory and the residual norm of each task at each sample (T, n_tasks)."""
@@ -375,30 +417,12 @@ def track(
     step_cap = max_step * arm.rest_length_m
     out = np.empty((T, arm.dof))
     errs = np.empty((T, len(tasks)))
-    eye = np.eye(arm.dof)
     for n in range(T):
         for _ in range(iters_per_step):
-            active: list[tuple[int, int]] = []
-            for _attempt in range(1 + 2 * arm.n_links):
-                stack = [_limit_task(arm, q, active)] if active else []
-                stack += [task.error_jacobian(arm, q, n) for task in tasks]
-                dq = np.zeros(arm.dof)
-                N = eye
-                for e, J in stack:
-                    JN = J @ N
-                    pinv = _dls(JN, lam)
-                    dq = dq + pinv @ (e - J @ dq)
-                    N = N - pinv @ JN
-                if posture_gain > 0.0:
-                    dq = dq + N @ (posture_gain * (posture - q))
-                norm = np.linalg.norm(dq)
-                if norm > step_cap:
-                    dq *= step_cap / norm
-                new = [c for c in _violated_limits(arm, q + dq) if c not in active]
-                if not new:
-                    break
-                active += new
-            q = arm.clip_to_limits(q + dq)
+            q = step_tasks(
+                arm, q, [task.error_jacobian(arm, q, n) for task in tasks], damping=lam, max_step_m=step_cap,
+                posture_gain=posture_gain, q_posture=posture,
+            )  # fmt: skip
         out[n] = q
         errs[n] = [np.linalg.norm(task.error_jacobian(arm, q, n)[0]) for task in tasks]
     return TrackResult(q=out, errors=errs)

@@ -78,7 +78,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.demonstration import Demonstration, write_demo_csv
-from stiffflop_mj.ik import _dls, _limit_task, _violated_limits
+from stiffflop_mj.ik import step_tasks
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.teleop_inputs import ScriptedInput, TipCommand, TipInput
 
@@ -451,29 +451,11 @@ class TeleopController:
 
     def _solve(self, q: Array, target: Array) -> Array:
         """One DLS correction with prioritized tasks and active limits (the per-step logic of ik.track)."""
-        arm, p = self.arm, self.params
-        eye = np.eye(arm.dof)
-        tasks = self._stack(q, target)
-        active: list[tuple[int, int]] = []
-        for _attempt in range(1 + 2 * arm.n_links):
-            stack = ([_limit_task(arm, q, active)] if active else []) + tasks
-            dq = np.zeros(arm.dof)
-            N = eye
-            for e, J in stack:
-                JN = J @ N
-                pinv = _dls(JN, self._lam)
-                dq = dq + pinv @ (e - J @ dq)
-                N = N - pinv @ JN
-            if p.posture_gain > 0.0:
-                dq = dq + N @ (p.posture_gain * (self.q_posture - q))
-            norm = float(np.linalg.norm(dq))
-            if norm > self._step_cap:
-                dq *= self._step_cap / norm
-            new = [c for c in _violated_limits(arm, q + dq) if c not in active]
-            if not new:
-                break
-            active += new
-        return arm.clip_to_limits(q + dq)
+        p = self.params
+        return step_tasks(
+            self.arm, q, self._stack(q, target), damping=self._lam, max_step_m=self._step_cap,
+            posture_gain=p.posture_gain, q_posture=self.q_posture,
+        )  # fmt: skip
 
     # ---- actuation limits -------------------------------------------------------------------------
     def pressures(self, q: ArrayLike | None = None) -> Array:

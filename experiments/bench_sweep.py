@@ -1,0 +1,68 @@
+"""Sweep throughput: runs per minute with 1 and 2 local workers and through a local Ray with 2 CPUs.
+
+Run: MUJOCO_GL=egl .venv/bin/python experiments/bench_sweep.py [--runs 8] [--iterations 150] [--backend kinematic]
+The same grid (K = 2 and 3 on the tip task) is run by each executor; the results must be identical.
+Setup (demonstration, mask, retargeting) is timed separately from the runs themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import tempfile
+import time
+from pathlib import Path
+
+from stiffflop_mj.demonstration import write_demo_csv
+from stiffflop_mj.demonstrator import record_demonstration
+from stiffflop_mj.experiment import Progress, execute_runs, plan_experiment
+from stiffflop_mj.sweep import sweep_cells
+from stiffflop_mj.task import default_task_path, load_task
+
+
+def measure(cells, out: Path, workers: int, executor: str) -> tuple[float, float, list]:
+    t0 = time.perf_counter()
+    plans = [plan_experiment(s, out / name, overwrite=True) for name, s in cells]
+    jobs = [j for p in plans for sub in p.subs for j in sub.jobs]
+    t_setup = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    results, failures, _ = execute_runs(jobs, workers, Progress(len(jobs), 1, label="bench", enabled=False),
+                                        executor=executor)  # fmt: skip
+    t_runs = time.perf_counter() - t1
+    returns = [results[k]["returns"].tolist() for k in sorted(results)]
+    return t_setup, t_runs, returns
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--runs", type=int, default=8, help="runs per cell")
+    parser.add_argument("--iterations", type=int, default=150)
+    parser.add_argument("--backend", default="kinematic")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        demo = Path(tmp) / "demo.csv"
+        write_demo_csv(record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration, demo)
+        configs = [("local", 1), ("local", 2)]
+        if importlib.util.find_spec("ray") is not None:
+            configs.append(("ray", 2))
+        figures, reference = {}, None
+        for executor, workers in configs:
+            cells = sweep_cells("tip", n_links=[2, 3], task_paths=[default_task_path("tip")], seeds=[0],
+                                runs=args.runs, iterations=args.iterations, backend=args.backend,
+                                workers=workers, demo_path=demo)  # fmt: skip
+            t_setup, t_runs, returns = measure(cells, Path(tmp) / f"{executor}{workers}", workers, executor)
+            n = len(returns)
+            figures[(executor, workers)] = 60 * n / t_runs
+            same = reference is None or returns == reference
+            reference = reference or returns
+            print(
+                f"{executor:>5} x {workers}: {n} runs of {args.iterations} trials in {t_runs:6.1f} s "
+                f"({figures[(executor, workers)]:6.1f} runs/min; setup {t_setup:.1f} s), identical: {same}"
+            )
+        print(f"2 local workers / 1 worker: {figures[('local', 2)] / figures[('local', 1)]:.2f}x (target >= 1.7x)")
+        if ("ray", 2) in figures:
+            print(f"Ray (2 CPUs) / 1 local worker: {figures[('ray', 2)] / figures[('local', 1)]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

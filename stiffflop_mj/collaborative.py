@@ -29,10 +29,10 @@ from stiffflop_mj.demonstration import Demonstration
 from stiffflop_mj.gmm import select_n_components
 from stiffflop_mj.ik import PointTask, TipTask, solve_position, solve_trajectory, track
 from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.objectives import candidate_names, candidate_rewards
+from stiffflop_mj.objectives import candidate_names
 from stiffflop_mj.policy import GMMPolicy
 from stiffflop_mj.task import Task
-from stiffflop_mj.transfer import Prepared, RefinementConfig
+from stiffflop_mj.transfer import Prepared, RefinementConfig, demo_path, learn_mask
 
 Array = NDArray[np.float64]
 
@@ -104,25 +104,18 @@ def prepare_midpoint(
     if config.point_s is None:
         raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
     times = task.times_s
-    t_demo = demo.t[0] + (times / task.duration_s) * demo.duration_s
-    scaled = Demonstration(demo.t, demo.rescaled(arm.length_m))
     tip = cut_path(task)
     try:
         q0 = solve_position(arm, tip[0], tol_m=1e-6 * arm.length_m)
     except Exception:  # noqa: BLE001 - least squares from rest if the first command is out of reach
         q0 = arm.rest_q()
     # the demonstration mapped onto the controlled point by the ratio of distances from the base at t = 0
-    demo_path = scaled.resampled(t_demo)
-    ratio = np.linalg.norm(arm.point(q0, config.point_s)) / max(float(np.linalg.norm(demo_path[0])), 1e-9)
-    mid_demo = demo_path * ratio
-    rewards = candidate_rewards(task, mid_demo, mid_demo[:, None, :])
+    path = demo_path(arm, task, demo)
+    ratio = np.linalg.norm(arm.point(q0, config.point_s)) / max(float(np.linalg.norm(path[0])), 1e-9)
+    mid_demo = path * ratio
     t_norm = times / task.duration_s
     rng = np.random.default_rng(seed)
-    mask_gmm = select_n_components(
-        np.column_stack([t_norm, rewards]), [k for k in config.mask_components if k <= len(times)], rng=rng
-    )
-    mask, _ = mask_gmm.condition([0], t_norm[:, None], cov=None)
-    mask = np.clip(mask, 0.0, None)
+    rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
     data = np.column_stack([t_norm, mid_demo / arm.rest_length_m])

@@ -138,6 +138,28 @@ def retarget(arm: ContinuumArm, path_m: Array, *, direction: Array | None = None
     return res.q, err
 
 
+def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:
+    """The demonstration rescaled to the arm (ratio of arm lengths) at the task's sample times: (T, 3) [m].
+
+    The demonstration's own time span is mapped onto the task's duration."""
+    t_demo = demo.t[0] + (task.times_s / task.duration_s) * demo.duration_s
+    return Demonstration(demo.t, demo.rescaled(arm.length_m)).resampled(t_demo)
+
+
+def learn_mask(
+    task: Task, path_m: Array, config: RefinementConfig, rng: np.random.Generator
+) -> tuple[Array, GMM, Array]:
+    """Candidate rewards of a demonstrated path (T, 3) (the path is also the body: a demonstrator's tool
+    point), the GMM Omega^r on [t / duration, r] with K^r by BIC, and the mask: the GMR mean of r given t,
+    clipped at 0 so that returns stay non-negative. Returns (rewards (T, J), gmm, mask (T, J))."""
+    rewards = candidate_rewards(task, path_m, path_m[:, None, :])
+    t_norm = task.times_s / task.duration_s
+    candidates = [k for k in config.mask_components if k <= len(t_norm)]
+    gmm = select_n_components(np.column_stack([t_norm, rewards]), candidates, rng=rng)
+    mask, _ = gmm.condition([0], t_norm[:, None], cov=None)
+    return rewards, gmm, np.clip(mask, 0.0, None)
+
+
 def prepare(
     arm: ContinuumArm,
     task: Task,
@@ -148,19 +170,11 @@ def prepare(
 ) -> Prepared:
     """Learn the mask and the initial policy from one demonstration (deterministic given seed)."""
     times = task.times_s
-    # the demonstration's own time span is mapped onto the task's duration
-    t_demo = demo.t[0] + (times / task.duration_s) * demo.duration_s
-    scaled = Demonstration(demo.t, demo.rescaled(arm.length_m))
-    path = scaled.resampled(t_demo)
-    # 1. candidate objectives on the demonstration and the context-reward model
-    rewards = candidate_rewards(task, path, path[:, None, :])
-    t_norm = times / task.duration_s
+    path = demo_path(arm, task, demo)
     rng = np.random.default_rng(seed)
-    mask_gmm = select_n_components(
-        np.column_stack([t_norm, rewards]), [k for k in config.mask_components if k <= len(times)], rng=rng
-    )
-    mask, _ = mask_gmm.condition([0], t_norm[:, None], cov=None)
-    mask = np.clip(mask, 0.0, None)
+    # 1. candidate objectives on the demonstration and the context-reward model
+    rewards, mask_gmm, mask = learn_mask(task, path, config, rng)
+    t_norm = times / task.duration_s
     # 2. retarget and the initial policy
     q, err = retarget(arm, path)
     data = np.column_stack([t_norm, q / arm.rest_length_m])

@@ -1,8 +1,9 @@
 """Sweep throughput: runs per minute with 1 and 2 local workers and through a local Ray with 2 CPUs.
 
-Run: MUJOCO_GL=egl .venv/bin/python experiments/bench_sweep.py [--runs 8] [--iterations 150] [--backend kinematic]
+Run: MUJOCO_GL=egl .venv/bin/python experiments/bench_sweep.py [--runs 3] [--iterations 40] [--backend physics]
 The same grid (K = 2 and 3 on the tip task) is run by each executor; the results must be identical.
-Setup (demonstration, mask, retargeting) is timed separately from the runs themselves.
+Setup (demonstration, mask, retargeting) and Ray's start-up are timed separately from the runs; the
+process pool's start-up is inside (it is paid per sweep).
 """
 
 from __future__ import annotations
@@ -35,9 +36,9 @@ def measure(cells, out: Path, workers: int, executor: str) -> tuple[float, float
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--runs", type=int, default=8, help="runs per cell")
-    parser.add_argument("--iterations", type=int, default=150)
-    parser.add_argument("--backend", default="kinematic")
+    parser.add_argument("--runs", type=int, default=3, help="runs per cell")
+    parser.add_argument("--iterations", type=int, default=40)
+    parser.add_argument("--backend", default="physics")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         demo = Path(tmp) / "demo.csv"
@@ -50,6 +51,10 @@ def main() -> None:
             cells = sweep_cells("tip", n_links=[2, 3], task_paths=[default_task_path("tip")], seeds=[0],
                                 runs=args.runs, iterations=args.iterations, backend=args.backend,
                                 workers=workers, demo_path=demo)  # fmt: skip
+            if executor == "ray":  # start Ray before the clock: its start-up is paid once per cluster
+                import ray
+
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
             t_setup, t_runs, returns = measure(cells, Path(tmp) / f"{executor}{workers}", workers, executor)
             n = len(returns)
             figures[(executor, workers)] = 60 * n / t_runs

@@ -43,8 +43,9 @@ def steps_per_second(model: mujoco.MjModel, seconds: float, rng: np.random.Gener
     return rate, int(sum(w.number for w in data.warning))
 
 
-def rollout_throughput(model: mujoco.MjModel, nthread: int, *, nbatch: int = 16, seconds: float = 1.0,
-                       rng: np.random.Generator) -> float:
+def rollout_throughput(
+    model: mujoco.MjModel, nthread: int, *, nbatch: int = 16, seconds: float = 1.0, rng: np.random.Generator
+) -> float:
     """Steps per wall second of a batch of open-loop rollouts with mujoco.rollout on nthread threads."""
     nstep = max(1, round(seconds / model.opt.timestep))
     data = [mujoco.MjData(model) for _ in range(max(1, nthread))]
@@ -75,8 +76,9 @@ def _trajectory(p: ArmParams, T: int, duration_s: float, rng: np.random.Generato
     return q_from_shape(pressures @ p.chamber_matrix().T / S, p.rest_length_m)
 
 
-def execute_cost(p: ArmParams, *, calls: int, control_dt_s: float, rng: np.random.Generator
-                 ) -> tuple[float, float, float, float, float]:
+def execute_cost(
+    p: ArmParams, *, calls: int, control_dt_s: float, rng: np.random.Generator
+) -> tuple[float, float, float, float, float]:
     """CPU seconds per execute() call (T = 100 over 4 s) and tip / backbone errors vs the analytic model
     [% of K L0]: (s/call, tip mean, tip max, backbone mean, backbone max)."""
     sim = Simulation(params=p)
@@ -111,8 +113,10 @@ def main() -> int:
         model = build_arm_spec(p).compile()
         rate, warnings = steps_per_second(model, seconds, rng)
         arm_rates[(n_bodies, dt)] = rate * dt
-        print(f"K=3 N={n_bodies:>2} dt={dt * 1e3:.0f} ms  nv={model.nv:>3}: {rate:8.0f} steps/s, "
-              f"{rate * dt:6.1f}x real time, warnings {warnings}")
+        print(
+            f"K=3 N={n_bodies:>2} dt={dt * 1e3:.0f} ms  nv={model.nv:>3}: {rate:8.0f} steps/s, "
+            f"{rate * dt:6.1f}x real time, warnings {warnings}"
+        )
 
     print("\n== full scene, single thread")
     scene_rtf = float("nan")
@@ -122,9 +126,11 @@ def main() -> int:
         scene = load_scene_model()
         rate, warnings = steps_per_second(scene, seconds, rng)
         scene_rtf = rate * scene.opt.timestep
-        print(f"scene (nv={scene.nv}, dt={scene.opt.timestep * 1e3:.0f} ms, integrator "
-              f"{mujoco.mjtIntegrator(scene.opt.integrator).name}): {rate:8.0f} steps/s, {scene_rtf:6.1f}x "
-              f"real time, warnings {warnings}")
+        print(
+            f"scene (nv={scene.nv}, dt={scene.opt.timestep * 1e3:.0f} ms, integrator "
+            f"{mujoco.mjtIntegrator(scene.opt.integrator).name}): {rate:8.0f} steps/s, {scene_rtf:6.1f}x "
+            f"real time, warnings {warnings}"
+        )
     except (ImportError, FileNotFoundError, ValueError) as err:
         print(f"scene not available: {err}")
 
@@ -132,8 +138,10 @@ def main() -> int:
     model = build_arm_spec(ArmParams()).compile()
     one = rollout_throughput(model, 1, rng=rng, seconds=0.5 if args.quick else 1.0)
     two = rollout_throughput(model, 2, rng=rng, seconds=0.5 if args.quick else 1.0)
-    print(f"arm K=3 N=10 dt=2 ms: 1 thread {one:8.0f} steps/s, 2 threads {two:8.0f} steps/s, "
-          f"speed-up {two / one:.2f}x")
+    print(
+        f"arm K=3 N=10 dt={model.opt.timestep * 1e3:.0f} ms: 1 thread {one:8.0f} steps/s, 2 threads {two:8.0f} steps/s, "
+        f"speed-up {two / one:.2f}x"
+    )
 
     print("\n== control.execute: T=100 samples over 4 s, K=3, gravity on, n_per_link=10 (CPU s per call)")
     calls = 2 if args.quick else 4
@@ -141,9 +149,11 @@ def main() -> int:
         p = ArmParams(n_bodies=n_bodies, timestep_s=dt)
         per_call, tip_mean, tip_max, bb_mean, bb_max = execute_cost(p, calls=calls, control_dt_s=cdt, rng=rng)
         budget = 9000 * per_call / 2 / 60
-        print(f"N={n_bodies:>2} dt={dt * 1e3:.0f} ms control {cdt * 1e3:.0f} ms: {per_call:.3f} s/call "
-              f"(9000 calls on 2 cores: {budget:4.1f} min) | error vs analytic, % of K L0: tip mean "
-              f"{tip_mean:.3f} max {tip_max:.3f}, backbone mean {bb_mean:.3f} max {bb_max:.3f}")
+        print(
+            f"N={n_bodies:>2} dt={dt * 1e3:.0f} ms control {cdt * 1e3:.0f} ms: {per_call:.3f} s/call "
+            f"(9000 calls on 2 cores: {budget:4.1f} min) | error vs analytic, % of K L0: tip mean "
+            f"{tip_mean:.3f} max {tip_max:.3f}, backbone mean {bb_mean:.3f} max {bb_max:.3f}"
+        )
 
     if args.accuracy:
         print("\n== timestep accuracy: execute() backbone vs the same run at 0.5 ms (max over 2 trajectories)")
@@ -156,13 +166,22 @@ def main() -> int:
                 ctrl = ShapeController(sim)
                 outs[dt] = [execute(sim, q, 4.0, controller=ctrl) for q in trajs]
             for dt in (0.002, 0.005, 0.01):
-                dev = max(float(np.max(np.linalg.norm(a - b, axis=-1)))
-                          for a, b in zip(outs[dt], outs[0.0005], strict=True)) * 100 / p.arm_length_m
+                dev = (
+                    max(
+                        float(np.max(np.linalg.norm(a - b, axis=-1)))
+                        for a, b in zip(outs[dt], outs[0.0005], strict=True)
+                    )
+                    * 100
+                    / p.arm_length_m
+                )
                 print(f"N={n_bodies:>2} dt={dt * 1e3:4.1f} ms: max deviation {dev:.3f} % of K L0")
 
     print("\n== targets")
-    print(f"arm K=3 N=10 at the default 2 ms: {arm_rates[(10, 0.002)]:.1f}x real time (target >= 20x); "
-          f"at 5 ms: {arm_rates[(10, 0.005)]:.1f}x")
+    dflt = ArmParams().timestep_s
+    print(
+        f"arm K=3 N=10 at the default {dflt * 1e3:.0f} ms: {arm_rates[(10, dflt)]:.1f}x real time (target >= 20x); "
+        f"at 2 ms: {arm_rates[(10, 0.002)]:.1f}x"
+    )
     print(f"full scene: {scene_rtf:.1f}x real time (target >= 5x)")
     print(f"2-thread rollout batch: {two / one:.2f}x the 1-thread batch (target >= 1.7x)")
     return 0

@@ -70,7 +70,9 @@ class ArmParams:
 
     ``gravity=False`` switches gravity off in the compiled model (the documented way to turn it off).
     ``pressure_timeconst_s=None`` applies pressures instantly; a value adds a first-order pressure lag
-    (MuJoCo's cylinder dynamics).
+    (MuJoCo's cylinder dynamics). ``timestep_s`` defaults to 5 ms: implicitfast is stable to 8 ms, static
+    shapes are unchanged and a moving arm stays within ~0.4 % of the arm length of a 0.5 ms reference
+    (0.15 % at 2 ms), for 2.5x the speed of 2 ms (experiments/bench_physics.py).
     """
 
     n_segments: int = 3
@@ -89,7 +91,7 @@ class ArmParams:
     base: str = "insertion"
     insertion_range_m: tuple[float, float] = (0.0, 0.25)
     insertion_kp_n_per_m: float = 5000.0
-    timestep_s: float = 0.002
+    timestep_s: float = 0.005
     relaxation_time_s: float = 0.1
     armature_timeconst_s: float = 0.004
     mount_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.3)

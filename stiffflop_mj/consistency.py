@@ -154,7 +154,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gravity", choices=("on", "off"), default="off", help="gravity in the simulation")
     parser.add_argument("--segments", type=int, default=3, help="K, number of segments (without --configs)")
     parser.add_argument("--bodies", type=int, default=10, help="N, rigid bodies per segment")
-    parser.add_argument("--timestep", type=float, default=0.002, help="physics step [s]")
+    parser.add_argument("--timestep", type=float, default=None, help="physics step [s] (default: the arm's)")
     parser.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
 
 
@@ -170,8 +170,8 @@ def run(args: argparse.Namespace) -> int:
         if args.n < 1:
             raise ValueError(f"--n must be >= 1, got {args.n}")
         K = args.segments
-    params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on",
-                       timestep_s=args.timestep)
+    step = {} if args.timestep is None else {"timestep_s": args.timestep}
+    params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
     if args.configs is not None:
         q = configs * params.rest_length_m
         source = str(args.configs)

@@ -139,7 +139,8 @@ def main() -> int:
     one = rollout_throughput(model, 1, rng=rng, seconds=0.5 if args.quick else 1.0)
     two = rollout_throughput(model, 2, rng=rng, seconds=0.5 if args.quick else 1.0)
     print(
-        f"arm K=3 N=10 dt={model.opt.timestep * 1e3:.0f} ms: 1 thread {one:8.0f} steps/s, 2 threads {two:8.0f} steps/s, "
+        f"arm K=3 N=10 dt={model.opt.timestep * 1e3:.0f} ms: 1 thread {one:8.0f} steps/s, "
+        f"2 threads {two:8.0f} steps/s, "
         f"speed-up {two / one:.2f}x"
     )
 

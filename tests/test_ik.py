@@ -116,3 +116,26 @@ def test_track_bad_input():
         track(arm, np.zeros(5), [TipTask(np.zeros((5, 3)) + 0.1)])
     with pytest.raises(ValueError, match="positions"):
         TipTask(np.full((4, 3), np.nan))
+
+
+@pytest.mark.parametrize("hold_limits", [False, True])
+def test_solve_trajectory_batched_matches_priorities(hold_limits):
+    """Tip first, mid-point in its nullspace, every sample at once; feasible; tip unaffected by the mid task."""
+    from stiffflop_mj.ik import solve_trajectory
+
+    arm = ContinuumArm()
+    T = 40
+    t = np.linspace(0, 1, T)
+    tip = np.stack([0.02 * np.sin(2 * np.pi * t), 0.03 + 0 * t, 0.16 + 0 * t], -1)
+    q0 = solve_position(arm, tip[0])
+    ref = track(arm, q0, [TipTask(tip)]).q
+    mid = arm.point(ref, 1.5) + np.stack([0.006 * np.sin(np.pi * t), 0.004 * t, 0 * t], -1)
+    res = solve_trajectory(arm, ref, tip, points=[(1.5, mid)], iters=10, hold_limits=hold_limits)
+    assert arm.feasible(res.q).all()
+    np.testing.assert_allclose(res.errors[:, 0], np.linalg.norm(arm.forward(res.q)[0] - tip, axis=-1))
+    assert res.errors[:, 0].max() < 1e-5  # the tip holds (10 um)
+    moved = np.linalg.norm(arm.point(res.q, 1.5) - arm.point(ref, 1.5), axis=-1)
+    assert moved.max() > 0.004  # the mid-point followed its own path
+    assert res.errors[:, 1].max() < 0.5 * np.linalg.norm(mid - arm.point(ref, 1.5), axis=-1).max()
+    with pytest.raises(ValueError, match="tip_m"):
+        solve_trajectory(arm, ref, tip[:-1])

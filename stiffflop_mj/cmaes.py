@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.rwem import _as_cov, _as_rng
+from stiffflop_mj.rwem import RolloutHistory, _as_cov, _as_rng
 
 __all__ = ["CMAES", "CMAUnavailable"]
 
@@ -32,7 +32,7 @@ def _import_cma() -> Any:
     return cma
 
 
-class CMAES:
+class CMAES(RolloutHistory):
     """CMA-ES with ask/tell over theta (P,), maximizing returns.
 
     mean0 (P,), cov0 (P, P) (or scalar / (P,) variances) define the initial N(mean0, cov0).
@@ -150,16 +150,3 @@ class CMAES:
         if self._best_i is None:
             raise ValueError("no rollout has been told yet")
         return self._thetas[self._best_i].copy(), self._returns[self._best_i]
-
-    @property
-    def history(self) -> list[tuple[np.ndarray, float]]:
-        """All told rollouts in order: [(theta (P,), return), ...]."""
-        return [(t.copy(), r) for t, r in zip(self._thetas, self._returns, strict=True)]
-
-    @property
-    def thetas(self) -> np.ndarray:
-        return np.array(self._thetas).reshape(-1, self._P)
-
-    @property
-    def returns(self) -> np.ndarray:
-        return np.array(self._returns, dtype=float)

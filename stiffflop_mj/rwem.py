@@ -88,7 +88,33 @@ def _as_cov(name: str, value: object, P: int) -> tuple[np.ndarray, np.ndarray]:
     return _spd(name, arr, P)
 
 
-class RewardWeightedEM:
+class RolloutHistory:
+    """Read-outs of the rollouts told to an ask/tell optimizer (shared by RWEM and the CMA-ES baseline).
+
+    Subclasses keep ``_thetas`` (list of (P,) arrays), ``_returns`` (list of floats) and ``_P``.
+    """
+
+    _thetas: list[np.ndarray]
+    _returns: list[float]
+    _P: int
+
+    @property
+    def history(self) -> list[tuple[np.ndarray, float]]:
+        """All told rollouts in order: [(theta (P,), return), ...]."""
+        return [(t.copy(), r) for t, r in zip(self._thetas, self._returns, strict=True)]
+
+    @property
+    def thetas(self) -> np.ndarray:
+        """Told parameter vectors (n, P)."""
+        return np.array(self._thetas).reshape(-1, self._P)
+
+    @property
+    def returns(self) -> np.ndarray:
+        """Told returns (n,)."""
+        return np.array(self._returns, dtype=float)
+
+
+class RewardWeightedEM(RolloutHistory):
     """Reward-weighted EM (paper Eq. 3) with the M best rollouts so far as importance sampling.
 
     mean0 (P,), cov0 (P, P) (or a scalar / (P,) variances): initial search distribution.
@@ -216,21 +242,6 @@ class RewardWeightedEM:
             raise ValueError("no rollout has been told yet")
         i = self._best[0]
         return self._thetas[i].copy(), self._returns[i]
-
-    @property
-    def history(self) -> list[tuple[np.ndarray, float]]:
-        """All told rollouts in order: [(theta (P,), return), ...]."""
-        return [(t.copy(), r) for t, r in zip(self._thetas, self._returns, strict=True)]
-
-    @property
-    def thetas(self) -> np.ndarray:
-        """Told parameter vectors (n, P)."""
-        return np.array(self._thetas).reshape(-1, self._P)
-
-    @property
-    def returns(self) -> np.ndarray:
-        """Told returns (n,)."""
-        return np.array(self._returns, dtype=float)
 
     # ----------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Any]:

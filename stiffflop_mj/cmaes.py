@@ -102,15 +102,7 @@ class CMAES(RolloutHistory):
 
     def tell(self, theta: object, ret: float) -> None:
         """Report the return (finite; larger is better) of a theta handed out by ``ask``."""
-        th = np.asarray(theta, dtype=float)
-        if th.shape != (self._P,):
-            raise ValueError(f"theta must have shape ({self._P},), got {th.shape}")
-        try:
-            r = float(ret)
-        except (TypeError, ValueError):
-            raise ValueError(f"ret must be a real number, got {ret!r}") from None
-        if not np.isfinite(r):
-            raise ValueError(f"ret must be finite, got {r}")
+        th, r = self._check_told(theta, ret)
         for pop in self._pending:
             for i in range(pop["next"]):
                 if pop["ret"][i] is None and np.array_equal(pop["theta"][i], th):

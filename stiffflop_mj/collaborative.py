@@ -26,13 +26,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.backends import Backend
 from stiffflop_mj.demonstration import Demonstration
-from stiffflop_mj.gmm import select_n_components
 from stiffflop_mj.ik import PointTask, TipTask, solve_position, solve_trajectory, track
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.objectives import candidate_names
-from stiffflop_mj.policy import GMMPolicy
 from stiffflop_mj.task import Task
-from stiffflop_mj.transfer import Prepared, RefinementConfig, demo_path, learn_mask
+from stiffflop_mj.transfer import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
 
 Array = NDArray[np.float64]
 
@@ -118,9 +116,7 @@ def prepare_midpoint(
     rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
-    data = np.column_stack([t_norm, mid_demo / arm.rest_length_m])
-    gmm = select_n_components(data, [k for k in config.policy_components if k <= len(times)], rng=rng)
-    policy0 = GMMPolicy.from_gmm(gmm, explore_context=config.explore_time)
+    policy0 = fit_policy(t_norm, mid_demo / arm.rest_length_m, config, rng)
     prepared = Prepared(
         arm=arm,
         task=task,

@@ -98,6 +98,21 @@ class RolloutHistory:
     _returns: list[float]
     _P: int
 
+    def _check_told(self, theta: object, ret: float) -> tuple[np.ndarray, float]:
+        """Validated (theta (P,), return) of a tell: ValueError on a wrong shape, NaN/inf or a non-number."""
+        th = np.array(theta, dtype=float)
+        if th.shape != (self._P,):
+            raise ValueError(f"theta must have shape ({self._P},), got {th.shape}")
+        if not np.all(np.isfinite(th)):
+            raise ValueError("theta contains NaN or infinite values")
+        try:
+            r = float(ret)
+        except (TypeError, ValueError):
+            raise ValueError(f"ret must be a real number, got {ret!r}") from None
+        if not np.isfinite(r):
+            raise ValueError(f"ret must be finite, got {r}")
+        return th, r
+
     @property
     def history(self) -> list[tuple[np.ndarray, float]]:
         """All told rollouts in order: [(theta (P,), return), ...]."""
@@ -174,17 +189,7 @@ class RewardWeightedEM(RolloutHistory):
 
     def tell(self, theta: object, ret: float) -> None:
         """Report the return (finite, >= 0) of a rollout with parameters theta (P,)."""
-        th = np.array(theta, dtype=float)
-        if th.shape != (self._P,):
-            raise ValueError(f"theta must have shape ({self._P},), got {th.shape}")
-        if not np.all(np.isfinite(th)):
-            raise ValueError("theta contains NaN or infinite values")
-        try:
-            r = float(ret)
-        except (TypeError, ValueError):
-            raise ValueError(f"ret must be a real number, got {ret!r}") from None
-        if not np.isfinite(r):
-            raise ValueError(f"ret must be finite, got {r}")
+        th, r = self._check_told(theta, ret)
         if r < 0:
             raise ValueError(f"ret must be non-negative (rewards are treated as likelihoods), got {r}")
         n = len(self._returns)

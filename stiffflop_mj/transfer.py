@@ -160,6 +160,13 @@ def learn_mask(
     return rewards, gmm, np.clip(mask, 0.0, None)
 
 
+def fit_policy(t_norm: Array, outputs: Array, config: RefinementConfig, rng: np.random.Generator) -> GMMPolicy:
+    """The initial policy: a GMM on [t / duration, outputs (T, D)] with K^q by BIC (paper §3)."""
+    candidates = [k for k in config.policy_components if k <= len(t_norm)]
+    gmm = select_n_components(np.column_stack([t_norm, outputs]), candidates, rng=rng)
+    return GMMPolicy.from_gmm(gmm, explore_context=config.explore_time)
+
+
 def prepare(
     arm: ContinuumArm,
     task: Task,
@@ -177,9 +184,7 @@ def prepare(
     t_norm = times / task.duration_s
     # 2. retarget and the initial policy
     q, err = retarget(arm, path)
-    data = np.column_stack([t_norm, q / arm.rest_length_m])
-    policy_gmm = select_n_components(data, [k for k in config.policy_components if k <= len(times)], rng=rng)
-    policy0 = GMMPolicy.from_gmm(policy_gmm, explore_context=config.explore_time)
+    policy0 = fit_policy(t_norm, q / arm.rest_length_m, config, rng)
     return Prepared(
         arm=arm,
         task=task,

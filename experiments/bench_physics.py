@@ -43,6 +43,43 @@ def steps_per_second(model: mujoco.MjModel, seconds: float, rng: np.random.Gener
     return rate, int(sum(w.number for w in data.warning))
 
 
+_SCENE_STAGES = (
+    ("collision", ("mjTIMER_POS_COLLISION",)),
+    ("constraint make", ("mjTIMER_POS_MAKE", "mjTIMER_POS_PROJECT")),
+    ("constraint solve", ("mjTIMER_CONSTRAINT",)),
+    ("kinematics+inertia", ("mjTIMER_POS_KINEMATICS", "mjTIMER_POS_INERTIA")),
+    ("velocity+actuation", ("mjTIMER_VELOCITY", "mjTIMER_ACTUATION")),
+)
+
+
+def scene_profile(model: mujoco.MjModel, seconds: float, rng: np.random.Generator) -> str:
+    """Per-stage CPU time of mj_step (data.timer) under random constant controls, with mean ncon/nefc.
+
+    "smooth acc + rest" is what the timers leave out: under the discrete integrator mostly the
+    preconditioned CG solve of the smooth acceleration in the metric M + hD + h^2 K of the flex organs.
+    """
+    data = mujoco.MjData(model)
+    if model.nkey:
+        mujoco.mj_resetDataKeyframe(model, data, 0)
+    data.ctrl[:] = _random_ctrl(model, rng, 1)[0]
+    mujoco.mj_step(model, data, nstep=max(1, round(0.2 / model.opt.timestep)))
+    for timer in data.timer:
+        timer.duration, timer.number = 0.0, 0
+    n = max(1, round(seconds / model.opt.timestep))
+    ncon = nefc = 0
+    for _ in range(n):
+        mujoco.mj_step(model, data)
+        ncon += data.ncon
+        nefc += data.nefc
+    def ms(*names: str) -> float:
+        return sum(data.timer[getattr(mujoco.mjtTimer, name)].duration for name in names) * 1e3 / n
+    step = ms("mjTIMER_STEP")
+    parts = [(label, ms(*names)) for label, names in _SCENE_STAGES]
+    parts.append(("smooth acc + rest", step - sum(v for _, v in parts)))
+    text = ", ".join(f"{label} {v:.3f}" for label, v in parts)
+    return f"  per step: {step:.3f} ms = {text} (ms); mean ncon {ncon / n:.1f}, nefc {nefc / n:.1f}"
+
+
 def rollout_throughput(
     model: mujoco.MjModel, nthread: int, *, nbatch: int = 16, seconds: float = 1.0, rng: np.random.Generator
 ) -> float:
@@ -131,6 +168,7 @@ def main() -> int:
             f"{mujoco.mjtIntegrator(scene.opt.integrator).name}): {rate:8.0f} steps/s, {scene_rtf:6.1f}x "
             f"real time, warnings {warnings}"
         )
+        print(scene_profile(scene, seconds / 3, np.random.default_rng(1)))  # own rng: later figures unchanged
     except (ImportError, FileNotFoundError, ValueError) as err:
         print(f"scene not available: {err}")
 

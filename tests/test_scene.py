@@ -371,3 +371,123 @@ def test_tethered_organs_stay_in_place_without_gravity() -> None:
     assert moved.max() < 0.01  # held by the tethers (untethered they are pushed ~9 cm away here)
     with pytest.raises(ValueError, match="organ_tether_n_per_m"):
         SceneParams(organ_tether_n_per_m=-1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Collision geometry of the scene (what keeps it fast without changing the contact surfaces)
+# --------------------------------------------------------------------------------------------------
+def _arm_collision_geoms(model: mujoco.MjModel) -> list[int]:
+    return [g for g in range(model.ngeom) if model.geom(g).name.endswith("_collision")]
+
+
+@pytest.mark.parametrize(("n_bodies", "stride"), [(10, 2), (5, 1)])
+def test_arm_collision_capsules_cover_the_disk_spheres(n_bodies: int, stride: int) -> None:
+    arm = ArmParams(n_bodies=n_bodies, gravity=False)
+    model = load_scene_model(arm, SceneParams())
+    geoms = _arm_collision_geoms(model)
+    assert len(geoms) == arm.n_segments * n_bodies // stride
+    radius = 0.5 * arm.diameter_m
+    np.testing.assert_allclose(model.geom_size[geoms, 0], radius)
+    expected = mujoco.mjtGeom.mjGEOM_CAPSULE if stride > 1 else mujoco.mjtGeom.mjGEOM_SPHERE
+    assert all(model.geom_type[g] == expected for g in geoms)
+    if stride == 1:
+        return
+    # Oracle: the capsule on disk k runs from disk k's centre to disk k+1's centre, and for any bend and
+    # elongation disk k+1's centre stays on the capsule's axis (at or beyond its end: slides only lengthen).
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(4)
+    arm_joints = [j for j in range(model.njnt) if model.joint(j).name.startswith("seg")]
+    for trial in range(3):
+        mujoco.mj_resetData(model, data)
+        for j in arm_joints:
+            adr = model.jnt_qposadr[j]
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                data.qpos[adr] = 0.0 if trial == 0 else rng.uniform(0.0, 0.8 * arm.ds_m)
+            else:
+                data.qpos[adr] = 0.0 if trial == 0 else rng.uniform(-0.3, 0.3)
+        mujoco.mj_forward(model, data)
+        for g in geoms:
+            body = int(model.geom_bodyid[g])
+            nxt = next(b for b in range(model.nbody) if model.body_parentid[b] == body)
+            axis = data.geom_xmat[g].reshape(3, 3)[:, 2]
+            half = model.geom_size[g, 1]
+            start = data.geom_xpos[g] - half * axis
+            np.testing.assert_allclose(start, data.xpos[body], atol=1e-12)
+            rel = data.xpos[nxt] - start
+            along = rel @ axis
+            np.testing.assert_allclose(rel - along * axis, 0.0, atol=1e-12)
+            assert along == pytest.approx(2 * half, abs=1e-12) if trial == 0 else along >= 2 * half - 1e-12
+
+
+def test_contact_filtering_between_arm_organs_plates_and_walls(scene_model: mujoco.MjModel) -> None:
+    m = scene_model
+
+    def collide(type_a, aff_a, type_b, aff_b) -> bool:
+        return bool((type_a & aff_b) or (type_b & aff_a))
+
+    organs = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, n) for n in organ_names(SceneParams())]
+    arm = m.geom("seg1/disk1_collision").id
+
+    def geom(name: str) -> tuple[int, int]:
+        g = m.geom(name).id
+        return int(m.geom_contype[g]), int(m.geom_conaffinity[g])
+
+    arm_bits = (int(m.geom_contype[arm]), int(m.geom_conaffinity[arm]))
+    for i, f in enumerate(organs):
+        organ_bits = (int(m.flex_contype[f]), int(m.flex_conaffinity[f]))
+        own = SceneParams().organs[i].name
+        assert collide(*organ_bits, *arm_bits)
+        assert collide(*organ_bits, *geom(f"plate_{own}_top")) and not collide(*organ_bits, *geom(f"plate_{own}"))
+        for other in SceneParams().organs:
+            if other.name != own:
+                assert not collide(*organ_bits, *geom(f"plate_{other.name}_top"))
+        for wall in ("px", "nx", "py", "ny"):
+            assert collide(*organ_bits, *geom(f"wallplane_{wall}"))
+            assert not collide(*organ_bits, *geom(f"wall_{wall}"))
+            assert collide(*arm_bits, *geom(f"wall_{wall}"))
+            assert not collide(*arm_bits, *geom(f"wallplane_{wall}"))
+        assert collide(*organ_bits, *geom("floor"))
+        for g in organs:
+            assert collide(*organ_bits, int(m.flex_contype[g]), int(m.flex_conaffinity[g]))
+    for name in ("plate_liver", "plate_balloon", "floor", "trocar_stave0"):
+        assert collide(*arm_bits, *geom(name))
+    for name in ("plate_liver_top", "plate_balloon_top"):
+        assert not collide(*arm_bits, *geom(name))
+
+
+def test_resting_and_wall_contacts_are_one_per_vertex() -> None:
+    """Against planes a flex collides vertex by vertex: no duplicated contacts (one per element) at a vertex."""
+    sp = SceneParams()
+    balloon = sp.organ("balloon")
+    half_y = 0.5 * sp.cavity_size_m[1]
+    # Put the balloon right next to the front wall (its plate's plane extends there) and let it settle.
+    moved = replace(balloon, center_xy_m=(balloon.center_xy_m[0], -half_y + balloon.radii_m[1] + 0.0025))
+    organs = tuple(moved if o.name == "balloon" else o for o in sp.organs)
+    spec = build_scene_spec(ArmParams(), replace(sp, organs=organs, plate_margin=1.0))
+    model = _compile(spec)
+    data = _data(model)
+    flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, "organ_balloon")
+    wall = model.geom("wallplane_ny").id
+    model.opt.gravity[:] = [0.0, -3.0, -G]  # lean it on the wall too
+    _run(model, data, 0.4)
+    assert [w.number for w in data.warning] == [0] * len(data.warning)
+    contacts = [c for c in data.contact[: data.ncon] if flex in (int(c.flex[0]), int(c.flex[1]))]
+    by_geom: dict[int, list] = {}
+    for c in contacts:
+        by_geom.setdefault(int(max(c.geom)), []).append(c)
+    assert set(by_geom) == {wall, model.geom("plate_balloon_top").id}
+    for cons in by_geom.values():
+        verts = [int(max(c.vert)) for c in cons]
+        assert min(verts) >= 0 and len(set(verts)) == len(verts)
+    # The plate still reads the balloon's weight (the wall carries the sideways push, no friction needed).
+    weight = _organ_mass(model, "organ_balloon") * G
+    assert float(data.sensor("plate_balloon").data[0]) == pytest.approx(weight, rel=0.05)
+
+
+def test_scene_solver_options(scene_model: mujoco.MjModel) -> None:
+    assert scene_model.opt.tolerance == SceneParams().solver_tolerance
+    assert scene_model.opt.jacobian == mujoco.mjtJacobian.mjJAC_DENSE
+    with pytest.raises(ValueError, match="solver_tolerance"):
+        SceneParams(solver_tolerance=0.0)
+    with pytest.raises(ValueError, match="arm_capsule_length_m"):
+        SceneParams(arm_capsule_length_m=-0.01)

@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from stiffflop_mj.ik import ShapeLimits
 from stiffflop_mj.kinematics import ContinuumArm
 
 Array = NDArray[np.float64]
@@ -31,12 +32,15 @@ __all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "make_ba
 
 
 class Backend(Protocol):
-    """Executes a trajectory of internal variables and returns the body points over time."""
+    """Executes a trajectory of internal variables and returns the body points over time; ``limits``
+    says which shapes it can hold beyond the kinematic limits (None: any within them)."""
 
     name: str
     arm: ContinuumArm
 
     def execute(self, q_traj: ArrayLike) -> Array: ...
+
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None: ...
 
 
 def _check_traj(arm: ContinuumArm, q_traj: ArrayLike) -> Array:
@@ -60,6 +64,9 @@ class KinematicBackend:
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         return self.arm.backbone(q, self.n_per_link)
 
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
+        return None
+
 
 @dataclass
 class PhysicsBackend:
@@ -71,6 +78,8 @@ class PhysicsBackend:
     n_bodies: int = 5
     timestep_s: float = 0.005
     gravity: bool = True
+    pressure_margin: float = 0.1
+    gravity_aware_clip: bool = True
     name: str = "physics"
     _sim: Any = field(default=None, init=False, repr=False)
     _params: Any = field(default=None, init=False, repr=False)
@@ -95,12 +104,27 @@ class PhysicsBackend:
             self._sim = Simulation(params=params)
             self._controller = ShapeController(self._sim)
 
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
+        """The chambers' pressure range (``control.actuation_limits``, headroom ``pressure_margin``); with
+        q_traj (T, 3K), per sample and including the gravity, inertia and damping loads of that motion."""
+        from stiffflop_mj.control import actuation_limits, motion_loads
+
+        self._ensure()
+        loads = None
+        if q_traj is not None:
+            q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
+            loads = motion_loads(self._controller, q, self.duration_s)
+        return actuation_limits(self._params, margin=self.pressure_margin, load_offset=loads)
+
     def execute(self, q_traj: ArrayLike) -> Array:
-        from stiffflop_mj.control import clip_to_actuation, execute
+        from stiffflop_mj.control import clip_to_actuation, execute, motion_loads
 
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         self._ensure()
-        q = clip_to_actuation(self._params, q)
+        if self.gravity_aware_clip:
+            q = clip_to_actuation(self._params, q, load_offset=motion_loads(self._controller, q, self.duration_s))
+        else:
+            q = clip_to_actuation(self._params, q)
         return execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
 
 

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.backends import Backend
 from stiffflop_mj.demonstration import Demonstration
-from stiffflop_mj.ik import PointTask, TipTask, solve_position, solve_trajectory, track
+from stiffflop_mj.ik import PointTask, ShapeLimits, TipTask, solve_position, solve_trajectory, track
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.objectives import candidate_names
 from stiffflop_mj.task import Task
@@ -62,14 +62,18 @@ def cut_path(task: Task) -> Array:
 
 @dataclass
 class CollaborativeBackend:
-    """Executes a mid-point path (T, 3) [m]: nullspace IK with the tip on the cut path, then the inner
-    backend. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve starts from."""
+    """Executes a mid-point path (T, 3) [m] over ``duration_s``: nullspace IK with the tip on the cut path,
+    then the inner backend. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve starts
+    from."""
 
     inner: Backend
     tip_m: Array
     q_ref: Array
     s: float
+    duration_s: float
     iters: int = 6
+    smoothing_s: float = 0.15
+    rounds: int = 2
     name: str = field(init=False)
     arm: ContinuumArm = field(init=False)
     last_q: Array | None = field(default=None, init=False)
@@ -79,11 +83,31 @@ class CollaborativeBackend:
         self.arm = self.inner.arm
 
     def plan(self, mid_m: ArrayLike) -> Array:
-        """q(t) (T, 3K) putting the tip on its path and the mid-point on ``mid_m`` in its nullspace."""
-        res = solve_trajectory(
-            self.arm, self.q_ref, self.tip_m, points=[(self.s, mid_m)], iters=self.iters, repair_tol_m=None
-        )
-        return res.q
+        """q(t) (T, 3K) putting the tip on its path and the mid-point on ``mid_m`` in its nullspace, within
+        what the backend can hold (its ``limits``).
+
+        For a backend with limits (the physics arm: the chambers' pressure range under the loads of the
+        motion) the nullspace solution is then smoothed in time (Gaussian, ``smoothing_s``: where limits
+        switch on, neighbouring samples can land on distant solutions, a jump no pneumatic arm follows)
+        and the tip re-solved within the limits of the smoothed motion's loads, ``rounds`` times.
+        """
+        from scipy.ndimage import gaussian_filter1d
+
+        lim = self.inner.limits()
+        res = solve_trajectory(self.arm, self.q_ref, self.tip_m, points=[(self.s, mid_m)], iters=self.iters,
+                               repair_tol_m=None, limits=lim)  # fmt: skip
+        q = res.q
+        if lim is None:
+            return q
+        sigma = self.smoothing_s / (self.duration_s / (q.shape[0] - 1))
+        for _ in range(self.rounds):
+            q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
+            q = solve_trajectory(self.arm, q, self.tip_m, iters=4, repair_tol_m=None,
+                                 limits=self.inner.limits(q)).q  # fmt: skip
+        return q
+
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
+        return self.inner.limits(q_traj)
 
     def execute(self, mid_m: ArrayLike) -> Array:
         q = self.plan(mid_m)

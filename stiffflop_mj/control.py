@@ -26,15 +26,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.arm_model import ArmParams
-from stiffflop_mj.kinematics import ContinuumArm
+from stiffflop_mj.ik import ShapeLimits
+from stiffflop_mj.kinematics import ContinuumArm, _shape_unchecked
 from stiffflop_mj.sim import Simulation, chain_addresses
 
 __all__ = [
     "DriveResult",
+    "actuation_limits",
     "clip_to_actuation",
     "ShapeController",
     "execute",
     "fast_execute_params",
+    "motion_loads",
     "q_from_shape",
     "shape_from_q",
 ]
@@ -67,14 +70,7 @@ def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
 
 def _shape(Q: Array, rest_length_m: float) -> Array:
     """shape_from_q without checks: Q (..., K, 3) -> s (..., K, 3)."""
-    x, y, z = Q[..., 0], Q[..., 1], Q[..., 2]
-    r = np.hypot(x, y)
-    ratio = r / np.where(z > 0, z, 1.0)
-    series = (z > 0) & (ratio < 1e-4)
-    B = np.where(series, 2.0 / np.where(z > 0, z, 1.0) * (1.0 - ratio**2 / 3.0),
-                 2.0 * np.arctan2(r, z) / np.where(r > 0, r, 1.0))
-    length = 0.5 * np.sum(Q * Q, axis=-1) * B
-    return np.stack([-B * y, B * x, length - rest_length_m], axis=-1)
+    return _shape_unchecked(Q, rest_length_m)
 
 
 def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
@@ -89,20 +85,49 @@ def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
     return Q.reshape(S.shape[:-2] + (-1,))
 
 
-def clip_to_actuation(params: ArmParams, q: ArrayLike) -> Array:
-    """Configurations the chambers can hold without gravity: q (..., 3K) -> (..., 3K) [m].
+def _stiffness(params: ArmParams) -> Array:
+    return np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
+                     params.axial_stiffness_n_per_m])
+
+
+def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike | None = None) -> Array:
+    """Configurations the chambers can hold: q (..., 3K) -> (..., 3K) [m].
 
     The pneumatic arm reaches much less than the kinematic limits: inflation always elongates, so a bend
     beta needs an elongation of at least (max_elongation / 3) (beta / max_bend) L0 away from a chamber and
     twice that between two chambers. The pressures of the analytic statics are clipped to [0, p_max]
     and mapped back (reachable q are returned unchanged; others lose bend and/or gain length).
+    ``load_offset`` (..., K, 3) [N m, N m, N]: extra generalized loads the chambers must also supply
+    (gravity, inertia; ``ShapeController.load`` minus the springs), held fixed.
     """
-    S = np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
-                  params.axial_stiffness_n_per_m])
+    S = _stiffness(params)
     C = params.chamber_matrix()
     s = shape_from_q(q, params.rest_length_m)
-    p = np.clip((S * s) @ np.linalg.inv(C).T, 0.0, params.p_max_pa)
-    return q_from_shape((p @ C.T) / S, params.rest_length_m)
+    g = 0.0 if load_offset is None else np.asarray(load_offset, dtype=np.float64)
+    p = np.clip((S * s + g) @ np.linalg.inv(C).T, 0.0, params.p_max_pa)
+    return q_from_shape((p @ C.T - g) / S, params.rest_length_m)
+
+
+def actuation_limits(params: ArmParams, *, margin: float = 0.05, load_offset: ArrayLike | None = None) -> ShapeLimits:
+    """The chambers' pressure range as shape limits for the IK solvers (``ik.ShapeLimits``).
+
+    Bounded quantity: each chamber's pressure / p_max holding the link shape, C^-1 (S s + G) / p_max,
+    kept within [margin, 1 - margin] (the margin is headroom for the feedback to correct model errors).
+    ``load_offset`` (K, 3) or (T, K, 3) [N m, N m, N]: the loads G besides the springs (gravity and the
+    motion's inertia and damping, e.g. from :func:`motion_loads`), per trajectory sample if (T, K, 3).
+    """
+    if not (math.isfinite(margin) and 0.0 <= margin < 0.5):
+        raise ValueError(f"margin must be in [0, 0.5), got {margin!r}")
+    Cinv = np.linalg.inv(params.chamber_matrix())
+    M = Cinv * _stiffness(params)[None, :] / params.p_max_pa
+    off = None
+    if load_offset is not None:
+        G = np.asarray(load_offset, dtype=np.float64)
+        if G.ndim not in (2, 3) or G.shape[-2:] != (params.n_segments, 3):
+            raise ValueError(f"load_offset: expected shape (K, 3) or (T, K, 3) with K = {params.n_segments}, "
+                             f"got {G.shape}")
+        off = G @ Cinv.T / params.p_max_pa
+    return ShapeLimits(M, margin, 1.0 - margin, off)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -360,6 +385,26 @@ def fast_execute_params(**overrides: object) -> ArmParams:
     return ArmParams(**kwargs)  # type: ignore[arg-type]
 
 
+def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, Array, Array]:
+    """Shapes, shape rates and the generalized loads (T, K, 3) of q(t) (T, 3K) sampled over duration_s."""
+    shapes = shape_from_q(q, ctrl.params.rest_length_m)
+    sample_dt = duration_s / (q.shape[0] - 1)
+    rates = np.gradient(shapes, sample_dt, axis=0)
+    accels = np.gradient(rates, sample_dt, axis=0)
+    loads = np.stack([ctrl.load(shapes[j], rates[j], accels[j]) for j in range(q.shape[0])])
+    return shapes, rates, loads
+
+
+def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
+    """Loads (T, K, 3) [N m, N m, N] the chambers supply along q(t) (T, 3K) besides the springs: gravity,
+    inertia and damping (what ``execute`` feeds forward), for :func:`actuation_limits`."""
+    q = np.asarray(q_traj, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3 * ctrl.n_segments or q.shape[0] < 2:
+        raise ValueError(f"q_traj: expected shape (T >= 2, {3 * ctrl.n_segments}), got {q.shape}")
+    shapes, _, loads = _motion(ctrl, q, duration_s)
+    return loads - ctrl._S * shapes
+
+
 def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s: float, *,
             controller: ShapeController | None = None, n_per_link: int = 10, settle_s: float = 0.6,
             control_dt_s: float = 0.01) -> Array:
@@ -392,12 +437,9 @@ def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s
     if ctrl.params.n_segments != K:
         raise ValueError("controller: its arm has a different number of segments than the simulation")
     T = q.shape[0]
-    L0, N = p.rest_length_m, p.n_bodies
-    shapes = shape_from_q(q, L0)  # (T, K, 3)
+    N = p.n_bodies
+    shapes, rates, loads = _motion(ctrl, q, duration_s)
     sample_dt = duration_s / (T - 1)
-    rates = np.gradient(shapes, sample_dt, axis=0)
-    accels = np.gradient(rates, sample_dt, axis=0)
-    loads = np.stack([ctrl.load(shapes[j], rates[j], accels[j]) for j in range(T)])
     sim.reset()
     ctrl.reset()
     s0 = shapes[0]

@@ -437,7 +437,7 @@ def _backend_for(job: RunJob) -> Backend:
         return _BACKENDS[key]
     from stiffflop_mj.collaborative import CollaborativeBackend
 
-    return CollaborativeBackend(_BACKENDS[key], job.tip_m, job.q_ref, job.config.point_s)
+    return CollaborativeBackend(_BACKENDS[key], job.tip_m, job.q_ref, job.config.point_s, job.task.duration_s)
 
 
 class _TimedBackend:
@@ -455,6 +455,9 @@ class _TimedBackend:
             return self.inner.execute(q_traj)
         finally:
             self.seconds += time.perf_counter() - t
+
+    def limits(self, q_traj: Any = None) -> Any:
+        return self.inner.limits(q_traj)
 
 
 def _save_npz(path: Path, **arrays: Any) -> None:

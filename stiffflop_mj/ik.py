@@ -12,6 +12,10 @@ Tasks (highest priority first in the list you pass):
 * :class:`TipTask` — tip position, optionally with the tip axis along a direction (paper's W, 5-D).
 * :class:`PointTask` — a backbone point ``P(s)`` follows its own trajectory (mid-point control).
 * :class:`TrocarTask` — the backbone passes through a fixed port point (needs a base: ``with_base``).
+
+Besides the arm's length and bend limits, :class:`ShapeLimits` adds linear bounds on each link's shape
+coordinates (e.g. what the chambers of the pneumatic arm can hold: ``control.actuation_limits``); the
+solvers treat them as they treat the limits (held as top-priority rows while active).
 """
 
 from __future__ import annotations
@@ -23,13 +27,14 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from stiffflop_mj.kinematics import ContinuumArm, _tip_from_arc
+from stiffflop_mj.kinematics import ContinuumArm, _shape_unchecked, _tip_from_arc
 
 Array = NDArray[np.float64]
 
 __all__ = [
     "IKDidNotConverge",
     "PointTask",
+    "ShapeLimits",
     "TipTask",
     "TrackResult",
     "TrocarTask",
@@ -299,28 +304,81 @@ class TrocarTask:
         return e, basis @ arm.jacobian(q, s)
 
 
-def _limit_values(arm: ContinuumArm, q: Array) -> Array:
-    """(K, 3) signed limit margins per link: L - L0, Lmax - L, beta_max - beta (>= 0 when feasible)."""
+@dataclass(frozen=True, eq=False)
+class ShapeLimits:
+    """Linear bounds on every link's shape ``s = (Theta_x, Theta_y [rad], L - L0 [m])``:
+    ``lower <= matrix @ s + offset <= upper`` row by row (dimensionless, e.g. normalized pressures).
+
+    ``matrix`` (m, 3); ``offset`` (K, m), or (T, K, m) per trajectory sample (None: zero).
+    A margin of 1 in these units counts as ``rest_length_m`` meters in the solvers' error rows.
+    """
+
+    matrix: Array
+    lower: float
+    upper: float
+    offset: Array | None = None
+
+    def __post_init__(self) -> None:
+        A = np.asarray(self.matrix, dtype=np.float64)
+        if A.ndim != 2 or A.shape[1] != 3 or not np.all(np.isfinite(A)):
+            raise ValueError(f"ShapeLimits.matrix: expected a finite (m, 3) array, got shape {A.shape}")
+        if not (np.isfinite(self.lower) and np.isfinite(self.upper) and self.lower < self.upper):
+            raise ValueError(f"ShapeLimits: need finite lower < upper, got {self.lower}, {self.upper}")
+        object.__setattr__(self, "matrix", A)
+        if self.offset is not None:
+            off = np.asarray(self.offset, dtype=np.float64)
+            if off.ndim not in (2, 3) or off.shape[-1] != A.shape[0] or not np.all(np.isfinite(off)):
+                raise ValueError(f"ShapeLimits.offset: expected finite (K, {A.shape[0]}) or (T, K, {A.shape[0]}), "
+                                 f"got shape {off.shape}")
+            object.__setattr__(self, "offset", off)
+
+    def values(self, arm: ContinuumArm, q: Array) -> Array:
+        """The bounded quantities ``matrix @ s + offset``: (..., K, m)."""
+        u = _shape_unchecked(arm.links(q), arm.rest_length_m) @ self.matrix.T
+        return u if self.offset is None else u + self.offset
+
+    def margins(self, arm: ContinuumArm, q: Array) -> Array:
+        """(..., K, 2m) signed margins [m]: (u - lower, upper - u) x L0, >= 0 inside."""
+        u = self.values(arm, q)
+        return np.concatenate([u - self.lower, self.upper - u], axis=-1) * arm.rest_length_m
+
+    def sample(self, n: int) -> ShapeLimits:
+        """The limits of trajectory sample n (the offset's row n if it has one per sample)."""
+        if self.offset is None or self.offset.ndim == 2:
+            return self
+        return ShapeLimits(self.matrix, self.lower, self.upper, self.offset[n])
+
+    def contains(self, arm: ContinuumArm, q: ArrayLike, *, tol: float = 1e-9) -> Array:
+        """Whether every link satisfies the bounds (within tol): bool (...)."""
+        return np.all(self.margins(arm, np.asarray(q, dtype=np.float64)) >= -tol * arm.rest_length_m,
+                      axis=(-1, -2))
+
+
+def _limit_values(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> Array:
+    """(K, 3 [+ 2m]) signed limit margins per link: L - L0, Lmax - L, beta_max - beta, then the margins
+    of the extra shape limits [m] (>= 0 when feasible)."""
     L = arm.lengths(q)
     L0 = arm.rest_length_m
-    return np.stack([L - L0, (1 + arm.max_elongation) * L0 - L, arm.max_bend_rad - arm.bends(q)], axis=-1)
+    out = np.stack([L - L0, (1 + arm.max_elongation) * L0 - L, arm.max_bend_rad - arm.bends(q)], axis=-1)
+    return out if extra is None else np.concatenate([out, extra.margins(arm, q)], axis=-1)
 
 
-def _violated_limits(arm: ContinuumArm, q: Array) -> list[tuple[int, int]]:
-    margins = _limit_values(arm, q)
+def _violated_limits(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> list[tuple[int, int]]:
+    margins = _limit_values(arm, q, extra)
     tol = 1e-12 * arm.rest_length_m
     return [(int(i), int(k)) for i, k in zip(*np.nonzero(margins < -tol), strict=True)]
 
 
 def _limit_task(
-    arm: ContinuumArm, q: Array, active: list[tuple[int, int]], buffer: float = 1e-3
+    arm: ContinuumArm, q: Array, active: list[tuple[int, int]], buffer: float = 1e-3,
+    extra: ShapeLimits | None = None,
 ) -> tuple[Array, Array]:
     """Active limits as equality constraints that bring the margin to a small buffer inside the limit
     (``buffer`` x L0, or x 1 rad), so the clip after the step rarely has anything left to do.
     Jacobian by central differences."""
     off = arm.dof - 3 * arm.n_links
     h = 1e-7 * arm.rest_length_m
-    margins = _limit_values(arm, q)
+    margins = _limit_values(arm, q, extra)
     e = np.empty(len(active))
     J = np.zeros((len(active), arm.dof))
     for row, (i, k) in enumerate(active):
@@ -330,9 +388,18 @@ def _limit_task(
             qp, qm = q.copy(), q.copy()
             qp[col] += h
             qm[col] -= h
-            J[row, col] = (_limit_values(arm, qp)[i, k] - _limit_values(arm, qm)[i, k]) / (2 * h)
+            J[row, col] = (_limit_values(arm, qp, extra)[i, k] - _limit_values(arm, qm, extra)[i, k]) / (2 * h)
     scale = np.where([k == 2 for _, k in active], arm.rest_length_m, 1.0)
     return e * scale, J * scale[:, None]
+
+
+def _rest_budget(a: Array, b: Array, cap: float) -> float:
+    """Largest f in [0, 1] with |a + f b| <= cap, given |a| <= cap."""
+    bb = float(b @ b)
+    if bb == 0.0 or float((a + b) @ (a + b)) <= cap * cap:
+        return 1.0
+    ab, aa = float(a @ b), float(a @ a)
+    return max(0.0, (-ab + np.sqrt(max(ab * ab - bb * (aa - cap * cap), 0.0))) / bb)
 
 
 def step_tasks(
@@ -344,8 +411,10 @@ def step_tasks(
     max_step_m: float,
     posture_gain: float = 0.0,
     q_posture: Array | None = None,
+    limits: ShapeLimits | None = None,
 ) -> Array:
-    """One prioritized damped least-squares correction of q (dof,) with active length/bend limits.
+    """One prioritized damped least-squares correction of q (dof,) with active length/bend limits
+    (and the shape ``limits``, if given).
 
     ``stack``: (error (m,), Jacobian (m, dof)) per task, highest priority first; each level is solved in
     the nullspace of the ones before. Limits that the step would cross become top-priority equality
@@ -356,20 +425,29 @@ def step_tasks(
     active: list[tuple[int, int]] = []
     dq = np.zeros(arm.dof)
     for _attempt in range(1 + 2 * arm.n_links):
-        levels = ([_limit_task(arm, q, active)] if active else []) + list(stack)
+        levels = ([_limit_task(arm, q, active, extra=limits)] if active else []) + list(stack)
         dq = np.zeros(arm.dof)
+        dq_limits = dq
         N = eye
-        for e, J in levels:
+        for level, (e, J) in enumerate(levels):
             JN = J @ N
-            pinv = _dls(JN, damping)
+            # the held limits get an exact pseudo-inverse, so the tasks below leak nothing into them
+            pinv = np.linalg.pinv(JN, rcond=1e-9) if level == 0 and active else _dls(JN, damping)
             dq = dq + pinv @ (e - J @ dq)
             N = N - pinv @ JN
+            if level == 0 and active:
+                dq_limits = dq
         if posture_gain > 0.0 and q_posture is not None:
             dq = dq + N @ (posture_gain * (q_posture - q))
-        norm = float(np.linalg.norm(dq))
-        if norm > max_step_m:
-            dq *= max_step_m / norm
-        new = [c for c in _violated_limits(arm, q + dq) if c not in active]
+        # cap the step, the limits' part first: the tasks get what is left of the budget
+        top = float(np.linalg.norm(dq_limits))
+        if top > max_step_m:
+            dq = dq_limits * (max_step_m / top)
+        else:
+            rest = dq - dq_limits
+            budget = _rest_budget(dq_limits, rest, max_step_m)
+            dq = dq_limits + budget * rest
+        new = [c for c in _violated_limits(arm, q + dq, limits) if c not in active]
         if not new:
             break
         active += new
@@ -394,6 +472,7 @@ def track(
     max_step: float = 0.2,
     posture_gain: float = 0.0,
     q_posture: ArrayLike | None = None,
+    limits: ShapeLimits | None = None,
 ) -> TrackResult:
     """Follow the tasks' trajectories from ``q0`` (paper Eq. 6 with closed-loop error feedback).
 
@@ -401,7 +480,8 @@ def track(
     the T samples, ``iters_per_step`` damped least-squares corrections move q towards the sample's
     targets. ``max_step`` bounds a correction (in units of the rest length), ``posture_gain`` adds a
     pull towards ``q_posture`` (default the rest configuration) in the remaining nullspace, which
-    keeps redundant configurations away from the limits. Returns feasible configurations.
+    keeps redundant configurations away from the limits. ``limits``: extra shape limits (an offset per
+    sample is taken row by row). Returns feasible configurations.
     """
     if not tasks:
         raise ValueError("tasks: give at least one task")
@@ -418,10 +498,11 @@ def track(
     out = np.empty((T, arm.dof))
     errs = np.empty((T, len(tasks)))
     for n in range(T):
+        lim = None if limits is None else limits.sample(n)
         for _ in range(iters_per_step):
             q = step_tasks(
                 arm, q, [task.error_jacobian(arm, q, n) for task in tasks], damping=lam, max_step_m=step_cap,
-                posture_gain=posture_gain, q_posture=posture,
+                posture_gain=posture_gain, q_posture=posture, limits=lim,
             )  # fmt: skip
         out[n] = q
         errs[n] = [np.linalg.norm(task.error_jacobian(arm, q, n)[0]) for task in tasks]
@@ -448,19 +529,20 @@ def _cap(dq: Array, cap: float) -> Array:
 _LIMIT_BUFFER = 1e-3  # how far inside a limit a held limit is kept (x L0 for lengths, rad for bends)
 
 
-def _limit_rows(arm: ContinuumArm, q: Array) -> tuple[Array, Array]:
-    """Limit margins (T, K, 3) and their gradients w.r.t. each link's Q (T, K, 3, 3), by central
+def _limit_rows(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> tuple[Array, Array]:
+    """Limit margins (T, K, M) and their gradients w.r.t. each link's Q (T, K, M, 3), by central
     differences (a link's margins depend on its own Q only, so all links are perturbed at once)."""
     off = arm.dof - 3 * arm.n_links
     h = 1e-7 * arm.rest_length_m
-    margins = _limit_values(arm, q)
+    margins = _limit_values(arm, q, extra)
     grads = np.empty(margins.shape + (3,))
     for c in range(3):
         qp, qm = q.copy(), q.copy()
         qp[:, off + c :: 3] += h
         qm[:, off + c :: 3] -= h
-        grads[..., c] = (_limit_values(arm, qp) - _limit_values(arm, qm)) / (2 * h)
-    scale = np.array([1.0, 1.0, arm.rest_length_m])  # bends in meters at the link scale
+        grads[..., c] = (_limit_values(arm, qp, extra) - _limit_values(arm, qm, extra)) / (2 * h)
+    scale = np.ones(margins.shape[-1])
+    scale[2] = arm.rest_length_m  # bends in meters at the link scale
     return margins * scale, grads * scale[:, None]
 
 
@@ -474,6 +556,7 @@ def solve_trajectory(
     damping: float = 1e-3,
     hold_limits: bool = False,
     repair_tol_m: float | None = 1e-6,
+    limits: ShapeLimits | None = None,
 ) -> TrackResult:
     """Tip on ``tip_m`` (T, 3) first, then backbone points P(s) on their paths in its nullspace, at every
     sample at once (batched Gauss-Newton from ``q_init`` (T, dof), e.g. the previous solution).
@@ -484,8 +567,9 @@ def solve_trajectory(
     top-priority equality tasks (exact where limits are active, but a limit switching on between two
     neighbouring samples can make the redundant solution jump there). Samples whose tip residual is
     still above ``repair_tol_m`` (typically where limits are active) are then re-solved one by one with
-    the active-set limit handling of :func:`track` (None: no repair). Errors: (T, 1 + len(points))
-    residual norms [m].
+    the active-set limit handling of :func:`track` (None: no repair). Shape ``limits`` are always held
+    while active, like the limits with ``hold_limits``, and no secondary step may leave them. Errors:
+    (T, 1 + len(points)) residual norms [m].
     """
     q = arm.clip_to_limits(_finite(q_init, "q_init", (arm.dof,)))
     tip = _finite(tip_m, "tip_m", (3,))
@@ -505,9 +589,12 @@ def solve_trajectory(
         # it at the buffer (inactive rows are zero), so the tip and points use the remaining freedom
         dq = np.zeros((T, arm.dof))
         N = np.broadcast_to(eye, (T, arm.dof, arm.dof)).copy()
-        margins, grads = _limit_rows(arm, q) if hold_limits else (None, None)
-        for i in range(arm.n_links if hold_limits else 0):
-            for k in range(3):
+        held = list(range(3)) if hold_limits else []
+        if limits is not None:
+            held += list(range(3, 3 + 2 * limits.matrix.shape[0]))
+        margins, grads = _limit_rows(arm, q, limits) if held else (None, None)
+        for i in range(arm.n_links if held else 0):
+            for k in held:
                 buf = _LIMIT_BUFFER * arm.rest_length_m
                 active = margins[:, i, k] < buf
                 if not np.any(active):
@@ -537,11 +624,13 @@ def solve_trajectory(
         # the secondary tasks may not push the arm into a limit: take the largest fraction of their step
         # (1, 1/2, ... 0) that keeps every link within its limits, so the clip never spoils the tip
         dq_sec = _cap(dq_sec, step_cap)
-        # (a violation below 1e-4 L0 is allowed: the clip then moves the tip by micrometres at most)
+        # (a violation below 1e-4 L0 is allowed: the clip then moves the tip by micrometres at most; a
+        # shape limit the primary step leaves violated may not get worse)
         frac = np.zeros(T)
         tol = -1e-4 * arm.rest_length_m
+        floor = np.minimum(_limit_values(arm, q + dq, limits), tol) if limits is not None else tol
         for f in (1.0, 0.5, 0.25, 0.125):
-            ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec) >= tol, axis=(-1, -2))
+            ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec, limits) >= floor, axis=(-1, -2))
             frac[ok] = f
         q = arm.clip_to_limits(q + dq + frac[:, None] * dq_sec)
     tip_err = np.linalg.norm(tip - arm.forward(q)[0], axis=-1)
@@ -549,7 +638,8 @@ def solve_trajectory(
         for n in np.nonzero(tip_err > repair_tol_m)[0]:
             tasks: list[Task] = [TipTask(tip[n : n + 1])]
             tasks += [PointTask(s, p[n : n + 1]) for s, p in pts]
-            q[n] = track(arm, q[n], tasks, iters_per_step=iters, damping=damping).q[0]
+            lim = None if limits is None else limits.sample(int(n))
+            q[n] = track(arm, q[n], tasks, iters_per_step=iters, damping=damping, limits=lim).q[0]
     errs = [np.linalg.norm(tip - arm.forward(q)[0], axis=-1)]
     errs += [np.linalg.norm(p - arm.point(q, s), axis=-1) for s, p in pts]
     return TrackResult(q=q, errors=np.stack(errs, axis=-1))

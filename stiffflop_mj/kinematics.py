@@ -38,6 +38,7 @@ __all__ = [
     "link_params",
     "link_point",
     "link_rotation",
+    "link_shape",
     "link_tip",
 ]
 
@@ -150,6 +151,26 @@ def link_params(Q: ArrayLike) -> tuple[Array, Array, Array]:
     norm2 = np.sum(Qa * Qa, axis=-1)
     rho = np.where(straight, np.inf, norm2 / (2.0 * np.where(straight, 1.0, r)))
     return rho, alpha, beta
+
+
+def _shape_unchecked(Q: Array, rest_length_m: float) -> Array:
+    """link_shape without checks."""
+    r = np.hypot(Q[..., 0], Q[..., 1])
+    B = _beta_over_r(r, Q[..., 2])
+    length = 0.5 * np.sum(Q * Q, axis=-1) * B
+    return np.stack([-B * Q[..., 1], B * Q[..., 0], length - rest_length_m], axis=-1)
+
+
+def link_shape(Q: ArrayLike, rest_length_m: float) -> Array:
+    """Shape coordinates of links Q (..., 3) -> (..., 3) = (Theta_x, Theta_y [rad], L - L0 [m]).
+
+    Theta = beta (-sin alpha, cos alpha) is the link's bend rotation vector (the axis of R_(i-1)i times
+    the bend) and L - L0 its elongation; both are smooth in Q, also through the straight link.
+    """
+    Qa = _as_float(Q, "Q")
+    _check_trailing(Qa, 3, "Q")
+    _check_links(Qa)
+    return _shape_unchecked(Qa, float(rest_length_m))
 
 
 def _rotation_unchecked(Q: Array) -> Array:

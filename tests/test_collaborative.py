@@ -34,9 +34,35 @@ def test_midpoint_pipeline_keeps_the_tip_on_the_cut():
     assert prep.names == ["via1", "via2", "sphere"]
     assert prep.mask.shape == (task.steps, 3) and np.all(prep.mask >= 0)
     assert prep.policy0.n_outputs == 3  # the policy is over the mid-point path
-    backend = CollaborativeBackend(KinematicBackend(arm), tip, q_ref, 1.5)
+    backend = CollaborativeBackend(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s)
     ev, mid, body = evaluate_policy(prep, task, prep.policy0, backend, config)
     assert np.abs(np.linalg.norm(body[:, -1] - tip, axis=1)).max() < 1e-4  # the tip follows the surgeon
     np.testing.assert_allclose(ev.point_path, body[:, 15])  # s = 1.5 with 10 samples per link
     with pytest.raises(ValueError, match="point_s"):
         prepare_midpoint(arm, task, demo, RefinementConfig())
+
+
+def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():
+    """On the physics arm (gravity on) the mid-point plan is smooth, within the chambers' pressure range
+    under the motion's loads, and the measured tip stays within 1 % of the arm length of the command."""
+    from stiffflop_mj.backends import PhysicsBackend
+    from stiffflop_mj.control import clip_to_actuation
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=2).demonstration
+    config = RefinementConfig(point_s=1.5)
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
+    physics = PhysicsBackend(arm, duration_s=task.duration_s)
+    backend = CollaborativeBackend(physics, tip, q_ref, 1.5, task.duration_s)
+    mid = prep.policy0.predict(prep.t_norm) * arm.rest_length_m
+    unlimited = CollaborativeBackend(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s).plan(mid)
+    q = backend.plan(mid)
+    assert np.linalg.norm(arm.forward(q)[0] - tip, axis=1).max() < 1e-4  # still exact in the model
+    lim = physics.limits(q)
+    assert not lim.contains(arm, unlimited, tol=0.0).all()  # the kinematic plan asks too much of the chambers
+    assert lim.values(arm, q).min() > 0.0 and lim.values(arm, q).max() < 1.0
+    y_clip = arm.forward(clip_to_actuation(physics._params, unlimited))[0]
+    assert np.linalg.norm(y_clip - tip, axis=1).max() > 0.01  # clipping it afterwards would spoil the cut
+    body = backend.execute(mid)
+    assert np.linalg.norm(body[:, -1] - tip, axis=1).max() < 0.01 * arm.length_m

@@ -11,9 +11,11 @@ from stiffflop_mj.arm_model import ArmParams
 from stiffflop_mj.consistency import random_configurations
 from stiffflop_mj.control import (
     ShapeController,
+    actuation_limits,
     clip_to_actuation,
     execute,
     fast_execute_params,
+    motion_loads,
     q_from_shape,
     shape_from_q,
 )
@@ -82,6 +84,32 @@ def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
     beta = one.bends(q1)[0]
     assert beta > 0.3
     assert one.lengths(q1)[0] == pytest.approx(L0 * (1 + 0.8 / 3 * beta / math.pi))
+
+
+def test_actuation_limits_agree_with_the_controllers_reachability() -> None:
+    """The IK's view of the chambers (ik.ShapeLimits) says 'inside' exactly when the controller's
+    feedforward pressures, gravity included, are within [margin, 1 - margin] p_max."""
+    sim = Simulation(params=ArmParams(gravity=True))
+    ctrl = ShapeController(sim)
+    arm = ContinuumArm(n_links=3)
+    rng = np.random.default_rng(5)
+    q = arm.clip_to_limits(arm.rest_q() + rng.normal(0.0, 0.01, (40, 9)))
+    q[:, 2::3] += 0.02  # elongated, so that many are inside
+    q = arm.clip_to_limits(q)
+    static = np.stack([ctrl.load(s) - ctrl._S * s for s in shape_from_q(q, L0)])
+    for margin in (0.0, 0.1):
+        lim = actuation_limits(sim.params, margin=margin, load_offset=static)
+        inside = lim.contains(arm, q, tol=0.0)
+        expected = np.array([ctrl.reachable(row, margin=margin) for row in q])
+        np.testing.assert_array_equal(inside, expected)
+        assert 0 < expected.sum() < len(q)  # both cases occur
+    # the motion's loads: at rest along a still trajectory they are the static loads
+    still = np.repeat(q[:1], 5, axis=0)
+    np.testing.assert_allclose(motion_loads(ctrl, still, 1.0), np.repeat(static[:1], 5, axis=0), atol=1e-9)
+    with pytest.raises(ValueError, match="margin"):
+        actuation_limits(sim.params, margin=0.6)
+    with pytest.raises(ValueError, match="load_offset"):
+        actuation_limits(sim.params, load_offset=np.zeros((2, 2)))
 
 
 @pytest.mark.parametrize("n_segments", [1, 2, 3])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stiffflop_mj.ik import IKDidNotConverge, PointTask, TipTask, TrocarTask, solve_position, track
-from stiffflop_mj.kinematics import ContinuumArm, link_tip
+from stiffflop_mj.kinematics import ContinuumArm, link_params, link_tip
 
 
 def random_feasible(rng, arm, n, bend=0.8):
@@ -139,3 +139,59 @@ def test_solve_trajectory_batched_matches_priorities(hold_limits):
     assert res.errors[:, 1].max() < 0.5 * np.linalg.norm(mid - arm.point(ref, 1.5), axis=-1).max()
     with pytest.raises(ValueError, match="tip_m"):
         solve_trajectory(arm, ref, tip[:-1])
+
+
+def _box_limits(arm, upper_elongation_frac):
+    """An oracle-checkable shape limit: the elongation of every link at most a fraction of L0, and the
+    bend-x rotation at most 0.5 rad (rows of the identity on (Theta_x, Theta_y, dL / L0))."""
+    from stiffflop_mj.ik import ShapeLimits
+
+    A = np.diag([1.0, 1.0, 1.0 / arm.rest_length_m])
+    return ShapeLimits(A, -0.5, upper_elongation_frac)
+
+
+def test_shape_limits_margins_match_an_independent_computation():
+    arm = ContinuumArm()
+    rng = np.random.default_rng(3)
+    Q = link_tip(rng.uniform(0.03, 0.2, 3), rng.uniform(-np.pi, np.pi, 3), rng.uniform(0.0, 1.0, 3))
+    q = Q.reshape(-1)
+    lim = _box_limits(arm, 0.3)
+    _, alpha, beta = link_params(Q)
+    L = arm.lengths(q)
+    u = np.stack([-beta * np.sin(alpha), beta * np.cos(alpha), L / arm.rest_length_m - 1.0], -1)
+    np.testing.assert_allclose(lim.values(arm, q), u, atol=1e-12)
+    m = lim.margins(arm, q)
+    np.testing.assert_allclose(m, np.concatenate([u + 0.5, 0.3 - u], -1) * arm.rest_length_m, atol=1e-12)
+    assert bool(lim.contains(arm, q)) == bool(np.all(m >= 0))
+
+
+def test_solve_trajectory_and_track_respect_shape_limits():
+    """A tip path that needs +50 % length is kept within +30 % per link and as close as possible."""
+    from stiffflop_mj.ik import solve_trajectory
+
+    arm = ContinuumArm()
+    lim = _box_limits(arm, 0.3)
+    T = 30
+    tip = np.linspace([0.0, 0.0, 0.16], [0.0, 0.0, 0.225], T)
+    ref = track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+    assert not lim.contains(arm, ref).all()  # the unlimited solution leaves the box
+    res = solve_trajectory(arm, ref, tip, iters=10, limits=lim)
+    seq = track(arm, ref[0], [TipTask(tip)], limits=lim)
+    for q in (res.q, seq.q):
+        # (an unreachable tip pulls the bent links in the limits' nullspace: second-order creep < 1 %)
+        assert lim.contains(arm, q, tol=0.01).all()
+        reach = np.linalg.norm(arm.forward(q)[0], axis=-1)
+        np.testing.assert_allclose(reach[-1], 3 * 1.3 * arm.rest_length_m, atol=2e-3)  # pulled to the bound
+    ok = np.linalg.norm(tip, axis=-1) < 3 * 1.29 * arm.rest_length_m  # reachable samples stay exact
+    assert res.errors[ok, 0].max() < 1e-5
+
+
+def test_shape_limits_bad_input():
+    from stiffflop_mj.ik import ShapeLimits
+
+    with pytest.raises(ValueError, match="matrix"):
+        ShapeLimits(np.ones((2, 2)), 0.0, 1.0)
+    with pytest.raises(ValueError, match="lower < upper"):
+        ShapeLimits(np.eye(3), 1.0, 0.0)
+    with pytest.raises(ValueError, match="offset"):
+        ShapeLimits(np.eye(3), 0.0, 1.0, offset=np.full((3, 3), np.nan))

@@ -19,9 +19,10 @@ the other organs, the floor and, through invisible planes (``wallplane_*`` at th
 ``plate_<name>_top`` at its plate's top face), with the walls and its own plate only. The planes are there
 because MuJoCo collides a plane with a flex vertex by vertex, but a box with each volume element, and an
 organ's surface vertex belongs to ~6 of its elements: against a box one touching vertex made ~6 identical
-contacts, i.e. ~6 parallel soft constraints (a support ~6x stiffer than the contact parameters say) and 6x
-the constraint rows. A plate's plane is unbounded: an organ pushed beyond the plate's edge stays at plate
-height (``plate_thickness_m`` above the floor) rather than tipping over the edge.
+contacts, i.e. ~6 parallel soft constraints (a support stiffer than the contact parameters say: the resting
+liver sank 0.45 mm into its plate on six, 1.6 mm on one) and 6x the constraint rows. A plate's plane is
+unbounded: an organ pushed beyond the plate's edge stays at plate height (``plate_thickness_m`` above the
+floor) rather than tipping over the edge. (The arm still meets an organ element by element.)
 
 Flex elasticity needs ``integrator="discrete"``, so the scene uses it (the arm's gravity is kept, and its
 timestep unless ``SceneParams.timestep_s`` overrides it). MuJoCo has no shell pressure, so an organ's
@@ -194,12 +195,15 @@ class SceneParams:
     weight off the plates.
     ``arm_capsule_length_m`` sets how the arm collides in the scene: within each segment, the collision
     spheres of ``stride = round(arm_capsule_length_m / ds)`` consecutive disks (ds = disk spacing) are
-    replaced by one capsule through their centres, attached to the first of them. At the rest length the
-    capsule is the exact envelope of the spheres it replaces (the capsule's axis runs along the first
-    disk's z, on which the next disks' centres lie: the slide between two disks is along it and the hinges
-    turn about the next disk's centre), without their 0.2 mm ripple; the arm's surface is unchanged, it
-    only touches an organ through fewer, non-duplicated contacts. ``stride`` 1 (e.g. N = 5 disks of 10 mm)
-    keeps the spheres; 0 disables the merging.
+    replaced by one capsule through their centres, attached to the first of them: the envelope of the
+    spheres without their 0.2 mm ripple, touching an organ through fewer contacts (two overlapping spheres
+    each made their own contacts with the same organ elements). With stride 2 (the default for N = 10
+    disks of 5 mm) the capsule stays on the backbone in any shape: disk k+1's centre lies on disk k's z
+    axis (the slide between them is along it, the hinges turn about disk k+1's centre), at ds at the rest
+    length and beyond it when the segment elongates, when the gap between consecutive capsules grows like
+    the spheres' spacing did (at +80% the dip between two capsules is 1.4 mm, 0.7 mm between spheres).
+    Longer runs are exact only while straight. ``stride`` 1 (e.g. N = 5 disks of 10 mm) keeps the
+    spheres; 0 disables the merging.
     ``solver_tolerance`` is the scene's ``option/tolerance``: under the discrete integrator it ends both the
     preconditioned CG solve of the smooth acceleration in the metric M + hD + h^2 K (relative residual) and
     the Newton constraint solver; MuJoCo's default 1e-8 costs the flex organs ~18 CG iterations a step,

@@ -339,8 +339,14 @@ class ShapeLimits:
 
     def margins(self, arm: ContinuumArm, q: Array) -> Array:
         """(..., K, 2m) signed margins [m]: (u - lower, upper - u) x L0, >= 0 inside."""
-        u = self.values(arm, q)
-        return np.concatenate([u - self.lower, self.upper - u], axis=-1) * arm.rest_length_m
+        return self.margins_of_shape(_shape_unchecked(arm.links(q), arm.rest_length_m), arm.rest_length_m)
+
+    def margins_of_shape(self, shape: Array, rest_length_m: float) -> Array:
+        """margins from the link shapes (..., K, 3) directly."""
+        u = shape @ self.matrix.T
+        if self.offset is not None:
+            u = u + self.offset
+        return np.concatenate([u - self.lower, self.upper - u], axis=-1) * rest_length_m
 
     def sample(self, n: int) -> ShapeLimits:
         """The limits of trajectory sample n (the offset's row n if it has one per sample)."""
@@ -357,10 +363,14 @@ class ShapeLimits:
 def _limit_values(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> Array:
     """(K, 3 [+ 2m]) signed limit margins per link: L - L0, Lmax - L, beta_max - beta, then the margins
     of the extra shape limits [m] (>= 0 when feasible)."""
-    L = arm.lengths(q)
     L0 = arm.rest_length_m
-    out = np.stack([L - L0, (1 + arm.max_elongation) * L0 - L, arm.max_bend_rad - arm.bends(q)], axis=-1)
-    return out if extra is None else np.concatenate([out, extra.margins(arm, q)], axis=-1)
+    if extra is None:
+        L, bend = arm.lengths(q), arm.bends(q)
+    else:  # one shape evaluation for both: |Theta| is the bend, dL + L0 the length
+        shape = _shape_unchecked(arm.links(q), L0)
+        L, bend = shape[..., 2] + L0, np.hypot(shape[..., 0], shape[..., 1])
+    out = np.stack([L - L0, (1 + arm.max_elongation) * L0 - L, arm.max_bend_rad - bend], axis=-1)
+    return out if extra is None else np.concatenate([out, extra.margins_of_shape(shape, L0)], axis=-1)
 
 
 def _violated_limits(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> list[tuple[int, int]]:

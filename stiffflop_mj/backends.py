@@ -33,10 +33,12 @@ __all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "make_ba
 
 class Backend(Protocol):
     """Executes a trajectory of internal variables and returns the body points over time; ``limits``
-    says which shapes it can hold beyond the kinematic limits (None: any within them)."""
+    says which shapes it can hold beyond the kinematic limits (None: any within them) and
+    ``smoothing_s`` over what time a planned motion should be smoothed for it (0: not at all)."""
 
     name: str
     arm: ContinuumArm
+    smoothing_s: float
 
     def execute(self, q_traj: ArrayLike) -> Array: ...
 
@@ -59,6 +61,7 @@ class KinematicBackend:
     arm: ContinuumArm
     n_per_link: int = 10
     name: str = "kinematic"
+    smoothing_s: float = 0.0
 
     def execute(self, q_traj: ArrayLike) -> Array:
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
@@ -70,7 +73,14 @@ class KinematicBackend:
 
 @dataclass
 class PhysicsBackend:
-    """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (control.execute)."""
+    """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (control.execute).
+
+    ``limits``: the chambers' pressure range with headroom ``pressure_margin`` for the feedback;
+    ``gravity_aware_clip``: the commanded q(t) is projected onto it under the motion's own loads
+    (gravity, inertia, damping) rather than the springs alone; ``smoothing_s``: plans for this arm are
+    smoothed over 0.15 s, 1.5x the material's relaxation time (0.1 s), the fastest shape change the
+    chambers follow without saturating.
+    """
 
     arm: ContinuumArm
     duration_s: float
@@ -80,6 +90,7 @@ class PhysicsBackend:
     gravity: bool = True
     pressure_margin: float = 0.1
     gravity_aware_clip: bool = True
+    smoothing_s: float = 0.15
     name: str = "physics"
     _sim: Any = field(default=None, init=False, repr=False)
     _params: Any = field(default=None, init=False, repr=False)

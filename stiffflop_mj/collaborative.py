@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.backends import Backend
 from stiffflop_mj.demonstration import Demonstration
-from stiffflop_mj.ik import PointTask, ShapeLimits, TipTask, solve_position, solve_trajectory, track
+from stiffflop_mj.ik import PointTask, ShapeLimits, TipTask, solve_position, solve_within_limits, track
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.objectives import candidate_names
 from stiffflop_mj.task import Task
@@ -72,39 +72,25 @@ class CollaborativeBackend:
     s: float
     duration_s: float
     iters: int = 6
-    smoothing_s: float = 0.15
     rounds: int = 2
     name: str = field(init=False)
     arm: ContinuumArm = field(init=False)
+    smoothing_s: float = field(init=False)
     last_q: Array | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.name = self.inner.name
         self.arm = self.inner.arm
+        self.smoothing_s = self.inner.smoothing_s
 
     def plan(self, mid_m: ArrayLike) -> Array:
         """q(t) (T, 3K) putting the tip on its path and the mid-point on ``mid_m`` in its nullspace, within
-        what the backend can hold (its ``limits``).
-
-        For a backend with limits (the physics arm: the chambers' pressure range under the loads of the
-        motion) the nullspace solution is then smoothed in time (Gaussian, ``smoothing_s``: where limits
-        switch on, neighbouring samples can land on distant solutions, a jump no pneumatic arm follows)
-        and the tip re-solved within the limits of the smoothed motion's loads, ``rounds`` times.
-        """
-        from scipy.ndimage import gaussian_filter1d
-
-        lim = self.inner.limits()
-        res = solve_trajectory(self.arm, self.q_ref, self.tip_m, points=[(self.s, mid_m)], iters=self.iters,
-                               repair_tol_m=None, limits=lim)  # fmt: skip
-        q = res.q
-        if lim is None:
-            return q
-        sigma = self.smoothing_s / (self.duration_s / (q.shape[0] - 1))
-        for _ in range(self.rounds):
-            q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
-            q = solve_trajectory(self.arm, q, self.tip_m, iters=4, repair_tol_m=None,
-                                 limits=self.inner.limits(q)).q  # fmt: skip
-        return q
+        what the backend can hold (its ``limits``; for the physics arm the chambers' pressure range under
+        the loads of the planned motion, smoothed over the backend's ``smoothing_s``: see
+        ``ik.solve_within_limits``)."""
+        sigma = self.smoothing_s / (self.duration_s / (self.q_ref.shape[0] - 1))
+        return solve_within_limits(self.arm, self.q_ref, self.tip_m, self.inner.limits, points=[(self.s, mid_m)],
+                                   iters=self.iters, smoothing_samples=sigma, rounds=self.rounds)  # fmt: skip
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
         return self.inner.limits(q_traj)

@@ -395,12 +395,16 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     return shapes, rates, loads
 
 
-def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
+def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float, *, dynamic: bool = True) -> Array:
     """Loads (T, K, 3) [N m, N m, N] the chambers supply along q(t) (T, 3K) besides the springs: gravity,
-    inertia and damping (what ``execute`` feeds forward), for :func:`actuation_limits`."""
+    and with ``dynamic`` inertia and damping too (what ``execute`` feeds forward), for
+    :func:`actuation_limits` and :func:`clip_to_actuation`."""
     q = np.asarray(q_traj, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3 * ctrl.n_segments or q.shape[0] < 2:
         raise ValueError(f"q_traj: expected shape (T >= 2, {3 * ctrl.n_segments}), got {q.shape}")
+    if not dynamic:
+        shapes = shape_from_q(q, ctrl.params.rest_length_m)
+        return np.stack([ctrl.load(s) for s in shapes]) - ctrl._S * shapes
     shapes, _, loads = _motion(ctrl, q, duration_s)
     return loads - ctrl._S * shapes
 

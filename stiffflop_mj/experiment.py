@@ -427,17 +427,21 @@ def _worker_init(queue: Any) -> None:
     _QUEUE = queue
 
 
-def _backend_for(job: RunJob) -> Backend:
-    arm = job.prepared.arm
-    key = (job.backend, arm.n_links, arm.rest_length_m, job.task.duration_s)
+def _shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int) -> Backend:
+    """One backend per kind and arm in a process (the physics one holds a compiled model)."""
+    key = (name, arm.n_links, arm.rest_length_m, duration_s, n_per_link)
     if key not in _BACKENDS:
-        _BACKENDS[key] = make_backend(job.backend, arm, duration_s=job.task.duration_s,
-                                      n_per_link=job.config.n_per_link)  # fmt: skip
+        _BACKENDS[key] = make_backend(name, arm, duration_s=duration_s, n_per_link=n_per_link)
+    return _BACKENDS[key]
+
+
+def _backend_for(job: RunJob) -> Backend:
+    inner = _shared_backend(job.backend, job.prepared.arm, job.task.duration_s, job.config.n_per_link)
     if job.tip_m is None or job.q_ref is None or job.config.point_s is None:
-        return _BACKENDS[key]
+        return inner
     from stiffflop_mj.collaborative import CollaborativeBackend
 
-    return CollaborativeBackend(_BACKENDS[key], job.tip_m, job.q_ref, job.config.point_s, job.task.duration_s)
+    return CollaborativeBackend(inner, job.tip_m, job.q_ref, job.config.point_s, job.task.duration_s)
 
 
 class _TimedBackend:
@@ -447,6 +451,7 @@ class _TimedBackend:
         self.inner = inner
         self.name = inner.name
         self.arm = inner.arm
+        self.smoothing_s = inner.smoothing_s
         self.seconds = 0.0
 
     def execute(self, q_traj: Any) -> Any:

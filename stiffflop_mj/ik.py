@@ -20,7 +20,8 @@ solvers treat them as they treat the limits (held as top-priority rows while act
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -40,6 +41,7 @@ __all__ = [
     "TrocarTask",
     "solve_position",
     "solve_trajectory",
+    "solve_within_limits",
     "step_tasks",
     "track",
 ]
@@ -412,6 +414,11 @@ def _rest_budget(a: Array, b: Array, cap: float) -> float:
     return max(0.0, (-ab + np.sqrt(max(ab * ab - bb * (aa - cap * cap), 0.0))) / bb)
 
 
+def _rest_budgets(a: Array, b: Array, cap: float) -> Array:
+    """Row-wise :func:`_rest_budget`: a, b (T, n) -> (T,)."""
+    return np.array([_rest_budget(ai, bi, cap) for ai, bi in zip(a, b, strict=True)])
+
+
 def step_tasks(
     arm: ContinuumArm,
     q: Array,
@@ -537,6 +544,7 @@ def _cap(dq: Array, cap: float) -> Array:
 
 
 _LIMIT_BUFFER = 1e-3  # how far inside a limit a held limit is kept (x L0 for lengths, rad for bends)
+_SHAPE_ZONE = 0.02  # how close to a shape limit (in its units) the batched solve starts holding it
 
 
 def _limit_rows(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> tuple[Array, Array]:
@@ -603,24 +611,32 @@ def solve_trajectory(
         if limits is not None:
             held += list(range(3, 3 + 2 * limits.matrix.shape[0]))
         margins, grads = _limit_rows(arm, q, limits) if held else (None, None)
+        buf = _LIMIT_BUFFER * arm.rest_length_m
         for i in range(arm.n_links if held else 0):
             for k in held:
-                buf = _LIMIT_BUFFER * arm.rest_length_m
-                active = margins[:, i, k] < buf
+                # shape limits are held from a wider zone on (no step may move towards them from there,
+                # since the samples are not re-checked within an iteration), and pushed back only if crossed
+                zone = buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m
+                active = margins[:, i, k] < zone
                 if not np.any(active):
                     continue
                 row = np.zeros((T, arm.dof))
                 row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
-                e_row = np.where(active, buf - margins[:, i, k], 0.0)
+                e_row = np.where(active, np.maximum(buf - margins[:, i, k], 0.0) if k >= 3 else buf - margins[:, i, k],
+                                 0.0)
                 rN = np.einsum("tj,tjk->tk", row, N)
-                pinv_row = rN / (np.sum(rN * rN, axis=-1, keepdims=True) + 1e-12)
+                n2 = np.sum(rN * rN, axis=-1, keepdims=True)
+                # a row (nearly) dependent on the rows held before it is already held by them: skip it
+                pinv_row = np.where(n2 > 1e-8, rN / np.maximum(n2, 1e-300), 0.0)
                 dq = dq + pinv_row * (e_row - np.sum(row * dq, axis=-1))[:, None]
                 N = N - pinv_row[:, :, None] * rN[:, None, :]
+        dq_limits = _cap(dq, step_cap)  # the held limits get the step budget first
         e = tip - arm.forward(q)[0]
         J = arm.jacobian(q)
         JN = J @ N
         pinv = _batched_pinv(JN, lam)
-        dq = dq + np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
+        dq_tip = np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
+        dq = dq_limits + _rest_budgets(dq_limits, dq_tip, step_cap)[:, None] * dq_tip
         N = N - pinv @ JN
         dq_sec = np.zeros_like(dq)
         for s, p in pts:
@@ -630,7 +646,6 @@ def solve_trajectory(
             pinv2 = _batched_pinv(J2N, lam)
             dq_sec = dq_sec + np.einsum("tij,tj->ti", pinv2, e2 - np.einsum("tij,tj->ti", J2, dq + dq_sec))
             N = N - pinv2 @ J2N
-        dq = _cap(dq, step_cap)
         # the secondary tasks may not push the arm into a limit: take the largest fraction of their step
         # (1, 1/2, ... 0) that keeps every link within its limits, so the clip never spoils the tip
         dq_sec = _cap(dq_sec, step_cap)
@@ -653,3 +668,43 @@ def solve_trajectory(
     errs = [np.linalg.norm(tip - arm.forward(q)[0], axis=-1)]
     errs += [np.linalg.norm(p - arm.point(q, s), axis=-1) for s, p in pts]
     return TrackResult(q=q, errors=np.stack(errs, axis=-1))
+
+
+def _smooth_time(q: Array, sigma: float) -> Array:
+    """Gaussian smoothing of q (T, n) along time, sigma in samples, edges held (nearest)."""
+    if sigma <= 0.0:
+        return q
+    half = max(1, int(math.ceil(4.0 * sigma)))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    k /= k.sum()
+    padded = np.concatenate([np.repeat(q[:1], half, axis=0), q, np.repeat(q[-1:], half, axis=0)])
+    return np.stack([np.convolve(padded[:, j], k, mode="valid") for j in range(q.shape[1])], axis=1)
+
+
+def solve_within_limits(
+    arm: ContinuumArm,
+    q_init: ArrayLike,
+    tip_m: ArrayLike,
+    limits_of: Callable[[Array | None], ShapeLimits | None],
+    *,
+    points: Sequence[tuple[float, ArrayLike]] = (),
+    iters: int = 6,
+    smoothing_samples: float = 0.0,
+    rounds: int = 2,
+) -> Array:
+    """:func:`solve_trajectory` under shape limits that depend on the motion itself.
+
+    ``limits_of(None)`` gives the static limits and ``limits_of(q)`` those along the motion q (T, dof)
+    (e.g. the chambers' pressure range under the motion's gravity and inertial loads). The tip and
+    points are solved within the static limits; then ``rounds`` times the motion is smoothed in time
+    (Gaussian, ``smoothing_samples``: where limits switch on, neighbouring samples can land on distant
+    solutions) and the tip re-solved within the limits of the smoothed motion. Returns q (T, dof).
+    """
+    lim = limits_of(None)
+    q = solve_trajectory(arm, q_init, tip_m, points=points, iters=iters, repair_tol_m=None, limits=lim).q
+    if lim is None:
+        return q
+    for _ in range(rounds):
+        q = _smooth_time(q, smoothing_samples)
+        q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=limits_of(q)).q
+    return q

@@ -195,3 +195,16 @@ def test_shape_limits_bad_input():
         ShapeLimits(np.eye(3), 1.0, 0.0)
     with pytest.raises(ValueError, match="offset"):
         ShapeLimits(np.eye(3), 0.0, 1.0, offset=np.full((3, 3), np.nan))
+
+
+def test_time_smoothing_matches_scipy_and_keeps_ramps():
+    from scipy.ndimage import gaussian_filter1d
+
+    from stiffflop_mj.ik import _smooth_time
+
+    rng = np.random.default_rng(0)
+    q = np.cumsum(rng.normal(size=(60, 4)), axis=0)
+    np.testing.assert_allclose(_smooth_time(q, 2.5), gaussian_filter1d(q, 2.5, axis=0, mode="nearest"), atol=1e-12)
+    ramp = np.linspace(0.0, 1.0, 50)[:, None] * np.ones((1, 3))
+    np.testing.assert_allclose(_smooth_time(ramp, 3.0)[15:-15], ramp[15:-15], atol=1e-12)
+    np.testing.assert_array_equal(_smooth_time(q, 0.0), q)

@@ -860,17 +860,20 @@ def write_outputs(
             q_best = results[best]["final_q"]
             if planner is not None:
                 q_best = planner.plan(q_best)
-            write_video(settings, task, q_best, out / "video.mp4")
+            write_video(settings, task, q_best, out / "video.mp4", tip_command)
             figures.append("video.mp4")
         except Exception as err:  # noqa: BLE001 - a missing GL backend must not lose the results
             print(f"warning: video not written ({err})", file=sys.stderr)
     return figures
 
 
-def write_video(settings: ExperimentSettings, task: Task, q: np.ndarray, path: Path) -> None:
+def write_video(settings: ExperimentSettings, task: Task, q: np.ndarray, path: Path,
+                tip_command: np.ndarray | None = None) -> None:
+    """The video of a motion with the task drawn in: via-points, irrelevant candidates, the sphere and
+    (mid-point experiment) the surgeon's cut path at the tip."""
     from stiffflop_mj.arm_model import ArmParams
-    from stiffflop_mj.render import render_trajectory
+    from stiffflop_mj.render import render_trajectory, task_markers
 
     params = ArmParams(n_segments=settings.n_links, rest_length_m=settings.rest_length_m)
     render_trajectory(q, params, path, fps=25, duration_s=task.duration_s, camera="overview", width=480,
-                      height=360)  # fmt: skip
+                      height=360, markers=task_markers(task, path_m=tip_command))  # fmt: skip

@@ -38,6 +38,7 @@ from stiffflop_mj.scene import PulsatingOrgan, SceneParams, build_scene_spec
 __all__ = [
     "EMPTY_CAVITY",
     "ClipEvent",
+    "Marker",
     "add_arguments",
     "clip_states",
     "default_insertion_m",
@@ -45,6 +46,7 @@ __all__ = [
     "render_frames",
     "render_trajectory",
     "run",
+    "task_markers",
     "write_png",
     "write_video",
 ]
@@ -98,6 +100,51 @@ def _states(source: Source, max_frames: int | None) -> Iterator[mujoco.MjData]:
             yield data
 
 
+@dataclass(frozen=True)
+class Marker:
+    """A sphere drawn into every frame (not part of the physics): position (3,) [m] in the arm base frame
+    (``render_trajectory``) or the world (``iter_frames``), radius [m], RGBA color."""
+
+    position_m: tuple[float, float, float]
+    radius_m: float
+    rgba: tuple[float, float, float, float] = (0.1, 0.8, 0.2, 1.0)
+
+    def __post_init__(self) -> None:
+        pos = tuple(float(x) for x in np.asarray(self.position_m, dtype=float).reshape(-1))
+        if len(pos) != 3 or not all(math.isfinite(x) for x in pos):
+            raise ValueError(f"Marker.position_m: expected 3 finite coordinates, got {self.position_m!r}")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(f"Marker.radius_m: must be > 0, got {self.radius_m!r}")
+        if len(self.rgba) != 4:
+            raise ValueError(f"Marker.rgba: expected 4 values, got {self.rgba!r}")
+        object.__setattr__(self, "position_m", pos)
+
+
+def task_markers(task: Any, *, path_m: ArrayLike | None = None) -> list[Marker]:
+    """Markers of a task (``task.Task``): relevant via-points (green), irrelevant candidates (grey), the
+    proscribed sphere (translucent red) and, optionally, a path (T, 3) as small blue dots (e.g. the
+    surgeon's cut at the tip). All in the arm base frame [m]."""
+    out = [Marker(tuple(v), 0.005, (0.1, 0.85, 0.2, 1.0)) for v in np.asarray(task.via_points_m).reshape(-1, 3)]
+    out += [Marker(tuple(v), 0.005, (0.6, 0.6, 0.6, 1.0)) for v in np.asarray(task.irrelevant_m).reshape(-1, 3)]
+    if task.sphere_center_m is not None:
+        out.append(Marker(tuple(task.sphere_center_m), float(task.sphere_radius_m), (0.9, 0.15, 0.1, 0.35)))
+    if path_m is not None:
+        pts = np.asarray(path_m, dtype=float).reshape(-1, 3)
+        step = max(1, len(pts) // 40)
+        out += [Marker(tuple(p), 0.0015, (0.2, 0.4, 1.0, 1.0)) for p in pts[::step]]
+    return out
+
+
+def _add_markers(scene: mujoco.MjvScene, markers: Sequence[Marker], origin: NDArray, rot: NDArray) -> None:
+    for m in markers:
+        if scene.ngeom >= scene.maxgeom:
+            return
+        pos = origin + rot @ np.asarray(m.position_m)
+        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([m.radius_m, 0, 0]),
+                            pos, np.eye(3).reshape(-1), np.asarray(m.rgba, dtype=np.float32))
+        scene.ngeom += 1
+
+
 def iter_frames(
     model: mujoco.MjModel,
     source: Source,
@@ -107,13 +154,19 @@ def iter_frames(
     height: int = 480,
     max_frames: int | None = None,
     scene_option: mujoco.MjvOption | None = None,
+    markers: Sequence[Marker] = (),
+    marker_frame: str | None = None,
 ) -> Iterator[Frame]:
     """Yield one RGB frame (height, n_cameras * width, 3) uint8 per state of ``source``.
 
     ``source``: an iterable of ``MjData`` (rendered as they come; positions must be current, e.g. after
     ``mj_step``/``mj_forward``) or a callback ``f(i) -> MjData | None`` called with i = 0, 1, ... until it
     returns None or ``max_frames`` frames were made. ``camera``: a name or comma-separated names.
+    ``markers`` are drawn in the world, or in the frame of site ``marker_frame`` (e.g. the arm's "base").
     """
+    site = None if marker_frame is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, marker_frame)
+    if site is not None and site < 0:
+        raise ValueError(f"marker_frame: no site named {marker_frame!r} in the model")
     cams = _cameras(model, camera)
     w, h = _check_size(model, width, height)
     if max_frames is not None and (int(max_frames) != max_frames or max_frames < 0):
@@ -127,6 +180,12 @@ def iter_frames(
                     renderer.update_scene(data, camera=cam)
                 else:
                     renderer.update_scene(data, camera=cam, scene_option=scene_option)
+                if markers:
+                    if site is None:
+                        origin, rot = np.zeros(3), np.eye(3)
+                    else:
+                        origin, rot = data.site_xpos[site], data.site_xmat[site].reshape(3, 3)
+                    _add_markers(renderer.scene, markers, origin, rot)
                 tiles.append(renderer.render())
             yield tiles[0] if len(tiles) == 1 else np.concatenate(tiles, axis=1)
     finally:
@@ -272,8 +331,10 @@ def render_trajectory(
     height: int = 480,
     seed: int = 0,
     settle_s: float = 0.5,
+    markers: Sequence[Marker] = (),
 ) -> int:
     """Video (MP4) of the arm following internal variables q_traj (T, 3K) [m, base frame]; returns frames.
+    ``markers`` (e.g. ``task_markers(task)``) are drawn in the arm base frame.
 
     The T rows are spread evenly over ``duration_s`` (default: one row per frame, T / fps seconds) and
     linearly interpolated to the frame times. The arm is inserted to ``insertion_m`` (default
@@ -343,7 +404,8 @@ def render_trajectory(
                     sim.step(n_ctrl)
                 yield sim.data
 
-    frames = iter_frames(model, states(), camera=camera, width=width, height=height)
+    frames = iter_frames(model, states(), camera=camera, width=width, height=height, markers=markers,
+                         marker_frame="base")  # fmt: skip
     return write_video(frames, out_path, fps)
 
 

@@ -224,3 +224,33 @@ def test_cli_renders_a_saved_trajectory(tmp_path: Path) -> None:
                  "--height", "48", "--fps", "4", "--segments", "2", "--bodies", "5"])
     assert code == 0 and len(imageio.mimread(str(out))) == 4
     assert main(["render", "--trajectory", str(tmp_path / "q.npy"), "--out", str(tmp_path / "q.png")]) == 2
+
+
+def test_markers_show_where_the_task_puts_them(scene: tuple[mujoco.MjModel, mujoco.MjData]) -> None:
+    """A marker in the arm base frame lands where the base site maps it: a bright green ball drawn at a
+    point the arm's tip would reach colors the pixels there; a malformed marker is refused."""
+    from stiffflop_mj.render import Marker, task_markers
+    from stiffflop_mj.task import default_task_path, load_task
+
+    model, data = scene
+    site = model.site("base").id
+    point = np.array([0.05, 0.0, 0.1])  # beside the arm (radius 16 mm), not inside it
+    plain = render_frames(model, [data], camera="overview", width=160, height=120)[0].astype(int)
+    marked = render_frames(model, [data], camera="overview", width=160, height=120,
+                           markers=[Marker(tuple(point), 0.01, (0.0, 1.0, 0.0, 1.0))], marker_frame="base")[0]
+    changed = np.abs(marked.astype(int) - plain).max(axis=2) > 40
+    assert changed.sum() > 10
+    green = marked[changed].astype(int)
+    assert np.mean(green[:, 1] - green[:, 0]) > 40  # the new pixels are green
+    # the same marker given in world coordinates draws the same picture
+    world = data.site_xpos[site] + data.site_xmat[site].reshape(3, 3) @ point
+    same = render_frames(model, [data], camera="overview", width=160, height=120,
+                         markers=[Marker(tuple(world), 0.01, (0.0, 1.0, 0.0, 1.0))])[0]
+    np.testing.assert_array_equal(same, marked)
+    task = load_task(default_task_path("tip"))
+    ms = task_markers(task, path_m=np.zeros((80, 3)) + 0.1)
+    assert len(ms) == 2 + 1 + 1 + 40  # via-points, irrelevant, sphere, path dots
+    with pytest.raises(ValueError, match="radius"):
+        Marker((0.0, 0.0, 0.0), -1.0)
+    with pytest.raises(ValueError, match="marker_frame"):
+        next(iter_frames(model, [data], markers=ms, marker_frame="nowhere"))

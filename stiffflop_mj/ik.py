@@ -698,13 +698,18 @@ def solve_within_limits(
     (e.g. the chambers' pressure range under the motion's gravity and inertial loads). The tip and
     points are solved within the static limits; then ``rounds`` times the motion is smoothed in time
     (Gaussian, ``smoothing_samples``: where limits switch on, neighbouring samples can land on distant
-    solutions) and the tip re-solved within the limits of the smoothed motion. Returns q (T, dof).
+    solutions) and the tip re-solved, within the limits of the smoothed motion except in the last round:
+    there the small tip correction of the smoothed, nearly feasible motion is made without limits, so
+    that no limit switching on between two samples makes the motion jump again. Returns q (T, dof).
     """
+    if rounds < 1:
+        raise ValueError(f"rounds: must be >= 1, got {rounds!r}")
     lim = limits_of(None)
     q = solve_trajectory(arm, q_init, tip_m, points=points, iters=iters, repair_tol_m=None, limits=lim).q
     if lim is None:
         return q
-    for _ in range(rounds):
+    for r in range(rounds):
         q = _smooth_time(q, smoothing_samples)
-        q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=limits_of(q)).q
+        lim = limits_of(q) if r < rounds - 1 else None
+        q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=lim).q
     return q

@@ -23,7 +23,9 @@ import multiprocessing as mp
 import os
 import shutil
 import sys
+import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -422,9 +424,19 @@ _BACKENDS: dict[tuple[str, int, float, float], Backend] = {}
 _QUEUE: Any = None
 
 
-def _worker_init(queue: Any) -> None:
+def _watch_parent(parent_pid: int, *, poll_s: float = 0.5, exit_fn: Callable[[int], Any] = os._exit) -> None:
+    """Block until the process that started this worker is gone, then exit: a killed experiment must not
+    leave workers running on (they would keep writing checkpoints into a folder being resumed)."""
+    while os.getppid() == parent_pid:
+        time.sleep(poll_s)
+    exit_fn(1)
+
+
+def _worker_init(queue: Any, parent_pid: int | None = None) -> None:
     global _QUEUE
     _QUEUE = queue
+    if parent_pid is not None:
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
 
 
 def _shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int) -> Backend:
@@ -595,18 +607,18 @@ def execute_runs(
             _QUEUE = None
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager:
-            queue = manager.Queue()
-            with ProcessPoolExecutor(min(workers, len(keyed)), mp_context=ctx, initializer=_worker_init,
-                                     initargs=(queue,)) as pool:  # fmt: skip
-                pending: set[Future[dict[str, Any]]] = {pool.submit(run_job, j) for j in keyed}
-                while pending:
-                    done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    progress.drain(queue)
-                    for f in done:
-                        outcomes.append(f.result())
-                        progress.run_done(outcomes[-1])
+        queue = ctx.Queue()  # handed to the workers as they start (no manager process to outlive a kill)
+        with ProcessPoolExecutor(min(workers, len(keyed)), mp_context=ctx, initializer=_worker_init,
+                                 initargs=(queue, os.getpid())) as pool:  # fmt: skip
+            pending: set[Future[dict[str, Any]]] = {pool.submit(run_job, j) for j in keyed}
+            while pending:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
                 progress.drain(queue)
+                for f in done:
+                    outcomes.append(f.result())
+                    progress.run_done(outcomes[-1])
+        progress.drain(queue)
+        queue.close()
     results: dict[int, dict[str, np.ndarray]] = {}
     failures: dict[int, str] = {}
     timing = np.zeros(2)
@@ -671,7 +683,7 @@ class Progress:
         while True:
             try:
                 item = queue.get_nowait()
-            except Exception:  # noqa: BLE001 - queue.Empty from a manager proxy
+            except Exception:  # noqa: BLE001 - queue.Empty
                 break
             self.put(item)
 

@@ -127,3 +127,24 @@ def test_cli_bad_input(tmp_path, capsys):
     assert "error" in err and "z" in err
     assert main(["experiment", "tip", "--quick", "--runs", "0", "--out", str(tmp_path / "o2")]) == 2
     assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2
+
+
+def test_workers_exit_when_the_experiment_process_is_gone():
+    """A killed experiment must not leave its workers running (they would write into a resumed folder)."""
+    import os
+    import threading
+
+    from stiffflop_mj.experiment import _watch_parent
+
+    exits: list[int] = []
+    t = threading.Thread(target=_watch_parent, args=(os.getppid() + 10**6,),
+                         kwargs={"poll_s": 0.01, "exit_fn": exits.append})
+    t.start()
+    t.join(timeout=5)
+    assert exits == [1]  # a parent pid that is not ours: exit at once
+    alive: list[int] = []
+    t = threading.Thread(target=_watch_parent, args=(os.getppid(),),
+                         kwargs={"poll_s": 0.01, "exit_fn": alive.append}, daemon=True)
+    t.start()
+    t.join(timeout=0.2)
+    assert t.is_alive() and alive == []  # our parent is still there: keep watching

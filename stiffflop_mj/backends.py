@@ -7,8 +7,12 @@
   of rollouts of an experiment it uses ``control.fast_execute_params`` (N = 5 bodies per segment, 5 ms
   step: ~3.5x faster than N = 10 at 2 ms for ~0.13 % vs ~0.11 % mean tip error against the analytic
   model, measured by experiments/bench_physics.py), and the commanded q(t) is first projected onto what
-  the chambers can hold (``control.clip_to_actuation``: inflation always elongates, so a bend needs
-  length the kinematic limits alone would not ask for).
+  the chambers can hold under the motion's own gravity, inertia and damping loads
+  (``control.clip_to_actuation``: inflation always elongates, so a bend needs length the kinematic
+  limits alone would not ask for).
+
+Planners ask a backend what it can hold (``limits``: ``ik.ShapeLimits`` or None) and over what time
+to smooth a plan for it (``smoothing_s``); see ``collaborative.CollaborativeBackend.plan``.
 
 Body points are sampled ``n_per_link`` per segment, base first, in the arm base frame [m].
 """

@@ -65,11 +65,6 @@ def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
     r = np.hypot(Q[..., 0], Q[..., 1])
     if np.any((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))) or np.any(np.sum(Q * Q, axis=-1) <= 0):
         raise ValueError("q: a link has zero length or is folded onto its own axis")
-    return _shape(Q, rest_length_m)
-
-
-def _shape(Q: Array, rest_length_m: float) -> Array:
-    """shape_from_q without checks: Q (..., K, 3) -> s (..., K, 3)."""
     return _shape_unchecked(Q, rest_length_m)
 
 
@@ -172,8 +167,7 @@ class ShapeController:
         self.integral_gain_per_s = float(integral_gain_per_s)
         self._C = params.chamber_matrix()
         self._Cinv = np.linalg.inv(self._C)
-        self._S = np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
-                            params.axial_stiffness_n_per_m])
+        self._S = _stiffness(params)
         self._rne: _ChainLoads | None = None
         if model is not None:
             if not isinstance(model, mujoco.MjModel):
@@ -395,16 +389,15 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     return shapes, rates, loads
 
 
-def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float, *, dynamic: bool = True) -> Array:
+def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
     """Loads (T, K, 3) [N m, N m, N] the chambers supply along q(t) (T, 3K) besides the springs: gravity,
-    and with ``dynamic`` inertia and damping too (what ``execute`` feeds forward), for
-    :func:`actuation_limits` and :func:`clip_to_actuation`."""
+    inertia and damping (what ``execute`` feeds forward), for :func:`actuation_limits` and
+    :func:`clip_to_actuation`."""
     q = np.asarray(q_traj, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3 * ctrl.n_segments or q.shape[0] < 2:
         raise ValueError(f"q_traj: expected shape (T >= 2, {3 * ctrl.n_segments}), got {q.shape}")
-    if not dynamic:
-        shapes = shape_from_q(q, ctrl.params.rest_length_m)
-        return np.stack([ctrl.load(s) for s in shapes]) - ctrl._S * shapes
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be positive, got {duration_s!r}")
     shapes, _, loads = _motion(ctrl, q, duration_s)
     return loads - ctrl._S * shapes
 

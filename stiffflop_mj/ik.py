@@ -20,13 +20,13 @@ solvers treat them as they treat the limits (held as top-priority rows while act
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import gaussian_filter1d
 
 from stiffflop_mj.kinematics import ContinuumArm, _shape_unchecked, _tip_from_arc
 
@@ -324,9 +324,16 @@ class ShapeLimits:
         A = np.asarray(self.matrix, dtype=np.float64)
         if A.ndim != 2 or A.shape[1] != 3 or not np.all(np.isfinite(A)):
             raise ValueError(f"ShapeLimits.matrix: expected a finite (m, 3) array, got shape {A.shape}")
-        if not (np.isfinite(self.lower) and np.isfinite(self.upper) and self.lower < self.upper):
-            raise ValueError(f"ShapeLimits: need finite lower < upper, got {self.lower}, {self.upper}")
+        try:
+            lo, hi = float(self.lower), float(self.upper)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"ShapeLimits: lower and upper must be numbers, got {self.lower!r}, {self.upper!r}") from err
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"ShapeLimits: need finite lower < upper, got {lo}, {hi}")
         object.__setattr__(self, "matrix", A)
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
         if self.offset is not None:
             off = np.asarray(self.offset, dtype=np.float64)
             if off.ndim not in (2, 3) or off.shape[-1] != A.shape[0] or not np.all(np.isfinite(off)):
@@ -336,7 +343,10 @@ class ShapeLimits:
 
     def values(self, arm: ContinuumArm, q: Array) -> Array:
         """The bounded quantities ``matrix @ s + offset``: (..., K, m)."""
-        u = _shape_unchecked(arm.links(q), arm.rest_length_m) @ self.matrix.T
+        return self._of_shape(_shape_unchecked(arm.links(q), arm.rest_length_m))
+
+    def _of_shape(self, shape: Array) -> Array:
+        u = shape @ self.matrix.T
         return u if self.offset is None else u + self.offset
 
     def margins(self, arm: ContinuumArm, q: Array) -> Array:
@@ -345,9 +355,7 @@ class ShapeLimits:
 
     def margins_of_shape(self, shape: Array, rest_length_m: float) -> Array:
         """margins from the link shapes (..., K, 3) directly."""
-        u = shape @ self.matrix.T
-        if self.offset is not None:
-            u = u + self.offset
+        u = self._of_shape(shape)
         return np.concatenate([u - self.lower, self.upper - u], axis=-1) * rest_length_m
 
     def sample(self, n: int) -> ShapeLimits:
@@ -405,18 +413,13 @@ def _limit_task(
     return e * scale, J * scale[:, None]
 
 
-def _rest_budget(a: Array, b: Array, cap: float) -> float:
-    """Largest f in [0, 1] with |a + f b| <= cap, given |a| <= cap."""
-    bb = float(b @ b)
-    if bb == 0.0 or float((a + b) @ (a + b)) <= cap * cap:
-        return 1.0
-    ab, aa = float(a @ b), float(a @ a)
-    return max(0.0, (-ab + np.sqrt(max(ab * ab - bb * (aa - cap * cap), 0.0))) / bb)
-
-
-def _rest_budgets(a: Array, b: Array, cap: float) -> Array:
-    """Row-wise :func:`_rest_budget`: a, b (T, n) -> (T,)."""
-    return np.array([_rest_budget(ai, bi, cap) for ai, bi in zip(a, b, strict=True)])
+def _rest_budget(a: Array, b: Array, cap: float) -> Array:
+    """Largest f in [0, 1] with |a + f b| <= cap, given |a| <= cap, for steps a, b (..., n) -> (...)."""
+    aa, ab, bb = np.sum(a * a, -1), np.sum(a * b, -1), np.sum(b * b, -1)
+    root = np.sqrt(np.maximum(ab * ab - bb * (aa - cap * cap), 0.0))
+    f = (root - ab) / np.where(bb > 0.0, bb, 1.0)
+    fits = (bb == 0.0) | (aa + 2.0 * ab + bb <= cap * cap)
+    return np.where(fits, 1.0, np.clip(f, 0.0, 1.0))
 
 
 def step_tasks(
@@ -448,8 +451,7 @@ def step_tasks(
         N = eye
         for level, (e, J) in enumerate(levels):
             JN = J @ N
-            # the held limits get an exact pseudo-inverse, so the tasks below leak nothing into them
-            pinv = np.linalg.pinv(JN, rcond=1e-9) if level == 0 and active else _dls(JN, damping)
+            pinv = _dls(JN, damping)
             dq = dq + pinv @ (e - J @ dq)
             N = N - pinv @ JN
             if level == 0 and active:
@@ -462,8 +464,7 @@ def step_tasks(
             dq = dq_limits * (max_step_m / top)
         else:
             rest = dq - dq_limits
-            budget = _rest_budget(dq_limits, rest, max_step_m)
-            dq = dq_limits + budget * rest
+            dq = dq_limits + float(_rest_budget(dq_limits, rest, max_step_m)) * rest
         new = [c for c in _violated_limits(arm, q + dq, limits) if c not in active]
         if not new:
             break
@@ -622,8 +623,10 @@ def solve_trajectory(
                     continue
                 row = np.zeros((T, arm.dof))
                 row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
-                e_row = np.where(active, np.maximum(buf - margins[:, i, k], 0.0) if k >= 3 else buf - margins[:, i, k],
-                                 0.0)
+                push = buf - margins[:, i, k]
+                if k >= 3:
+                    push = np.maximum(push, 0.0)
+                e_row = np.where(active, push, 0.0)
                 rN = np.einsum("tj,tjk->tk", row, N)
                 n2 = np.sum(rN * rN, axis=-1, keepdims=True)
                 # a row (nearly) dependent on the rows held before it is already held by them: skip it
@@ -636,7 +639,7 @@ def solve_trajectory(
         JN = J @ N
         pinv = _batched_pinv(JN, lam)
         dq_tip = np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
-        dq = dq_limits + _rest_budgets(dq_limits, dq_tip, step_cap)[:, None] * dq_tip
+        dq = dq_limits + _rest_budget(dq_limits, dq_tip, step_cap)[:, None] * dq_tip
         N = N - pinv @ JN
         dq_sec = np.zeros_like(dq)
         for s, p in pts:
@@ -670,17 +673,6 @@ def solve_trajectory(
     return TrackResult(q=q, errors=np.stack(errs, axis=-1))
 
 
-def _smooth_time(q: Array, sigma: float) -> Array:
-    """Gaussian smoothing of q (T, n) along time, sigma in samples, edges held (nearest)."""
-    if sigma <= 0.0:
-        return q
-    half = max(1, int(math.ceil(4.0 * sigma)))
-    k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
-    k /= k.sum()
-    padded = np.concatenate([np.repeat(q[:1], half, axis=0), q, np.repeat(q[-1:], half, axis=0)])
-    return np.stack([np.convolve(padded[:, j], k, mode="valid") for j in range(q.shape[1])], axis=1)
-
-
 def solve_within_limits(
     arm: ContinuumArm,
     q_init: ArrayLike,
@@ -709,7 +701,8 @@ def solve_within_limits(
     if lim is None:
         return q
     for r in range(rounds):
-        q = _smooth_time(q, smoothing_samples)
+        if smoothing_samples > 0.0:
+            q = gaussian_filter1d(q, smoothing_samples, axis=0, mode="nearest")
         lim = limits_of(q) if r < rounds - 1 else None
         q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=lim).q
     return q

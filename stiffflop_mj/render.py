@@ -26,7 +26,7 @@ import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -34,6 +34,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.arm_model import ArmParams
 from stiffflop_mj.scene import PulsatingOrgan, SceneParams, build_scene_spec
+
+if TYPE_CHECKING:
+    from stiffflop_mj.task import Task
 
 __all__ = [
     "EMPTY_CAVITY",
@@ -113,14 +116,21 @@ class Marker:
         pos = tuple(float(x) for x in np.asarray(self.position_m, dtype=float).reshape(-1))
         if len(pos) != 3 or not all(math.isfinite(x) for x in pos):
             raise ValueError(f"Marker.position_m: expected 3 finite coordinates, got {self.position_m!r}")
-        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+        try:
+            radius = float(self.radius_m)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"Marker.radius_m: must be a number > 0, got {self.radius_m!r}") from err
+        if not (math.isfinite(radius) and radius > 0):
             raise ValueError(f"Marker.radius_m: must be > 0, got {self.radius_m!r}")
-        if len(self.rgba) != 4:
-            raise ValueError(f"Marker.rgba: expected 4 values, got {self.rgba!r}")
+        object.__setattr__(self, "radius_m", radius)
+        rgba = tuple(float(x) for x in np.asarray(self.rgba, dtype=float).reshape(-1))
+        if len(rgba) != 4 or not all(0.0 <= x <= 1.0 for x in rgba):
+            raise ValueError(f"Marker.rgba: expected 4 values in [0, 1], got {self.rgba!r}")
+        object.__setattr__(self, "rgba", rgba)
         object.__setattr__(self, "position_m", pos)
 
 
-def task_markers(task: Any, *, path_m: ArrayLike | None = None) -> list[Marker]:
+def task_markers(task: Task, *, path_m: ArrayLike | None = None) -> list[Marker]:
     """Markers of a task (``task.Task``): relevant via-points (green), irrelevant candidates (grey), the
     proscribed sphere (translucent red) and, optionally, a path (T, 3) as small blue dots (e.g. the
     surgeon's cut at the tip). All in the arm base frame [m]."""

@@ -197,14 +197,45 @@ def test_shape_limits_bad_input():
         ShapeLimits(np.eye(3), 0.0, 1.0, offset=np.full((3, 3), np.nan))
 
 
-def test_time_smoothing_matches_scipy_and_keeps_ramps():
-    from scipy.ndimage import gaussian_filter1d
+def test_step_budget_gives_the_limits_their_share_first():
+    from stiffflop_mj.ik import _rest_budget
 
-    from stiffflop_mj.ik import _smooth_time
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(50, 9))
+    a *= 0.5 / np.linalg.norm(a, axis=1, keepdims=True)  # the limits' part, within the budget
+    b = rng.normal(size=(50, 9))
+    b *= rng.uniform(0.05, 2.0, (50, 1)) / np.linalg.norm(b, axis=1, keepdims=True)
+    f = _rest_budget(a, b, 1.0)
+    total = np.linalg.norm(a + f[:, None] * b, axis=-1)
+    clipped = f < 1.0
+    assert clipped.any() and (~clipped).any()
+    np.testing.assert_allclose(total[clipped], 1.0, atol=1e-9)  # exactly the budget where cut
+    assert np.all(total[~clipped] <= 1.0 + 1e-12) and np.all(f >= 0.0)
+    assert _rest_budget(np.zeros(3), np.zeros(3), 1.0) == 1.0
 
-    rng = np.random.default_rng(0)
-    q = np.cumsum(rng.normal(size=(60, 4)), axis=0)
-    np.testing.assert_allclose(_smooth_time(q, 2.5), gaussian_filter1d(q, 2.5, axis=0, mode="nearest"), atol=1e-12)
-    ramp = np.linspace(0.0, 1.0, 50)[:, None] * np.ones((1, 3))
-    np.testing.assert_allclose(_smooth_time(ramp, 3.0)[15:-15], ramp[15:-15], atol=1e-12)
-    np.testing.assert_array_equal(_smooth_time(q, 0.0), q)
+
+def test_solve_within_limits_removes_the_jumps_of_switching_limits():
+    """A tip path that runs into the shape limits: the batched solve alone lands neighbouring samples on
+    distant solutions where the limits switch on; smoothing and re-solving keeps the tip exact, the
+    motion without such jumps and the limits (nearly) held."""
+    from stiffflop_mj.ik import solve_trajectory, solve_within_limits
+
+    arm = ContinuumArm()
+    lim = _box_limits(arm, 0.3)
+    T = 60
+    t = np.linspace(0.0, 1.0, T)
+    tip = np.stack([0.08 * np.sin(2 * np.pi * t), 0.08 * np.cos(2 * np.pi * t), 0.14 + 0 * t], -1)
+    ref = track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+    assert not lim.contains(arm, ref).all()  # the circle needs more bend than the box allows
+    raw = solve_trajectory(arm, ref, tip, iters=6, repair_tol_m=None, limits=lim).q
+    smooth = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0)
+    jump = lambda q: np.linalg.norm(np.diff(q, axis=0), axis=1).max()  # noqa: E731
+    assert jump(raw) > 3 * jump(ref)  # limits switching on between samples make the raw solve jump
+    assert jump(smooth) < 0.5 * jump(raw)
+    assert np.linalg.norm(arm.forward(smooth)[0] - tip, axis=1).max() < 1e-4
+    # the last, unlimited tip correction may leave a link slightly outside (0.1 of the box's units)
+    assert lim.contains(arm, smooth, tol=0.1).all()
+    np.testing.assert_array_equal(solve_within_limits(arm, ref, tip, lambda q: None), solve_trajectory(
+        arm, ref, tip, iters=6, repair_tol_m=None).q)  # no limits: the plain batched solve
+    with pytest.raises(ValueError, match="rounds"):
+        solve_within_limits(arm, ref, tip, lambda q: lim, rounds=0)

@@ -273,3 +273,18 @@ def test_single_link_functions_bad_input():
         link_tip(-1.0, 0.0, 0.1)
     with pytest.raises(ValueError, match="eta"):
         euler_to_matrix([0.0, np.inf, 0.0])
+
+
+def test_link_shape_is_the_bend_vector_and_the_elongation():
+    from stiffflop_mj.kinematics import link_shape
+
+    rng = np.random.default_rng(11)
+    rho, alpha, beta = rng.uniform(0.02, 0.3, 20), rng.uniform(-np.pi, np.pi, 20), rng.uniform(0.0, 3.0, 20)
+    Q = link_tip(rho, alpha, beta)
+    s = link_shape(Q, 0.05)
+    np.testing.assert_allclose(s[:, 0], -beta * np.sin(alpha), atol=1e-12)
+    np.testing.assert_allclose(s[:, 1], beta * np.cos(alpha), atol=1e-12)
+    np.testing.assert_allclose(s[:, 2], rho * beta - 0.05, atol=1e-12)  # arc length minus L0
+    np.testing.assert_allclose(link_shape([0.0, 0.0, 0.07], 0.05), [0.0, 0.0, 0.02], atol=1e-15)
+    with pytest.raises(ValueError, match="zero length"):
+        link_shape(np.zeros(3), 0.05)

@@ -252,5 +252,9 @@ def test_markers_show_where_the_task_puts_them(scene: tuple[mujoco.MjModel, mujo
     assert len(ms) == 2 + 1 + 1 + 40  # via-points, irrelevant, sphere, path dots
     with pytest.raises(ValueError, match="radius"):
         Marker((0.0, 0.0, 0.0), -1.0)
+    with pytest.raises(ValueError, match="rgba"):
+        Marker((0.0, 0.0, 0.0), 0.01, (0.0, 2.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="position"):
+        Marker((0.0, np.nan, 0.0), 0.01)
     with pytest.raises(ValueError, match="marker_frame"):
         next(iter_frames(model, [data], markers=ms, marker_frame="nowhere"))

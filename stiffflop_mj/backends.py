@@ -79,6 +79,11 @@ class KinematicBackend:
 class PhysicsBackend:
     """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (control.execute).
 
+    ``scene`` (a ``scene.SceneParams``, e.g. from ``scene.scene_for_task``): the arm runs in the surgical
+    scene instead of alone: through the trocar (its base held at the cannula's inner mouth) among the
+    soft organs, the pulsating one driven. After each
+    ``execute``, ``last_contact_n`` holds the largest arm-organ contact force [N] per organ and
+    ``last_trocar_error_m`` the largest distance [m] of the arm's base from its place on the trocar axis.
     ``limits``: the chambers' pressure range with headroom ``pressure_margin`` for the feedback;
     ``gravity_aware_clip``: the commanded q(t) is projected onto it under the motion's own loads
     (gravity, inertia, damping) rather than the springs alone; ``smoothing_s``: plans for this arm are
@@ -95,10 +100,21 @@ class PhysicsBackend:
     pressure_margin: float = 0.1
     gravity_aware_clip: bool = True
     smoothing_s: float = 0.15
+    scene: Any = None
     name: str = "physics"
+    last_contact_n: dict[str, float] = field(default_factory=dict, init=False)
+    last_trocar_error_m: float = field(default=0.0, init=False)
     _sim: Any = field(default=None, init=False, repr=False)
     _params: Any = field(default=None, init=False, repr=False)
     _controller: Any = field(default=None, init=False, repr=False)
+    _recorder: Any = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.scene is not None:
+            from stiffflop_mj.scene import SceneParams
+
+            if not isinstance(self.scene, SceneParams):
+                raise ValueError(f"scene: expected a SceneParams or None, got {type(self.scene).__name__}")
 
     def _ensure(self) -> None:
         if self._sim is None:
@@ -116,7 +132,10 @@ class PhysicsBackend:
                 gravity=self.gravity,
             )
             self._params = params
-            self._sim = Simulation(params=params)
+            if self.scene is None:
+                self._sim = Simulation(params=params)
+            else:
+                self._sim, self._recorder = _scene_simulation(params, self.scene)
             self._controller = ShapeController(self._sim)
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
@@ -140,13 +159,80 @@ class PhysicsBackend:
             q = clip_to_actuation(self._params, q, load_offset=motion_loads(self._controller, q, self.duration_s))
         else:
             q = clip_to_actuation(self._params, q)
-        return execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
+        if self._recorder is not None:
+            self._recorder.clear()
+        body = execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
+        if self._recorder is not None:
+            self.last_contact_n = dict(self._recorder.max_force_n)
+            self.last_trocar_error_m = self._recorder.max_trocar_error_m
+        return body
 
 
-def make_backend(name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10) -> Backend:
-    """Backend by name ('physics' or 'kinematic')."""
+class _SceneRecorder:
+    """Simulation hook: the largest arm-organ contact force [N] per organ, and the largest distance [m] of
+    the arm's base from its place on the trocar axis, over the steps since ``clear``."""
+
+    def __init__(self, sim: Any, port_m: Array, axis: Array, depth_m: float) -> None:
+        self.sim = sim
+        self.home_m = port_m + depth_m * axis
+        self.max_force_n: dict[str, float] = {}
+        self.max_trocar_error_m = 0.0
+
+    def clear(self) -> None:
+        self.max_force_n = {name: 0.0 for name in self.sim.organ_names()}
+        self.max_trocar_error_m = 0.0
+
+    def __call__(self, model: Any, data: Any) -> None:  # noqa: ARG002 - the hook signature
+        sim = self.sim
+        if data.ncon:
+            forces = sim.contact_forces()
+            for name in self.max_force_n:
+                self.max_force_n[name] = max(self.max_force_n[name], forces[name])
+        err = float(np.linalg.norm(sim._base_frame()[0] - self.home_m))
+        self.max_trocar_error_m = max(self.max_trocar_error_m, err)
+
+
+def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:
+    """The arm in the surgical scene, its base held at the cannula's inner mouth (half the trocar length
+    beyond the port centre: the soft segments start inside the cavity), with the scene's pulsating organ,
+    and a recorder of organ contacts and of the base's trocar error."""
+    import dataclasses
+
+    import mujoco
+
+    from stiffflop_mj.scene import PulsatingOrgan, load_scene_model
+    from stiffflop_mj.sim import Simulation
+
+    depth = 0.5 * scene.trocar_length_m
+    scene = dataclasses.replace(scene, base_standoff_m=0.0)  # insertion 0: the base at the port centre
+    model = load_scene_model(params, scene)
+    lo, hi = params.insertion_range_m
+    if not lo <= depth <= hi:
+        raise ValueError(f"scene: the base depth {depth} m is outside the insertion range [{lo}, {hi}] m")
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home")
+    joint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "insertion")
+    act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "insertion")
+    model.key_qpos[key, model.jnt_qposadr[joint]] = depth  # start inserted: no insertion transient
+    model.key_ctrl[key, act] = depth
+    hooks: list[Any] = []
+    if scene.pulsating is not None:
+        hooks.append(PulsatingOrgan(model, scene.pulsating, seed=0))
+    sim = Simulation(model, params=params, hooks=hooks)
+    recorder = _SceneRecorder(sim, scene.port_center_m, scene.port_axis, depth)
+    sim.hooks = (*sim.hooks, recorder)
+    recorder.clear()
+    return sim, recorder
+
+
+def make_backend(
+    name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10, scene: Any = None
+) -> Backend:
+    """Backend by name ('physics' or 'kinematic'); ``scene`` (a ``SceneParams``) puts the physics arm in
+    the surgical scene."""
     if name == "kinematic":
+        if scene is not None:
+            raise ValueError("scene: only the physics backend simulates the surgical scene")
         return KinematicBackend(arm, n_per_link=n_per_link)
     if name == "physics":
-        return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link)
+        return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene)
     raise ValueError(f"backend: unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")

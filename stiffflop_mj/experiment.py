@@ -121,6 +121,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (one line per run)")
+    parser.add_argument("--no-scene", action="store_true",
+                        help="midpoint, physics backend: the arm alone, without the trocar and the organs")
 
 
 def add_list_arguments(parser: argparse.ArgumentParser) -> None:  # noqa: ARG001 - no options
@@ -162,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
         point=spec.point,
         video=not args.no_video,
         progress=not args.no_progress,
+        scene=spec.point == "midpoint" and not args.no_scene,
     )
     summary = execute_experiment(settings, out, resume=args.resume, overwrite=args.overwrite)
     print(one_line_summary(summary))
@@ -186,6 +189,18 @@ class ExperimentSettings:
     point: str = "tip"
     video: bool = True
     progress: bool = True
+    scene: bool = False
+
+    def scene_params(self, task: Task) -> Any:
+        """The surgical scene laid out around the task (physics mid-point experiment), or None."""
+        if not self.scene or self.backend != "physics":
+            return None
+        from stiffflop_mj.arm_model import ArmParams
+        from stiffflop_mj.collaborative import cut_path
+        from stiffflop_mj.scene import scene_for_task
+
+        points = np.vstack([cut_path(task), task.via_points_m]) if task.cut_m is not None else task.via_points_m
+        return scene_for_task(points, arm_radius_m=0.5 * ArmParams().diameter_m)
 
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
@@ -223,6 +238,7 @@ def _config_dict(settings: ExperimentSettings, tasks: dict[str, Task]) -> dict[s
         "n_links": settings.n_links,
         "rest_length_m": settings.rest_length_m,
         "point": settings.point,
+        "scene": settings.scene and settings.backend == "physics",
         "task_paths": list(settings.task_paths),
         "tasks": {k: t.to_dict() for k, t in tasks.items()},
         "demo_path": settings.demo_path,
@@ -232,7 +248,7 @@ def _config_dict(settings: ExperimentSettings, tasks: dict[str, Task]) -> dict[s
 
 
 _RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
-               "tasks", "demo_path", "refinement")  # fmt: skip
+               "scene", "tasks", "demo_path", "refinement")  # fmt: skip
 
 
 def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: bool) -> None:
@@ -328,6 +344,7 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
             prep = prepared
         jobs = [
             RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend=settings.backend,
+                   scene=settings.scene_params(task),
                    run_dir=str(sub_out / "runs" / f"run_{i:03d}"),
                    tip_m=None if collab is None else collab[0], q_ref=None if collab is None else collab[1])
             for i, sd in enumerate(seeds)
@@ -416,6 +433,7 @@ class RunJob:
     run_dir: str
     tip_m: np.ndarray | None = None  # mid-point control: the surgeon's tip command (T, 3)
     q_ref: np.ndarray | None = None  # and the reference solution the nullspace solve starts from
+    scene: Any = None  # SceneParams: the physics arm runs in the surgical scene
     key: int = 0  # identifies the run among those of one call to execute_runs (progress, results)
 
 
@@ -439,16 +457,16 @@ def _worker_init(queue: Any, parent_pid: int | None = None) -> None:
         threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
 
 
-def _shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int) -> Backend:
-    """One backend per kind and arm in a process (the physics one holds a compiled model)."""
-    key = (name, arm.n_links, arm.rest_length_m, duration_s, n_per_link)
+def _shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int, scene: Any = None) -> Backend:
+    """One backend per kind, arm and scene in a process (the physics one holds a compiled model)."""
+    key = (name, arm.n_links, arm.rest_length_m, duration_s, n_per_link, scene)
     if key not in _BACKENDS:
-        _BACKENDS[key] = make_backend(name, arm, duration_s=duration_s, n_per_link=n_per_link)
+        _BACKENDS[key] = make_backend(name, arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene)
     return _BACKENDS[key]
 
 
 def _backend_for(job: RunJob) -> Backend:
-    inner = _shared_backend(job.backend, job.prepared.arm, job.task.duration_s, job.config.n_per_link)
+    inner = _shared_backend(job.backend, job.prepared.arm, job.task.duration_s, job.config.n_per_link, job.scene)
     if job.tip_m is None or job.q_ref is None or job.config.point_s is None:
         return inner
     from stiffflop_mj.collaborative import CollaborativeBackend
@@ -548,9 +566,24 @@ def run_job(job: RunJob) -> dict[str, Any]:
     except SimulationDiverged as err:
         return {"key": job.key, "status": "failed", "error": str(err)}
     timing = np.array([backend.seconds, time.perf_counter() - t_run])
-    arrays = {**result_arrays(res), "time_s": timing}
+    arrays = {**result_arrays(res), **_scene_arrays(backend), "time_s": timing}
     _save_npz(result_path, **arrays)
     return {"key": job.key, "status": "done", "time_s": timing.tolist(), "arrays": arrays}
+
+
+def _scene_arrays(backend: Any) -> dict[str, Any]:
+    """The scene's measurements of the last executed motion (the final policy's), if any: the largest
+    arm-organ contact force per organ [N] (organ names sorted) and the base's trocar error [m]."""
+    while hasattr(backend, "inner"):
+        backend = backend.inner
+    if getattr(backend, "scene", None) is None or not backend.last_contact_n:
+        return {}
+    names = sorted(backend.last_contact_n)
+    return {
+        "final_contact_organs": np.array(names),
+        "final_contact_n": np.array([backend.last_contact_n[k] for k in names]),
+        "final_trocar_error_m": np.array(backend.last_trocar_error_m),
+    }
 
 
 def result_arrays(res: RunResult) -> dict[str, Any]:
@@ -795,11 +828,16 @@ def collaborative_figures(results: dict[int, dict[str, np.ndarray]], tip_m: np.n
     if not results:
         return {"tip_tracking_error_m": {"mean": None, "max": None}, "trocar_error_m_max": None}
     tip_err = np.stack([np.linalg.norm(r["final_body"][:, -1, :] - tip_m, axis=-1) for r in results.values()])
-    trocar = max(float(np.linalg.norm(r["final_body"][:, 0, :], axis=-1).max()) for r in results.values())
-    return {
-        "tip_tracking_error_m": {"mean": float(tip_err.mean()), "max": float(tip_err.max())},
-        "trocar_error_m_max": trocar,
-    }
+    out: dict[str, Any] = {"tip_tracking_error_m": {"mean": float(tip_err.mean()), "max": float(tip_err.max())}}
+    if all("final_trocar_error_m" in r for r in results.values()):  # measured in the scene
+        out["trocar_error_m_max"] = max(float(r["final_trocar_error_m"]) for r in results.values())
+        names = [str(k) for k in next(iter(results.values()))["final_contact_organs"]]
+        forces = np.stack([r["final_contact_n"] for r in results.values()])
+        out["organ_contact_n_max"] = {k: float(v) for k, v in zip(names, forces.max(axis=0), strict=True)}
+    else:  # the arm alone: the backbone's base point, the base frame's origin
+        out["trocar_error_m_max"] = max(float(np.linalg.norm(r["final_body"][:, 0, :], axis=-1).max())
+                                        for r in results.values())  # fmt: skip
+    return out
 
 
 def one_line_summary(summary: dict[str, Any]) -> str:
@@ -819,7 +857,21 @@ def one_line_summary(summary: dict[str, Any]) -> str:
         f"return {d['return']:.2f} -> {ret:.2f}, via distance [{demo_via}] -> [{via}] mm, "
         f"violations {f['violation_steps_mean']}, success {f['success_rate']:.2f}, "
         f"{len(summary['failed_runs'])} failed, {summary['wall_time_s']:.0f}s"
+        + _collaborative_line(summary)
     )
+
+
+def _collaborative_line(summary: dict[str, Any]) -> str:
+    tip = summary.get("tip_tracking_error_m")
+    if not tip or tip["max"] is None:
+        return ""
+    line = f"; tip tracking mean {tip['mean'] * 1e3:.2f} / max {tip['max'] * 1e3:.2f} mm"
+    if summary.get("trocar_error_m_max") is not None:
+        line += f", trocar {summary['trocar_error_m_max'] * 1e3:.2f} mm"
+    if summary.get("organ_contact_n_max"):
+        line += ", organ contact max " + ", ".join(
+            f"{k.removeprefix('organ_')} {v:.2f} N" for k, v in summary["organ_contact_n_max"].items())
+    return line
 
 
 def write_outputs(

@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
+import dataclasses
 import math
 import re
 import warnings
@@ -62,6 +63,7 @@ __all__ = [
     "default_scene_path",
     "load_scene_model",
     "organ_names",
+    "scene_for_task",
     "scene_xml",
     "write_scene_xml",
 ]
@@ -308,6 +310,44 @@ class SceneParams:
 def organ_names(scene_params: SceneParams) -> tuple[str, ...]:
     """Body/flex names of the organs, e.g. ``('organ_liver', 'organ_balloon')``."""
     return tuple(f"organ_{o.name}" for o in scene_params.organs)
+
+
+def scene_for_task(
+    points_base_m: object,
+    *,
+    arm_radius_m: float,
+    under: str = "liver",
+    clearance_m: float = 0.01,
+    scene: SceneParams | None = None,
+) -> SceneParams:
+    """The scene laid out around a task given in the arm base frame, for an arm whose base sits at the
+    cannula's inner mouth (half the trocar length below the port centre; ``base_standoff_m`` 0, so
+    that is the insertion depth): a vertical trocar (the arm hangs along gravity, as the arm alone does),
+    the organ ``under`` centred below the deepest of ``points_base_m`` (N, 3) [m] (backbone points,
+    e.g. the surgeon's cut) with a gap of ``clearance_m`` between its collision surface and that of an
+    arm of radius ``arm_radius_m`` there, and the cavity as tall as that needs. The other organs keep
+    their places. Raises ValueError if the port falls outside the cavity."""
+    sp = SceneParams() if scene is None else scene
+    pts = np.asarray(points_base_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
+        raise ValueError(f"points_base_m: expected finite points (N >= 1, 3), got shape {pts.shape}")
+    for name, value in (("clearance_m", clearance_m), ("arm_radius_m", arm_radius_m)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+            raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+    depth = 0.5 * sp.trocar_length_m
+    organ = sp.organ(under)
+    deep = pts[int(np.argmax(pts[:, 2]))]
+    if deep[2] <= 0.0:
+        raise ValueError("points_base_m: no point lies beyond the base (z > 0) to place the organ under")
+    # the base frame of a vertical port: x along world x, y along -y, z down (_quat_z_to((0, 0, -1)))
+    port_xy = (organ.center_xy_m[0] - deep[0], organ.center_xy_m[1] + deep[1])
+    top = _organ_center_z(organ, sp) + organ.radii_m[2] + organ.vertex_radius_m  # the collision surface
+    height = top + clearance_m + arm_radius_m + deep[2] + depth
+    half = 0.5 * np.asarray(sp.cavity_size_m)
+    if np.any(np.abs(port_xy) >= half):
+        raise ValueError(f"scene_for_task: the port {port_xy} falls outside the cavity (half sizes {tuple(half)})")
+    return dataclasses.replace(sp, port_xy_m=port_xy, port_tilt_rad=0.0, cavity_height_m=float(height),
+                               base_standoff_m=0.0)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------------
@@ -601,6 +641,11 @@ def _add_trocar(spec: mujoco.MjSpec, info: _ArmInfo, sp: SceneParams) -> None:
     )
 
 
+def _organ_center_z(organ: OrganParams, sp: SceneParams) -> float:
+    """Height of an organ's centre at rest [m]: its lowest vertex sphere just above its plate."""
+    return sp.plate_thickness_m + organ.radii_m[2] + organ.vertex_radius_m + 1e-4
+
+
 def _add_organ(spec: mujoco.MjSpec, organ: OrganParams, sp: SceneParams, index: int) -> int:
     """Sensor plate + soft organ (the ``index``-th, which sets its plate's collision bit); returns its dofs."""
     x, y = organ.center_xy_m
@@ -623,8 +668,7 @@ def _add_organ(spec: mujoco.MjSpec, organ: OrganParams, sp: SceneParams, index: 
     spec.add_sensor(name=f"plate_{organ.name}", type=mujoco.mjtSensor.mjSENS_TOUCH,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"plate_{organ.name}")
 
-    z = t + rz + organ.vertex_radius_m + 1e-4
-    body = spec.worldbody.add_body(name=f"organ_{organ.name}", pos=[x, y, z])
+    body = spec.worldbody.add_body(name=f"organ_{organ.name}", pos=[x, y, _organ_center_z(organ, sp)])
     spacing = [2.0 * r / (c - 1) for r, c in zip(organ.radii_m, organ.count, strict=True)]
     flex = body.make_flex(
         f"organ_{organ.name}", type="ellipsoid", dim=3, dof="trilinear", count=list(organ.count),

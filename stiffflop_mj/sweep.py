@@ -97,6 +97,7 @@ def sweep_cells(
             point=spec.point,
             video=False,
             progress=progress,
+            scene=spec.point == "midpoint",
         )
         cells.append((f"K{k}_{path.stem}_s{seed}", settings))
     return cells

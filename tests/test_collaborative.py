@@ -66,3 +66,53 @@ def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():
     assert np.linalg.norm(y_clip - tip, axis=1).max() > 0.01  # clipping it afterwards would spoil the cut
     body = backend.execute(mid)
     assert np.linalg.norm(body[:, -1] - tip, axis=1).max() < 0.01 * arm.length_m
+
+
+def test_scene_backend_measures_organ_contact_and_the_trocar():
+    """In the scene laid out for the cut (the liver below its deepest point), the mid-point motion touches
+    no organ and the tip follows the cut as on the arm alone; a scene laid out for a shallower cut puts
+    the liver in the arm's way: the arm presses on it and the tip is pushed off the cut. The base stays
+    on the trocar axis within a millimetre (the insertion servo's compliance)."""
+    from stiffflop_mj.arm_model import ArmParams
+    from stiffflop_mj.backends import PhysicsBackend
+    from stiffflop_mj.scene import scene_for_task
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=2).demonstration
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5))
+    radius = 0.5 * ArmParams().diameter_m
+    mid = prep.policy0.predict(prep.t_norm) * arm.rest_length_m
+    alone = PhysicsBackend(arm, duration_s=task.duration_s)
+    q = CollaborativeBackend(alone, tip, q_ref, 1.5, task.duration_s).plan(mid)
+    body_alone = alone.execute(q)
+    clear = PhysicsBackend(arm, duration_s=task.duration_s, scene=scene_for_task(tip, arm_radius_m=radius))
+    body = clear.execute(q)
+    assert set(clear.last_contact_n) == {"organ_liver", "organ_balloon"}
+    assert max(clear.last_contact_n.values()) == 0.0
+    assert np.abs(body - body_alone).max() < 1e-3
+    assert np.linalg.norm(body[:, -1] - tip, axis=1).max() < 0.01 * arm.length_m
+    assert 0.0 < clear.last_trocar_error_m < 1e-3
+    shallow = PhysicsBackend(arm, duration_s=task.duration_s,
+                             scene=scene_for_task(tip - [0.0, 0.0, 0.03], arm_radius_m=radius))  # fmt: skip
+    body = shallow.execute(q)
+    assert shallow.last_contact_n["organ_liver"] > 0.5
+    assert np.linalg.norm(body[:, -1] - tip, axis=1).max() > 0.01 * arm.length_m
+
+
+def test_midpoint_physics_experiment_reports_the_scene(tmp_path):
+    """The physics mid-point experiment runs in the scene: its summary has the measured trocar error and
+    the largest arm-organ contact force per organ; the arm alone (scene off) reports neither contact."""
+    from stiffflop_mj import experiment as ex
+
+    settings = ex.ExperimentSettings("midpoint", "physics", runs=1, iterations=1, seed=0, workers=1,
+                                     task_paths=(str(default_task_path("midpoint")),), point="midpoint",
+                                     video=False, progress=False, scene=True)  # fmt: skip
+    summary = ex.execute_experiment(settings, tmp_path / "scene")
+    assert set(summary["organ_contact_n_max"]) == {"organ_liver", "organ_balloon"}
+    assert 0.0 < summary["trocar_error_m_max"] < 2e-3
+    assert "organ contact max" in ex.one_line_summary(summary)
+    config = (tmp_path / "scene" / "config.json").read_text()
+    assert '"scene": true' in config
+    alone = ex.execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
+    assert "organ_contact_n_max" not in alone and alone["trocar_error_m_max"] == 0.0

@@ -491,3 +491,36 @@ def test_scene_solver_options(scene_model: mujoco.MjModel) -> None:
         SceneParams(solver_tolerance=0.0)
     with pytest.raises(ValueError, match="arm_capsule_length_m"):
         SceneParams(arm_capsule_length_m=-0.01)
+
+
+def test_scene_for_task_puts_the_organ_below_the_deepest_point() -> None:
+    """A vertical port with the base at the cannula's inner mouth; the liver under the deepest task point,
+    its collision surface ``clearance`` below the arm's there; bad input is refused."""
+    from stiffflop_mj.scene import scene_for_task
+    from stiffflop_mj.sim import Simulation
+
+    params = ArmParams(base="insertion")
+    radius = 0.5 * params.diameter_m
+    points = np.array([[0.0, 0.0, 0.10], [0.03, 0.02, 0.16], [0.01, 0.05, 0.12]])
+    sp = scene_for_task(points, arm_radius_m=radius, clearance_m=0.01)
+    model = load_scene_model(params, sp)
+    sim = Simulation(model, params=params)
+    depth = 0.5 * sp.trocar_length_m
+    sim.data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "insertion")]] = depth
+    mujoco.mj_forward(model, sim.data)
+    base, R = sim._base_frame()
+    np.testing.assert_allclose(base, sp.port_center_m + depth * np.array([0.0, 0.0, -1.0]), atol=1e-9)
+    np.testing.assert_allclose(R[:, 2], [0.0, 0.0, -1.0], atol=1e-9)  # the arm hangs along gravity
+    deep = base + R @ points[1]
+    liver = sp.organ("liver")
+    np.testing.assert_allclose(deep[:2], liver.center_xy_m, atol=1e-9)
+    flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, "organ_liver")
+    adr, num = model.flex_vertadr[flex], model.flex_vertnum[flex]
+    top = sim.data.flexvert_xpos[adr : adr + num, 2].max() + liver.vertex_radius_m
+    assert (deep[2] - radius) - top == pytest.approx(0.01, abs=1e-6)
+    with pytest.raises(ValueError, match="points_base_m"):
+        scene_for_task(np.zeros((2, 2)), arm_radius_m=radius)
+    with pytest.raises(ValueError, match="arm_radius_m"):
+        scene_for_task(points, arm_radius_m=-1.0)
+    with pytest.raises(ValueError, match="outside the cavity"):
+        scene_for_task(points + [0.5, 0.0, 0.0], arm_radius_m=radius)

@@ -328,7 +328,10 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     arm = settings.arm()
     rconf = settings.refinement()
     # what is learned from the demonstration: on the demonstration's task, shared by every variant
-    prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed) if settings.point == "tip" else None
+    prepared = None
+    if settings.point == "tip":  # retargeted within what this backend's arm can hold
+        backend = _shared_backend(settings.backend, arm, demo_task.duration_s, rconf.n_per_link)
+        prepared = prepare(arm, demo_task, demo, rconf, seed=settings.seed, backend=backend)
     seeds = run_seeds(settings.seed, settings.runs)
     subs = []
     for name, task in tasks.items():

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from stiffflop_mj.backends import Backend
 from stiffflop_mj.demonstration import Demonstration
 from stiffflop_mj.gmm import GMM, select_n_components
-from stiffflop_mj.ik import TipTask, solve_position, track
+from stiffflop_mj.ik import TipTask, solve_position, solve_within_limits, track
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
 from stiffflop_mj.policy import GMMPolicy
@@ -180,8 +180,15 @@ def prepare(
     config: RefinementConfig,
     *,
     seed: int = 0,
+    backend: Backend | None = None,
 ) -> Prepared:
-    """Learn the mask and the initial policy from one demonstration (deterministic given seed)."""
+    """Learn the mask and the initial policy from one demonstration (deterministic given seed).
+
+    With a ``backend`` that cannot hold every shape within the kinematic limits (``backend.limits``: the
+    physics arm's chambers under the motion's loads), the retargeted q(t) is re-solved for the tip path
+    within them (``ik.solve_within_limits``, smoothed over ``backend.smoothing_s``): the initial policy
+    then asks the arm for shapes it can hold, and its measured tip follows the demonstration wherever
+    the arm can hold the shapes that reach it (not, e.g., near the rest shape under gravity)."""
     times = task.times_s
     path = demo_path(arm, task, demo)
     rng = np.random.default_rng(seed)
@@ -190,6 +197,10 @@ def prepare(
     t_norm = times / task.duration_s
     # 2. retarget and the initial policy
     q, err = retarget(arm, path)
+    if backend is not None and backend.limits(None) is not None:
+        sigma = backend.smoothing_s / (task.duration_s / (len(times) - 1))
+        q = solve_within_limits(arm, q, path, backend.limits, smoothing_samples=sigma)
+        err = np.linalg.norm(arm.forward(q)[0] - path, axis=-1)
     policy0 = fit_policy(t_norm, q / arm.rest_length_m, config, rng)
     return Prepared(
         arm=arm,

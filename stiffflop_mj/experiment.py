@@ -937,10 +937,14 @@ def write_outputs(
 def write_video(settings: ExperimentSettings, task: Task, q: np.ndarray, path: Path,
                 tip_command: np.ndarray | None = None) -> None:
     """The video of a motion with the task drawn in: via-points, irrelevant candidates, the sphere and
-    (mid-point experiment) the surgeon's cut path at the tip."""
+    (mid-point experiment) the surgeon's cut path at the tip; in the scene the experiment ran in (its
+    organs, the base at the cannula's inner mouth), else in the empty cavity."""
     from stiffflop_mj.arm_model import ArmParams
     from stiffflop_mj.render import render_trajectory, task_markers
 
     params = ArmParams(n_segments=settings.n_links, rest_length_m=settings.rest_length_m)
+    scene = settings.scene_params(task)
+    insertion = None if scene is None else 0.5 * scene.trocar_length_m
     render_trajectory(q, params, path, fps=25, duration_s=task.duration_s, camera="overview", width=480,
-                      height=360, markers=task_markers(task, path_m=tip_command))  # fmt: skip
+                      height=360, markers=task_markers(task, path_m=tip_command), scene_params=scene,
+                      insertion_m=insertion)  # fmt: skip

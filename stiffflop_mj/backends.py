@@ -81,9 +81,9 @@ class PhysicsBackend:
 
     ``scene`` (a ``scene.SceneParams``, e.g. from ``scene.scene_for_task``): the arm runs in the surgical
     scene instead of alone: through the trocar (its base held at the cannula's inner mouth) among the
-    soft organs, the pulsating one driven. After each
-    ``execute``, ``last_contact_n`` holds the largest arm-organ contact force [N] per organ and
-    ``last_trocar_error_m`` the largest distance [m] of the arm's base from its place on the trocar axis.
+    soft organs, the pulsating one driven. After each ``execute``, ``last_contact_n`` holds the largest
+    arm-organ contact force [N] per organ and ``last_trocar_error_m`` the largest distance [m] of the
+    arm's base from its place on the trocar axis.
     ``limits``: the chambers' pressure range with headroom ``pressure_margin`` for the feedback;
     ``gravity_aware_clip``: the commanded q(t) is projected onto it under the motion's own loads
     (gravity, inertia, damping) rather than the springs alone; ``smoothing_s``: plans for this arm are

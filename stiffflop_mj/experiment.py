@@ -345,9 +345,9 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
             collab = (tip, q_ref)
         else:
             prep = prepared
+        scene = settings.scene_params(task)
         jobs = [
-            RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend=settings.backend,
-                   scene=settings.scene_params(task),
+            RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend=settings.backend, scene=scene,
                    run_dir=str(sub_out / "runs" / f"run_{i:03d}"),
                    tip_m=None if collab is None else collab[0], q_ref=None if collab is None else collab[1])
             for i, sd in enumerate(seeds)

@@ -19,6 +19,7 @@ Body points are sampled ``n_per_link`` per segment, base first, in the arm base 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -184,12 +185,14 @@ class _SceneRecorder:
 
     def __call__(self, model: Any, data: Any) -> None:  # noqa: ARG002 - the hook signature
         sim = self.sim
-        if data.ncon:
+        # runs before every physics step: read the contacts only when the arm touches something
+        if data.ncon and sim._is_arm_geom[data.contact.geom[: data.ncon]].any():
             forces = sim.contact_forces()
             for name in self.max_force_n:
                 self.max_force_n[name] = max(self.max_force_n[name], forces[name])
-        err = float(np.linalg.norm(sim._base_frame()[0] - self.home_m))
-        self.max_trocar_error_m = max(self.max_trocar_error_m, err)
+        err = math.dist(data.site_xpos[sim._site_base], self.home_m)
+        if err > self.max_trocar_error_m:
+            self.max_trocar_error_m = err
 
 
 def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:

@@ -332,7 +332,11 @@ def scene_for_task(
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
         raise ValueError(f"points_base_m: expected finite points (N >= 1, 3), got shape {pts.shape}")
     for name, value in (("clearance_m", clearance_m), ("arm_radius_m", arm_radius_m)):
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+        try:
+            ok = math.isfinite(float(value)) and float(value) > 0.0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
             raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
     depth = 0.5 * sp.trocar_length_m
     organ = sp.organ(under)

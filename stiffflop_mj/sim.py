@@ -224,6 +224,9 @@ class Simulation:
         self._spring0 = m.qpos_spring.copy()
         self._jammed = np.zeros(K, dtype=bool)
         self._arm_geoms = set(np.flatnonzero(np.isin(m.geom_bodyid, self._disk.ravel())).tolist())
+        # is_arm_geom[g] for a contact's geom ids; the extra last entry is for g = -1 (a flex side)
+        self._is_arm_geom = np.zeros(m.ngeom + 1, dtype=bool)
+        self._is_arm_geom[sorted(self._arm_geoms)] = True
         # organs (flexes or bodies named organ_*) and plate sensors, from the scene
         self._organ_flex: dict[int, str] = {}
         for f in range(m.nflex):
@@ -506,23 +509,21 @@ class Simulation:
         """
         m, d = self.model, self.data
         out = {name: 0.0 for name in self.organ_names()}
-        if out:
+        if out and d.ncon:
+            # only contacts with an arm geom can count (vectorized filter: this runs every step in hooks)
+            touching = np.flatnonzero(self._is_arm_geom[d.contact.geom[: d.ncon]].any(axis=1))
             wrench = np.zeros(6)
-            for c in range(d.ncon):
+            for c in touching:
                 con = d.contact[c]
                 organ = None
-                arm_side = False
                 for side in (0, 1):
                     g, fl = int(con.geom[side]), int(con.flex[side])
                     if fl >= 0 and fl in self._organ_flex:
                         organ = self._organ_flex[fl]
-                    elif g >= 0:
-                        if g in self._arm_geoms:
-                            arm_side = True
-                        elif int(m.geom_bodyid[g]) in self._organ_body:
-                            organ = self._organ_body[int(m.geom_bodyid[g])]
-                if organ is not None and arm_side:
-                    mujoco.mj_contactForce(m, d, c, wrench)
+                    elif g >= 0 and g not in self._arm_geoms and int(m.geom_bodyid[g]) in self._organ_body:
+                        organ = self._organ_body[int(m.geom_bodyid[g])]
+                if organ is not None:
+                    mujoco.mj_contactForce(m, d, int(c), wrench)
                     out[organ] += abs(float(wrench[0]))
         for name, (adr, dim) in self._plates.items():
             values = d.sensordata[adr : adr + dim]

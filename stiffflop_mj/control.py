@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -167,8 +168,11 @@ class ShapeController:
         self.integral_gain_per_s = float(integral_gain_per_s)
         self._C = params.chamber_matrix()
         self._Cinv = np.linalg.inv(self._C)
+        self._CinvT = self._Cinv.T
+        self._CT = self._C.T
         self._S = _stiffness(params)
         self._rne: _ChainLoads | None = None
+        self._motion_cache: tuple[Any, tuple[Array, Array, Array]] | None = None
         if model is not None:
             if not isinstance(model, mujoco.MjModel):
                 raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
@@ -263,10 +267,10 @@ class ShapeController:
         ff = self.load(shape_target) if load is None else load
         if integrate:
             self._z += self.integral_gain_per_s * dt_s * (shape_target - sim.measured_shape())
-        raw = (ff + self._S * self._z) @ self._Cinv.T
-        p = np.clip(raw, 0.0, self.params.p_max_pa)
+        raw = (ff + self._S * self._z) @ self._CinvT
+        p = np.minimum(np.maximum(raw, 0.0), self.params.p_max_pa)  # np.clip, without its overhead
         if (p != raw).any():  # back-calculation: keep the integral consistent with the applied pressures
-            self._z = (p @ self._C.T - ff) / self._S
+            self._z = (p @ self._CT - ff) / self._S
         sim._set_pressures_clipped(p)
         return p
 
@@ -342,25 +346,34 @@ class _ChainLoads:
         if self._hinge_qpos.shape[:2] != (params.n_segments, params.n_bodies):
             raise ValueError("model: its arm does not match params (n_segments, n_bodies)")
         self._out = np.zeros(model.nv)
+        # one gather per state vector: the arm's qpos/dof entries as [hinges (K, N, 2), slides (K, N - 1)]
+        # of s.ravel() / [N, N, N - 1] (K times); the other entries stay at qpos0 and zero velocity
+        K, N = params.n_segments, params.n_bodies
+        cols = np.arange(3 * K).reshape(K, 3)
+        self._gather = np.concatenate([np.broadcast_to(cols[:, None, :2], (K, N, 2)).ravel(),
+                                       np.broadcast_to(cols[:, 2:3], (K, N - 1)).ravel()])
+        self._div = np.tile([N, N, N - 1], K).astype(np.float64)
+        self._qpos_idx = np.concatenate([self._hinge_qpos.ravel(), self._slide_qpos.ravel()])
+        self._dof_idx = np.concatenate([self._hinge_dof.ravel(), self._slide_dof.ravel()])
+        self._n_hinge = K * N * 2
+        mujoco.mj_resetData(model, self.data)
 
     def __call__(self, s: Array, v: Array, a: Array) -> Array:
-        N = self.params.n_bodies
+        K, N = self.params.n_segments, self.params.n_bodies
         m, d = self.model, self.data
-        d.qpos[self._hinge_qpos] = s[:, None, :2] / N
-        d.qpos[self._slide_qpos] = s[:, 2:3] / (N - 1)
-        d.qvel[:] = 0.0
-        d.qvel[self._hinge_dof] = v[:, None, :2] / N
-        d.qvel[self._slide_dof] = v[:, 2:3] / (N - 1)
-        d.qacc[:] = 0.0
-        d.qacc[self._hinge_dof] = a[:, None, :2] / N
-        d.qacc[self._slide_dof] = a[:, 2:3] / (N - 1)
+        g, div = self._gather, self._div
+        d.qpos[self._qpos_idx] = (s.ravel() / div)[g]
+        d.qvel[self._dof_idx] = (v.ravel() / div)[g]
+        d.qacc[self._dof_idx] = (a.ravel() / div)[g]
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         mujoco.mj_rne(m, d, 1, self._out)
-        out = np.empty((s.shape[0], 3))
-        out[:, :2] = self._out[self._hinge_dof].mean(axis=1)
-        out[:, 2] = self._out[self._slide_dof].mean(axis=1)
+        f = self._out[self._dof_idx]
+        nh = self._n_hinge
+        out = np.empty((K, 3))
+        out[:, :2] = np.add.reduce(f[:nh].reshape(K, N, 2), axis=1) / N  # = mean, bit for bit
+        out[:, 2] = np.add.reduce(f[nh:].reshape(K, N - 1), axis=1) / (N - 1)
         return out
 
 
@@ -381,11 +394,18 @@ def fast_execute_params(**overrides: object) -> ArmParams:
 
 def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, Array, Array]:
     """Shapes, shape rates and the generalized loads (T, K, 3) of q(t) (T, 3K) sampled over duration_s."""
+    key = (q.shape, q.tobytes(), float(duration_s))
+    cached = ctrl._motion_cache
+    if cached is not None and cached[0] == key:  # PhysicsBackend asks twice when clipping changes nothing
+        return cached[1]
     shapes = shape_from_q(q, ctrl.params.rest_length_m)
     sample_dt = duration_s / (q.shape[0] - 1)
     rates = np.gradient(shapes, sample_dt, axis=0)
     accels = np.gradient(rates, sample_dt, axis=0)
     loads = np.stack([ctrl.load(shapes[j], rates[j], accels[j]) for j in range(q.shape[0])])
+    for a in (shapes, rates, loads):
+        a.flags.writeable = False
+    ctrl._motion_cache = (key, (shapes, rates, loads))
     return shapes, rates, loads
 
 
@@ -453,16 +473,28 @@ def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s
                            np.broadcast_to(rates[0][:, 2:3] / (N - 1), (K, N - 1)))
     out = np.empty((T, K * n_per_link + 1, 3))
     out[0] = sim.backbone(n_per_link)
+    # the control schedule: per control step its sample interval j, physics steps and the mid-interval
+    # weight w of the targets (linear in shape coordinates and loads), computed for all steps at once
+    sample_of, n_steps, h_of, w_of = [], [], [], []
     t_local = 0.0
     for j in range(1, T):
         t_end = j * sample_dt
         while t_local < t_end - 1e-9:
             steps = min(n, max(1, round((t_end - t_local) / sim.timestep)))
             h = steps * sim.timestep
-            w = min(1.0, (t_local + 0.5 * h - (j - 1) * sample_dt) / sample_dt)  # mid-interval target
-            target = shapes[j - 1] + w * (shapes[j] - shapes[j - 1])
-            ctrl.update(sim, target, h, load=loads[j - 1] + w * (loads[j] - loads[j - 1]))
-            sim.step(steps)
+            sample_of.append(j)
+            n_steps.append(steps)
+            h_of.append(h)
+            w_of.append(min(1.0, (t_local + 0.5 * h - (j - 1) * sample_dt) / sample_dt))
             t_local += h
-        out[j] = sim.backbone(n_per_link)
+    jj = np.asarray(sample_of)
+    w = np.asarray(w_of)[:, None, None]
+    targets = shapes[jj - 1] + w * (shapes[jj] - shapes[jj - 1])
+    step_loads = loads[jj - 1] + w * (loads[jj] - loads[jj - 1])
+    last = len(sample_of) - 1
+    for k, j in enumerate(sample_of):
+        ctrl.update(sim, targets[k], h_of[k], load=step_loads[k])
+        sim.step(n_steps[k])
+        if k == last or sample_of[k + 1] != j:
+            out[j] = sim.backbone(n_per_link)
     return out

@@ -1,0 +1,104 @@
+"""How many trials does the tip skill need? Success of the search mean against the number of trials.
+
+Run: .venv/bin/python experiments/convergence.py [--runs 20] [--trials 1000] [--backend kinematic]
+                                                 [--cmaes] [--workers 2]
+
+Runs the tip experiment's refinement (reward-weighted EM, the experiment's default settings) for
+``--trials`` trials per run and evaluates the search mean (the policy an experiment of that length would
+report) at checkpoints. Prints, per checkpoint, the success rate (within 2 % of the arm length of every
+via-point, no violation), the median over runs of the worse via-point distance and the mean return.
+``--cmaes`` adds the CMA-ES baseline (``cma`` extra) from the same initial distribution and budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from stiffflop_mj.backends import make_backend
+from stiffflop_mj.experiment import ExperimentSettings, load_demonstration, run_seeds
+from stiffflop_mj.rwem import RewardWeightedEM
+from stiffflop_mj.task import default_task_path, load_task
+from stiffflop_mj.transfer import Prepared, evaluate_policy, new_run_state, prepare, run_refinement
+
+CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
+_setup: dict[str, Any] = {}
+
+
+def _prepared(backend: str, trials: int) -> dict[str, Any]:
+    if not _setup:
+        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1)
+        task = load_task(default_task_path("tip"))
+        arm = settings.arm()
+        exe = make_backend(backend, arm, duration_s=task.duration_s)
+        config = settings.refinement()
+        prepared = prepare(arm, task, load_demonstration(settings, task), config, seed=0, backend=exe)
+        _setup.update(task=task, arm=arm, backend=exe, config=config, prepared=prepared)
+    return _setup
+
+
+def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
+    p: Prepared = c["prepared"]
+    ev, _, _ = evaluate_policy(p, c["task"], p.policy0.with_theta(theta), c["backend"], c["config"])
+    return ev.succeeded(c["arm"].length_m), float(ev.via_point_distance_m.max()), ev.ret
+
+
+def _run(job: tuple[str, str, int, int]) -> dict[int, tuple[bool, float, float]]:
+    method, backend, trials, seed = job
+    c = _prepared(backend, trials)
+    marks = {k for k in CHECKPOINTS if k <= trials} | {trials}
+    out: dict[int, tuple[bool, float, float]] = {}
+    if method == "rwem":
+        def on_iteration(state: Any) -> None:
+            done = state.iteration - 1  # trials after the initial policy
+            if done in marks:
+                out[done] = _score(c, RewardWeightedEM.from_state_dict(state.optimizer).mean)
+
+        run_refinement(c["prepared"], c["task"], c["config"], seed, c["backend"], on_iteration=on_iteration)
+        return out
+    from stiffflop_mj.cmaes import CMAES
+
+    p: Prepared = c["prepared"]
+    rwem = RewardWeightedEM.from_state_dict(new_run_state(p, c["config"], seed).optimizer)
+    opt = CMAES(rwem.mean, rwem.cov, rng=np.random.default_rng(seed))  # the same initial distribution
+    for k in range(1, trials + 1):
+        theta = opt.ask()
+        ev, _, _ = evaluate_policy(p, c["task"], p.policy0.with_theta(theta), c["backend"], c["config"])
+        opt.tell(theta, ev.ret)
+        if k in marks:
+            out[k] = _score(c, opt.mean)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--trials", type=int, default=1000)
+    parser.add_argument("--backend", choices=("kinematic", "physics"), default="kinematic")
+    parser.add_argument("--cmaes", action="store_true", help="also the CMA-ES baseline (needs the cma extra)")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    if args.runs < 1 or args.trials < 1 or args.workers < 1:
+        parser.error("--runs, --trials and --workers must be positive")
+    methods = ["rwem"] + (["cmaes"] if args.cmaes else [])
+    seeds = run_seeds(0, args.runs)
+    print(f"tip, {args.backend} backend, {args.runs} runs, search mean after n trials")
+    for method in methods:
+        t0 = time.perf_counter()
+        with ProcessPoolExecutor(args.workers) as pool:
+            results = list(pool.map(_run, [(method, args.backend, args.trials, s) for s in seeds]))
+        for k in sorted(results[0]):
+            ok = np.mean([r[k][0] for r in results])
+            worst = np.median([r[k][1] for r in results]) * 1e3
+            ret = np.mean([r[k][2] for r in results])
+            print(f"{method:6s} n = {k:5d}: success {ok:.2f}, worse via-point distance median {worst:5.1f} mm, "
+                  f"return {ret:.2f}")
+        print(f"{method:6s} {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -186,6 +186,23 @@ def test_execute_tracks_a_trajectory(gravity: bool) -> None:
     np.testing.assert_array_equal(points, again)  # execute resets: same input, same output
 
 
+def test_motion_loads_are_recomputed_for_another_trajectory_or_duration() -> None:
+    """The controller caches the last motion's loads (the backend asks twice); the cache is keyed on q(t)
+    and the duration, and a fresh controller computes the same loads."""
+    p = fast_execute_params()
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    rng = np.random.default_rng(2)
+    q1, q2 = _smooth_trajectory(p, 30, 2.0, rng), _smooth_trajectory(p, 30, 2.0, rng)
+    a = motion_loads(ctrl, q1, 2.0)
+    b = motion_loads(ctrl, q2, 2.0)
+    slow = motion_loads(ctrl, q2, 1.0)
+    assert np.abs(a - b).max() > 1e-3 * np.abs(a).max()
+    assert np.abs(slow - b).max() > 1e-6 * np.abs(b).max()  # the inertial and damping loads change
+    np.testing.assert_array_equal(motion_loads(ctrl, q1, 2.0), a)
+    np.testing.assert_array_equal(motion_loads(ShapeController(sim), q1, 2.0), a)
+
+
 def test_track_follows_a_moving_target() -> None:
     p = ArmParams(n_segments=2, n_bodies=5, gravity=False)
     sim = Simulation(params=p)

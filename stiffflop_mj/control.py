@@ -471,8 +471,8 @@ def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s
     # start on the trajectory: the chain already moves with the target's initial rate
     sim.set_chain_velocity(np.broadcast_to(rates[0][:, None, :2] / N, (K, N, 2)),
                            np.broadcast_to(rates[0][:, 2:3] / (N - 1), (K, N - 1)))
-    out = np.empty((T, K * n_per_link + 1, 3))
-    out[0] = sim.backbone(n_per_link)
+    polylines = np.empty((T, K, N + 2, 3))  # the backbone of every sample, sampled at the end
+    polylines[0] = sim._polylines()
     # the control schedule: per control step its sample interval j, physics steps and the mid-interval
     # weight w of the targets (linear in shape coordinates and loads), computed for all steps at once
     sample_of, n_steps, h_of, w_of = [], [], [], []
@@ -496,5 +496,5 @@ def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s
         ctrl.update(sim, targets[k], h_of[k], load=step_loads[k])
         sim.step(n_steps[k])
         if k == last or sample_of[k + 1] != j:
-            out[j] = sim.backbone(n_per_link)
-    return out
+            polylines[j] = sim._polylines()
+    return Simulation.backbone_from_polylines(polylines, n_per_link)

@@ -376,15 +376,38 @@ class Simulation:
 
     @staticmethod
     def _sample(poly: Array, gamma: Array) -> Array:
-        """Points at arc-length fractions gamma (m,) of polylines (K, P, 3) -> (K, m, 3)."""
-        seg = np.linalg.norm(np.diff(poly, axis=1), axis=-1)  # (K, P-1)
-        cum = np.concatenate([np.zeros((poly.shape[0], 1)), np.cumsum(seg, axis=1)], axis=1)
-        frac = cum / cum[:, -1:]
-        out = np.empty((poly.shape[0], gamma.size, 3))
-        for i in range(poly.shape[0]):
-            for c in range(3):
-                out[i, :, c] = np.interp(gamma, frac[i], poly[i, :, c])
+        """Points at arc-length fractions gamma (m,) in [0, 1] of polylines (..., K, P, 3) -> (..., K, m, 3).
+
+        Piecewise-linear in arc length: np.interp per polyline and coordinate for one state (K, P, 3), its
+        arithmetic vectorized over all polylines (the same numbers, bit for bit) for a batch of states."""
+        seg = np.linalg.norm(np.diff(poly, axis=-2), axis=-1)  # (..., K, P-1)
+        cum = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+        frac = cum / cum[..., -1:]
+        if poly.ndim == 3:  # one state: fewer numpy calls this way
+            out = np.empty((poly.shape[0], gamma.size, 3))
+            for i in range(poly.shape[0]):
+                for c in range(3):
+                    out[i, :, c] = np.interp(gamma, frac[i], poly[i, :, c])
+            return out
+        P = frac.shape[-1]
+        j = np.minimum((frac[..., None, :] <= gamma[:, None]).sum(axis=-1) - 1, P - 2)  # (..., K, m)
+        x0 = np.take_along_axis(frac, j, axis=-1)[..., None]
+        x1 = np.take_along_axis(frac, j + 1, axis=-1)[..., None]
+        y0 = np.take_along_axis(poly, j[..., None], axis=-2)
+        y1 = np.take_along_axis(poly, j[..., None] + 1, axis=-2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = np.where(x1 > x0, (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0, y0)
+        out[..., gamma >= 1.0, :] = poly[..., -1:, :]  # np.interp returns the last point exactly there
         return out
+
+    @classmethod
+    def backbone_from_polylines(cls, polylines: Array, n_per_link: int) -> Array:
+        """Backbones (..., K*n+1, 3) from chain polylines (..., K, N+2, 3) (``_polylines`` of each state)."""
+        gamma = np.arange(1, n_per_link + 1) / n_per_link
+        pts = cls._sample(polylines, gamma)
+        lead = pts.shape[:-3]
+        pts = pts.reshape(lead + (-1, 3))
+        return np.concatenate([np.zeros(lead + (1, 3)), pts], axis=-2)
 
     def backbone(self, n_per_link: int = 20, *, frame: str = "base") -> Array:
         """Backbone sampled uniformly in arc length per segment, base first: (K*n+1, 3) [m]."""
@@ -392,9 +415,7 @@ class Simulation:
             raise ValueError(f"n_per_link must be an integer >= 1, got {n_per_link!r}")
         if frame not in ("base", "world"):
             raise ValueError(f"frame must be 'base' or 'world', got {frame!r}")
-        gamma = np.arange(1, n_per_link + 1) / n_per_link
-        pts = self._sample(self._polylines(), gamma).reshape(-1, 3)
-        out = np.concatenate([np.zeros((1, 3)), pts], axis=0)
+        out = self.backbone_from_polylines(self._polylines(), n_per_link)
         if frame == "world":
             o, R = self._base_frame()
             out = o + out @ R.T

@@ -1,7 +1,7 @@
 """How close can the physics arm bring its tip (or its mid-point) to each via-point of a task?
 
-Run: .venv/bin/python experiments/reach.py [--task FILE]   (tip tasks: the tip; tasks with a "cut": the
-mid-point, with the tip on the surgeon's cut)
+Run: .venv/bin/python experiments/reach.py [--task FILE] [--smoothing S ...]   (tip tasks: the tip; tasks
+with a "cut": the mid-point, with the tip on the surgeon's cut)
 
 For every time sample, the controlled point is asked to sit on the via-point (batched IK,
 ``ik.solve_within_limits``): for a tip task the tip itself, from the demonstration's retargeted shapes;
@@ -10,7 +10,7 @@ kinematic limits only and once within what the physics arm's chambers hold under
 (``PhysicsBackend.limits``, the limits the experiments plan with). Prints, per via-point, the closest
 distance reachable and for how long the point can stay within 1.5x of it (at least 1 mm); for the physics
 arm also the closest distance measured in simulation when the experiment's own planner (smoothed over the
-backend's 0.15 s) asks the point to sit on the via-point throughout: bounds for what the refinement can
+backend's 0.15 s, or each ``--smoothing``) asks the point to sit on the via-point throughout: bounds for what the refinement can
 reach on that arm (it also has to get there smoothly, in time with the mask).
 """
 
@@ -33,7 +33,11 @@ from stiffflop_mj.transfer import RefinementConfig, demo_path, retarget
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task JSON (default tip)")
+    parser.add_argument("--smoothing", type=float, nargs="+", default=[PhysicsBackend.smoothing_s],
+                        help="planner smoothing [s] for the simulated check (default: the experiments' 0.15)")
     args = parser.parse_args()
+    if any(not np.isfinite(x) or x < 0 for x in args.smoothing):
+        parser.error("--smoothing: values must be >= 0 seconds")
     task = load_task(args.task)
     arm = ContinuumArm()
     n_per_link = 10
@@ -63,17 +67,23 @@ def main() -> None:
                     f"t = {task.times_s[d.argmin()]:.2f} s; within max(1.5x, 1 mm) of it for {near.sum() * dt:.2f} s")
             if midpoint:
                 line += f"; tip error max {np.linalg.norm(body[:, -1] - tip, axis=1).max() * 1e3:.2f} mm"
-            if name == "physics":  # the experiment's own planner (smoothed) and the simulated arm
+            print(line)
+            if name != "physics":
+                continue
+            for smoothing in args.smoothing:  # the experiment's own planner and the simulated arm
+                physics.smoothing_s = smoothing
                 if midpoint:
-                    exe = CollaborativeBackend(physics, tip, q_ref, s, task.duration_s)
-                    measured = exe.execute(target)
+                    measured = CollaborativeBackend(physics, tip, q_ref, s, task.duration_s).execute(target)
                 else:
-                    sigma = physics.smoothing_s / dt
-                    q = solve_within_limits(arm, q_ref, target, physics.limits, iters=10, smoothing_samples=sigma)
+                    q = solve_within_limits(arm, q_ref, target, physics.limits, iters=10,
+                                            smoothing_samples=smoothing / dt)
                     measured = physics.execute(q)
                 dm = np.linalg.norm(measured[:, index] - v, axis=1)
-                line += f"; simulated, as planned: {dm.min() * 1e3:5.1f} mm at t = {task.times_s[dm.argmin()]:.2f} s"
-            print(line)
+                line = (f"    simulated as planned (smoothing {smoothing:.2f} s): closest {dm.min() * 1e3:5.1f} mm "
+                        f"at t = {task.times_s[dm.argmin()]:.2f} s")
+                if midpoint:
+                    line += f"; tip error max {np.linalg.norm(measured[:, -1] - tip, axis=1).max() * 1e3:.2f} mm"
+                print(line)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,28 @@ def test_readouts_are_consistent_and_fit_the_chain(n_segments: int, n_bodies: in
     np.testing.assert_allclose(sim.to_base(world), bb, atol=1e-12)
 
 
+@pytest.mark.parametrize("n_per_link", [1, 4, 10])
+def test_batched_backbones_equal_np_interp_bit_for_bit(n_per_link: int) -> None:
+    """Backbones of a batch of states (what execute returns) are np.interp's, state by state, exactly."""
+    rng = np.random.default_rng(n_per_link)
+    polys = np.cumsum(rng.uniform(0.001, 0.01, (50, 3, 7, 3)) * rng.choice([-1, 1], (50, 3, 7, 3)), axis=2)
+    gamma = np.arange(1, n_per_link + 1) / n_per_link
+    batched = Simulation.backbone_from_polylines(polys, n_per_link)
+    assert batched.shape == (50, 3 * n_per_link + 1, 3)
+    for b, poly in zip(batched, polys, strict=True):
+        seg = np.linalg.norm(np.diff(poly, axis=1), axis=-1)
+        for i in range(3):
+            f = np.concatenate([np.zeros(1), np.cumsum(seg[i])]) / np.sum(seg[i])
+            ref = np.stack([np.interp(gamma, f, poly[i, :, c]) for c in range(3)], axis=1)
+            np.testing.assert_array_equal(b[1 + i * n_per_link : 1 + (i + 1) * n_per_link], ref)
+        assert np.all(b[0] == 0.0)
+    sim = Simulation(params=ArmParams(n_segments=3, n_bodies=5))
+    sim.set_pressures(_random_pressures(sim, rng))
+    sim.step(100)
+    np.testing.assert_array_equal(Simulation.backbone_from_polylines(sim._polylines()[None], n_per_link)[0],
+                                  sim.backbone(n_per_link))
+
+
 def test_rest_pose_is_the_straight_rest_configuration() -> None:
     sim = Simulation(params=ArmParams(gravity=False))
     np.testing.assert_allclose(sim.measured_q(), ContinuumArm(n_links=3).rest_q(), atol=1e-12)

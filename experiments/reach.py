@@ -38,7 +38,10 @@ def main() -> None:
     args = parser.parse_args()
     if any(not np.isfinite(x) or x < 0 for x in args.smoothing):
         parser.error("--smoothing: values must be >= 0 seconds")
-    task = load_task(args.task)
+    try:
+        task = load_task(args.task)
+    except (OSError, ValueError) as exc:
+        parser.error(str(exc))
     arm = ContinuumArm()
     n_per_link = 10
     demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration

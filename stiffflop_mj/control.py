@@ -356,7 +356,6 @@ class _ChainLoads:
         self._qpos_idx = np.concatenate([self._hinge_qpos.ravel(), self._slide_qpos.ravel()])
         self._dof_idx = np.concatenate([self._hinge_dof.ravel(), self._slide_dof.ravel()])
         self._n_hinge = K * N * 2
-        mujoco.mj_resetData(model, self.data)
 
     def __call__(self, s: Array, v: Array, a: Array) -> Array:
         K, N = self.params.n_segments, self.params.n_bodies
@@ -383,9 +382,9 @@ class _ChainLoads:
 def fast_execute_params(**overrides: object) -> ArmParams:
     """ArmParams for many fast rollouts: N = 5 bodies per segment and a 5 ms step (``overrides`` win).
 
-    With K = 3 and gravity, ``execute`` of T = 100 samples over 4 s costs ~0.13 s of CPU instead of ~0.47 s
-    (N = 10, 2 ms), for a tip error vs the analytic model of ~0.13 % (max ~0.6 %) of K L0 instead of ~0.11 %
-    (max ~0.3 %) on smooth trajectories (experiments/bench_physics.py).
+    With K = 3 and gravity, ``execute`` of T = 100 samples over 4 s costs ~0.12 s of CPU instead of ~0.53 s
+    (N = 10, 2 ms), for a tip error vs the analytic model of ~0.13 % (max ~0.43 %) of K L0 instead of ~0.11 %
+    (max ~0.29 %) on smooth trajectories (experiments/bench_physics.py, MuJoCo 4.0.1, this session's host).
     """
     kwargs: dict[str, object] = {"n_bodies": 5, "timestep_s": 0.005}
     kwargs.update(overrides)

@@ -333,7 +333,7 @@ def scene_for_task(
         raise ValueError(f"points_base_m: expected finite points (N >= 1, 3), got shape {pts.shape}")
     for name, value in (("clearance_m", clearance_m), ("arm_radius_m", arm_radius_m)):
         try:
-            ok = math.isfinite(float(value)) and float(value) > 0.0
+            ok = not isinstance(value, bool) and math.isfinite(float(value)) and float(value) > 0.0
         except (TypeError, ValueError):
             ok = False
         if not ok:

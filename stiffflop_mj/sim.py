@@ -223,10 +223,8 @@ class Simulation:
         self._damping0 = m.dof_damping.copy()
         self._spring0 = m.qpos_spring.copy()
         self._jammed = np.zeros(K, dtype=bool)
-        self._arm_geoms = set(np.flatnonzero(np.isin(m.geom_bodyid, self._disk.ravel())).tolist())
-        # is_arm_geom[g] for a contact's geom ids; the extra last entry is for g = -1 (a flex side)
-        self._is_arm_geom = np.zeros(m.ngeom + 1, dtype=bool)
-        self._is_arm_geom[sorted(self._arm_geoms)] = True
+        # is_arm_geom[g] for a contact's geom ids; the extra last entry (False) is for g = -1 (a flex side)
+        self._is_arm_geom = np.append(np.isin(m.geom_bodyid, self._disk.ravel()), False)
         # organs (flexes or bodies named organ_*) and plate sensors, from the scene
         self._organ_flex: dict[int, str] = {}
         for f in range(m.nflex):
@@ -541,7 +539,7 @@ class Simulation:
                     g, fl = int(con.geom[side]), int(con.flex[side])
                     if fl >= 0 and fl in self._organ_flex:
                         organ = self._organ_flex[fl]
-                    elif g >= 0 and g not in self._arm_geoms and int(m.geom_bodyid[g]) in self._organ_body:
+                    elif g >= 0 and not self._is_arm_geom[g] and int(m.geom_bodyid[g]) in self._organ_body:
                         organ = self._organ_body[int(m.geom_bodyid[g])]
                 if organ is not None:
                     mujoco.mj_contactForce(m, d, int(c), wrench)

@@ -524,6 +524,8 @@ def test_scene_for_task_puts_the_organ_below_the_deepest_point() -> None:
         scene_for_task(points, arm_radius_m=-1.0)
     with pytest.raises(ValueError, match="clearance_m"):
         scene_for_task(points, arm_radius_m=radius, clearance_m="wide")
+    with pytest.raises(ValueError, match="clearance_m"):
+        scene_for_task(points, arm_radius_m=radius, clearance_m=True)
     assert scene_for_task(points, arm_radius_m=np.float32(radius)).cavity_height_m == pytest.approx(sp.cavity_height_m)
     with pytest.raises(ValueError, match="outside the cavity"):
         scene_for_task(points + [0.5, 0.0, 0.0], arm_radius_m=radius)

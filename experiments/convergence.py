@@ -1,13 +1,16 @@
 """How many trials does the tip skill need? Success of the search mean against the number of trials.
 
 Run: .venv/bin/python experiments/convergence.py [--runs 20] [--trials 1000] [--backend kinematic]
-                                                 [--cmaes] [--workers 2]
+                                                 [--methods phase episode cmaes] [--task FILE] [--workers 2]
 
 Runs the tip experiment's refinement (reward-weighted EM, the experiment's default settings) for
 ``--trials`` trials per run and evaluates the search mean (the policy an experiment of that length would
 report) at checkpoints. Prints, per checkpoint, the success rate (within 2 % of the arm length of every
 via-point, no violation), the median over runs of the worse via-point distance and the mean return.
-``--cmaes`` adds the CMA-ES baseline (``cma`` extra) from the same initial distribution and budget.
+Methods: ``phase`` (the default credit: each policy component refined on the rewards earned while it
+acts), ``episode`` (the paper's Eq. 3 on the whole return) and ``cmaes`` (the CMA-ES baseline, ``cma``
+extra, from the same initial distribution and budget). ``--task`` scores on another task (e.g. a
+generalize variant) with what was learned from the tip demonstration, as ``generalize`` does.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,19 +30,21 @@ from stiffflop_mj.task import default_task_path, load_task
 from stiffflop_mj.transfer import Prepared, evaluate_policy, new_run_state, prepare, run_refinement
 
 CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
-_setup: dict[str, Any] = {}
+_setup: dict[tuple[str, int, str, str], dict[str, Any]] = {}
 
 
-def _prepared(backend: str, trials: int) -> dict[str, Any]:
-    if not _setup:
-        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1)
-        task = load_task(default_task_path("tip"))
+def _prepared(backend: str, trials: int, credit: str, task_path: str) -> dict[str, Any]:
+    key = (backend, trials, credit, task_path)
+    if key not in _setup:
+        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit)
+        demo_task = load_task(default_task_path("tip"))
+        task = load_task(task_path)
         arm = settings.arm()
-        exe = make_backend(backend, arm, duration_s=task.duration_s)
+        exe = make_backend(backend, arm, duration_s=demo_task.duration_s)
         config = settings.refinement()
-        prepared = prepare(arm, task, load_demonstration(settings, task), config, seed=0, backend=exe)
-        _setup.update(task=task, arm=arm, backend=exe, config=config, prepared=prepared)
-    return _setup
+        prepared = prepare(arm, demo_task, load_demonstration(settings, demo_task), config, seed=0, backend=exe)
+        _setup[key] = dict(task=task, arm=arm, backend=exe, config=config, prepared=prepared)
+    return _setup[key]
 
 
 def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
@@ -47,12 +53,12 @@ def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
     return ev.succeeded(c["arm"].length_m), float(ev.via_point_distance_m.max()), ev.ret
 
 
-def _run(job: tuple[str, str, int, int]) -> dict[int, tuple[bool, float, float]]:
-    method, backend, trials, seed = job
-    c = _prepared(backend, trials)
+def _run(job: tuple[str, str, int, str, int]) -> dict[int, tuple[bool, float, float]]:
+    method, backend, trials, task_path, seed = job
+    c = _prepared(backend, trials, "episode" if method == "episode" else "phase", task_path)
     marks = {k for k in CHECKPOINTS if k <= trials} | {trials}
     out: dict[int, tuple[bool, float, float]] = {}
-    if method == "rwem":
+    if method != "cmaes":
         def on_iteration(state: Any) -> None:
             done = state.iteration - 1  # trials after the initial policy
             if done in marks:
@@ -79,25 +85,31 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--trials", type=int, default=1000)
     parser.add_argument("--backend", choices=("kinematic", "physics"), default="kinematic")
-    parser.add_argument("--cmaes", action="store_true", help="also the CMA-ES baseline (needs the cma extra)")
+    parser.add_argument("--methods", nargs="+", choices=("phase", "episode", "cmaes"), default=["phase", "episode"],
+                        help="phase / episode credit reward-weighted EM, CMA-ES (needs the cma extra)")
+    parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task to score on")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.runs < 1 or args.trials < 1 or args.workers < 1:
         parser.error("--runs, --trials and --workers must be positive")
-    methods = ["rwem"] + (["cmaes"] if args.cmaes else [])
+    try:
+        load_task(args.task)
+    except (OSError, ValueError) as err:
+        parser.error(f"--task: {err}")
     seeds = run_seeds(0, args.runs)
-    print(f"tip, {args.backend} backend, {args.runs} runs, search mean after n trials")
-    for method in methods:
+    print(f"{args.task.stem}, {args.backend} backend, {args.runs} runs, search mean after n trials")
+    for method in args.methods:
         t0 = time.perf_counter()
         with ProcessPoolExecutor(args.workers) as pool:
-            results = list(pool.map(_run, [(method, args.backend, args.trials, s) for s in seeds]))
+            jobs = [(method, args.backend, args.trials, str(args.task), s) for s in seeds]
+            results = list(pool.map(_run, jobs))
         for k in sorted(results[0]):
             ok = np.mean([r[k][0] for r in results])
             worst = np.median([r[k][1] for r in results]) * 1e3
             ret = np.mean([r[k][2] for r in results])
-            print(f"{method:6s} n = {k:5d}: success {ok:.2f}, worse via-point distance median {worst:5.1f} mm, "
+            print(f"{method:7s} n = {k:5d}: success {ok:.2f}, worse via-point distance median {worst:5.1f} mm, "
                   f"return {ret:.2f}")
-        print(f"{method:6s} {time.perf_counter() - t0:.0f} s")
+        print(f"{method:7s} {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

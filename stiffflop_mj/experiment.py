@@ -40,6 +40,7 @@ from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.objectives import Evaluation
 from stiffflop_mj.task import Task, default_task_path, load_task
 from stiffflop_mj.transfer import (
+    CREDITS,
     Prepared,
     RefinementConfig,
     RunResult,
@@ -117,6 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", type=Path, action="append", help="task JSON (repeat for several variants)")
     parser.add_argument("--demo", type=Path, help="demonstration CSV (default: record one on the demonstrator)")
     parser.add_argument("--n-links", type=int, default=3, help="segments of the soft arm (default 3)")
+    parser.add_argument("--credit", choices=CREDITS, default="phase",
+                        help="phase (default): each policy component is refined on the rewards earned while it "
+                             "acts; episode: the paper's Eq. 3 with the whole return")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
@@ -159,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=workers,
         n_links=args.n_links,
+        credit=args.credit,
         task_paths=tuple(str(p) for p in task_paths),
         demo_path=None if args.demo is None else str(args.demo),
         point=spec.point,
@@ -183,6 +188,7 @@ class ExperimentSettings:
     seed: int
     workers: int
     n_links: int = 3
+    credit: str = "phase"
     rest_length_m: float = 0.05
     task_paths: tuple[str, ...] = ()
     demo_path: str | None = None
@@ -204,7 +210,7 @@ class ExperimentSettings:
 
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
-        return RefinementConfig(iterations=self.iterations, point_s=point_s)
+        return RefinementConfig(iterations=self.iterations, point_s=point_s, credit=self.credit)
 
     def arm(self) -> ContinuumArm:
         return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)

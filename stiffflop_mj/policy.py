@@ -203,6 +203,10 @@ class GMMPolicy:
         axes[:, sl] = blocks[:, 1]
         return GMMPolicy(self.priors, means, axes, self.residuals, explore_context=self.explore_context)
 
+    def component_of_theta(self) -> np.ndarray:
+        """The component each entry of theta belongs to (P,): labels 0..K-1 in the packing order."""
+        return np.repeat(np.arange(self.n_components), self.n_params // self.n_components)
+
     def theta_variances(self) -> np.ndarray:
         """A per-parameter scale (P,): the variance of each coordinate within its component, diag(Sigma_i).
 

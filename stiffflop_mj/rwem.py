@@ -10,6 +10,13 @@ weighted by their raw non-negative returns, plus a minimum exploration covarianc
 with c the *new* mean by default (``cov_around="new"``, the paper's Eq. 3) or the mean before the update
 (``cov_around="old"``, as PbDlib's code and PoWER do). Until ``n_initial`` rollouts are told, ``ask`` samples
 the initial distribution N(mean0, cov0) (PbDlib: 10 initial samples, then one per iteration).
+
+Credit groups (optional, ``groups``): theta is partitioned into G groups (e.g. the parameters of each
+GMM component) and every rollout's return is told split into G non-negative credits that sum to it
+(e.g. R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn, the rewards earned while component i is active). Each group
+is then re-estimated by the same update from the M best rollouts *by its own credit*, as PoWER weights
+exploration by the rewards it is responsible for; the covariance is block-diagonal over the groups plus
+Sigma_0. One group (the default) is exactly Eq. 3.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import numpy as np
 
 __all__ = ["RewardWeightedEM", "rng_state_to_json", "rng_from_json"]
 
-_STATE_VERSION = 1
+_STATE_VERSION = 2  # 2 added credit groups; version-1 states load as one group
 
 
 def rng_state_to_json(rng: np.random.Generator) -> str:
@@ -88,6 +95,21 @@ def _as_cov(name: str, value: object, P: int) -> tuple[np.ndarray, np.ndarray]:
     return _spd(name, arr, P)
 
 
+def _as_groups(groups: object, P: int) -> np.ndarray:
+    """Credit-group labels (P,) as ints 0..G-1 with every label used; None -> one group."""
+    if groups is None:
+        return np.zeros(P, dtype=int)
+    g = np.asarray(groups)
+    if g.shape != (P,):
+        raise ValueError(f"groups must have shape ({P},), got {g.shape}")
+    if g.dtype.kind not in "iu" and not (g.dtype.kind == "f" and np.all(np.isfinite(g)) and np.all(g == np.round(g))):
+        raise ValueError(f"groups must be integer labels, got dtype {g.dtype}")
+    g = g.astype(int)
+    if g.min() < 0 or set(np.unique(g).tolist()) != set(range(int(g.max()) + 1)):
+        raise ValueError(f"groups must use every label 0..G-1, got {sorted(set(g.tolist()))}")
+    return g
+
+
 class RolloutHistory:
     """Read-outs of the rollouts told to an ask/tell optimizer (shared by RWEM and the CMA-ES baseline).
 
@@ -136,7 +158,10 @@ class RewardWeightedEM(RolloutHistory):
     n_best: M, the number of best rollouts reused. min_cov: Sigma_0, scalar s (s I), (P,) or (P, P).
     n_initial: rollouts sampled from the initial distribution before the first update.
     cov_around: "new" (paper) or "old" (PbDlib, PoWER) mean for the covariance estimate.
-    Returns must be finite and >= 0. If the best returns sum to zero the distribution is kept unchanged.
+    groups: None (one group: Eq. 3 on the whole of theta) or (P,) integer labels 0..G-1, every label
+    used: the credit groups; ``tell`` then takes ``credits`` (G,).
+    Returns must be finite and >= 0. A group whose M best credits sum to zero keeps its mean and its block
+    of the covariance (with one group: the whole distribution is kept unchanged).
     """
 
     def __init__(
@@ -148,6 +173,7 @@ class RewardWeightedEM(RolloutHistory):
         min_cov: object = 0.1,
         n_initial: int = 10,
         cov_around: Literal["new", "old"] = "new",
+        groups: object = None,
         rng: np.random.Generator | int | None = None,
     ) -> None:
         mean = np.array(mean0, dtype=float)
@@ -163,6 +189,9 @@ class RewardWeightedEM(RolloutHistory):
         if cov_around not in ("new", "old"):
             raise ValueError(f"cov_around must be 'new' or 'old', got {cov_around!r}")
         self._P = P
+        self._groups = _as_groups(groups, P)
+        self._G = int(self._groups.max()) + 1
+        self._slices = [np.flatnonzero(self._groups == g) for g in range(self._G)]
         self._mean0 = mean
         self._cov0, self._chol0 = _as_cov("cov0", cov0, P)
         self._min_cov, _ = _as_cov("min_cov", min_cov, P)
@@ -175,51 +204,97 @@ class RewardWeightedEM(RolloutHistory):
         self._chol = self._chol0.copy()
         self._thetas: list[np.ndarray] = []
         self._returns: list[float] = []
-        self._best: list[int] = []  # indices into history, best first (ties: earlier first)
+        self._credits: list[np.ndarray] = []  # (G,) per told rollout
+        self._best: list[list[int]] = [[] for _ in range(self._G)]  # per group: history indices, best first
 
     # ----------------------------------------------------------------- ask / tell
     @property
     def n_params(self) -> int:
         return self._P
 
+    @property
+    def groups(self) -> np.ndarray:
+        """Credit group of each parameter (P,), labels 0..G-1."""
+        return self._groups.copy()
+
+    @property
+    def n_groups(self) -> int:
+        return self._G
+
     def ask(self) -> np.ndarray:
         """A new parameter vector theta (P,) sampled from the current search distribution."""
         z = self.rng.standard_normal(self._P)
         return self._mean + self._chol @ z
 
-    def tell(self, theta: object, ret: float) -> None:
-        """Report the return (finite, >= 0) of a rollout with parameters theta (P,)."""
+    def tell(self, theta: object, ret: float, credits: object = None) -> None:
+        """Report the return (finite, >= 0) of a rollout with parameters theta (P,).
+
+        credits (G,): the return split over the credit groups (non-negative, summing to ``ret``); required
+        with more than one group, optional ([ret]) with one."""
         th, r = self._check_told(theta, ret)
         if r < 0:
             raise ValueError(f"ret must be non-negative (rewards are treated as likelihoods), got {r}")
+        c = self._check_credits(credits, r)
         n = len(self._returns)
         self._thetas.append(th)
         self._returns.append(r)
-        pos = len(self._best)
-        while pos > 0 and self._returns[self._best[pos - 1]] < r:
-            pos -= 1
-        if pos < self.n_best:
-            self._best.insert(pos, n)
-            del self._best[self.n_best :]
+        self._credits.append(c)
+        for g in range(self._G):
+            self._insert_best(g, n)
         if n + 1 >= self.n_initial:
             self._update()
 
+    def _check_credits(self, credits: object, ret: float) -> np.ndarray:
+        if credits is None:
+            if self._G > 1:
+                raise ValueError(f"credits: this optimizer has {self._G} credit groups; tell the return split over them")
+            return np.array([ret])
+        c = np.array(credits, dtype=float)
+        if c.shape != (self._G,):
+            raise ValueError(f"credits must have shape ({self._G},), got {c.shape}")
+        if not np.all(np.isfinite(c)) or np.any(c < 0):
+            raise ValueError(f"credits must be finite and non-negative, got {c}")
+        if abs(c.sum() - ret) > 1e-9 * max(1.0, abs(ret)):
+            raise ValueError(f"credits must sum to the return {ret!r}, got {c.sum()!r}")
+        return c
+
+    def _insert_best(self, g: int, n: int) -> None:
+        """Insert rollout n into group g's best list (descending credit; ties: earlier first)."""
+        best = self._best[g]
+        r = self._credits[n][g]
+        pos = len(best)
+        while pos > 0 and self._credits[best[pos - 1]][g] < r:
+            pos -= 1
+        if pos < self.n_best:
+            best.insert(pos, n)
+            del best[self.n_best :]
+
     def _update(self) -> None:
-        idx = self._best
-        R = np.array([self._returns[i] for i in idx])
-        total = R.sum()
-        if not total > 0:
-            return  # no information in the best rollouts: keep the current distribution
-        w = R / total
-        T = np.stack([self._thetas[i] for i in idx])
-        new_mean = w @ T
-        centre = new_mean if self.cov_around == "new" else self._mean
-        diff = T - centre
-        cov = (w * diff.T) @ diff + self._min_cov
-        cov = 0.5 * (cov + cov.T)
+        new_mean = self._mean.copy()
+        new_cov = np.zeros_like(self._cov)
+        informed = np.zeros(self._P, dtype=bool)
+        for g, sl in enumerate(self._slices):
+            idx = self._best[g]
+            R = np.array([self._credits[i][g] for i in idx])
+            total = R.sum()
+            if not total > 0:  # no information on this group in its best rollouts: keep its block
+                new_cov[np.ix_(sl, sl)] = self._cov[np.ix_(sl, sl)]
+                continue
+            w = R / total
+            T = np.stack([self._thetas[i][sl] for i in idx])
+            m = w @ T
+            centre = m if self.cov_around == "new" else self._mean[sl]
+            diff = T - centre
+            new_mean[sl] = m
+            new_cov[np.ix_(sl, sl)] = (w * diff.T) @ diff
+            informed[sl] = True
+        if not informed.any():
+            return  # keep the current distribution
+        new_cov[np.ix_(informed, informed)] += self._min_cov[np.ix_(informed, informed)]
+        new_cov = 0.5 * (new_cov + new_cov.T)
         self._mean = new_mean
-        self._cov = cov
-        self._chol = np.linalg.cholesky(cov)
+        self._cov = new_cov
+        self._chol = np.linalg.cholesky(new_cov)
 
     # ----------------------------------------------------------------- read-outs
     @property
@@ -242,11 +317,16 @@ class RewardWeightedEM(RolloutHistory):
 
     @property
     def best(self) -> tuple[np.ndarray, float]:
-        """Best rollout so far: (theta (P,), return). Ties go to the earliest."""
-        if not self._best:
+        """Best rollout so far by its return: (theta (P,), return). Ties go to the earliest."""
+        if not self._returns:
             raise ValueError("no rollout has been told yet")
-        i = self._best[0]
+        i = int(np.argmax(self._returns))
         return self._thetas[i].copy(), self._returns[i]
+
+    @property
+    def credits(self) -> np.ndarray:
+        """Told credits (n, G) (one group: the returns)."""
+        return np.array(self._credits, dtype=float).reshape(-1, self._G)
 
     # ----------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Any]:
@@ -262,6 +342,8 @@ class RewardWeightedEM(RolloutHistory):
             "n_best": self.n_best,
             "n_initial": self.n_initial,
             "cov_around": self.cov_around,
+            "groups": self._groups.copy(),
+            "credits": self.credits,
             "mean": self._mean.copy(),
             "cov": self._cov.copy(),
             "thetas": self.thetas,
@@ -289,8 +371,9 @@ class RewardWeightedEM(RolloutHistory):
         if missing:
             raise ValueError(f"state is missing {missing}")
         version = int(np.asarray(state.get("version", _STATE_VERSION)))
-        if version != _STATE_VERSION:
+        if version not in (1, _STATE_VERSION):
             raise ValueError(f"unsupported state version {version}")
+        groups = state.get("groups") if version >= 2 else None
         obj = cls(
             np.asarray(state["mean0"], dtype=float),
             np.asarray(state["cov0"], dtype=float),
@@ -298,6 +381,7 @@ class RewardWeightedEM(RolloutHistory):
             min_cov=np.asarray(state["min_cov"], dtype=float),
             n_initial=int(np.asarray(state["n_initial"])),
             cov_around=str(np.asarray(state["cov_around"])),  # type: ignore[arg-type]
+            groups=None if groups is None else np.asarray(groups),
             rng=rng_from_json(str(np.asarray(state["rng_state"]))),
         )
         P = obj._P
@@ -307,10 +391,22 @@ class RewardWeightedEM(RolloutHistory):
             raise ValueError(f"state has {thetas.shape[0]} thetas but {returns.shape[0]} returns")
         if not (np.all(np.isfinite(returns)) and np.all(returns >= 0) and np.all(np.isfinite(thetas))):
             raise ValueError("state history contains invalid thetas or returns")
+        if version >= 2 and "credits" in state:
+            credits = np.asarray(state["credits"], dtype=float).reshape(-1, obj._G)
+        elif obj._G == 1:
+            credits = returns[:, None]
+        else:
+            raise ValueError("state has credit groups but no credits")
+        if credits.shape[0] != returns.shape[0]:
+            raise ValueError(f"state has {credits.shape[0]} credits but {returns.shape[0]} returns")
+        if not (np.all(np.isfinite(credits)) and np.all(credits >= 0)):
+            raise ValueError("state history contains invalid credits")
         obj._thetas = [t.copy() for t in thetas]
         obj._returns = [float(r) for r in returns]
-        order = np.argsort(-returns, kind="stable")
-        obj._best = [int(i) for i in order[: obj.n_best]]
+        obj._credits = [c.copy() for c in credits]
+        for g in range(obj._G):
+            order = np.argsort(-credits[:, g], kind="stable")
+            obj._best[g] = [int(i) for i in order[: obj.n_best]]
         mean = np.asarray(state["mean"], dtype=float)
         if mean.shape != (P,) or not np.all(np.isfinite(mean)):
             raise ValueError(f"state mean must be a finite ({P},) array")

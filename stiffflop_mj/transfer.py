@@ -33,7 +33,10 @@ from stiffflop_mj.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["Prepared", "RefinementConfig", "RunResult", "prepare", "retarget", "run_refinement"]
+__all__ = ["CREDITS", "Prepared", "RefinementConfig", "RunResult", "phase_credits", "prepare", "retarget", "run_refinement"]
+
+
+CREDITS = ("phase", "episode")
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,12 @@ class RefinementConfig:
     mu_i and a_i,1. Off by default: with the time coordinates fixed, every component keeps its phase, the
     GMR weights h_i(t) stay fixed and q(t) is linear in Theta — smooth motions a pneumatic arm can track,
     and a better-conditioned search (trials that move components across each other in time make q(t)
-    jump).
+    jump). credit: how the return credits the search parameters. "phase" (default) splits each trial's
+    return over the policy's components by when they act, R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn (the
+    R_i sum to R), and re-estimates each component's {mu_i, a_i,1} by Eq. 3 from the M best trials by
+    R_i (PoWER's per-step credit, at the granularity of the GMM's phases); "episode" is Eq. 3 on the
+    whole of Theta with R, as written in the paper. Kinematic tip task, 20 runs x 300 trials
+    (experiments/convergence.py): success 1.00 ("phase") against 0.50 ("episode").
     """
 
     iterations: int = 300
@@ -68,6 +76,7 @@ class RefinementConfig:
     point_s: float | None = None
     snapshots: int = 8
     explore_time: bool = False
+    credit: str = "phase"
 
     def __post_init__(self) -> None:
         for name in ("iterations", "n_best", "n_initial", "n_per_link", "snapshots"):
@@ -82,6 +91,8 @@ class RefinementConfig:
             raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
         if self.cov_around not in ("new", "old"):
             raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")
+        if self.credit not in CREDITS:
+            raise ValueError(f"credit: one of {', '.join(map(repr, CREDITS))}, got {self.credit!r}")
         if not self.mask_components or not self.policy_components:
             raise ValueError("mask_components / policy_components: give at least one candidate")
 
@@ -282,9 +293,18 @@ def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> Ru
         min_cov=config.min_std**2 * np.diag(shape),
         n_initial=config.n_initial,
         cov_around=config.cov_around,  # type: ignore[arg-type]
+        groups=prepared.policy0.component_of_theta() if config.credit == "phase" else None,
         rng=np.random.default_rng(seed),
     )
     return RunState(optimizer=opt.state_dict())
+
+
+def phase_credits(prepared: Prepared, policy: GMMPolicy, ev: Evaluation) -> Array:
+    """A trial's return split over the policy's components by when they act (K,):
+    R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn, with h_i(t) the GMR activations (they sum to 1, so the R_i sum
+    to the return)."""
+    per_step = np.sum(prepared.mask * ev.rewards, axis=1)
+    return np.asarray(policy.responsibilities(prepared.t_norm).T @ per_step)
 
 
 def run_refinement(
@@ -307,8 +327,9 @@ def run_refinement(
     while state.iteration <= config.iterations:
         it = state.iteration
         theta = base.to_theta() if it == 0 else opt.ask()
-        ev, _, _ = evaluate_policy(prepared, task, base.with_theta(theta), backend, config)
-        opt.tell(theta, ev.ret)
+        policy = base.with_theta(theta)
+        ev, _, _ = evaluate_policy(prepared, task, policy, backend, config)
+        opt.tell(theta, ev.ret, phase_credits(prepared, policy, ev) if opt.n_groups > 1 else None)
         state.returns.append(ev.ret)
         if it in schedule:
             state.snapshot_iters.append(it)

@@ -215,3 +215,134 @@ def test_no_global_random_state_and_determinism() -> None:
         runs.append(es.thetas)
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(np.random.get_state()[1], before)
+
+
+# ----------------------------------------------------------------- credit groups (PoWER-style split of R)
+def test_groups_update_each_block_from_its_own_best_rollouts() -> None:
+    rng = np.random.default_rng(3)
+    P, M, n = 5, 3, 8
+    groups = np.array([1, 0, 1, 0, 0])
+    thetas = rng.normal(size=(n, P))
+    credits = rng.uniform(0.1, 2.0, size=(n, 2))
+    min_cov = np.diag([0.1, 0.2, 0.3, 0.4, 0.5])
+    for around in ("new", "old"):
+        es = RewardWeightedEM(np.ones(P), 2 * np.eye(P), n_best=M, min_cov=min_cov, n_initial=n,
+                              cov_around=around, groups=groups)  # fmt: skip
+        for th, c in zip(thetas, credits, strict=True):
+            es.tell(th, c.sum(), c)
+        mean = np.ones(P)
+        cov = np.zeros((P, P))
+        for g in (0, 1):
+            sl = np.flatnonzero(groups == g)
+            best = np.argsort(-credits[:, g])[:M]  # ranked by this group's credit, not by the return
+            w = credits[best, g] / credits[best, g].sum()
+            mean[sl] = w @ thetas[best][:, sl]
+            d = thetas[best][:, sl] - (mean[sl] if around == "new" else 1.0)
+            cov[np.ix_(sl, sl)] = np.einsum("m,mi,mj->ij", w, d, d)
+        np.testing.assert_allclose(es.mean, mean, atol=1e-12)
+        np.testing.assert_allclose(es.cov, cov + min_cov, atol=1e-12)
+        assert es.cov[0, 1] == 0.0  # no covariance across groups
+        assert es.best[1] == credits.sum(1).max()
+        np.testing.assert_array_equal(es.credits, credits)
+
+
+def test_one_group_is_exactly_eq3() -> None:
+    rng = np.random.default_rng(4)
+    a = RewardWeightedEM(np.zeros(4), np.eye(4), n_best=3, n_initial=3, rng=1)
+    b = RewardWeightedEM(np.zeros(4), np.eye(4), n_best=3, n_initial=3, groups=np.zeros(4, dtype=int), rng=1)
+    for _ in range(20):
+        th = a.ask()
+        np.testing.assert_array_equal(th, b.ask())
+        r = float(rng.uniform(0, 3))
+        a.tell(th, r)
+        b.tell(th, r, [r])
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
+
+
+def test_groups_solve_a_separable_problem_faster_than_eq3() -> None:
+    """Sum of 4 independent 5-D bumps; each group is credited with its own bump's reward."""
+    G, B = 4, 5
+    peaks = np.linspace(-1.0, 1.0, G * B).reshape(G, B)
+    groups = np.repeat(np.arange(G), B)
+
+    def split(theta: np.ndarray) -> np.ndarray:
+        return np.exp(-0.5 * np.sum((theta.reshape(G, B) - peaks) ** 2, axis=1) / 0.8**2)
+
+    err = {"eq3": [], "groups": []}
+    for seed in range(10):
+        for name in err:
+            es = RewardWeightedEM(np.zeros(G * B), 0.3 * np.eye(G * B), min_cov=0.003, rng=seed,
+                                  groups=groups if name == "groups" else None)  # fmt: skip
+            for _ in range(250):
+                th = es.ask()
+                c = split(th)
+                es.tell(th, c.sum(), c if name == "groups" else None)
+            err[name].append(np.linalg.norm(es.mean - peaks.reshape(-1)))
+    assert np.median(err["groups"]) < 0.5 * np.median(err["eq3"])
+    assert np.median(err["groups"]) < 0.3
+
+
+def test_groups_and_credits_are_validated() -> None:
+    with pytest.raises(ValueError, match="groups must have shape"):
+        RewardWeightedEM(np.zeros(3), np.eye(3), groups=[0, 1])
+    with pytest.raises(ValueError, match="every label"):
+        RewardWeightedEM(np.zeros(3), np.eye(3), groups=[0, 2, 2])
+    with pytest.raises(ValueError, match="integer labels"):
+        RewardWeightedEM(np.zeros(3), np.eye(3), groups=[0.0, 0.5, 1.0])
+    es = RewardWeightedEM(np.zeros(3), np.eye(3), groups=[0, 1, 1])
+    assert es.n_groups == 2
+    with pytest.raises(ValueError, match="credit groups"):
+        es.tell(np.zeros(3), 1.0)
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        es.tell(np.zeros(3), 1.0, [1.0])
+    with pytest.raises(ValueError, match="non-negative"):
+        es.tell(np.zeros(3), 1.0, [2.0, -1.0])
+    with pytest.raises(ValueError, match="non-negative"):
+        es.tell(np.zeros(3), 1.0, [np.nan, 1.0])
+    with pytest.raises(ValueError, match="sum to the return"):
+        es.tell(np.zeros(3), 1.0, [0.5, 0.6])
+    assert es.n_told == 0  # refused tells leave no trace
+
+
+def test_a_group_without_credit_keeps_its_block() -> None:
+    es = RewardWeightedEM(np.zeros(3), 2 * np.eye(3), n_initial=2, min_cov=0.1, groups=[0, 0, 1], rng=0)
+    for _ in range(4):
+        th = es.ask()
+        es.tell(th, 1.0, [1.0, 0.0])
+    assert es.mean[2] == 0.0 and es.cov[2, 2] == 2.0  # group 1 never earned anything
+    assert es.mean[0] != 0.0 and es.cov[0, 0] < 2.0
+
+
+@pytest.mark.parametrize("transport", [lambda s: s, _roundtrip_npz, _roundtrip_json], ids=["dict", "npz", "json"])
+def test_grouped_checkpoint_resumes_identically(transport) -> None:
+    groups = np.array([0, 0, 1, 1])
+    peaks = np.array([[1.0, -1.0], [0.5, 2.0]])
+
+    def tell(es: RewardWeightedEM, n: int) -> None:
+        for _ in range(n):
+            th = es.ask()
+            c = np.exp(-np.sum((th.reshape(2, 2) - peaks) ** 2, axis=1))
+            es.tell(th, c.sum(), c)
+
+    es = RewardWeightedEM(np.zeros(4), np.eye(4), n_initial=5, groups=groups, rng=7)
+    tell(es, 12)
+    resumed = RewardWeightedEM.from_state_dict(transport(es.state_dict()))
+    np.testing.assert_array_equal(resumed.groups, groups)
+    tell(es, 15)
+    tell(resumed, 15)
+    np.testing.assert_array_equal(es.thetas, resumed.thetas)
+    np.testing.assert_array_equal(es.mean, resumed.mean)
+    np.testing.assert_array_equal(es.cov, resumed.cov)
+
+
+def test_version_1_state_loads_as_one_group() -> None:
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), n_initial=2, rng=3)
+    _run(es, _gauss_reward(np.ones(2), 1.0), 6)
+    state = es.state_dict()
+    state["version"] = 1
+    del state["groups"], state["credits"]
+    old = RewardWeightedEM.from_state_dict(state)
+    assert old.n_groups == 1
+    np.testing.assert_array_equal(old.credits[:, 0], es.returns)
+    np.testing.assert_array_equal(old.mean, es.mean)

@@ -57,3 +57,59 @@ def test_retargeting_within_the_physics_arms_limits():
     # that gravity stretches, is not): 90 % of the samples within 0.01 L; the kinematic retarget strays
     assert np.percentile(err_held, 90) < 0.01 * arm.length_m
     assert np.percentile(err_plain, 50) > 5.0 * np.percentile(err_held, 90)
+
+
+@pytest.fixture(scope="module")
+def tip_prepared():
+    task = load_task(default_task_path("tip"))
+    arm = ContinuumArm()
+    demo = record_demonstration(task, seed=0).demonstration
+    return task, arm, prepare(arm, task, demo, RefinementConfig())
+
+
+def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared):
+    from stiffflop_mj.backends import KinematicBackend
+    from stiffflop_mj.objectives import Evaluation
+    from stiffflop_mj.transfer import evaluate_policy, phase_credits
+
+    task, arm, p = tip_prepared
+    config = RefinementConfig()
+    ev, _, _ = evaluate_policy(p, task, p.policy0, KinematicBackend(arm), config)
+    c = phase_credits(p, p.policy0, ev)
+    assert c.shape == (p.policy0.n_components,) and np.all(c >= 0)
+    np.testing.assert_allclose(c.sum(), ev.ret, rtol=1e-12)
+    # rewards earned only in the first tenth of the motion credit the component active then
+    H = p.policy0.responsibilities(p.t_norm)
+    early = np.zeros_like(ev.rewards)
+    n = len(early) // 10
+    early[:n] = 1.0
+    ev_early = Evaluation(ev.point_path, early, float(np.sum(p.mask * early)), ev.via_point_distance_m,
+                          ev.irrelevant_distance_m, 0)  # fmt: skip
+    c_early = phase_credits(p, p.policy0, ev_early)
+    first = int(np.argmax(H[:n].sum(0)))
+    assert np.argmax(c_early) == first and c_early[first] > 0.9 * c_early.sum()
+    # the optimizer's groups follow the packing of theta: component i's mu_i and a_i,1
+    es = RewardWeightedEM.from_state_dict(new_run_state(p, config, 0).optimizer)
+    K, P = p.policy0.n_components, p.policy0.n_params
+    np.testing.assert_array_equal(es.groups, np.repeat(np.arange(K), P // K))
+    episode = RewardWeightedEM.from_state_dict(new_run_state(p, RefinementConfig(credit="episode"), 0).optimizer)
+    assert episode.n_groups == 1
+    with pytest.raises(ValueError, match="credit"):
+        RefinementConfig(credit="time")
+
+
+def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepared):
+    """Kinematic tip task, 8 seeds x 200 trials: the worse via-point distance of the search mean."""
+    from stiffflop_mj.backends import KinematicBackend
+    from stiffflop_mj.transfer import run_refinement
+
+    task, arm, p = tip_prepared
+    worse = {}
+    for credit in ("phase", "episode"):
+        config = RefinementConfig(iterations=200, credit=credit, snapshots=0)
+        worse[credit] = [
+            run_refinement(p, task, config, seed, KinematicBackend(arm)).final.via_point_distance_m.max()
+            for seed in range(8)
+        ]
+    assert np.median(worse["phase"]) < 0.6 * np.median(worse["episode"])
+    assert np.median(worse["phase"]) < 0.02 * arm.length_m

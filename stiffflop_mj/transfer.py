@@ -43,7 +43,9 @@ CREDITS = ("phase", "episode")
 class RefinementConfig:
     """Settings of the learning pipeline (dimensionless exploration in normalized Theta units).
 
-    iterations: refinement trials after the initial policy; n_best: M of Eq. 3; n_initial: trials drawn
+    iterations: refinement trials after the initial policy; n_best: M of Eq. 3 (None: 3 with "phase"
+    credit, 5 — PbDlib's — with "episode"; held-out tip geometries, kinematic, 20 x 300: M = 3 as good
+    or better than 5 with phase credit, and on the physics tip task 1.00 against 0.90); n_initial: trials drawn
     from the initial distribution before the first update (PbDlib's protocol); init_std: initial
     exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; exploration: "policy" shapes both per
     coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean
@@ -64,7 +66,7 @@ class RefinementConfig:
     """
 
     iterations: int = 300
-    n_best: int = 5
+    n_best: int | None = None
     n_initial: int = 10
     init_std: float = 0.05
     min_std: float = 0.01
@@ -79,6 +81,8 @@ class RefinementConfig:
     credit: str = "phase"
 
     def __post_init__(self) -> None:
+        if self.n_best is None:
+            object.__setattr__(self, "n_best", 3 if self.credit == "phase" else 5)
         for name in ("iterations", "n_best", "n_initial", "n_per_link", "snapshots"):
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < (0 if name in ("iterations", "snapshots") else 1):
@@ -289,7 +293,7 @@ def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> Ru
     opt = RewardWeightedEM(
         theta0,
         config.init_std**2 * np.diag(shape),
-        n_best=config.n_best,
+        n_best=int(config.n_best),  # type: ignore[arg-type]
         min_cov=config.min_std**2 * np.diag(shape),
         n_initial=config.n_initial,
         cov_around=config.cov_around,  # type: ignore[arg-type]

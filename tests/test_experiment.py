@@ -116,6 +116,18 @@ def test_cli_quick_and_list(demo_csv, tmp_path, capsys):
     assert code == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("tip (kinematic, 2 x 4)") and "success" in line
+    assert json.loads((tmp_path / "q" / "config.json").read_text())["refinement"]["credit"] == "phase"
+    runs = {}
+    for credit in ("phase", "episode"):
+        code = main(["experiment", "tip", "--quick", "--runs", "1", "--iterations", "15", "--workers", "1",
+                     "--no-video", "--no-progress", "--demo", str(demo_csv), "--out", str(tmp_path / credit),
+                     "--credit", credit])  # fmt: skip
+        assert code == 0
+        assert json.loads((tmp_path / credit / "config.json").read_text())["refinement"]["credit"] == credit
+        runs[credit] = load_returns(tmp_path / credit)
+    r_phase, r_episode = runs["phase"], runs["episode"]
+    np.testing.assert_array_equal(r_phase[r_phase[:, 1] < 10], r_episode[r_episode[:, 1] < 10])  # same initial draws
+    assert not np.array_equal(r_phase, r_episode)  # then the credit changes the search
 
 
 def test_cli_bad_input(tmp_path, capsys):

@@ -121,20 +121,30 @@ def bench_search(repeats: int) -> None:
     def reward(theta: np.ndarray) -> float:
         return float(np.exp(-0.5 * np.sum((theta - peak) ** 2) / P))
 
-    es = RewardWeightedEM(np.zeros(P), np.eye(P), min_cov=0.01, rng=1)
-    for _ in range(n_hist):  # a long run's history is in place
-        th = es.ask()
-        es.tell(th, reward(th))
-    thetas = [es.ask() for _ in range(200)]
-    rets = [reward(t) for t in thetas]
+    G = 3  # credit groups, as the phase credit of a 3-component policy
 
-    def step_rwem() -> None:
-        for th, r in zip(thetas, rets, strict=True):
-            es.ask()
-            es.tell(th, r)
+    def split(r: float) -> np.ndarray:
+        return np.full(G, r / G)
 
-    t_rwem = best_time(step_rwem, repeats) / len(thetas)
-    print(f"RWEM ask+tell, P={P}, after {n_hist} rollouts: {t_rwem * 1e6:7.1f} us per iteration  (target < 1000 us)")
+    for groups in (None, np.repeat(np.arange(G), P // G)):
+        es = RewardWeightedEM(np.zeros(P), np.eye(P), min_cov=0.01, groups=groups, rng=1)
+        credit = (lambda r: None) if groups is None else split
+        for _ in range(n_hist):  # a long run's history is in place
+            th = es.ask()
+            r = reward(th)
+            es.tell(th, r, credit(r))
+        thetas = [es.ask() for _ in range(200)]
+        rets = [reward(t) for t in thetas]
+
+        def step_rwem(es=es, thetas=thetas, rets=rets, credit=credit) -> None:  # noqa: ANN001
+            for th, r in zip(thetas, rets, strict=True):
+                es.ask()
+                es.tell(th, r, credit(r))
+
+        t_rwem = best_time(step_rwem, repeats) / len(thetas)
+        what = "one group (Eq. 3)" if groups is None else f"{G} credit groups"
+        print(f"RWEM ask+tell, P={P}, {what}, after {n_hist} rollouts: {t_rwem * 1e6:7.1f} us per iteration  "
+              "(target < 1000 us)")
     try:
         from stiffflop_mj.cmaes import CMAES
 

@@ -10,8 +10,8 @@ kinematic limits only and once within what the physics arm's chambers hold under
 (``PhysicsBackend.limits``, the limits the experiments plan with). Prints, per via-point, the closest
 distance reachable and for how long the point can stay within 1.5x of it (at least 1 mm); for the physics
 arm also the closest distance measured in simulation when the experiment's own planner (smoothed over the
-backend's 0.15 s, or each ``--smoothing``) asks the point to sit on the via-point throughout: bounds for what the refinement can
-reach on that arm (it also has to get there smoothly, in time with the mask).
+backend's 0.15 s, or each ``--smoothing``) asks the point to sit on the via-point throughout: bounds for what
+the refinement can reach on that arm (it also has to get there smoothly, in time with the mask).
 """
 
 from __future__ import annotations

@@ -247,7 +247,8 @@ class RewardWeightedEM(RolloutHistory):
     def _check_credits(self, credits: object, ret: float) -> np.ndarray:
         if credits is None:
             if self._G > 1:
-                raise ValueError(f"credits: this optimizer has {self._G} credit groups; tell the return split over them")
+                msg = f"credits: this optimizer has {self._G} credit groups; give the return split over them"
+                raise ValueError(msg)
             return np.array([ret])
         c = np.array(credits, dtype=float)
         if c.shape != (self._G,):

@@ -33,7 +33,16 @@ from stiffflop_mj.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["CREDITS", "Prepared", "RefinementConfig", "RunResult", "phase_credits", "prepare", "retarget", "run_refinement"]
+__all__ = [
+    "CREDITS",
+    "Prepared",
+    "RefinementConfig",
+    "RunResult",
+    "phase_credits",
+    "prepare",
+    "retarget",
+    "run_refinement",
+]
 
 
 CREDITS = ("phase", "episode")
@@ -44,8 +53,8 @@ class RefinementConfig:
     """Settings of the learning pipeline (dimensionless exploration in normalized Theta units).
 
     iterations: refinement trials after the initial policy; n_best: M of Eq. 3 (None: 3 with "phase"
-    credit, 5 — PbDlib's — with "episode"; held-out tip geometries, kinematic, 20 x 300: M = 3 as good
-    or better than 5 with phase credit, and on the physics tip task 1.00 against 0.90); n_initial: trials drawn
+    credit, where each component is ranked on its own share of the return, and PbDlib's 5 with
+    "episode"); n_initial: trials drawn
     from the initial distribution before the first update (PbDlib's protocol); init_std: initial
     exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; exploration: "policy" shapes both per
     coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean

@@ -113,6 +113,27 @@ def bench_gmr(repeats: int) -> None:
     print(f"  -> GMR speed-up vs gmr.predict = {t_ref / t_mean:.1f}x  (target >= 10)")
 
 
+def _time_tells(es: RewardWeightedEM, reward: Callable[[np.ndarray], float], n_hist: int, repeats: int) -> float:
+    """Seconds per ask + tell once ``n_hist`` rollouts are told; a return is split evenly over the groups."""
+
+    def credits(r: float) -> np.ndarray | None:
+        return None if es.n_groups == 1 else np.full(es.n_groups, r / es.n_groups)
+
+    for _ in range(n_hist):  # a long run's history is in place
+        th = es.ask()
+        r = reward(th)
+        es.tell(th, r, credits(r))
+    thetas = [es.ask() for _ in range(200)]
+    told = [(th, reward(th)) for th in thetas]
+
+    def step() -> None:
+        for th, r in told:
+            es.ask()
+            es.tell(th, r, credits(r))
+
+    return best_time(step, repeats) / len(told)
+
+
 def bench_search(repeats: int) -> None:
     P, n_hist = 60, 500
     rng = np.random.default_rng(0)
@@ -122,26 +143,9 @@ def bench_search(repeats: int) -> None:
         return float(np.exp(-0.5 * np.sum((theta - peak) ** 2) / P))
 
     G = 3  # credit groups, as the phase credit of a 3-component policy
-
-    def split(r: float) -> np.ndarray:
-        return np.full(G, r / G)
-
     for groups in (None, np.repeat(np.arange(G), P // G)):
         es = RewardWeightedEM(np.zeros(P), np.eye(P), min_cov=0.01, groups=groups, rng=1)
-        credit = (lambda r: None) if groups is None else split
-        for _ in range(n_hist):  # a long run's history is in place
-            th = es.ask()
-            r = reward(th)
-            es.tell(th, r, credit(r))
-        thetas = [es.ask() for _ in range(200)]
-        rets = [reward(t) for t in thetas]
-
-        def step_rwem(es=es, thetas=thetas, rets=rets, credit=credit) -> None:  # noqa: ANN001
-            for th, r in zip(thetas, rets, strict=True):
-                es.ask()
-                es.tell(th, r, credit(r))
-
-        t_rwem = best_time(step_rwem, repeats) / len(thetas)
+        t_rwem = _time_tells(es, reward, n_hist, repeats)
         what = "one group (Eq. 3)" if groups is None else f"{G} credit groups"
         print(f"RWEM ask+tell, P={P}, {what}, after {n_hist} rollouts: {t_rwem * 1e6:7.1f} us per iteration  "
               "(target < 1000 us)")

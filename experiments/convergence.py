@@ -96,6 +96,11 @@ def main() -> None:
         load_task(args.task)
     except (OSError, ValueError) as err:
         parser.error(f"--task: {err}")
+    if "cmaes" in args.methods:
+        try:
+            import cma  # noqa: F401
+        except ImportError:
+            parser.error("--methods cmaes needs the optional 'cma' package (pip install -e '.[test]')")
     seeds = run_seeds(0, args.runs)
     print(f"{args.task.stem}, {args.backend} backend, {args.runs} runs, search mean after n trials")
     for method in args.methods:

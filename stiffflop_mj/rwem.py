@@ -110,6 +110,15 @@ def _as_groups(groups: object, P: int) -> np.ndarray:
     return g
 
 
+def _block_index(idx: np.ndarray) -> tuple[slice | np.ndarray, Any]:
+    """(entries, block) indices of a group's parameters idx (n,): slices when they are contiguous (as
+    the per-component groups are), so the update reads and writes views instead of fancy-index copies."""
+    if idx.size and np.all(np.diff(idx) == 1):
+        sl = slice(int(idx[0]), int(idx[-1]) + 1)
+        return sl, (sl, sl)
+    return idx, np.ix_(idx, idx)
+
+
 class RolloutHistory:
     """Read-outs of the rollouts told to an ask/tell optimizer (shared by RWEM and the CMA-ES baseline).
 
@@ -191,7 +200,7 @@ class RewardWeightedEM(RolloutHistory):
         self._P = P
         self._groups = _as_groups(groups, P)
         self._G = int(self._groups.max()) + 1
-        self._slices = [np.flatnonzero(self._groups == g) for g in range(self._G)]
+        self._blocks = [_block_index(np.flatnonzero(self._groups == g)) for g in range(self._G)]
         self._mean0 = mean
         self._cov0, self._chol0 = _as_cov("cov0", cov0, P)
         self._min_cov, _ = _as_cov("min_cov", min_cov, P)
@@ -274,12 +283,12 @@ class RewardWeightedEM(RolloutHistory):
         new_mean = self._mean.copy()
         new_cov = np.zeros_like(self._cov)
         informed = np.zeros(self._P, dtype=bool)
-        for g, sl in enumerate(self._slices):
+        for g, (sl, block) in enumerate(self._blocks):
             idx = self._best[g]
             R = np.array([self._credits[i][g] for i in idx])
             total = R.sum()
             if not total > 0:  # no information on this group in its best rollouts: keep its block
-                new_cov[np.ix_(sl, sl)] = self._cov[np.ix_(sl, sl)]
+                new_cov[block] = self._cov[block]
                 continue
             w = R / total
             T = np.stack([self._thetas[i][sl] for i in idx])
@@ -287,11 +296,14 @@ class RewardWeightedEM(RolloutHistory):
             centre = m if self.cov_around == "new" else self._mean[sl]
             diff = T - centre
             new_mean[sl] = m
-            new_cov[np.ix_(sl, sl)] = (w * diff.T) @ diff
+            new_cov[block] = (w * diff.T) @ diff
             informed[sl] = True
-        if not informed.any():
+        if informed.all():
+            new_cov += self._min_cov
+        elif informed.any():
+            new_cov[np.ix_(informed, informed)] += self._min_cov[np.ix_(informed, informed)]
+        else:
             return  # keep the current distribution
-        new_cov[np.ix_(informed, informed)] += self._min_cov[np.ix_(informed, informed)]
         new_cov = 0.5 * (new_cov + new_cov.T)
         self._mean = new_mean
         self._cov = new_cov

@@ -215,6 +215,24 @@ def main() -> int:
                 )
                 print(f"N={n_bodies:>2} dt={dt * 1e3:4.1f} ms: max deviation {dev:.3f} % of K L0")
 
+    print("\n== learning backends: CPU s per rollout of a 4 s trajectory, T = 201 (the tip task's), same run")
+    from stiffflop_mj.backends import BACKENDS, make_backend
+    from stiffflop_mj.kinematics import ContinuumArm
+
+    arm = ContinuumArm()
+    brng = np.random.default_rng(2)  # own rng: the figures above are unchanged
+    trajs = [_trajectory(ArmParams(), 201, 4.0, brng) for _ in range(2 if args.quick else 6)]
+    per_rollout = {}
+    for name in BACKENDS:
+        backend = make_backend(name, arm, duration_s=4.0)
+        backend.execute(trajs[0])  # warm-up: builds the model once per process
+        t0 = time.process_time()
+        for q in trajs:
+            backend.execute(q)
+        per_rollout[name] = (time.process_time() - t0) / len(trajs)
+    print(" | ".join(f"{name} {sec * 1e3:.2f} ms" for name, sec in per_rollout.items())
+          + f" | physics / pneumatic {per_rollout['physics'] / per_rollout['pneumatic']:.0f}x")  # fmt: skip
+
     print("\n== targets")
     dflt = ArmParams().timestep_s
     print(

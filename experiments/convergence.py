@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.backends import make_backend
+from stiffflop_mj.backends import BACKENDS, make_backend
 from stiffflop_mj.experiment import ExperimentSettings, load_demonstration, run_seeds
 from stiffflop_mj.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.task import default_task_path, load_task
@@ -88,7 +88,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--trials", type=int, default=1000)
-    parser.add_argument("--backend", choices=("kinematic", "physics"), default="kinematic")
+    parser.add_argument("--backend", choices=BACKENDS, default="kinematic")
     parser.add_argument("--methods", nargs="+", choices=("phase", "episode", "cmaes"), default=["phase", "episode"],
                         help="phase / episode credit reward-weighted EM, CMA-ES (needs the cma extra)")
     parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task to score on")

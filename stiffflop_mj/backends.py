@@ -2,6 +2,11 @@
 
 * :class:`KinematicBackend` — the analytic constant-curvature model (fast; the configuration is clipped
   to the arm's limits, as the real arm cannot leave them).
+* :class:`PneumaticBackend` — the analytic model restricted to what the chambers can hold: the physics
+  backend's commanded q(t) (``PhysicsBackend.project``) on the constant-curvature backbone, without
+  simulating it (~2 ms against ~150 ms a rollout). The chambers' range is what separates the physics
+  arm's learning from the kinematic model's; this backend keeps it at nearly the kinematic speed (see
+  the README for how closely its learning results follow the physics arm's).
 * :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
   body points are measured on the simulated chain. Built lazily, once per process. For the thousands
   of rollouts of an experiment it uses ``control.fast_execute_params`` (N = 5 bodies per segment, 5 ms
@@ -31,21 +36,24 @@ from stiffflop_mj.kinematics import ContinuumArm
 
 Array = NDArray[np.float64]
 
-BACKENDS = ("physics", "kinematic")
+BACKENDS = ("physics", "pneumatic", "kinematic")
 
-__all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "make_backend"]
+__all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "PneumaticBackend", "make_backend"]
 
 
 class Backend(Protocol):
-    """Executes a trajectory of internal variables and returns the body points over time; ``limits``
-    says which shapes it can hold beyond the kinematic limits (None: any within them) and
-    ``smoothing_s`` over what time a planned motion should be smoothed for it (0: not at all)."""
+    """Executes a trajectory of internal variables and returns the body points over time; ``project``
+    gives the q(t) it commands the arm for a request (within its limits); ``limits`` says which shapes it
+    can hold beyond the kinematic limits (None: any within them) and ``smoothing_s`` over what time a
+    planned motion should be smoothed for it (0: not at all)."""
 
     name: str
     arm: ContinuumArm
     smoothing_s: float
 
     def execute(self, q_traj: ArrayLike) -> Array: ...
+
+    def project(self, q_traj: ArrayLike) -> Array: ...
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None: ...
 
@@ -68,9 +76,12 @@ class KinematicBackend:
     name: str = "kinematic"
     smoothing_s: float = 0.0
 
+    def project(self, q_traj: ArrayLike) -> Array:
+        """The q(t) (T, 3K) [m] executed for a request: clipped to the kinematic limits."""
+        return self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
+
     def execute(self, q_traj: ArrayLike) -> Array:
-        q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
-        return self.arm.backbone(q, self.n_per_link)
+        return self.arm.backbone(self.project(q_traj), self.n_per_link)
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
         return None
@@ -151,15 +162,21 @@ class PhysicsBackend:
             loads = motion_loads(self._controller, q, self.duration_s)
         return actuation_limits(self._params, margin=self.pressure_margin, load_offset=loads)
 
-    def execute(self, q_traj: ArrayLike) -> Array:
-        from stiffflop_mj.control import clip_to_actuation, execute, motion_loads
+    def project(self, q_traj: ArrayLike) -> Array:
+        """The q(t) (T, 3K) [m] the arm is commanded for a requested q_traj: clipped to the kinematic limits,
+        then projected onto what the chambers hold (under the motion's own loads if ``gravity_aware_clip``)."""
+        from stiffflop_mj.control import clip_to_actuation, motion_loads
 
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         self._ensure()
         if self.gravity_aware_clip:
-            q = clip_to_actuation(self._params, q, load_offset=motion_loads(self._controller, q, self.duration_s))
-        else:
-            q = clip_to_actuation(self._params, q)
+            return clip_to_actuation(self._params, q, load_offset=motion_loads(self._controller, q, self.duration_s))
+        return clip_to_actuation(self._params, q)
+
+    def execute(self, q_traj: ArrayLike) -> Array:
+        from stiffflop_mj.control import execute
+
+        q = self.project(q_traj)
         if self._recorder is not None:
             self._recorder.clear()
         body = execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
@@ -167,6 +184,40 @@ class PhysicsBackend:
             self.last_contact_n = dict(self._recorder.max_force_n)
             self.last_trocar_error_m = self._recorder.max_trocar_error_m
         return body
+
+
+@dataclass
+class PneumaticBackend:
+    """The analytic model within the chambers' range: body = backbone(``PhysicsBackend.project(q)``).
+
+    What the physics arm is commanded, on the constant-curvature backbone, without the simulation: the
+    same limits and smoothing as :class:`PhysicsBackend` (so ``transfer.prepare`` gives both the same
+    initial policy), none of its tracking error or dynamics. The chambers' range under the motion's
+    gravity, inertia and damping loads still needs the MuJoCo model (``control.motion_loads``), built
+    lazily once per process; no step is simulated.
+    """
+
+    arm: ContinuumArm
+    duration_s: float
+    n_per_link: int = 10
+    gravity: bool = True
+    name: str = "pneumatic"
+    smoothing_s: float = 0.15
+    _physics: PhysicsBackend = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._physics = PhysicsBackend(self.arm, duration_s=self.duration_s, gravity=self.gravity,
+                                       smoothing_s=self.smoothing_s)  # fmt: skip
+
+    def project(self, q_traj: ArrayLike) -> Array:
+        """The q(t) (T, 3K) [m] the physics arm would be commanded (``PhysicsBackend.project``)."""
+        return self._physics.project(q_traj)
+
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
+        return self._physics.limits(q_traj)
+
+    def execute(self, q_traj: ArrayLike) -> Array:
+        return self.arm.backbone(self.project(q_traj), self.n_per_link)
 
 
 class _SceneRecorder:
@@ -230,12 +281,14 @@ def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:
 def make_backend(
     name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10, scene: Any = None
 ) -> Backend:
-    """Backend by name ('physics' or 'kinematic'); ``scene`` (a ``SceneParams``) puts the physics arm in
-    the surgical scene."""
+    """Backend by name ('physics', 'pneumatic' or 'kinematic'); ``scene`` (a ``SceneParams``) puts the
+    physics arm in the surgical scene."""
+    if name in ("kinematic", "pneumatic") and scene is not None:
+        raise ValueError("scene: only the physics backend simulates the surgical scene")
     if name == "kinematic":
-        if scene is not None:
-            raise ValueError("scene: only the physics backend simulates the surgical scene")
         return KinematicBackend(arm, n_per_link=n_per_link)
+    if name == "pneumatic":
+        return PneumaticBackend(arm, duration_s=duration_s, n_per_link=n_per_link)
     if name == "physics":
         return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene)
     raise ValueError(f"backend: unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")

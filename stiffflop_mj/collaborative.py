@@ -95,6 +95,11 @@ class CollaborativeBackend:
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
         return self.inner.limits(q_traj)
 
+    def project(self, mid_m: ArrayLike) -> Array:
+        """The q(t) (T, 3K) [m] the arm is commanded for a mid-point path: the plan, as the inner backend
+        executes it."""
+        return self.inner.project(self.plan(mid_m))
+
     def execute(self, mid_m: ArrayLike) -> Array:
         q = self.plan(mid_m)
         self.last_q = q

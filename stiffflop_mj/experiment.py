@@ -111,7 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=sorted(EXPERIMENTS), metavar="NAME", help="experiment (see below)")
     parser.add_argument("--runs", type=int, help="independent runs (default: the paper's protocol)")
     parser.add_argument("--iterations", type=int, help="refinement trials per run")
-    parser.add_argument("--backend", choices=BACKENDS, help="physics (default) or kinematic")
+    parser.add_argument("--backend", choices=BACKENDS,
+                        help="physics (default), pneumatic (the analytic model within the chambers' range), kinematic")
     parser.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     parser.add_argument("--out", type=Path, help="output folder (default out/<experiment>)")
@@ -510,6 +511,9 @@ class _TimedBackend:
 
     def limits(self, q_traj: Any = None) -> Any:
         return self.inner.limits(q_traj)
+
+    def project(self, q_traj: Any) -> Any:
+        return self.inner.project(q_traj)
 
 
 def _save_npz(path: Path, **arrays: Any) -> None:
@@ -941,6 +945,8 @@ def write_outputs(
             q_best = results[best]["final_q"]
             if planner is not None:
                 q_best = planner.plan(q_best)
+            # what the arm was commanded: the physics arm holds only what its chambers can
+            q_best = _shared_backend(settings.backend, prepared.arm, task.duration_s, rconf.n_per_link).project(q_best)
             write_video(settings, task, q_best, out / "video.mp4", tip_command)
             figures.append("video.mp4")
         except Exception as err:  # noqa: BLE001 - a missing GL backend must not lose the results

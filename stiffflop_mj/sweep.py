@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="master seeds to grid over")
     parser.add_argument("--runs", type=int, default=4, help="runs per cell (default 4)")
     parser.add_argument("--iterations", type=int, default=100, help="trials per run (default 100)")
-    parser.add_argument("--backend", choices=BACKENDS, default="kinematic", help="kinematic (default) or physics")
+    parser.add_argument("--backend", choices=BACKENDS, default="kinematic",
+                        help="kinematic (default), pneumatic or physics")
     parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
     parser.add_argument("--executor", choices=EXECUTORS, default="local", help="local process pool or Ray")
     parser.add_argument("--address", help="Ray cluster address (default: start a local Ray)")

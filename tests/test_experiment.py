@@ -162,3 +162,27 @@ def test_workers_exit_when_the_experiment_process_is_gone():
     t.start()
     t.join(timeout=0.2)
     assert t.is_alive() and alive == []  # our parent is still there: keep watching
+
+
+def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_path):
+    """``--backend pneumatic`` prepares the initial policy within what the chambers hold, as the physics
+    backend does (the kinematic backend does not), and scores trials on the projected shapes."""
+    from stiffflop_mj.backends import PhysicsBackend
+    from stiffflop_mj.kinematics import ContinuumArm
+
+    summary = ex.execute_experiment(settings(demo_csv, backend="pneumatic", runs=1, iterations=6), tmp_path / "p")
+    kin = ex.execute_experiment(settings(demo_csv, runs=1, iterations=6), tmp_path / "k")
+    assert summary["backend"] == "pneumatic"
+    arm = ContinuumArm()
+    physics = PhysicsBackend(arm, duration_s=4.0)
+
+    def moved(q):  # how far the projection onto the chambers' range moves the commanded tip [m] (T,)
+        return np.linalg.norm(arm.forward(physics.project(q))[0] - arm.forward(q)[0], axis=1)
+
+    with np.load(tmp_path / "p" / "arrays.npz") as p, np.load(tmp_path / "k" / "arrays.npz") as k:
+        held, kinematic = moved(p["initial_q"]), moved(k["initial_q"])
+    # measured: median 8.1 against 37.5 mm, 90th percentile 20.7 against 88.9 mm (the GMM's smoothing
+    # of the retarget and the sag near the rest shape keep the pneumatic one above 0)
+    for pct in (50, 90):
+        assert np.percentile(held, pct) < 0.5 * np.percentile(kinematic, pct)
+    assert summary["demo"]["return"] != kin["demo"]["return"]

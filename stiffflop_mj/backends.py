@@ -4,9 +4,9 @@
   to the arm's limits, as the real arm cannot leave them).
 * :class:`PneumaticBackend` — the analytic model restricted to what the chambers can hold: the physics
   backend's commanded q(t) (``PhysicsBackend.project``) on the constant-curvature backbone, without
-  simulating it (~2 ms against ~150 ms a rollout). The chambers' range is what separates the physics
-  arm's learning from the kinematic model's; this backend keeps it at nearly the kinematic speed (see
-  the README for how closely its learning results follow the physics arm's).
+  simulating it (15 ms against 125 ms of CPU for a 4 s rollout, experiments/bench_physics.py). The
+  chambers' range is most of what separates the physics arm's learning from the kinematic model's;
+  this backend has it at 8x less cost (the README compares their learning results).
 * :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
   body points are measured on the simulated chain. Built lazily, once per process. For the thousands
   of rollouts of an experiment it uses ``control.fast_execute_params`` (N = 5 bodies per segment, 5 ms

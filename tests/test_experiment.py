@@ -186,3 +186,21 @@ def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_pat
     for pct in (50, 90):
         assert np.percentile(held, pct) < 0.5 * np.percentile(kinematic, pct)
     assert summary["demo"]["return"] != kin["demo"]["return"]
+
+
+def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
+    """The video renders the best final policy's q(t) as the backend commands it (within the chambers'
+    range for the pneumatic and physics arms), not the policy's raw request."""
+    from stiffflop_mj.backends import PhysicsBackend
+    from stiffflop_mj.kinematics import ContinuumArm
+
+    shown = {}
+    monkeypatch.setattr(ex, "write_video", lambda settings, task, q, path, tip=None: shown.update(q=q))
+    summary = ex.execute_experiment(settings(demo_csv, backend="pneumatic", runs=2, iterations=6, video=True),
+                                    tmp_path)  # fmt: skip
+    assert "video.mp4" in summary["figures"]
+    with np.load(tmp_path / "arrays.npz") as data:
+        requests = data["final_q"]
+    physics = PhysicsBackend(ContinuumArm(), duration_s=4.0)
+    assert any(np.array_equal(shown["q"], physics.project(q)) for q in requests)
+    assert not any(np.array_equal(shown["q"], q) for q in requests)  # the projection changed something

@@ -116,6 +116,8 @@ def prepare_midpoint(
     """
     if config.point_s is None:
         raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
+    if config.policy_space != "q":
+        raise ValueError("policy_space: the mid-point experiment's policy is the mid-point's path; only 'q' applies")
     times = task.times_s
     tip = cut_path(task)
     try:

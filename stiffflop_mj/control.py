@@ -39,6 +39,8 @@ __all__ = [
     "execute",
     "fast_execute_params",
     "motion_loads",
+    "pressures_from_q",
+    "q_from_pressures",
     "q_from_shape",
     "shape_from_q",
 ]
@@ -84,6 +86,34 @@ def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
 def _stiffness(params: ArmParams) -> Array:
     return np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
                      params.axial_stiffness_n_per_m])
+
+
+def pressures_from_q(params: ArmParams, q: ArrayLike) -> Array:
+    """The chamber pressures that hold q against the springs alone, as fractions of p_max:
+    q (..., 3K) [m] -> u (..., 3K) = C^-1 S s / p_max, three chambers per segment (no gravity or motion
+    loads; the arm holds u within [0, 1] only at rest). Inverse: :func:`q_from_pressures`."""
+    s = shape_from_q(q, params.rest_length_m)
+    u = (_stiffness(params) * s) @ np.linalg.inv(params.chamber_matrix()).T / params.p_max_pa
+    return u.reshape(s.shape[:-2] + (-1,))
+
+
+def q_from_pressures(params: ArmParams, u: ArrayLike, *, within_limits: bool = False) -> Array:
+    """Inverse of :func:`pressures_from_q`: spring pressures / p_max u (..., 3K) -> q (..., 3K) [m].
+    ``within_limits``: the shape is first clipped to the kinematic limits (bend at most max_bend_rad at its
+    direction, length within [L0, (1 + max_elongation) L0], as ``ContinuumArm.clip_to_limits``), so
+    that pressures far beyond them do not wrap the arc around."""
+    U = np.asarray(u, dtype=np.float64)
+    if U.ndim == 0 or U.shape[-1] % 3:
+        raise ValueError(f"u: expected a trailing dimension 3K, got shape {U.shape}")
+    if not np.all(np.isfinite(U)):
+        raise ValueError("u: contains NaN or inf")
+    P = U.reshape(U.shape[:-1] + (-1, 3)) * params.p_max_pa
+    s = P @ params.chamber_matrix().T / _stiffness(params)
+    if within_limits:
+        beta = np.hypot(s[..., 0], s[..., 1])
+        s[..., :2] *= np.minimum(1.0, params.max_bend_rad / np.maximum(beta, 1e-300))[..., None]
+        s[..., 2] = np.clip(s[..., 2], 0.0, params.max_elongation * params.rest_length_m)
+    return q_from_shape(s, params.rest_length_m)
 
 
 def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike | None = None) -> Array:

@@ -42,6 +42,7 @@ from stiffflop_mj.task import Task, default_task_path, load_task
 from stiffflop_mj.transfer import (
     CREDITS,
     FLOOR_RULES,
+    POLICY_SPACES,
     Prepared,
     RefinementConfig,
     RunResult,
@@ -127,6 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="success (default with --credit phase): the exploration floor Sigma_0 widens by the "
                              "one-fifth success rule while trials keep improving; fixed (default with --credit "
                              "episode): Eq. 3's constant Sigma_0")
+    parser.add_argument("--policy-space", choices=POLICY_SPACES, default="q",
+                        help="q (default, the paper's): the policy over the segment tips Q_i; pressure: over the "
+                             "chambers' pressures, where their range is a box (tip and generalize only)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
@@ -171,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
         n_links=args.n_links,
         credit=args.credit,
         floor=args.floor,
+        policy_space=args.policy_space,
         task_paths=tuple(str(p) for p in task_paths),
         demo_path=None if args.demo is None else str(args.demo),
         point=spec.point,
@@ -197,6 +202,7 @@ class ExperimentSettings:
     n_links: int = 3
     credit: str = "phase"
     floor: str | None = None
+    policy_space: str = "q"
     rest_length_m: float = 0.05
     task_paths: tuple[str, ...] = ()
     demo_path: str | None = None
@@ -219,7 +225,7 @@ class ExperimentSettings:
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
         return RefinementConfig(iterations=self.iterations, point_s=point_s, credit=self.credit,
-                                floor=self.floor)
+                                floor=self.floor, policy_space=self.policy_space)
 
     def arm(self) -> ContinuumArm:
         return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)

@@ -112,8 +112,8 @@ def plot_rewards(
 
 
 def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.ndarray, path: Path) -> None:
-    """Fig. 6c: the policy's outputs over time (internal variables q, or the mid-point path, in units of
-    L0) with the initial (green) and refined (gray) GMMs."""
+    """Fig. 6c: the policy's outputs over time (internal variables q in units of L0 or scaled chamber
+    pressures, or the mid-point path in units of L0) with the initial (green) and refined (gray) GMMs."""
     plt = _plt()
     arm = prepared.arm
     D = prepared.policy0.n_outputs
@@ -121,24 +121,26 @@ def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.nd
     cols = 3
     rows = int(np.ceil(D / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(9, 1.9 * rows + 0.4), sharex=True, squeeze=False)
-    t, dur, L0 = prepared.times_s, prepared.task.duration_s, arm.rest_length_m
+    t, dur, coords = prepared.times_s, prepared.task.duration_s, prepared.coords
     p0 = prepared.policy0
     q0 = p0.predict(prepared.t_norm)
+    # in the policy's own coordinates (q / L0 or scaled pressures; the mid-point path in units of L0)
+    k = coords.plot_scale
+    demo = prepared.demo_path_m / arm.rest_length_m if mid else coords.from_q(prepared.q_retarget) * k
+    refined = final_q / arm.rest_length_m if mid else coords.from_q(final_q) * k
+    q0 = q0 * k
     for d in range(D):
         ax = axes[d // cols, d % cols]
         idx = [0, d + 1]
-        for k in range(p0.n_components):
-            _ellipse(ax, p0.means[k, idx], p0.covariances[k][np.ix_(idx, idx)], color="tab:green", alpha=0.2,
-                     scale=(dur, 1.0))  # fmt: skip
-            _ellipse(ax, final["policy_means"][k, idx], final["policy_covariances"][k][np.ix_(idx, idx)],
-                     color="0.3", alpha=0.2, scale=(dur, 1.0))  # fmt: skip
-        demo = prepared.demo_path_m if mid else prepared.q_retarget
-        ax.plot(
-            t, demo[:, d] / L0, color="tab:blue", lw=0.8, ls=":", label="demonstration" if mid else "retargeted demo"
-        )
+        for i in range(p0.n_components):
+            _ellipse(ax, p0.means[i, idx], p0.covariances[i][np.ix_(idx, idx)], color="tab:green", alpha=0.2,
+                     scale=(dur, k))  # fmt: skip
+            _ellipse(ax, final["policy_means"][i, idx], final["policy_covariances"][i][np.ix_(idx, idx)],
+                     color="0.3", alpha=0.2, scale=(dur, k))  # fmt: skip
+        ax.plot(t, demo[:, d], color="tab:blue", lw=0.8, ls=":", label="demonstration" if mid else "retargeted demo")
         ax.plot(t, q0[:, d], color="tab:green", lw=1.2, label="initial policy")
-        ax.plot(t, final_q[:, d] / L0, color="k", lw=1.2, label="refined policy")
-        ax.set_ylabel(f"P_mid,{'xyz'[d]} [L0]" if mid else f"Q{d // 3 + 1},{'xyz'[d % 3]} [L0]")
+        ax.plot(t, refined[:, d], color="k", lw=1.2, label="refined policy")
+        ax.set_ylabel(f"P_mid,{'xyz'[d]} [L0]" if mid else coords.label(d))
     axes[0, 0].legend(fontsize=6)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")

@@ -36,6 +36,8 @@ Array = NDArray[np.float64]
 __all__ = [
     "CREDITS",
     "FLOOR_RULES",
+    "POLICY_SPACES",
+    "PolicyCoordinates",
     "Prepared",
     "RefinementConfig",
     "RunResult",
@@ -47,6 +49,71 @@ __all__ = [
 
 
 CREDITS = ("phase", "episode")
+POLICY_SPACES = ("q", "pressure")
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyCoordinates:
+    """The policy's output coordinates y (T, 3K) and the arm's internal variables q (T, 3K) [m].
+
+    "q" (the paper's): y = q / L0, the segment tips Q_i in units of the rest length. "pressure": y = c u,
+    with u the chamber pressures / p_max that hold q against the springs (``control.pressures_from_q``;
+    the chambers' range is then a box in y, shifted by the motion's loads) and c the RMS norm of the
+    columns of d(q / L0)/du along the retargeted motion, so a unit step in y moves a segment tip by about
+    L0 in both spaces and the same exploration settings apply.
+    """
+
+    space: str
+    rest_length_m: float
+    scale: float = 1.0
+    params: Any = None  # arm_model.ArmParams of the arm, for "pressure"
+
+    def to_q(self, y: Array) -> Array:
+        """y (..., 3K) -> q (..., 3K) [m]. Pressures beyond the arm's kinematic limits map onto them
+        (``control.q_from_pressures(within_limits=True)``), so that no request wraps around."""
+        if self.space == "q":
+            return np.asarray(y, dtype=float) * self.rest_length_m
+        from stiffflop_mj.control import q_from_pressures
+
+        return q_from_pressures(self.params, np.asarray(y, dtype=float) / self.scale, within_limits=True)
+
+    def from_q(self, q: Array) -> Array:
+        """q (..., 3K) [m] -> y (..., 3K)."""
+        if self.space == "q":
+            return np.asarray(q, dtype=float) / self.rest_length_m
+        from stiffflop_mj.control import pressures_from_q
+
+        return pressures_from_q(self.params, q) * self.scale
+
+    def label(self, d: int) -> str:
+        """Axis label of output coordinate d, plotted times ``plot_scale``."""
+        if self.space == "q":
+            return f"Q{d // 3 + 1},{'xyz'[d % 3]} [L0]"
+        return f"p{d // 3 + 1},{d % 3 + 1} / p_max"
+
+    @property
+    def plot_scale(self) -> float:
+        """Factor from y to the plotted unit (L0, or p_max for the pressures)."""
+        return 1.0 if self.space == "q" else 1.0 / self.scale
+
+    @classmethod
+    def make(cls, space: str, arm: ContinuumArm, q: Array) -> PolicyCoordinates:
+        """The coordinates of ``space`` for an arm, scaled on the motion q (T, 3K) [m] ("pressure")."""
+        if space not in POLICY_SPACES:
+            raise ValueError(f"policy_space: one of {', '.join(map(repr, POLICY_SPACES))}, got {space!r}")
+        if space == "q":
+            return cls("q", arm.rest_length_m)
+        from stiffflop_mj.arm_model import ArmParams
+        from stiffflop_mj.control import pressures_from_q, q_from_pressures
+
+        params = ArmParams(n_segments=arm.n_links, rest_length_m=arm.rest_length_m,
+                           max_elongation=arm.max_elongation, max_bend_rad=arm.max_bend_rad)  # fmt: skip
+        u, h = pressures_from_q(params, q), 1e-6
+        sq_norms = [
+            np.sum(((q_from_pressures(params, u + h * e) - q_from_pressures(params, u - h * e)) / (2 * h)) ** 2, -1)
+            for e in np.eye(u.shape[-1])
+        ]
+        return cls("pressure", arm.rest_length_m, float(np.sqrt(np.mean(sq_norms))) / arm.rest_length_m, params)
 
 
 @dataclass(frozen=True)
@@ -96,6 +163,7 @@ class RefinementConfig:
     explore_time: bool = False
     credit: str = "phase"
     floor: str | None = None
+    policy_space: str = "q"
 
     def __post_init__(self) -> None:
         if self.n_best is None:
@@ -118,6 +186,9 @@ class RefinementConfig:
             raise ValueError(f"credit: one of {', '.join(map(repr, CREDITS))}, got {self.credit!r}")
         if self.floor not in FLOOR_RULES:
             raise ValueError(f"floor: one of {', '.join(map(repr, FLOOR_RULES))}, got {self.floor!r}")
+        if self.policy_space not in POLICY_SPACES:
+            raise ValueError(f"policy_space: one of {', '.join(map(repr, POLICY_SPACES))}, "
+                             f"got {self.policy_space!r}")  # fmt: skip
         if not self.mask_components or not self.policy_components:
             raise ValueError("mask_components / policy_components: give at least one candidate")
 
@@ -148,10 +219,16 @@ class Prepared:
     q_retarget: Array
     retarget_error_m: Array
     policy0: GMMPolicy
+    coordinates: PolicyCoordinates | None = None
 
     @property
     def t_norm(self) -> Array:
         return self.times_s / self.task.duration_s
+
+    @property
+    def coords(self) -> PolicyCoordinates:
+        """The policy's output coordinates (None: the paper's q / L0)."""
+        return self.coordinates or PolicyCoordinates("q", self.arm.rest_length_m)
 
 
 def _point_path(arm: ContinuumArm, body: Array, point_s: float | None, n_per_link: int) -> Array:
@@ -237,7 +314,8 @@ def prepare(
         sigma = backend.smoothing_s / (task.duration_s / (len(times) - 1))
         q = solve_within_limits(arm, q, path, backend.limits, smoothing_samples=sigma)
         err = np.linalg.norm(arm.forward(q)[0] - path, axis=-1)
-    policy0 = fit_policy(t_norm, q / arm.rest_length_m, config, rng)
+    coords = PolicyCoordinates.make(config.policy_space, arm, q)
+    policy0 = fit_policy(t_norm, coords.from_q(q), config, rng)
     return Prepared(
         arm=arm,
         task=task,
@@ -250,12 +328,14 @@ def prepare(
         q_retarget=q,
         retarget_error_m=err,
         policy0=policy0,
+        coordinates=coords,
     )
 
 
 def policy_trajectory(prepared: Prepared, policy: GMMPolicy) -> Array:
-    """q(t) (T, 3K) [m] read out of a policy by GMR at the task's sample times."""
-    return policy.predict(prepared.t_norm) * prepared.arm.rest_length_m
+    """q(t) (T, 3K) [m] read out of a policy by GMR at the task's sample times (the policy's outputs
+    mapped by ``prepared.coords``)."""
+    return prepared.coords.to_q(policy.predict(prepared.t_norm))
 
 
 def evaluate_policy(

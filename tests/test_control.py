@@ -16,6 +16,8 @@ from stiffflop_mj.control import (
     execute,
     fast_execute_params,
     motion_loads,
+    pressures_from_q,
+    q_from_pressures,
     q_from_shape,
     shape_from_q,
 )
@@ -56,6 +58,34 @@ def test_feedforward_inverts_the_linear_statics() -> None:
     bent = ContinuumArm(n_links=3).clip_to_limits(np.array([0.02, 0.0, 0.045] * 3))
     assert not ctrl.reachable(bent)
     assert np.all(ctrl.feedforward(bent) >= 0.0)
+
+
+def test_pressure_coordinates_are_the_controllers_feedforward() -> None:
+    """pressures_from_q is the gravity-free inverse statics per unit p_max (the controller's feedforward,
+    unclipped), and q_from_pressures inverts it anywhere, also outside [0, 1]."""
+    p = ArmParams(gravity=False)
+    ctrl = ShapeController(p)
+    rng = np.random.default_rng(4)
+    u = rng.uniform(0.0, 1.0, (6, 9))
+    q = q_from_pressures(p, u)
+    for row_q, row_u in zip(q, u, strict=True):
+        np.testing.assert_allclose(ctrl.feedforward(row_q).reshape(-1) / p.p_max_pa, row_u, atol=1e-9)
+    wide = rng.uniform(-0.3, 1.3, (4, 2, 9))  # bends beyond pi, shortening: still one-to-one
+    np.testing.assert_allclose(pressures_from_q(p, q_from_pressures(p, wide)), wide, atol=1e-9)
+    # far beyond, within_limits clips the shape as the arm's limits do, instead of wrapping the arc around
+    arm = ContinuumArm(n_links=3)
+    wild = rng.uniform(-3.0, 4.0, (20, 9))
+    held = q_from_pressures(p, wild, within_limits=True)
+    np.testing.assert_allclose(arm.clip_to_limits(held), held, atol=1e-12)
+    assert np.all(arm.bends(held) <= p.max_bend_rad + 1e-12)
+    np.testing.assert_allclose(pressures_from_q(p, ContinuumArm(n_links=3).rest_q()), 0.0, atol=1e-12)
+    even = q_from_pressures(p, np.full(9, 0.5))  # equal pressures: straight, longer
+    np.testing.assert_allclose(even.reshape(3, 3)[:, :2], 0.0, atol=1e-12)
+    assert np.all(even.reshape(3, 3)[:, 2] > L0)
+    with pytest.raises(ValueError, match="u: contains NaN"):
+        q_from_pressures(p, np.full(9, np.nan))
+    with pytest.raises(ValueError, match="trailing dimension 3K"):
+        q_from_pressures(p, np.zeros(4))
 
 
 def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:

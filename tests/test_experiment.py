@@ -141,6 +141,19 @@ def test_cli_bad_input(tmp_path, capsys):
     assert "error" in err and "z" in err
     assert main(["experiment", "tip", "--quick", "--runs", "0", "--out", str(tmp_path / "o2")]) == 2
     assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2
+    capsys.readouterr()
+    assert main(["experiment", "midpoint", "--quick", "--policy-space", "pressure", "--out", str(tmp_path / "o4")]) == 2
+    assert "policy_space: the mid-point experiment" in capsys.readouterr().err
+
+
+def test_cli_pressure_policy_space(demo_csv, tmp_path):
+    code = main(["experiment", "tip", "--quick", "--runs", "1", "--iterations", "12", "--workers", "1", "--no-video",
+                 "--no-progress", "--demo", str(demo_csv), "--out", str(tmp_path / "u"), "--policy-space", "pressure"])
+    assert code == 0
+    assert json.loads((tmp_path / "u" / "config.json").read_text())["refinement"]["policy_space"] == "pressure"
+    with np.load(tmp_path / "u" / "arrays.npz") as data:
+        assert np.all(np.isfinite(data["final_q"])) and data["final_q"].shape == (1, 100, 9)
+    assert (tmp_path / "u" / "policy.png").exists()
 
 
 def test_workers_exit_when_the_experiment_process_is_gone():

@@ -140,3 +140,30 @@ def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_
     }
     assert np.median(worse["success"]) < 0.5 * np.median(worse["fixed"])  # 3.6 mm against 10.9 mm
     assert np.median(worse["success"]) < 0.04 * arm.length_m
+
+
+def test_pressure_policy_space(tip_prepared):
+    """policy_space="pressure": the policy is fitted on scaled chamber pressures, decodes to the same
+    arm configurations, and its scale makes a unit step move a segment tip by L0 (RMS) as in q / L0."""
+    from stiffflop_mj.transfer import PolicyCoordinates, policy_trajectory
+
+    task, arm, p_q = tip_prepared
+    demo = record_demonstration(task, seed=0).demonstration
+    p_u = prepare(arm, task, demo, RefinementConfig(policy_space="pressure"))
+    coords = p_u.coords
+    assert coords.space == "pressure" and p_q.coords.space == "q"
+    np.testing.assert_array_equal(p_u.q_retarget, p_q.q_retarget)  # the same retarget
+    np.testing.assert_allclose(coords.to_q(coords.from_q(p_u.q_retarget)), p_u.q_retarget, atol=1e-12)
+    # unit-step scale, by finite differences of the decoded tip positions (independent of the code's own)
+    y, h = coords.from_q(p_u.q_retarget), 1e-5
+    sq = [np.sum(((coords.to_q(y + h * e) - coords.to_q(y - h * e)) / (2 * h * arm.rest_length_m)) ** 2, -1)
+          for e in np.eye(arm.dof)]  # fmt: skip
+    assert np.sqrt(np.mean(sq)) == pytest.approx(1.0, rel=1e-4)
+    # the initial policy follows the retarget about as well in either space
+    err = {name: np.linalg.norm(arm.forward(policy_trajectory(pp, pp.policy0))[0] - arm.forward(pp.q_retarget)[0],
+                                axis=1).mean() for name, pp in (("q", p_q), ("pressure", p_u))}  # fmt: skip
+    assert err["pressure"] < 2.0 * err["q"] + 1e-3
+    with pytest.raises(ValueError, match="policy_space"):
+        RefinementConfig(policy_space="torque")
+    with pytest.raises(ValueError, match="policy_space"):
+        PolicyCoordinates.make("torque", arm, p_q.q_retarget)

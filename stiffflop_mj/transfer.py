@@ -146,6 +146,9 @@ class RefinementConfig:
     constant Sigma_0. None resolves to "success" with the phase credit and to "fixed" with the episode
     credit, where one 54-D group's floor widens too much (kinematic tip, 20 x 300: success 0.05 against
     0.50), so ``credit="episode"`` alone is the paper's update exactly as written.
+    policy_space: the policy's output coordinates (``PolicyCoordinates``). "q" (default): the paper's
+    internal variables Q_i / L0. "pressure": the chambers' spring pressures, scaled to the same step
+    size, where the chambers' range is a box per sample (tip and generalize; not the mid-point policy).
     """
 
     iterations: int = 300

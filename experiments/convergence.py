@@ -2,7 +2,7 @@
 
 Run: .venv/bin/python experiments/convergence.py [--runs 20] [--trials 1000] [--backend kinematic]
                                                  [--methods phase episode cmaes] [--task FILE] [--workers 2]
-                                                 [--floor success fixed]
+                                                 [--floor success fixed] [--policy-space q|pressure]
 
 Runs the tip experiment's refinement (reward-weighted EM, the experiment's default settings) for
 ``--trials`` trials per run and evaluates the search mean (the policy an experiment of that length would
@@ -30,16 +30,16 @@ from stiffflop_mj.backends import BACKENDS, make_backend
 from stiffflop_mj.experiment import ExperimentSettings, load_demonstration, run_seeds
 from stiffflop_mj.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import Prepared, evaluate_policy, new_run_state, prepare, run_refinement
+from stiffflop_mj.transfer import POLICY_SPACES, Prepared, evaluate_policy, new_run_state, prepare, run_refinement
 
 CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
-_setup: dict[tuple[str, int, str, str, str], dict[str, Any]] = {}
+_setup: dict[tuple[str, int, str, str, str, str], dict[str, Any]] = {}
 
 
-def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str) -> dict[str, Any]:
-    key = (backend, trials, credit, floor, task_path)
+def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str, space: str) -> dict[str, Any]:
+    key = (backend, trials, credit, floor, task_path, space)
     if key not in _setup:
-        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit, floor=floor)
+        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit, floor=floor, policy_space=space)
         demo_task = load_task(default_task_path("tip"))
         task = load_task(task_path)
         arm = settings.arm()
@@ -56,10 +56,10 @@ def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
     return ev.succeeded(c["arm"].length_m), float(ev.via_point_distance_m.max()), ev.ret
 
 
-def _run(job: tuple[str, str, str, int, str, int]) -> dict[int, tuple[bool, float, float]]:
-    method, floor, backend, trials, task_path, seed = job
+def _run(job: tuple[str, str, str, int, str, str, int]) -> dict[int, tuple[bool, float, float]]:
+    method, floor, backend, trials, task_path, space, seed = job
     credit = "episode" if method == "episode" else "phase"
-    c = _prepared(backend, trials, credit, "success" if method == "cmaes" else floor, task_path)
+    c = _prepared(backend, trials, credit, "success" if method == "cmaes" else floor, task_path, space)
     marks = {k for k in CHECKPOINTS if k <= trials} | {trials}
     out: dict[int, tuple[bool, float, float]] = {}
     if method != "cmaes":
@@ -94,6 +94,8 @@ def main() -> None:
     parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task to score on")
     parser.add_argument("--floor", nargs="+", choices=FLOOR_RULES, default=["success"],
                         help="exploration-floor rules of the reward-weighted EM methods (default: success)")
+    parser.add_argument("--policy-space", choices=POLICY_SPACES, default="q",
+                        help="the policy's coordinates: q (default, the paper's) or pressure")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.runs < 1 or args.trials < 1 or args.workers < 1:
@@ -108,13 +110,14 @@ def main() -> None:
         except ImportError:
             parser.error("--methods cmaes needs the optional 'cma' package (pip install -e '.[test]')")
     seeds = run_seeds(0, args.runs)
-    print(f"{args.task.stem}, {args.backend} backend, {args.runs} runs, search mean after n trials")
+    print(f"{args.task.stem}, {args.backend} backend, policy space {args.policy_space}, {args.runs} runs, "
+          "search mean after n trials")
     variants = [(m, f) for m in args.methods for f in (args.floor if m != "cmaes" else ["-"])]
     for method, floor in variants:
         name = method if method == "cmaes" else f"{method}/{floor}"
         t0 = time.perf_counter()
         with ProcessPoolExecutor(args.workers) as pool:
-            jobs = [(method, floor, args.backend, args.trials, str(args.task), s) for s in seeds]
+            jobs = [(method, floor, args.backend, args.trials, str(args.task), args.policy_space, s) for s in seeds]
             results = list(pool.map(_run, jobs))
         for k in sorted(results[0]):
             ok = np.mean([r[k][0] for r in results])

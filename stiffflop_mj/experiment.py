@@ -882,7 +882,7 @@ def one_line_summary(summary: dict[str, Any]) -> str:
     return (
         f"{summary['experiment']} ({summary['backend']}, {summary['runs']} x {summary['iterations']}): "
         f"return {d['return']:.2f} -> {ret:.2f}, via distance [{demo_via}] -> [{via}] mm, "
-        f"violations {f['violation_steps_mean']}, success {f['success_rate']:.2f}, "
+        f"violations {f['violation_steps_mean']:.2f}, success {f['success_rate']:.2f}, "
         f"{len(summary['failed_runs'])} failed, {summary['wall_time_s']:.0f}s"
         + _collaborative_line(summary)
     )

@@ -36,7 +36,7 @@ CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
 _setup: dict[tuple[str, int, str, str, str, str], dict[str, Any]] = {}
 
 
-def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str, space: str) -> dict[str, Any]:
+def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str, space: str | None) -> dict[str, Any]:
     key = (backend, trials, credit, floor, task_path, space)
     if key not in _setup:
         settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit, floor=floor, policy_space=space)
@@ -56,7 +56,7 @@ def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
     return ev.succeeded(c["arm"].length_m), float(ev.via_point_distance_m.max()), ev.ret
 
 
-def _run(job: tuple[str, str, str, int, str, str, int]) -> dict[int, tuple[bool, float, float]]:
+def _run(job: tuple[str, str, str, int, str, str | None, int]) -> dict[int, tuple[bool, float, float]]:
     method, floor, backend, trials, task_path, space, seed = job
     credit = "episode" if method == "episode" else "phase"
     c = _prepared(backend, trials, credit, "success" if method == "cmaes" else floor, task_path, space)
@@ -94,8 +94,8 @@ def main() -> None:
     parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task to score on")
     parser.add_argument("--floor", nargs="+", choices=FLOOR_RULES, default=["success"],
                         help="exploration-floor rules of the reward-weighted EM methods (default: success)")
-    parser.add_argument("--policy-space", choices=POLICY_SPACES, default="q",
-                        help="the policy's coordinates: q (default, the paper's) or pressure")
+    parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
+                        help="the policy's coordinates: q or pressure (default: the experiment's for the backend)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.runs < 1 or args.trials < 1 or args.workers < 1:
@@ -110,7 +110,8 @@ def main() -> None:
         except ImportError:
             parser.error("--methods cmaes needs the optional 'cma' package (pip install -e '.[test]')")
     seeds = run_seeds(0, args.runs)
-    print(f"{args.task.stem}, {args.backend} backend, policy space {args.policy_space}, {args.runs} runs, "
+    space = ExperimentSettings("tip", args.backend, 1, 1, 0, 1, policy_space=args.policy_space).resolved_policy_space()
+    print(f"{args.task.stem}, {args.backend} backend, policy space {space}, {args.runs} runs, "
           "search mean after n trials")
     variants = [(m, f) for m in args.methods for f in (args.floor if m != "cmaes" else ["-"])]
     for method, floor in variants:

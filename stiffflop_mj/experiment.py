@@ -128,9 +128,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="success (default with --credit phase): the exploration floor Sigma_0 widens by the "
                              "one-fifth success rule while trials keep improving; fixed (default with --credit "
                              "episode): Eq. 3's constant Sigma_0")
-    parser.add_argument("--policy-space", choices=POLICY_SPACES, default="q",
-                        help="q (default, the paper's): the policy over the segment tips Q_i; pressure: over the "
-                             "chambers' pressures, where their range is a box (tip and generalize only)")
+    parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
+                        help="pressure (default on the physics and pneumatic backends): the policy over the "
+                             "chambers' pressures, where their range is a box (tip and generalize); q (default on "
+                             "the kinematic backend and for midpoint, the paper's): over the segment tips Q_i")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
@@ -202,7 +203,7 @@ class ExperimentSettings:
     n_links: int = 3
     credit: str = "phase"
     floor: str | None = None
-    policy_space: str = "q"
+    policy_space: str | None = None  # None: "pressure" on the backends with the chambers' range, else "q"
     rest_length_m: float = 0.05
     task_paths: tuple[str, ...] = ()
     demo_path: str | None = None
@@ -225,7 +226,15 @@ class ExperimentSettings:
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
         return RefinementConfig(iterations=self.iterations, point_s=point_s, credit=self.credit,
-                                floor=self.floor, policy_space=self.policy_space)
+                                floor=self.floor, policy_space=self.resolved_policy_space())
+
+    def resolved_policy_space(self) -> str:
+        """The policy's coordinates: as given, else "pressure" for the tip experiments on the backends that
+        hold only the chambers' range (physics, pneumatic: the range is a box there) and "q" otherwise
+        (the kinematic model, and the mid-point policy, which is a backbone point's path)."""
+        if self.policy_space is not None:
+            return self.policy_space
+        return "pressure" if self.point == "tip" and self.backend in ("physics", "pneumatic") else "q"
 
     def arm(self) -> ContinuumArm:
         return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)

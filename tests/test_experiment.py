@@ -217,3 +217,15 @@ def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
     physics = PhysicsBackend(ContinuumArm(), duration_s=4.0)
     assert any(np.array_equal(shown["q"], physics.project(q)) for q in requests)
     assert not any(np.array_equal(shown["q"], q) for q in requests)  # the projection changed something
+
+
+def test_policy_space_defaults_follow_the_backend():
+    """The policy over the chambers' pressures is the default where the chambers' range applies (physics,
+    pneumatic); the kinematic model and the mid-point policy keep the paper's q."""
+    def space(**kw):
+        base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
+        return ex.ExperimentSettings(**{**base, **kw}).refinement().policy_space
+
+    assert space() == space(backend="pneumatic") == "pressure"
+    assert space(backend="kinematic") == space(point="midpoint", experiment="midpoint") == "q"
+    assert space(policy_space="q") == "q" and space(backend="kinematic", policy_space="pressure") == "pressure"

@@ -47,7 +47,7 @@ import argparse
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -178,6 +178,13 @@ class ArmParams:
     def n_chambers(self) -> int:
         """Number of chamber actuators 3K."""
         return 3 * self.n_segments
+
+    @classmethod
+    def for_arm(cls, arm: ContinuumArm, **overrides: Any) -> ArmParams:
+        """Parameters matching an analytic model (segments, rest length, limits); ``overrides`` sets the
+        rest (e.g. n_bodies, timestep_s, gravity). The inverse of :attr:`arm`."""
+        return cls(n_segments=arm.n_links, rest_length_m=arm.rest_length_m, max_elongation=arm.max_elongation,
+                   max_bend_rad=arm.max_bend_rad, **overrides)  # fmt: skip
 
     @property
     def arm(self) -> ContinuumArm:

@@ -134,15 +134,8 @@ class PhysicsBackend:
             from stiffflop_mj.control import ShapeController
             from stiffflop_mj.sim import Simulation
 
-            params = ArmParams(
-                n_segments=self.arm.n_links,
-                n_bodies=self.n_bodies,
-                timestep_s=self.timestep_s,
-                rest_length_m=self.arm.rest_length_m,
-                max_elongation=self.arm.max_elongation,
-                max_bend_rad=self.arm.max_bend_rad,
-                gravity=self.gravity,
-            )
+            params = ArmParams.for_arm(self.arm, n_bodies=self.n_bodies, timestep_s=self.timestep_s,
+                                       gravity=self.gravity)  # fmt: skip
             self._params = params
             if self.scene is None:
                 self._sim = Simulation(params=params)

@@ -187,8 +187,7 @@ class ShapeController:
             model = params.model if model is None else model
             params = params.params
         elif isinstance(params, ContinuumArm):
-            params = ArmParams(n_segments=params.n_links, rest_length_m=params.rest_length_m,
-                               max_elongation=params.max_elongation, max_bend_rad=params.max_bend_rad)
+            params = ArmParams.for_arm(params)
         if not isinstance(params, ArmParams):
             raise ValueError(
                 f"params must be an ArmParams, Simulation or ContinuumArm, got {type(params).__name__}")

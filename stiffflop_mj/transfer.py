@@ -106,8 +106,7 @@ class PolicyCoordinates:
         from stiffflop_mj.arm_model import ArmParams
         from stiffflop_mj.control import pressures_from_q, q_from_pressures
 
-        params = ArmParams(n_segments=arm.n_links, rest_length_m=arm.rest_length_m,
-                           max_elongation=arm.max_elongation, max_bend_rad=arm.max_bend_rad)  # fmt: skip
+        params = ArmParams.for_arm(arm)
         u, h = pressures_from_q(params, q), 1e-6
         sq_norms = [
             np.sum(((q_from_pressures(params, u + h * e) - q_from_pressures(params, u - h * e)) / (2 * h)) ** 2, -1)

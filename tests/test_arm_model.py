@@ -151,3 +151,12 @@ def test_bad_parameters_raise(kwargs: dict) -> None:
 def test_build_rejects_wrong_type() -> None:
     with pytest.raises(ValueError, match="ArmParams"):
         build_arm_spec({"n_segments": 3})  # type: ignore[arg-type]
+
+
+def test_params_for_an_analytic_arm_round_trip():
+    from stiffflop_mj.arm_model import ArmParams
+    from stiffflop_mj.kinematics import ContinuumArm
+
+    arm = ContinuumArm(n_links=2, rest_length_m=0.04, max_elongation=0.6, max_bend_rad=2.5)
+    p = ArmParams.for_arm(arm, n_bodies=5, gravity=False)
+    assert p.arm == arm and (p.n_bodies, p.gravity) == (5, False)

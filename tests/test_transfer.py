@@ -159,10 +159,11 @@ def test_pressure_policy_space(tip_prepared):
     sq = [np.sum(((coords.to_q(y + h * e) - coords.to_q(y - h * e)) / (2 * h * arm.rest_length_m)) ** 2, -1)
           for e in np.eye(arm.dof)]  # fmt: skip
     assert np.sqrt(np.mean(sq)) == pytest.approx(1.0, rel=1e-4)
-    # the initial policy follows the retarget about as well in either space
+    # the initial policy follows the retarget about as well in either space (measured: mean tip error
+    # 4.0 mm over q, 5.9 mm over pressures)
     err = {name: np.linalg.norm(arm.forward(policy_trajectory(pp, pp.policy0))[0] - arm.forward(pp.q_retarget)[0],
                                 axis=1).mean() for name, pp in (("q", p_q), ("pressure", p_u))}  # fmt: skip
-    assert err["pressure"] < 2.0 * err["q"] + 1e-3
+    assert err["pressure"] < 2.0 * err["q"]
     with pytest.raises(ValueError, match="policy_space"):
         RefinementConfig(policy_space="torque")
     with pytest.raises(ValueError, match="policy_space"):

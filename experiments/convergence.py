@@ -3,6 +3,7 @@
 Run: .venv/bin/python experiments/convergence.py [--runs 20] [--trials 1000] [--backend kinematic]
                                                  [--methods phase episode cmaes] [--task FILE] [--workers 2]
                                                  [--floor success fixed] [--policy-space q|pressure]
+                                                 [--floor-shape isotropic policy]
 
 Runs the tip experiment's refinement (reward-weighted EM, the experiment's default settings) for
 ``--trials`` trials per run and evaluates the search mean (the policy an experiment of that length would
@@ -14,6 +15,8 @@ extra, from the same initial distribution and budget). ``--task`` scores on anot
 generalize variant) with what was learned from the tip demonstration, as ``generalize`` does.
 ``--floor`` runs the reward-weighted EM methods with each exploration-floor rule given (default: the
 experiment's, ``success``); ``--methods episode --floor fixed`` is the paper's Eq. 3 as written.
+``--floor-shape`` likewise runs each shape of the floor Sigma_0 given (default: the experiment's for the
+policy space: isotropic with the pressure policy, the policy's own variances with q).
 """
 
 from __future__ import annotations
@@ -33,13 +36,15 @@ from stiffflop_mj.task import default_task_path, load_task
 from stiffflop_mj.transfer import POLICY_SPACES, Prepared, evaluate_policy, new_run_state, prepare, run_refinement
 
 CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
-_setup: dict[tuple[str, int, str, str, str, str], dict[str, Any]] = {}
+_setup: dict[tuple[Any, ...], dict[str, Any]] = {}
 
 
-def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str, space: str | None) -> dict[str, Any]:
-    key = (backend, trials, credit, floor, task_path, space)
+def _prepared(backend: str, trials: int, credit: str, floor: str, task_path: str, space: str | None,
+              shape: str | None) -> dict[str, Any]:  # fmt: skip
+    key = (backend, trials, credit, floor, task_path, space, shape)
     if key not in _setup:
-        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit, floor=floor, policy_space=space)
+        settings = ExperimentSettings("tip", backend, 1, trials, 0, 1, credit=credit, floor=floor, policy_space=space,
+                                      floor_shape=shape)  # fmt: skip
         demo_task = load_task(default_task_path("tip"))
         task = load_task(task_path)
         arm = settings.arm()
@@ -56,10 +61,10 @@ def _score(c: dict[str, Any], theta: np.ndarray) -> tuple[bool, float, float]:
     return ev.succeeded(c["arm"].length_m), float(ev.via_point_distance_m.max()), ev.ret
 
 
-def _run(job: tuple[str, str, str, int, str, str | None, int]) -> dict[int, tuple[bool, float, float]]:
-    method, floor, backend, trials, task_path, space, seed = job
+def _run(job: tuple[str, str, str, int, str, str | None, str | None, int]) -> dict[int, tuple[bool, float, float]]:
+    method, floor, backend, trials, task_path, space, shape, seed = job
     credit = "episode" if method == "episode" else "phase"
-    c = _prepared(backend, trials, credit, "success" if method == "cmaes" else floor, task_path, space)
+    c = _prepared(backend, trials, credit, "success" if method == "cmaes" else floor, task_path, space, shape)
     marks = {k for k in CHECKPOINTS if k <= trials} | {trials}
     out: dict[int, tuple[bool, float, float]] = {}
     if method != "cmaes":
@@ -96,6 +101,8 @@ def main() -> None:
                         help="exploration-floor rules of the reward-weighted EM methods (default: success)")
     parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
                         help="the policy's coordinates: q or pressure (default: the experiment's for the backend)")
+    parser.add_argument("--floor-shape", nargs="+", choices=("isotropic", "policy"), default=[None],
+                        help="shapes of the exploration floor (default: the experiment's for the policy space)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.runs < 1 or args.trials < 1 or args.workers < 1:
@@ -113,20 +120,24 @@ def main() -> None:
     space = ExperimentSettings("tip", args.backend, 1, 1, 0, 1, policy_space=args.policy_space).resolved_policy_space()
     print(f"{args.task.stem}, {args.backend} backend, policy space {space}, {args.runs} runs, "
           "search mean after n trials")
-    variants = [(m, f) for m in args.methods for f in (args.floor if m != "cmaes" else ["-"])]
-    for method, floor in variants:
+    variants = [(m, f, sh) for m in args.methods for f in (args.floor if m != "cmaes" else ["-"])
+                for sh in args.floor_shape]  # fmt: skip
+    for method, floor, shape in variants:
         name = method if method == "cmaes" else f"{method}/{floor}"
+        if shape is not None:
+            name += f"/{shape}"
         t0 = time.perf_counter()
         with ProcessPoolExecutor(args.workers) as pool:
-            jobs = [(method, floor, args.backend, args.trials, str(args.task), args.policy_space, s) for s in seeds]
+            jobs = [(method, floor, args.backend, args.trials, str(args.task), args.policy_space, shape, s)
+                    for s in seeds]  # fmt: skip
             results = list(pool.map(_run, jobs))
         for k in sorted(results[0]):
             ok = np.mean([r[k][0] for r in results])
             worst = np.median([r[k][1] for r in results]) * 1e3
             ret = np.mean([r[k][2] for r in results])
-            print(f"{name:15s} n = {k:5d}: success {ok:.2f}, worse via-point distance median {worst:5.1f} mm, "
+            print(f"{name:24s} n = {k:5d}: success {ok:.2f}, worse via-point distance median {worst:5.1f} mm, "
                   f"return {ret:.2f}")
-        print(f"{name:15s} {time.perf_counter() - t0:.0f} s")
+        print(f"{name:24s} {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

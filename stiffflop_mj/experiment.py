@@ -132,6 +132,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pressure (default on the physics and pneumatic backends): the policy over the "
                              "chambers' pressures, where their range is a box (tip and generalize); q (default on "
                              "the kinematic backend and for midpoint, the paper's): over the segment tips Q_i")
+    parser.add_argument("--floor-shape", choices=("isotropic", "policy"), default=None,
+                        help="shape of the exploration floor Sigma_0: isotropic (default with the pressure "
+                             "policy) or policy, by the initial policy's own variances (default with q)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
@@ -177,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         credit=args.credit,
         floor=args.floor,
         policy_space=args.policy_space,
+        floor_shape=args.floor_shape,
         task_paths=tuple(str(p) for p in task_paths),
         demo_path=None if args.demo is None else str(args.demo),
         point=spec.point,
@@ -204,6 +208,7 @@ class ExperimentSettings:
     credit: str = "phase"
     floor: str | None = None
     policy_space: str | None = None  # None: "pressure" on the backends with the chambers' range, else "q"
+    floor_shape: str | None = None  # None: RefinementConfig's default for the policy space
     rest_length_m: float = 0.05
     task_paths: tuple[str, ...] = ()
     demo_path: str | None = None
@@ -226,7 +231,8 @@ class ExperimentSettings:
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
         return RefinementConfig(iterations=self.iterations, point_s=point_s, credit=self.credit,
-                                floor=self.floor, policy_space=self.resolved_policy_space())
+                                floor=self.floor, policy_space=self.resolved_policy_space(),
+                                floor_shape=self.floor_shape)  # fmt: skip
 
     def resolved_policy_space(self) -> str:
         """The policy's coordinates: as given, else "pressure" for the tip experiments on the backends that

@@ -126,7 +126,13 @@ class RefinementConfig:
     exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; exploration: "policy" shapes both per
     coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean
     1: means and first axes get noise in proportion to their spread in the demonstration; 0.47 vs 0.33
-    success on the kinematic tip task, 30 x 300), "isotropic" uses I; cov_around: "new" (paper) or "old";
+    success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
+    (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "isotropic" or "policy" (None:
+    "isotropic" for the policy over the pressures, else as ``exploration``). An isotropic floor keeps a
+    minimum exploration along the coordinates the demonstration hardly varied, which a via-point moved
+    far from it may need (pneumatic backend, pressure, 20 x 300: generalize_2 success 0.20 -> 0.60); with
+    the policy over q it leaves the kinematic figures about even (30 x 300: generalize 0.97 / 0.70 / 0.90
+    -> 0.93 / 0.80 / 0.83), so q keeps the paper-era default; cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
     point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
     intermediate trials are stored for the figures; explore_time: also search the time coordinates of
@@ -156,6 +162,7 @@ class RefinementConfig:
     init_std: float = 0.05
     min_std: float = 0.01
     exploration: str = "policy"
+    floor_shape: str | None = None
     cov_around: str = "new"
     mask_components: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
     policy_components: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -182,6 +189,11 @@ class RefinementConfig:
                 raise ValueError(f"{name}: must be positive, got {v!r}")
         if self.exploration not in ("policy", "isotropic"):
             raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
+        if self.floor_shape is None:
+            shape = "isotropic" if self.policy_space == "pressure" else self.exploration
+            object.__setattr__(self, "floor_shape", shape)
+        if self.floor_shape not in ("policy", "isotropic"):
+            raise ValueError(f"floor_shape: 'policy', 'isotropic' or None, got {self.floor_shape!r}")
         if self.cov_around not in ("new", "old"):
             raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")
         if self.credit not in CREDITS:
@@ -389,15 +401,13 @@ def _snapshot_schedule(config: RefinementConfig) -> set[int]:
 
 def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> RunState:
     theta0 = prepared.policy0.to_theta()
-    shape = np.ones(theta0.size)
-    if config.exploration == "policy":
-        v = prepared.policy0.theta_variances()
-        shape = v / np.mean(v)
+    v = prepared.policy0.theta_variances()
+    shapes = {"policy": v / np.mean(v), "isotropic": np.ones(theta0.size)}
     opt = RewardWeightedEM(
         theta0,
-        config.init_std**2 * np.diag(shape),
+        config.init_std**2 * np.diag(shapes[config.exploration]),
         n_best=int(config.n_best),  # type: ignore[arg-type]
-        min_cov=config.min_std**2 * np.diag(shape),
+        min_cov=config.min_std**2 * np.diag(shapes[str(config.floor_shape)]),
         n_initial=config.n_initial,
         cov_around=config.cov_around,  # type: ignore[arg-type]
         groups=prepared.policy0.component_of_theta() if config.credit == "phase" else None,

@@ -150,7 +150,8 @@ def test_cli_pressure_policy_space(demo_csv, tmp_path):
     code = main(["experiment", "tip", "--quick", "--runs", "1", "--iterations", "12", "--workers", "1", "--no-video",
                  "--no-progress", "--demo", str(demo_csv), "--out", str(tmp_path / "u"), "--policy-space", "pressure"])
     assert code == 0
-    assert json.loads((tmp_path / "u" / "config.json").read_text())["refinement"]["policy_space"] == "pressure"
+    refinement = json.loads((tmp_path / "u" / "config.json").read_text())["refinement"]
+    assert refinement["policy_space"] == "pressure" and refinement["floor_shape"] == "isotropic"
     with np.load(tmp_path / "u" / "arrays.npz") as data:
         assert np.all(np.isfinite(data["final_q"])) and data["final_q"].shape == (1, 100, 9)
     assert (tmp_path / "u" / "policy.png").exists()
@@ -229,3 +230,12 @@ def test_policy_space_defaults_follow_the_backend():
     assert space() == space(backend="pneumatic") == "pressure"
     assert space(backend="kinematic") == space(point="midpoint", experiment="midpoint") == "q"
     assert space(policy_space="q") == "q" and space(backend="kinematic", policy_space="pressure") == "pressure"
+
+    def floor(**kw):
+        base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
+        return ex.ExperimentSettings(**{**base, **kw}).refinement().floor_shape
+
+    assert floor() == floor(backend="pneumatic") == "isotropic"  # with the pressure policy
+    assert floor(backend="kinematic") == floor(policy_space="q") == "policy"
+    assert floor(floor_shape="policy") == "policy"
+    assert floor(backend="kinematic", floor_shape="isotropic") == "isotropic"

@@ -25,6 +25,22 @@ def test_exploration_is_shaped_by_the_policys_own_variances():
     assert v.max() / v.min() > 10  # the shaping matters: the coordinates' spreads differ widely
     with pytest.raises(ValueError, match="exploration"):
         RefinementConfig(exploration="wide")
+    # the floor alone can be isotropic: the initial covariance keeps the policy's shape
+    mixed = RewardWeightedEM.from_state_dict(
+        new_run_state(prepared, RefinementConfig(floor_shape="isotropic"), 0).optimizer)
+    np.testing.assert_allclose(np.diag(mixed.min_cov), np.full(v.size, 0.01**2))
+    np.testing.assert_allclose(np.diag(mixed.cov), np.diag(shaped.cov))
+    assert not np.allclose(np.diag(mixed.cov), np.diag(iso.cov))
+
+
+def test_floor_shape_defaults_follow_the_policy_space():
+    assert RefinementConfig().floor_shape == "policy"
+    assert RefinementConfig(exploration="isotropic").floor_shape == "isotropic"
+    assert RefinementConfig(policy_space="pressure").floor_shape == "isotropic"
+    assert RefinementConfig(policy_space="pressure", floor_shape="policy").floor_shape == "policy"
+    assert RefinementConfig(policy_space="pressure").to_dict()["floor_shape"] == "isotropic"
+    with pytest.raises(ValueError, match="floor_shape"):
+        RefinementConfig(floor_shape="round")
 
 
 def test_retargeting_within_the_physics_arms_limits():

@@ -195,9 +195,11 @@ def plot_paths(
         ax.view_init(elev=elev, azim=azim)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-        ax.set_zlabel("z [m]")
         if v == 0:
+            ax.set_zlabel("z [m]")
             ax.legend(fontsize=6, loc="upper left")
+        else:  # seen from above: the z ticks would pile up
+            ax.set_zticks([])
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -33,7 +33,15 @@ from stiffflop_mj.backends import BACKENDS, make_backend
 from stiffflop_mj.experiment import ExperimentSettings, load_demonstration, run_seeds
 from stiffflop_mj.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import POLICY_SPACES, Prepared, evaluate_policy, new_run_state, prepare, run_refinement
+from stiffflop_mj.transfer import (
+    FLOOR_SHAPES,
+    POLICY_SPACES,
+    Prepared,
+    evaluate_policy,
+    new_run_state,
+    prepare,
+    run_refinement,
+)
 
 CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
 _setup: dict[tuple[Any, ...], dict[str, Any]] = {}
@@ -101,7 +109,7 @@ def main() -> None:
                         help="exploration-floor rules of the reward-weighted EM methods (default: success)")
     parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
                         help="the policy's coordinates: q or pressure (default: the experiment's for the backend)")
-    parser.add_argument("--floor-shape", nargs="+", choices=("isotropic", "policy"), default=[None],
+    parser.add_argument("--floor-shape", nargs="+", choices=FLOOR_SHAPES, default=[None],
                         help="shapes of the exploration floor (default: the experiment's for the policy space)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()

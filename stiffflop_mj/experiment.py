@@ -42,6 +42,7 @@ from stiffflop_mj.task import Task, default_task_path, load_task
 from stiffflop_mj.transfer import (
     CREDITS,
     FLOOR_RULES,
+    FLOOR_SHAPES,
     POLICY_SPACES,
     Prepared,
     RefinementConfig,
@@ -132,7 +133,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pressure (default on the physics and pneumatic backends): the policy over the "
                              "chambers' pressures, where their range is a box (tip and generalize); q (default on "
                              "the kinematic backend and for midpoint, the paper's): over the segment tips Q_i")
-    parser.add_argument("--floor-shape", choices=("isotropic", "policy"), default=None,
+    parser.add_argument("--floor-shape", choices=FLOOR_SHAPES, default=None,
                         help="shape of the exploration floor Sigma_0: isotropic (default with the pressure "
                              "policy) or policy, by the initial policy's own variances (default with q)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")

@@ -36,6 +36,7 @@ Array = NDArray[np.float64]
 __all__ = [
     "CREDITS",
     "FLOOR_RULES",
+    "FLOOR_SHAPES",
     "POLICY_SPACES",
     "PolicyCoordinates",
     "Prepared",
@@ -50,6 +51,7 @@ __all__ = [
 
 CREDITS = ("phase", "episode")
 POLICY_SPACES = ("q", "pressure")
+FLOOR_SHAPES = ("policy", "isotropic")
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,7 +194,7 @@ class RefinementConfig:
         if self.floor_shape is None:
             shape = "isotropic" if self.policy_space == "pressure" else self.exploration
             object.__setattr__(self, "floor_shape", shape)
-        if self.floor_shape not in ("policy", "isotropic"):
+        if self.floor_shape not in FLOOR_SHAPES:
             raise ValueError(f"floor_shape: 'policy', 'isotropic' or None, got {self.floor_shape!r}")
         if self.cov_around not in ("new", "old"):
             raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")

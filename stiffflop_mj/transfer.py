@@ -132,7 +132,8 @@ class RefinementConfig:
     (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "isotropic" or "policy" (None:
     "isotropic" for the policy over the pressures, else as ``exploration``). An isotropic floor keeps a
     minimum exploration along the coordinates the demonstration hardly varied, which a via-point moved
-    far from it may need (pneumatic backend, pressure, 20 x 300: generalize_2 success 0.20 -> 0.60); with
+    far from it may need (generalize_2, pressure, 300 trials: success 0.20 -> 0.60 on the pneumatic
+    backend, 20 runs, and 0.10 -> 0.67 on the physics arm, 30 runs); with
     the policy over q it leaves the kinematic figures about even (30 x 300: generalize 0.97 / 0.70 / 0.90
     -> 0.93 / 0.80 / 0.83), so q keeps the paper-era default; cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;

@@ -222,18 +222,21 @@ def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
 
 def test_policy_space_defaults_follow_the_backend():
     """The policy over the chambers' pressures is the default where the chambers' range applies (physics,
-    pneumatic); the kinematic model and the mid-point policy keep the paper's q."""
-    def space(**kw):
+    pneumatic), and with it the isotropic exploration floor; the kinematic model and the mid-point policy
+    keep the paper's q and the policy-shaped floor."""
+    def refinement(**kw):
         base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
-        return ex.ExperimentSettings(**{**base, **kw}).refinement().policy_space
+        return ex.ExperimentSettings(**{**base, **kw}).refinement()
+
+    def space(**kw):
+        return refinement(**kw).policy_space
 
     assert space() == space(backend="pneumatic") == "pressure"
     assert space(backend="kinematic") == space(point="midpoint", experiment="midpoint") == "q"
     assert space(policy_space="q") == "q" and space(backend="kinematic", policy_space="pressure") == "pressure"
 
     def floor(**kw):
-        base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
-        return ex.ExperimentSettings(**{**base, **kw}).refinement().floor_shape
+        return refinement(**kw).floor_shape
 
     assert floor() == floor(backend="pneumatic") == "isotropic"  # with the pressure policy
     assert floor(backend="kinematic") == floor(policy_space="q") == "policy"

@@ -42,6 +42,7 @@ __all__ = [
     "Prepared",
     "RefinementConfig",
     "RunResult",
+    "motion_floor",
     "phase_credits",
     "prepare",
     "retarget",
@@ -51,7 +52,7 @@ __all__ = [
 
 CREDITS = ("phase", "episode")
 POLICY_SPACES = ("q", "pressure")
-FLOOR_SHAPES = ("policy", "isotropic")
+FLOOR_SHAPES = ("policy", "isotropic", "motion")
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,6 +167,7 @@ class RefinementConfig:
     min_std: float = 0.01
     exploration: str = "policy"
     floor_shape: str | None = None
+    floor_ridge: float = 0.1
     cov_around: str = "new"
     mask_components: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
     policy_components: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -193,10 +195,12 @@ class RefinementConfig:
         if self.exploration not in ("policy", "isotropic"):
             raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
         if self.floor_shape is None:
-            shape = "isotropic" if self.policy_space == "pressure" else self.exploration
-            object.__setattr__(self, "floor_shape", shape)
+            object.__setattr__(self, "floor_shape", "motion" if self.point_s is None else self.exploration)
         if self.floor_shape not in FLOOR_SHAPES:
-            raise ValueError(f"floor_shape: 'policy', 'isotropic' or None, got {self.floor_shape!r}")
+            raise ValueError(f"floor_shape: one of {', '.join(map(repr, FLOOR_SHAPES))} or None, "
+                             f"got {self.floor_shape!r}")  # fmt: skip
+        if not (isinstance(self.floor_ridge, float | int) and np.isfinite(self.floor_ridge) and self.floor_ridge > 0):
+            raise ValueError(f"floor_ridge: must be a positive number, got {self.floor_ridge!r}")
         if self.cov_around not in ("new", "old"):
             raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")
         if self.credit not in CREDITS:
@@ -237,6 +241,7 @@ class Prepared:
     retarget_error_m: Array
     policy0: GMMPolicy
     coordinates: PolicyCoordinates | None = None
+    floors: dict[tuple[Any, ...], Array] = field(default_factory=dict, repr=False)  # motion_floor's cache
 
     @property
     def t_norm(self) -> Array:
@@ -333,7 +338,7 @@ def prepare(
         err = np.linalg.norm(arm.forward(q)[0] - path, axis=-1)
     coords = PolicyCoordinates.make(config.policy_space, arm, q)
     policy0 = fit_policy(t_norm, coords.from_q(q), config, rng)
-    return Prepared(
+    prepared = Prepared(
         arm=arm,
         task=task,
         names=candidate_names(task),
@@ -347,6 +352,9 @@ def prepare(
         policy0=policy0,
         coordinates=coords,
     )
+    if config.floor_shape == "motion":
+        motion_floor(prepared, config)  # computed once here, carried to every run (and worker) with prepared
+    return prepared
 
 
 def policy_trajectory(prepared: Prepared, policy: GMMPolicy) -> Array:
@@ -402,18 +410,63 @@ def _snapshot_schedule(config: RefinementConfig) -> set[int]:
     return {int(round(x)) for x in np.linspace(1, config.iterations, config.snapshots)}
 
 
+def _credit_groups(prepared: Prepared, config: RefinementConfig) -> Array | None:
+    """The RWEM credit group of each search parameter (P,) (None: one group, the episode credit)."""
+    return prepared.policy0.component_of_theta() if config.credit == "phase" else None
+
+
+def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
+    """Sigma_0's "motion" shape (P, P): per credit group, isotropic in the controlled point's motion.
+
+    J_g (3T, P_g): the derivative of the controlled point's path on the analytic model (the controller's
+    model; no backend) with respect to the group's parameters at the initial policy (central differences
+    of ``step``). Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a mean eigenvalue of 1, gives the
+    block (M_g + floor_ridge I)^-1: a step drawn from it moves the point about equally in every direction
+    the point can move, down to directions floor_ridge times weaker than average; directions that hardly
+    move the point (other shapes of the body) keep about the isotropic floor. The matrix is block-diagonal
+    over the groups and normalized to a mean variance of 1, like the other shapes.
+    """
+    key = (config.point_s, config.n_per_link, config.credit, float(config.floor_ridge), step)
+    if key in prepared.floors:
+        return prepared.floors[key].copy()
+    policy, arm = prepared.policy0, prepared.arm
+    theta0 = policy.to_theta()
+
+    def point(theta: Array) -> Array:
+        body = arm.backbone(policy_trajectory(prepared, policy.with_theta(theta)), config.n_per_link)
+        return _point_path(arm, body, config.point_s, config.n_per_link).reshape(-1)
+
+    eye = np.eye(theta0.size)
+    J = np.stack([(point(theta0 + step * e) - point(theta0 - step * e)) / (2 * step) for e in eye], axis=1)
+    groups = _credit_groups(prepared, config)
+    labels = np.zeros(theta0.size, dtype=int) if groups is None else groups
+    shape = np.zeros((theta0.size, theta0.size))
+    for g in np.unique(labels):
+        ix = np.flatnonzero(labels == g)
+        metric = J[:, ix].T @ J[:, ix]
+        mean_eig = np.trace(metric) / ix.size
+        if not mean_eig > 0:  # the group does not move the point at all: isotropic
+            shape[np.ix_(ix, ix)] = np.eye(ix.size)
+            continue
+        shape[np.ix_(ix, ix)] = np.linalg.inv(metric / mean_eig + config.floor_ridge * np.eye(ix.size))
+    shape = 0.5 * (shape + shape.T)
+    prepared.floors[key] = shape / (np.trace(shape) / theta0.size)
+    return prepared.floors[key].copy()
+
+
 def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> RunState:
     theta0 = prepared.policy0.to_theta()
     v = prepared.policy0.theta_variances()
-    shapes = {"policy": v / np.mean(v), "isotropic": np.ones(theta0.size)}
+    shapes = {"policy": np.diag(v / np.mean(v)), "isotropic": np.eye(theta0.size)}
+    floor = motion_floor(prepared, config) if config.floor_shape == "motion" else shapes[str(config.floor_shape)]
     opt = RewardWeightedEM(
         theta0,
-        config.init_std**2 * np.diag(shapes[config.exploration]),
+        config.init_std**2 * shapes[config.exploration],
         n_best=int(config.n_best),  # type: ignore[arg-type]
-        min_cov=config.min_std**2 * np.diag(shapes[str(config.floor_shape)]),
+        min_cov=config.min_std**2 * floor,
         n_initial=config.n_initial,
         cov_around=config.cov_around,  # type: ignore[arg-type]
-        groups=prepared.policy0.component_of_theta() if config.credit == "phase" else None,
+        groups=_credit_groups(prepared, config),
         floor_rule=config.floor,  # type: ignore[arg-type]
         rng=np.random.default_rng(seed),
     )

@@ -3,7 +3,7 @@
 Run: .venv/bin/python experiments/convergence.py [--runs 20] [--trials 1000] [--backend kinematic]
                                                  [--methods phase episode cmaes] [--task FILE] [--workers 2]
                                                  [--floor success fixed] [--policy-space q|pressure]
-                                                 [--floor-shape isotropic policy]
+                                                 [--floor-shape motion isotropic policy]
 
 Runs the tip experiment's refinement (reward-weighted EM, the experiment's default settings) for
 ``--trials`` trials per run and evaluates the search mean (the policy an experiment of that length would
@@ -15,8 +15,8 @@ extra, from the same initial distribution and budget). ``--task`` scores on anot
 generalize variant) with what was learned from the tip demonstration, as ``generalize`` does.
 ``--floor`` runs the reward-weighted EM methods with each exploration-floor rule given (default: the
 experiment's, ``success``); ``--methods episode --floor fixed`` is the paper's Eq. 3 as written.
-``--floor-shape`` likewise runs each shape of the floor Sigma_0 given (default: the experiment's for the
-policy space: isotropic with the pressure policy, the policy's own variances with q).
+``--floor-shape`` likewise runs each shape of the floor Sigma_0 given (default: the experiment's, ``motion``:
+isotropic in the tip's motion; ``isotropic`` in Theta; ``policy``: the initial policy's own variances).
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def main() -> None:
     parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
                         help="the policy's coordinates: q or pressure (default: the experiment's for the backend)")
     parser.add_argument("--floor-shape", nargs="+", choices=FLOOR_SHAPES, default=[None],
-                        help="shapes of the exploration floor (default: the experiment's for the policy space)")
+                        help="shapes of the exploration floor (default: the experiment's, motion)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     if args.runs < 1 or args.trials < 1 or args.workers < 1:

@@ -134,8 +134,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "chambers' pressures, where their range is a box (tip and generalize); q (default on "
                              "the kinematic backend and for midpoint, the paper's): over the segment tips Q_i")
     parser.add_argument("--floor-shape", choices=FLOOR_SHAPES, default=None,
-                        help="shape of the exploration floor Sigma_0: isotropic (default with the pressure "
-                             "policy) or policy, by the initial policy's own variances (default with q)")
+                        help="shape of the exploration floor Sigma_0: motion (default for tip and generalize), "
+                             "isotropic in the tip's motion on the analytic model; isotropic in the search "
+                             "parameters; policy, by the initial policy's own variances (default for midpoint)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing experiment in --out")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 of the best final policy")
@@ -209,7 +210,7 @@ class ExperimentSettings:
     credit: str = "phase"
     floor: str | None = None
     policy_space: str | None = None  # None: "pressure" on the backends with the chambers' range, else "q"
-    floor_shape: str | None = None  # None: RefinementConfig's default for the policy space
+    floor_shape: str | None = None  # None: RefinementConfig's default (motion; policy for the mid-point)
     rest_length_m: float = 0.05
     task_paths: tuple[str, ...] = ()
     demo_path: str | None = None

@@ -130,13 +130,15 @@ class RefinementConfig:
     coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean
     1: means and first axes get noise in proportion to their spread in the demonstration; 0.47 vs 0.33
     success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
-    (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "isotropic" or "policy" (None:
-    "isotropic" for the policy over the pressures, else as ``exploration``). An isotropic floor keeps a
-    minimum exploration along the coordinates the demonstration hardly varied, which a via-point moved
-    far from it may need (generalize_2, pressure, 300 trials: success 0.20 -> 0.60 on the pneumatic
-    backend, 20 runs, and 0.10 -> 0.67 on the physics arm, 30 runs); with
-    the policy over q it leaves the kinematic figures about even (30 x 300: generalize 0.97 / 0.70 / 0.90
-    -> 0.93 / 0.80 / 0.83), so q keeps the paper-era default; cov_around: "new" (paper) or "old";
+    (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "motion", "isotropic" or
+    "policy" (None: "motion" when the tip is the controlled point, else as ``exploration``). "motion"
+    (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
+    group: the parameters move the tip along a few directions whose sensitivities differ by 10x and more
+    (bending against elongation), and an isotropic floor in Theta makes the search crawl along the weak
+    ones. Pneumatic backend, pressure policy, 20 x 300: generalize success 0.90 / 0.60 / 0.95 (isotropic)
+    -> 1.00 / 1.00 / 0.95, tip 0.80 -> 1.00; floor_ridge: the ridge of that metric, relative to its mean
+    eigenvalue (directions weaker than this are not equalized; 1.0 gave 1.00 / 0.95 / 0.90 and 0.95);
+    cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
     point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
     intermediate trials are stored for the figures; explore_time: also search the time coordinates of
@@ -419,12 +421,13 @@ def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 
     """Sigma_0's "motion" shape (P, P): per credit group, isotropic in the controlled point's motion.
 
     J_g (3T, P_g): the derivative of the controlled point's path on the analytic model (the controller's
-    model; no backend) with respect to the group's parameters at the initial policy (central differences
-    of ``step``). Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a mean eigenvalue of 1, gives the
-    block (M_g + floor_ridge I)^-1: a step drawn from it moves the point about equally in every direction
-    the point can move, down to directions floor_ridge times weaker than average; directions that hardly
-    move the point (other shapes of the body) keep about the isotropic floor. The matrix is block-diagonal
-    over the groups and normalized to a mean variance of 1, like the other shapes.
+    model, within the kinematic limits; no backend) with respect to the group's parameters at the initial
+    policy (central differences of ``step``). Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a
+    mean eigenvalue of 1, gives the block (M_g + floor_ridge I)^-1. A step drawn from it moves the point
+    about equally in every direction the point can move, down to directions floor_ridge times weaker
+    than average; directions that hardly move the point (other shapes of the body) keep about the
+    isotropic floor. The matrix is block-diagonal over the groups and normalized to a mean variance of 1,
+    like the other shapes. ``prepare`` computes it once; it is cached on ``prepared``.
     """
     key = (config.point_s, config.n_per_link, config.credit, float(config.floor_ridge), step)
     if key in prepared.floors:
@@ -433,7 +436,8 @@ def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 
     theta0 = policy.to_theta()
 
     def point(theta: Array) -> Array:
-        body = arm.backbone(policy_trajectory(prepared, policy.with_theta(theta)), config.n_per_link)
+        q = arm.clip_to_limits(policy_trajectory(prepared, policy.with_theta(theta)))  # as every backend does
+        body = arm.backbone(q, config.n_per_link)
         return _point_path(arm, body, config.point_s, config.n_per_link).reshape(-1)
 
     eye = np.eye(theta0.size)

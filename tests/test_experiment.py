@@ -151,7 +151,7 @@ def test_cli_pressure_policy_space(demo_csv, tmp_path):
                  "--no-progress", "--demo", str(demo_csv), "--out", str(tmp_path / "u"), "--policy-space", "pressure"])
     assert code == 0
     refinement = json.loads((tmp_path / "u" / "config.json").read_text())["refinement"]
-    assert refinement["policy_space"] == "pressure" and refinement["floor_shape"] == "isotropic"
+    assert refinement["policy_space"] == "pressure" and refinement["floor_shape"] == "motion"
     with np.load(tmp_path / "u" / "arrays.npz") as data:
         assert np.all(np.isfinite(data["final_q"])) and data["final_q"].shape == (1, 100, 9)
     assert (tmp_path / "u" / "policy.png").exists()
@@ -222,8 +222,8 @@ def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
 
 def test_policy_space_defaults_follow_the_backend():
     """The policy over the chambers' pressures is the default where the chambers' range applies (physics,
-    pneumatic), and with it the isotropic exploration floor; the kinematic model and the mid-point policy
-    keep the paper's q and the policy-shaped floor."""
+    pneumatic); the kinematic model and the mid-point policy keep the paper's q. The exploration floor is
+    shaped by the tip's motion in both spaces; the mid-point policy keeps the policy-shaped floor."""
     def refinement(**kw):
         base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
         return ex.ExperimentSettings(**{**base, **kw}).refinement()
@@ -238,7 +238,7 @@ def test_policy_space_defaults_follow_the_backend():
     def floor(**kw):
         return refinement(**kw).floor_shape
 
-    assert floor() == floor(backend="pneumatic") == "isotropic"  # with the pressure policy
-    assert floor(backend="kinematic") == floor(policy_space="q") == "policy"
+    assert floor() == floor(backend="pneumatic") == floor(backend="kinematic") == floor(policy_space="q") == "motion"
+    assert floor(point="midpoint", experiment="midpoint") == "policy"
     assert floor(floor_shape="policy") == "policy"
     assert floor(backend="kinematic", floor_shape="isotropic") == "isotropic"

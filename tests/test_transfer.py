@@ -16,9 +16,10 @@ def test_exploration_is_shaped_by_the_policys_own_variances():
     demo = record_demonstration(task, seed=0).demonstration
     prepared = prepare(arm, task, demo, RefinementConfig())
     v = prepared.policy0.theta_variances()
-    shaped = RewardWeightedEM.from_state_dict(new_run_state(prepared, RefinementConfig(), 0).optimizer)
+    shaped = RewardWeightedEM.from_state_dict(
+        new_run_state(prepared, RefinementConfig(floor_shape="policy"), 0).optimizer)
     iso = RewardWeightedEM.from_state_dict(
-        new_run_state(prepared, RefinementConfig(exploration="isotropic"), 0).optimizer)
+        new_run_state(prepared, RefinementConfig(exploration="isotropic", floor_shape="isotropic"), 0).optimizer)
     np.testing.assert_allclose(np.diag(shaped.min_cov), 0.01**2 * v / v.mean())
     np.testing.assert_allclose(shaped.min_cov, np.diag(np.diag(shaped.min_cov)))
     np.testing.assert_allclose(np.diag(iso.min_cov), np.full(v.size, 0.01**2))
@@ -33,14 +34,64 @@ def test_exploration_is_shaped_by_the_policys_own_variances():
     assert not np.allclose(np.diag(mixed.cov), np.diag(iso.cov))
 
 
-def test_floor_shape_defaults_follow_the_policy_space():
-    assert RefinementConfig().floor_shape == "policy"
-    assert RefinementConfig(exploration="isotropic").floor_shape == "isotropic"
-    assert RefinementConfig(policy_space="pressure").floor_shape == "isotropic"
+def test_floor_shape_defaults_follow_the_controlled_point():
+    assert RefinementConfig().floor_shape == RefinementConfig(policy_space="pressure").floor_shape == "motion"
+    assert RefinementConfig(point_s=1.5).floor_shape == "policy"  # the mid-point keeps the exploration's shape
+    assert RefinementConfig(point_s=1.5, exploration="isotropic").floor_shape == "isotropic"
     assert RefinementConfig(policy_space="pressure", floor_shape="policy").floor_shape == "policy"
-    assert RefinementConfig(policy_space="pressure").to_dict()["floor_shape"] == "isotropic"
+    assert RefinementConfig(policy_space="pressure").to_dict()["floor_shape"] == "motion"
     with pytest.raises(ValueError, match="floor_shape"):
         RefinementConfig(floor_shape="round")
+    for bad in (0.0, -1.0, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="floor_ridge"):
+            RefinementConfig(floor_ridge=bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("space", ["q", "pressure"])
+def test_motion_floor_is_isotropic_in_the_tips_motion(space):
+    """Sigma_0 of the "motion" shape moves the tip about equally in every direction it can move: along the
+    eigenvectors of each group's Gauss-Newton metric (recomputed here from the executed tip path of the
+    kinematic backend, with another finite-difference step), the tip's variance per unit of metric is
+    m / (m + ridge) after normalization, so within a factor 2 over the directions with m >= ridge, where
+    the isotropic floor spreads it by the metric's range there (by more than 2x in some group). The block
+    structure follows the credit groups, and prepare computes it once (new_run_state reuses it)."""
+    from stiffflop_mj.backends import KinematicBackend
+    from stiffflop_mj.transfer import motion_floor, policy_trajectory
+
+    task = load_task(default_task_path("tip"))
+    arm = ContinuumArm()
+    demo = record_demonstration(task, seed=0).demonstration
+    config = RefinementConfig(policy_space=space)
+    prepared = prepare(arm, task, demo, config)
+    assert len(prepared.floors) == 1  # computed by prepare
+    floor = motion_floor(prepared, config)
+    P = floor.shape[0]
+    assert np.isclose(np.trace(floor) / P, 1.0) and np.all(np.linalg.eigvalsh(floor) > 0)
+    groups = prepared.policy0.component_of_theta()
+    np.testing.assert_array_equal(floor[groups[:, None] != groups[None, :]], 0.0)  # block-diagonal
+    opt = RewardWeightedEM.from_state_dict(new_run_state(prepared, config, 0).optimizer)
+    np.testing.assert_allclose(opt.min_cov, 0.01**2 * floor)
+
+    backend = KinematicBackend(arm)
+    theta0, h = prepared.policy0.to_theta(), 1e-3
+
+    def tip(theta):
+        return backend.execute(policy_trajectory(prepared, prepared.policy0.with_theta(theta)))[:, -1].reshape(-1)
+
+    J = np.stack([(tip(theta0 + h * e) - tip(theta0 - h * e)) / (2 * h) for e in np.eye(P)], axis=1)
+    spreads = []
+    for g in range(groups.max() + 1):
+        ix = np.flatnonzero(groups == g)
+        metric = J[:, ix].T @ J[:, ix]
+        metric /= np.trace(metric) / ix.size
+        m, V = np.linalg.eigh(metric)
+        seen = m >= config.floor_ridge
+        assert 3 <= seen.sum() < ix.size  # the tip moves in a few directions of the group, not all
+        per_unit = np.einsum("pk,pq,qk->k", V, floor[np.ix_(ix, ix)], V) * m  # tip variance along each
+        shaped = per_unit[seen] / per_unit[seen].max()
+        assert shaped.min() > 0.45, shaped
+        spreads.append(m[seen].min() / m[seen].max())
+    assert min(spreads) < 0.45  # the isotropic floor fails the same check (q: 0.065; pressure: 0.23)
 
 
 def test_retargeting_within_the_physics_arms_limits():
@@ -133,12 +184,12 @@ def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int =
 
 
 def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepared):
-    """Kinematic tip task, 8 seeds x 200 trials, both with the fixed floor (the credit alone): the worse
-    via-point distance of the search mean."""
+    """Kinematic tip task, 8 seeds x 200 trials, both with the fixed floor shaped by the policy (the credit
+    alone): the worse via-point distance of the search mean."""
     task, arm, p = tip_prepared
     worse = {
         credit: _worse_distances(p, task, arm, RefinementConfig(iterations=200, credit=credit, floor="fixed",
-                                                                snapshots=0))
+                                                                floor_shape="policy", snapshots=0))
         for credit in ("phase", "episode")
     }  # fmt: skip
     assert np.median(worse["phase"]) < 0.6 * np.median(worse["episode"])
@@ -147,15 +198,31 @@ def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepa
 
 def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_prepared):
     """generalize_3 (both via-points moved 32-37 mm from the demonstration's), kinematic, 8 seeds x 200
-    trials, the mask and initial policy of the tip demonstration: the worse via-point distance."""
+    trials, the mask and initial policy of the tip demonstration, the floor shaped by the policy (the rule
+    alone): the worse via-point distance."""
     _, arm, p = tip_prepared
     moved = load_task(default_task_path("generalize_3"))
     worse = {
-        floor: _worse_distances(p, moved, arm, RefinementConfig(iterations=200, floor=floor, snapshots=0))
+        floor: _worse_distances(p, moved, arm, RefinementConfig(iterations=200, floor=floor, floor_shape="policy",
+                                                                snapshots=0))
         for floor in ("success", "fixed")
-    }
+    }  # fmt: skip
     assert np.median(worse["success"]) < 0.5 * np.median(worse["fixed"])  # 3.6 mm against 10.9 mm
     assert np.median(worse["success"]) < 0.04 * arm.length_m
+
+
+def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_policy_floor(tip_prepared):
+    """generalize_2 (the second via-point moved 59 mm from the demonstration's path), kinematic, 8 seeds x
+    200 trials, both with the success rule: the floor isotropic in the tip's motion against the floor shaped
+    by the policy's variances (measured: 2.0 mm against 4.9 mm median worse via-point distance)."""
+    _, arm, p = tip_prepared
+    moved = load_task(default_task_path("generalize_2"))
+    worse = {
+        shape: _worse_distances(p, moved, arm, RefinementConfig(iterations=200, floor_shape=shape, snapshots=0))
+        for shape in ("motion", "policy")
+    }
+    assert np.median(worse["motion"]) < 0.6 * np.median(worse["policy"])
+    assert np.median(worse["motion"]) < 0.02 * arm.length_m
 
 
 def test_pressure_policy_space(tip_prepared):

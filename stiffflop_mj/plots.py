@@ -174,6 +174,8 @@ def plot_paths(
     """Figs. 5 and 8: demonstration, initial and refined paths of the controlled point, via-points and
     the proscribed sphere; the best final body at a few instants."""
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     fig = plt.figure(figsize=(9, 4.5))
     views = [(25, -60), (80, -90)]
     for v, (elev, azim) in enumerate(views):
@@ -193,6 +195,8 @@ def plot_paths(
         if len(task.irrelevant_m):
             ax.scatter(*task.irrelevant_m.T, color="lightcoral", marker="x", s=60, label="irrelevant")
         ax.view_init(elev=elev, azim=azim)
+        for axis in (ax.xaxis, ax.yaxis):  # five ticks at most, so that the labels do not run together
+            axis.set_major_locator(MaxNLocator(5))
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         if v == 0:

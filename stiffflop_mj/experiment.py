@@ -134,7 +134,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "chambers' pressures, where their range is a box (tip and generalize); q (default on "
                              "the kinematic backend and for midpoint, the paper's): over the segment tips Q_i")
     parser.add_argument("--floor-shape", choices=FLOOR_SHAPES, default=None,
-                        help="shape of the exploration floor Sigma_0: motion (default for tip and generalize), "
+                        help="shape of the exploration floor Sigma_0: motion (default for tip and generalize "
+                             "with the phase credit), "
                              "isotropic in the tip's motion on the analytic model; isotropic in the search "
                              "parameters; policy, by the initial policy's own variances (default for midpoint)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")

@@ -131,7 +131,8 @@ class RefinementConfig:
     1: means and first axes get noise in proportion to their spread in the demonstration; 0.47 vs 0.33
     success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
     (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "motion", "isotropic" or
-    "policy" (None: "motion" when the tip is the controlled point, else as ``exploration``). "motion"
+    "policy" (None: "motion" with the phase credit when the tip is the controlled point, else as
+    ``exploration``, so that ``credit="episode"`` stays the earlier sessions' Eq. 3 bit for bit). "motion"
     (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
     group: the parameters move the tip along a few directions whose sensitivities differ by 10x and more
     (bending against elongation), and an isotropic floor in Theta makes the search crawl along the weak
@@ -197,11 +198,13 @@ class RefinementConfig:
         if self.exploration not in ("policy", "isotropic"):
             raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
         if self.floor_shape is None:
-            object.__setattr__(self, "floor_shape", "motion" if self.point_s is None else self.exploration)
+            motion = self.point_s is None and self.credit == "phase"
+            object.__setattr__(self, "floor_shape", "motion" if motion else self.exploration)
         if self.floor_shape not in FLOOR_SHAPES:
             raise ValueError(f"floor_shape: one of {', '.join(map(repr, FLOOR_SHAPES))} or None, "
                              f"got {self.floor_shape!r}")  # fmt: skip
-        if not (isinstance(self.floor_ridge, float | int) and np.isfinite(self.floor_ridge) and self.floor_ridge > 0):
+        ridge = self.floor_ridge
+        if isinstance(ridge, bool) or not (isinstance(ridge, float | int) and np.isfinite(ridge) and ridge > 0):
             raise ValueError(f"floor_ridge: must be a positive number, got {self.floor_ridge!r}")
         if self.cov_around not in ("new", "old"):
             raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")

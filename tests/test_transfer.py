@@ -37,12 +37,13 @@ def test_exploration_is_shaped_by_the_policys_own_variances():
 def test_floor_shape_defaults_follow_the_controlled_point():
     assert RefinementConfig().floor_shape == RefinementConfig(policy_space="pressure").floor_shape == "motion"
     assert RefinementConfig(point_s=1.5).floor_shape == "policy"  # the mid-point keeps the exploration's shape
+    assert RefinementConfig(credit="episode").floor_shape == "policy"  # and Eq. 3 as written
     assert RefinementConfig(point_s=1.5, exploration="isotropic").floor_shape == "isotropic"
     assert RefinementConfig(policy_space="pressure", floor_shape="policy").floor_shape == "policy"
     assert RefinementConfig(policy_space="pressure").to_dict()["floor_shape"] == "motion"
     with pytest.raises(ValueError, match="floor_shape"):
         RefinementConfig(floor_shape="round")
-    for bad in (0.0, -1.0, float("nan"), "0.1"):
+    for bad in (0.0, -1.0, float("nan"), "0.1", True):
         with pytest.raises(ValueError, match="floor_ridge"):
             RefinementConfig(floor_ridge=bad)  # type: ignore[arg-type]
 

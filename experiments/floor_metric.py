@@ -4,10 +4,11 @@ Run: .venv/bin/python experiments/floor_metric.py [--backend B] [--policy-space 
 
 Prepares the tip experiment as ``stiffflop experiment tip`` does (same demonstration, retarget and
 initial policy) and, per credit group (one GMM component's mean and first axis), prints the singular
-values of J_g = d(tip path) / d theta_g on the analytic model [m per unit of theta, over the 3T stacked
-coordinates of the path] and how evenly a floor spreads the tip's motion over the directions the tip
-can move (eigenvalues of the normalized metric >= the ridge): the ratio of the smallest to the largest
-tip variance along them, for the isotropic floor and for ``transfer.motion_floor`` (1 = perfectly even).
+values of J_g = d(tip path) / d theta_g on the analytic model (``transfer.point_jacobian``) [m per unit
+of theta, over the 3T stacked coordinates of the path] and how evenly a floor spreads the tip's motion
+over the directions the tip can move (eigenvalues of the normalized metric >= the ridge): the ratio of
+the smallest to the largest tip variance along them, for the isotropic floor and for
+``transfer.motion_floor`` (1 = perfectly even).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from stiffflop_mj.backends import BACKENDS, make_backend
 from stiffflop_mj.experiment import ExperimentSettings, load_demonstration
 from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import POLICY_SPACES, motion_floor, policy_trajectory, prepare
+from stiffflop_mj.transfer import POLICY_SPACES, motion_floor, point_jacobian, prepare
 
 
 def main() -> None:
@@ -35,15 +36,9 @@ def main() -> None:
     config = dataclasses.replace(settings.refinement(), floor_shape="motion")
     backend = make_backend(args.backend, arm, duration_s=task.duration_s)
     prepared = prepare(arm, task, load_demonstration(settings, task), config, seed=args.seed, backend=backend)
-    policy = prepared.policy0
-    theta0, h = policy.to_theta(), 1e-4
-
-    def tip(theta: np.ndarray) -> np.ndarray:
-        return arm.forward(arm.clip_to_limits(policy_trajectory(prepared, policy.with_theta(theta))))[0].ravel()
-
-    J = np.stack([(tip(theta0 + h * e) - tip(theta0 - h * e)) / (2 * h) for e in np.eye(theta0.size)], axis=1)
+    J = point_jacobian(prepared, config)
     floor = motion_floor(prepared, config)
-    groups = policy.component_of_theta()
+    groups = prepared.policy0.component_of_theta()
     print(f"tip, {args.backend} retarget, policy over {config.policy_space}: {groups.max() + 1} groups of "
           f"{np.sum(groups == 0)} parameters, ridge {config.floor_ridge}")  # fmt: skip
     for g in range(groups.max() + 1):

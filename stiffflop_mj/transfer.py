@@ -44,6 +44,7 @@ __all__ = [
     "RunResult",
     "motion_floor",
     "phase_credits",
+    "point_jacobian",
     "prepare",
     "retarget",
     "run_refinement",
@@ -420,21 +421,9 @@ def _credit_groups(prepared: Prepared, config: RefinementConfig) -> Array | None
     return prepared.policy0.component_of_theta() if config.credit == "phase" else None
 
 
-def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
-    """Sigma_0's "motion" shape (P, P): per credit group, isotropic in the controlled point's motion.
-
-    J_g (3T, P_g): the derivative of the controlled point's path on the analytic model (the controller's
-    model, within the kinematic limits; no backend) with respect to the group's parameters at the initial
-    policy (central differences of ``step``). Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a
-    mean eigenvalue of 1, gives the block (M_g + floor_ridge I)^-1. A step drawn from it moves the point
-    about equally in every direction the point can move, down to directions floor_ridge times weaker
-    than average; directions that hardly move the point (other shapes of the body) keep about the
-    isotropic floor. The matrix is block-diagonal over the groups and normalized to a mean variance of 1,
-    like the other shapes. ``prepare`` computes it once; it is cached on ``prepared``.
-    """
-    key = (config.point_s, config.n_per_link, config.credit, float(config.floor_ridge), step)
-    if key in prepared.floors:
-        return prepared.floors[key].copy()
+def point_jacobian(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
+    """d(controlled point's path) / d theta at the initial policy (3T, P) [m per unit of theta]: the path
+    (T, 3) flattened, on the analytic model within the kinematic limits, by central differences."""
     policy, arm = prepared.policy0, prepared.arm
     theta0 = policy.to_theta()
 
@@ -444,7 +433,26 @@ def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 
         return _point_path(arm, body, config.point_s, config.n_per_link).reshape(-1)
 
     eye = np.eye(theta0.size)
-    J = np.stack([(point(theta0 + step * e) - point(theta0 - step * e)) / (2 * step) for e in eye], axis=1)
+    return np.stack([(point(theta0 + step * e) - point(theta0 - step * e)) / (2 * step) for e in eye], axis=1)
+
+
+def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
+    """Sigma_0's "motion" shape (P, P): per credit group, isotropic in the controlled point's motion.
+
+    J_g (3T, P_g): the group's columns of ``point_jacobian``, the derivative of the controlled point's path
+    on the analytic model (the controller's model, within the kinematic limits; no backend) at the
+    initial policy. Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a
+    mean eigenvalue of 1, gives the block (M_g + floor_ridge I)^-1. A step drawn from it moves the point
+    about equally in every direction the point can move, down to directions floor_ridge times weaker
+    than average; directions that hardly move the point (other shapes of the body) keep about the
+    isotropic floor. The matrix is block-diagonal over the groups and normalized to a mean variance of 1,
+    like the other shapes. ``prepare`` computes it once; it is cached on ``prepared``.
+    """
+    key = (config.point_s, config.n_per_link, config.credit, float(config.floor_ridge), step)
+    if key in prepared.floors:
+        return prepared.floors[key].copy()
+    theta0 = prepared.policy0.to_theta()
+    J = point_jacobian(prepared, config, step=step)
     groups = _credit_groups(prepared, config)
     labels = np.zeros(theta0.size, dtype=int) if groups is None else groups
     shape = np.zeros((theta0.size, theta0.size))

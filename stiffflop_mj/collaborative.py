@@ -118,6 +118,9 @@ def prepare_midpoint(
         raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
     if config.policy_space != "q":
         raise ValueError("policy_space: the mid-point experiment's policy is the mid-point's path; only 'q' applies")
+    if config.floor_shape == "motion":
+        raise ValueError("floor_shape: 'motion' shapes a policy over the arm's shapes (tip and generalize); the "
+                         "mid-point experiment's policy is the mid-point's path: use 'policy' or 'isotropic'")
     times = task.times_s
     tip = cut_path(task)
     try:

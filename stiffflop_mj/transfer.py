@@ -452,6 +452,9 @@ def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 
     if key in prepared.floors:
         return prepared.floors[key].copy()
     theta0 = prepared.policy0.to_theta()
+    if prepared.policy0.n_outputs != prepared.arm.dof:
+        raise ValueError(f"floor_shape 'motion': the policy must output the arm's {prepared.arm.dof} shape "
+                         f"coordinates, this one outputs {prepared.policy0.n_outputs}")  # fmt: skip
     J = point_jacobian(prepared, config, step=step)
     groups = _credit_groups(prepared, config)
     labels = np.zeros(theta0.size, dtype=int) if groups is None else groups

@@ -144,6 +144,8 @@ def test_cli_bad_input(tmp_path, capsys):
     capsys.readouterr()
     assert main(["experiment", "midpoint", "--quick", "--policy-space", "pressure", "--out", str(tmp_path / "o4")]) == 2
     assert "policy_space: the mid-point experiment" in capsys.readouterr().err
+    assert main(["experiment", "midpoint", "--quick", "--floor-shape", "motion", "--out", str(tmp_path / "o5")]) == 2
+    assert "floor_shape: 'motion'" in capsys.readouterr().err
 
 
 def test_cli_pressure_policy_space(demo_csv, tmp_path):

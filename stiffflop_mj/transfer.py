@@ -135,10 +135,11 @@ class RefinementConfig:
     "policy" (None: "motion" with the phase credit when the tip is the controlled point, else as
     ``exploration``, so that ``credit="episode"`` stays the earlier sessions' Eq. 3 bit for bit). "motion"
     (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
-    group: the parameters move the tip along a few directions whose sensitivities differ by 10x and more
-    (bending against elongation), and an isotropic floor in Theta makes the search crawl along the weak
-    ones. Pneumatic backend, pressure policy, 20 x 300: generalize success 0.90 / 0.60 / 0.95 (isotropic)
-    -> 1.00 / 1.00 / 0.95, tip 0.80 -> 1.00; floor_ridge: the ridge of that metric, relative to its mean
+    group: the parameters move the tip along four strong directions (0.75-1.71 m per unit, mostly bending
+    the base segment) and two weak ones (0.05-0.31; ``experiments/floor_metric.py``), and an isotropic
+    floor in Theta makes the search crawl along the weak ones. Pneumatic backend, pressure policy,
+    20 x 300: generalize success 0.90 / 0.60 / 0.95 (isotropic) -> 1.00 / 1.00 / 0.95, tip 0.80 ->
+    1.00; floor_ridge: the ridge of that metric, relative to its mean
     eigenvalue (directions weaker than this are not equalized; 1.0 gave 1.00 / 0.95 / 0.90 and 0.95);
     cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;

@@ -10,7 +10,7 @@ from stiffflop_mj.collaborative import CollaborativeBackend, cut_path, prepare_m
 from stiffflop_mj.demonstrator import record_demonstration
 from stiffflop_mj.kinematics import ContinuumArm
 from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import RefinementConfig, evaluate_policy
+from stiffflop_mj.transfer import RefinementConfig, evaluate_policy, motion_floor
 
 
 def test_cut_path_visits_every_corner_and_rests_there():
@@ -40,6 +40,12 @@ def test_midpoint_pipeline_keeps_the_tip_on_the_cut():
     np.testing.assert_allclose(ev.point_path, body[:, 15])  # s = 1.5 with 10 samples per link
     with pytest.raises(ValueError, match="point_s"):
         prepare_midpoint(arm, task, demo, RefinementConfig())
+    # the motion floor needs a policy over the arm's shapes: refused up front and by motion_floor itself
+    motion = RefinementConfig(point_s=1.5, floor_shape="motion")
+    with pytest.raises(ValueError, match="floor_shape: 'motion'"):
+        prepare_midpoint(arm, task, demo, motion)
+    with pytest.raises(ValueError, match="floor_shape 'motion': the policy must output the arm's 9"):
+        motion_floor(prep, motion)
 
 
 def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():

@@ -290,7 +290,10 @@ _RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links",
                "scene", "tasks", "demo_path", "refinement")  # fmt: skip
 
 
-def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: bool) -> None:
+def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: bool) -> bool:
+    """Check ``out`` against --resume / --overwrite (clearing it for --overwrite) and create it. Returns
+    whether config.json is still to be written: the caller writes it once planning has succeeded, so a
+    start refused for bad input leaves no experiment behind that the next, corrected call would refuse."""
     cfg_path = out / "config.json"
     if cfg_path.exists():
         if resume:
@@ -301,12 +304,12 @@ def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: 
                     f"--resume: {out} holds a different experiment (differs in {', '.join(diff)}); "
                     "use another --out or --overwrite"
                 )
-            return
+            return False
         if not overwrite:
             raise ValueError(f"{out} already holds an experiment; use --resume to continue it or --overwrite")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(cfg_path, config)
+    return True
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -361,7 +364,9 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     else:
         demo_task = load_task(default_task_path(spec.demo_task))
     config = _config_dict(settings, tasks)
-    _prepare_out(out, config, resume=resume, overwrite=overwrite)
+    if settings.demo_path is not None:
+        read_demo_csv(settings.demo_path)  # a malformed file is refused before the folder is touched
+    new_config = _prepare_out(out, config, resume=resume, overwrite=overwrite)
     demo = load_demonstration(settings, demo_task)
     write_demo_csv(demo, out / "demo.csv")
     arm = settings.arm()
@@ -393,6 +398,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
         ]  # fmt: skip
         initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, _backend_for(jobs[0]), rconf)
         subs.append(SubPlan(name, task, prep, sub_out, jobs, initial, q_init, body_init, collab))
+    if new_config:
+        _write_json(out / "config.json", config)
     return Plan(settings, out, subs, t_start)
 
 
@@ -814,10 +821,12 @@ def summarize(
     arm = prepared.arm
     ok = list(results.values())
     final_ret = np.array([float(r["final_return"]) for r in ok])
-    via = np.array([r["final_via_m"] for r in ok]).reshape(len(ok), -1)
-    irr = np.array([r["final_irrelevant_m"] for r in ok]).reshape(len(ok), -1)
+    via = np.array([r["final_via_m"] for r in ok]).reshape(len(ok), len(task.via_points_m))
+    irr = np.array([r["final_irrelevant_m"] for r in ok]).reshape(len(ok), len(task.irrelevant_m))
     viol = np.array([int(r["final_violation_steps"]) for r in ok])
     success = np.all(via <= 0.02 * arm.length_m, axis=1) & (viol == 0) if ok else np.zeros(0, bool)
+    n_runs = len(ok) + len(failures)  # a diverged run has no final policy: it counts as not successful
+    n_success = int(np.sum(success))
     mask_irr = prepared.mask[:, len(task.via_points_m) : len(task.via_points_m) + len(task.irrelevant_m)]
     sim_s, total_s = (float(x) for x in timing)
 
@@ -854,7 +863,9 @@ def summarize(
             "via_point_distance_m_max": via.max(axis=0).tolist() if len(ok) else None,
             "irrelevant_distance_m_mean": mean(irr),
             "violation_steps_mean": mean(viol, None),
-            "success_rate": float(np.mean(success)) if len(ok) else 0.0,
+            "success_rate": n_success / n_runs if n_runs else 0.0,
+            "success_runs": n_success,
+            "success_rate_ci95": success_interval(n_success, n_runs),
             "return_ratio_to_demo_min": float(final_ret.min() / initial.ret) if len(ok) and initial.ret > 0 else None,
             "runs_better_than_demo": int(np.sum(final_ret > initial.ret)),
         },
@@ -865,6 +876,28 @@ def summarize(
             "simulation_share": sim_s / total_s if total_s > 0 else None,
         },
     }
+
+
+def success_interval(successes: int, runs: int, confidence: float = 0.95) -> list[float] | None:
+    """Wilson score interval [low, high] of a success rate of ``successes`` out of ``runs`` (None without
+    runs): with 30 runs a rate of 0.9 is known to about +-0.1, which is what a change must beat."""
+    if runs == 0:
+        return None
+    from scipy.stats import binomtest
+
+    ci = binomtest(successes, runs).proportion_ci(confidence_level=confidence, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
+def _success_text(summary: dict[str, Any]) -> str:
+    """The success rate with its count and interval, "0.83 (25/30, 95% CI 0.66-0.93)"; the bare rate for
+    a summary written before those keys."""
+    final = summary["final"]
+    text = f"{final['success_rate']:.2f}"
+    ci = final.get("success_rate_ci95")
+    if ci is None or "success_runs" not in final:
+        return text
+    return f"{text} ({final['success_runs']}/{summary['runs']}, 95% CI {ci[0]:.2f}-{ci[1]:.2f})"
 
 
 def collaborative_figures(results: dict[int, dict[str, np.ndarray]], tip_m: np.ndarray) -> dict[str, Any]:
@@ -887,7 +920,7 @@ def collaborative_figures(results: dict[int, dict[str, np.ndarray]], tip_m: np.n
 
 def one_line_summary(summary: dict[str, Any]) -> str:
     if "variants" in summary:
-        parts = [f"{k}: success {v['final']['success_rate']:.2f}" for k, v in summary["variants"].items()]
+        parts = [f"{k}: success {_success_text(v)}" for k, v in summary["variants"].items()]
         return (
             f"{summary['experiment']} ({summary['backend']}): "
             + ", ".join(parts)
@@ -897,10 +930,11 @@ def one_line_summary(summary: dict[str, Any]) -> str:
     via = ", ".join(f"{x * 1e3:.1f}" for x in (f["via_point_distance_m_mean"] or []))
     demo_via = ", ".join(f"{x * 1e3:.1f}" for x in d["via_point_distance_m"])
     ret = f["return_mean"] if f["return_mean"] is not None else math.nan
+    viol = f["violation_steps_mean"] if f["violation_steps_mean"] is not None else math.nan  # every run failed
     return (
         f"{summary['experiment']} ({summary['backend']}, {summary['runs']} x {summary['iterations']}): "
         f"return {d['return']:.2f} -> {ret:.2f}, via distance [{demo_via}] -> [{via}] mm, "
-        f"violations {f['violation_steps_mean']:.2f}, success {f['success_rate']:.2f}, "
+        f"violations {viol:.2f}, success {_success_text(summary)}, "
         f"{len(summary['failed_runs'])} failed, {summary['wall_time_s']:.0f}s"
         + _collaborative_line(summary)
     )

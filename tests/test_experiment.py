@@ -108,6 +108,60 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
         ex.execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
 
 
+def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch):
+    from stiffflop_mj.sim import SimulationDiverged
+
+    s = settings(demo_csv, runs=3, iterations=6)
+    seeds = ex.run_seeds(s.seed, s.runs)
+    original = ex.run_refinement
+    doomed = {seeds[1]}
+
+    def diverging(prepared, task, config, seed, backend, **kw):
+        if seed in doomed:
+            raise SimulationDiverged(1.23, "nan in qacc (test)")
+        return original(prepared, task, config, seed, backend, **kw)
+
+    monkeypatch.setattr(ex, "run_refinement", diverging)
+    summary = ex.execute_experiment(s, tmp_path / "one")
+    assert summary["failed_runs"] == {"1": "simulation diverged at t = 1.2300 s: nan in qacc (test)"}
+    assert sorted(set(load_returns(tmp_path / "one")[:, 0].astype(int))) == [0, 2]  # the others went on
+    with np.load(tmp_path / "one" / "arrays.npz", allow_pickle=False) as data:
+        assert data["runs"].tolist() == [0, 2] and data["final_q"].shape[0] == 2
+    final = summary["final"]
+    # the rate is over all 3 runs: the diverged one has no final policy, so it did not succeed
+    assert final["success_rate"] == pytest.approx(final["success_runs"] / 3)
+    assert final["success_runs"] <= 2
+    low, high = final["success_rate_ci95"]
+    assert 0.0 <= low <= final["success_rate"] <= high <= 1.0
+    assert "1 failed" in ex.one_line_summary(summary)
+
+    doomed.update(seeds)  # every run diverges: the summary is still written, with nothing to average
+    summary = ex.execute_experiment(s, tmp_path / "all")
+    assert sorted(summary["failed_runs"]) == ["0", "1", "2"]
+    on_disk = json.loads((tmp_path / "all" / "summary.json").read_text())
+    assert on_disk["final"]["success_rate"] == 0.0 and on_disk["final"]["return_mean"] is None
+    assert on_disk["final"]["success_rate_ci95"][0] == 0.0
+    assert "3 failed" in ex.one_line_summary(summary)
+
+
+def test_success_interval_is_wilsons():
+    # Wilson score interval, z = 1.959964: centre (p + z^2/2n) / (1 + z^2/n), half-width
+    # z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2/n); 25 of 30 by hand
+    z, n, p = 1.959964, 30, 25 / 30
+    centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
+    half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / (1 + z**2 / n)
+    np.testing.assert_allclose(ex.success_interval(25, 30), [centre - half, centre + half], rtol=1e-6)
+    assert ex.success_interval(30, 30)[1] == pytest.approx(1.0) and ex.success_interval(0, 30)[0] == 0.0
+    assert ex.success_interval(0, 0) is None
+    line = ex.one_line_summary({"experiment": "tip", "backend": "kinematic", "runs": 30, "iterations": 300,
+                                "wall_time_s": 1.0, "failed_runs": {},
+                                "demo": {"return": 90.0, "via_point_distance_m": [0.01]},
+                                "final": {"return_mean": 95.0, "via_point_distance_m_mean": [0.001],
+                                          "violation_steps_mean": 0.0, "success_rate": 25 / 30,
+                                          "success_runs": 25, "success_rate_ci95": ex.success_interval(25, 30)}})
+    assert "success 0.83 (25/30, 95% CI 0.66-0.93)" in line
+
+
 def test_cli_quick_and_list(demo_csv, tmp_path, capsys):
     assert main(["list"]) == 0
     assert "tip" in capsys.readouterr().out
@@ -132,13 +186,20 @@ def test_cli_quick_and_list(demo_csv, tmp_path, capsys):
     assert not np.array_equal(r_phase, r_episode)  # then the credit changes the search
 
 
-def test_cli_bad_input(tmp_path, capsys):
+def test_cli_bad_input(demo_csv, tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y\n0,0,0\n")
     code = main(["experiment", "tip", "--quick", "--demo", str(bad), "--out", str(tmp_path / "o")])
     assert code == 2
     err = capsys.readouterr().err
     assert "error" in err and "z" in err
+    assert not (tmp_path / "o" / "config.json").exists()  # a refused start leaves no experiment behind
+    quick = ["experiment", "tip", "--quick", "--runs", "1", "--iterations", "2", "--workers", "1", "--no-video",
+             "--no-progress", "--out", str(tmp_path / "o")]  # fmt: skip
+    assert main([*quick, "--demo", str(tmp_path / "missing.csv")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main([*quick, "--demo", str(demo_csv)]) == 0  # so the corrected call needs no --overwrite
+    assert (tmp_path / "o" / "config.json").exists()
     assert main(["experiment", "tip", "--quick", "--runs", "0", "--out", str(tmp_path / "o2")]) == 2
     assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2
     capsys.readouterr()

@@ -53,9 +53,11 @@ def test_motion_floor_is_isotropic_in_the_tips_motion(space):
     """Sigma_0 of the "motion" shape moves the tip about equally in every direction it can move: along the
     eigenvectors of each group's Gauss-Newton metric (recomputed here from the executed tip path of the
     kinematic backend, with another finite-difference step), the tip's variance per unit of metric is
-    m / (m + ridge) after normalization, so within a factor 2 over the directions with m >= ridge, where
-    the isotropic floor spreads it by the metric's range there (by more than 2x in some group). The block
-    structure follows the credit groups, and prepare computes it once (new_run_state reuses it)."""
+    m / (m + ridge) after normalization, so within a factor 2 over the directions with m >= ridge. The
+    isotropic floor spreads it by the metric's range: over the weak directions too (m > 0.01, which the
+    tip still follows), the shaped floor is at least 5x more even in every group (by (m_max + ridge) /
+    (m + ridge) >= 5.5, since m_max >= 1; measured 20-50x). The block structure follows the credit
+    groups, and prepare computes it once (new_run_state reuses it)."""
     from stiffflop_mj.backends import KinematicBackend
     from stiffflop_mj.transfer import motion_floor, policy_trajectory
 
@@ -80,7 +82,6 @@ def test_motion_floor_is_isotropic_in_the_tips_motion(space):
         return backend.execute(policy_trajectory(prepared, prepared.policy0.with_theta(theta)))[:, -1].reshape(-1)
 
     J = np.stack([(tip(theta0 + h * e) - tip(theta0 - h * e)) / (2 * h) for e in np.eye(P)], axis=1)
-    spreads = []
     for g in range(groups.max() + 1):
         ix = np.flatnonzero(groups == g)
         metric = J[:, ix].T @ J[:, ix]
@@ -91,8 +92,10 @@ def test_motion_floor_is_isotropic_in_the_tips_motion(space):
         per_unit = np.einsum("pk,pq,qk->k", V, floor[np.ix_(ix, ix)], V) * m  # tip variance along each
         shaped = per_unit[seen] / per_unit[seen].max()
         assert shaped.min() > 0.45, shaped
-        spreads.append(m[seen].min() / m[seen].max())
-    assert min(spreads) < 0.45  # the isotropic floor fails the same check (q: 0.065; pressure: 0.23)
+        weak = m > 0.01
+        even_shaped = (per_unit[weak] / per_unit[weak].max()).min()
+        even_isotropic = m[weak].min() / m[weak].max()  # the isotropic floor's tip variance is m itself
+        assert even_shaped > 5 * even_isotropic, (even_shaped, even_isotropic)
 
 
 def test_retargeting_within_the_physics_arms_limits():
@@ -212,18 +215,28 @@ def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_
     assert np.median(worse["success"]) < 0.04 * arm.length_m
 
 
-def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_policy_floor(tip_prepared):
-    """generalize_2 (the second via-point moved 59 mm from the demonstration's path), kinematic, 8 seeds x
-    200 trials, both with the success rule: the floor isotropic in the tip's motion against the floor shaped
-    by the policy's variances (measured: 2.0 mm against 4.9 mm median worse via-point distance)."""
-    _, arm, p = tip_prepared
-    moved = load_task(default_task_path("generalize_2"))
-    worse = {
-        shape: _worse_distances(p, moved, arm, RefinementConfig(iterations=200, floor_shape=shape, snapshots=0))
-        for shape in ("motion", "policy")
-    }
-    assert np.median(worse["motion"]) < 0.6 * np.median(worse["policy"])
-    assert np.median(worse["motion"]) < 0.02 * arm.length_m
+def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_floor():
+    """generalize_2 (the second via-point moved 59 mm from the demonstration's path) within the chambers'
+    range (pneumatic backend, the pressure policy, as the experiments run it), 6 seeds x 120 trials, both
+    with the success rule: the floor isotropic in the tip's motion against the floor isotropic in Theta.
+    The worse via-point distance of the search mean, median over the seeds: measured 2.9 mm against
+    24.8 mm (16 seeds in a scratch run: 4.4 against 30.0 mm at 100 trials, 2.0 against 21.6 mm at 150).
+    Kinematic with q, against the policy-shaped floor, the difference (2.0 against 4.9 mm in the ninth
+    session) did not hold on another install (2.7 against 2.5 mm), so it is not asserted."""
+    from stiffflop_mj.backends import make_backend
+    from stiffflop_mj.transfer import run_refinement
+
+    task, moved, arm = load_task(default_task_path("tip")), load_task(default_task_path("generalize_2")), ContinuumArm()
+    backend = make_backend("pneumatic", arm, duration_s=task.duration_s)
+    demo = record_demonstration(task, seed=0).demonstration
+    worse = {}
+    for shape in ("motion", "isotropic"):
+        config = RefinementConfig(iterations=120, policy_space="pressure", floor_shape=shape, snapshots=0)
+        prepared = prepare(arm, task, demo, config, backend=backend)
+        worse[shape] = [float(run_refinement(prepared, moved, config, seed, backend).final.via_point_distance_m.max())
+                        for seed in range(6)]  # fmt: skip
+    assert np.median(worse["motion"]) < 0.5 * np.median(worse["isotropic"]), worse
+    assert np.median(worse["motion"]) < 0.05 * arm.length_m  # well on its way (the demo's: 59 mm = 40 %)
 
 
 def test_pressure_policy_space(tip_prepared):

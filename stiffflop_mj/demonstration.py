@@ -281,15 +281,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated hand's path (default 0)")
     parser.add_argument("--out", type=Path, required=True, help="CSV file to write (t,x,y,z,qw,qx,qy,qz)")
+    parser.add_argument("--graze-depth", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                        help="how deep the path's closest approach enters the proscribed sphere, as a fraction "
+                             "of its radius drawn in [LOW, HIGH] (default 0.08 0.20); negative values pass it "
+                             "outside, e.g. -0.15 -0.05")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     """Record a demonstration on the rigid arm, write it to CSV, print a one-line summary."""
-    from stiffflop_mj.demonstrator import record_demonstration, summarize
+    from stiffflop_mj.demonstrator import PathStyle, record_demonstration, summarize
     from stiffflop_mj.kinematics import ContinuumArm
     from stiffflop_mj.task import load_task
 
     task = load_task(args.task)
+    style = PathStyle()
+    if args.graze_depth is not None:
+        style = PathStyle(graze_depth_fraction=(args.graze_depth[0], args.graze_depth[1]))
     arm = ContinuumArm()
     y, _ = arm.forward(arm.rest_q())
     result = record_demonstration(
@@ -297,6 +304,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         rest_tip_m=np.asarray(y, dtype=float),
         soft_arm_length_m=arm.length_m,
+        style=style,
         task_reference=str(args.task),
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)

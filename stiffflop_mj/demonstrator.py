@@ -11,7 +11,8 @@ The path is deliberately sub-optimal, as in the paper (section 5.1): it passes *
 via-point (offset by 15-35% of the distance to the nearest other via-point, across the path and never
 toward an irrelevant candidate; the route is not otherwise steered, so an irrelevant candidate placed on
 the route between via-points would be passed closely), and grazes the proscribed sphere (closest
-approach 8-20% of the radius inside it, for a short time). All of it is built from the task geometry in
+approach 8-20% of the radius inside it, for a short time; negative ``PathStyle.graze_depth_fraction``
+passes it outside instead, ``stiffflop demo --graze-depth -0.15 -0.05``). All of it is built from the task geometry in
 the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
 recording is in the demonstrator's frame relative to its task origin (the point the soft arm's base maps
 to), axes parallel to the soft arm's base frame, so a reader recovers soft-arm coordinates by multiplying
@@ -216,16 +217,18 @@ class PathStyle:
     """How sub-optimal and how noisy the human's path is (fractions are of task lengths, see module doc)."""
 
     via_offset_fraction: tuple[float, float] = (0.15, 0.35)  # of the distance to the nearest via-point
-    graze_depth_fraction: tuple[float, float] = (0.08, 0.20)  # of the sphere radius
+    graze_depth_fraction: tuple[float, float] = (0.08, 0.20)  # of the sphere radius; < 0: outside it
     timing_jitter_fraction: float = 0.03  # of the duration, on each via-knot time
     wobble_fraction: float = 0.02  # smooth 0.3-1.5 Hz wobble amplitude, of the via-point spacing
     tremor_fraction: float = 0.002  # 8-12 Hz tremor amplitude, of the via-point spacing
 
     def __post_init__(self) -> None:
-        for name in ("via_offset_fraction", "graze_depth_fraction"):
-            lo, hi = getattr(self, name)
-            if not (0 < lo <= hi < 1):
-                raise ValueError(f"{name}: expected 0 < low <= high < 1, got {(lo, hi)}")
+        lo, hi = self.via_offset_fraction
+        if not (0 < lo <= hi < 1):
+            raise ValueError(f"via_offset_fraction: expected 0 < low <= high < 1, got {(lo, hi)}")
+        lo, hi = self.graze_depth_fraction
+        if not (-1 < lo <= hi < 1):  # negative depths pass the sphere outside, that fraction of r away
+            raise ValueError(f"graze_depth_fraction: expected -1 < low <= high < 1, got {(lo, hi)}")
         for name in ("timing_jitter_fraction", "wobble_fraction", "tremor_fraction"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v < 0.2):

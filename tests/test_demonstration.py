@@ -156,6 +156,16 @@ def test_demo_cli_errors_are_clean(tmp_path: Path, capsys: pytest.CaptureFixture
     assert not (tmp_path / "d.csv").exists()
 
 
+def test_demo_cli_graze_depth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "outside.csv"
+    assert cli.main(["demo", "--seed", "3", "--graze-depth", "-0.15", "-0.05", "--out", str(out)]) == 0
+    assert "inside the sphere 0.00 s (0 samples" in capsys.readouterr().out
+    assert cli.main(["demo", "--graze-depth", "0.3", "0.1", "--out", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "graze_depth_fraction" in err and "Traceback" not in err
+    assert not (tmp_path / "x.csv").exists()
+
+
 def test_byte_order_mark_is_tolerated(tmp_path: Path) -> None:
     path = tmp_path / "bom.csv"
     path.write_text("\ufeff" + "\n".join(_lines()) + "\n", encoding="utf-8")

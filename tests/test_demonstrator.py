@@ -104,6 +104,10 @@ def test_arm_parameters_validate() -> None:
         HandImpedance(stiffness_n_per_m=float("nan"))
     with pytest.raises(ValueError, match="via_offset_fraction"):
         PathStyle(via_offset_fraction=(0.4, 0.2))
+    for bad in ((0.3, 0.1), (-1.0, 0.1), (0.1, 1.0), (-0.2, -0.3)):
+        with pytest.raises(ValueError, match="graze_depth_fraction"):
+            PathStyle(graze_depth_fraction=bad)
+    assert PathStyle(graze_depth_fraction=(-0.15, -0.05)).graze_depth_fraction == (-0.15, -0.05)  # outside
 
 
 # ------------------------------------------------------------------------------------------ path
@@ -234,6 +238,32 @@ def test_demonstration_is_near_but_not_through_via_points(which: str, seed: int)
     # far from the irrelevant candidate
     far = closest_approaches(y, task.irrelevant_m)
     assert np.all(far > 3 * closest.max()) and np.all(far > 0.5 * spacing.min())
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_negative_graze_depth_passes_the_sphere_outside(seed: int) -> None:
+    """PathStyle(graze_depth_fraction=(-0.15, -0.05)): the hand's path comes within 5-15 % of the radius of
+    the sphere's surface without entering it, the recording stays outside too, so the learned mask keeps
+    the avoidance reward at full weight throughout (with the default it dips where the demo grazes)."""
+    from stiffflop_mj.kinematics import ContinuumArm
+    from stiffflop_mj.transfer import RefinementConfig, demo_path, learn_mask
+
+    task, style = load_task(default_task_path("tip")), PathStyle(graze_depth_fraction=(-0.15, -0.05))
+    c, r = task.sphere_center_m, task.sphere_radius_m
+    ref = build_reference_path(task, REST_TIP, rng=np.random.default_rng(seed), style=style)
+    d = np.linalg.norm(ref(np.linspace(0.0, task.duration_s, 4001))[0] - c, axis=1).min()
+    assert r * 1.05 - 1e-6 <= d <= r * 1.15 + 1e-6
+    masks = {}
+    for name, st in (("outside", style), ("default", PathStyle())):
+        demo = record_demonstration(task, seed=seed, rest_tip_m=REST_TIP, soft_arm_length_m=0.15, style=st)
+        y = demo.demonstration.rescaled(0.15)
+        n_in, _, _ = sphere_incursion(demo.demonstration.t, y, c, r)
+        assert (n_in == 0) == (name == "outside")
+        path = demo_path(ContinuumArm(), task, demo.demonstration)
+        _, _, mask = learn_mask(task, path, RefinementConfig(), np.random.default_rng(0))
+        masks[name] = mask[:, -1]  # the avoidance candidate
+    assert masks["outside"].min() > 0.95
+    assert masks["default"].min() < 0.5
 
 
 @pytest.mark.parametrize(("which", "seed"), CASES)

@@ -11,9 +11,9 @@ The path is deliberately sub-optimal, as in the paper (section 5.1): it passes *
 via-point (offset by 15-35% of the distance to the nearest other via-point, across the path and never
 toward an irrelevant candidate; the route is not otherwise steered, so an irrelevant candidate placed on
 the route between via-points would be passed closely), and grazes the proscribed sphere (closest
-approach 8-20% of the radius inside it, for a short time; negative ``PathStyle.graze_depth_fraction``
-passes it outside instead, ``stiffflop demo --graze-depth -0.15 -0.05``). All of it is built from the task geometry in
-the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
+approach 8-20% of the radius inside it, for a short time; a negative ``PathStyle.graze_depth_fraction``
+passes it outside instead, ``stiffflop demo --graze-depth -0.15 -0.05``). All of it is built from the
+task geometry in the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
 recording is in the demonstrator's frame relative to its task origin (the point the soft arm's base maps
 to), axes parallel to the soft arm's base frame, so a reader recovers soft-arm coordinates by multiplying
 by soft_arm_length / demonstrator_length.

@@ -364,10 +364,10 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     else:
         demo_task = load_task(default_task_path(spec.demo_task))
     config = _config_dict(settings, tasks)
-    if settings.demo_path is not None:
-        read_demo_csv(settings.demo_path)  # a malformed file is refused before the folder is touched
+    # the user's file is read (and a malformed one refused) before the folder is touched; a recording after
+    demo = read_demo_csv(settings.demo_path) if settings.demo_path is not None else None
     new_config = _prepare_out(out, config, resume=resume, overwrite=overwrite)
-    demo = load_demonstration(settings, demo_task)
+    demo = demo if demo is not None else load_demonstration(settings, demo_task)
     write_demo_csv(demo, out / "demo.csv")
     arm = settings.arm()
     rconf = settings.refinement()

@@ -10,9 +10,12 @@ seeded wobble and tremor on top.
 The path is deliberately sub-optimal, as in the paper (section 5.1): it passes *near* each relevant
 via-point (offset by 15-35% of the distance to the nearest other via-point, across the path and never
 toward an irrelevant candidate; the route is not otherwise steered, so an irrelevant candidate placed on
-the route between via-points would be passed closely), and grazes the proscribed sphere (closest
-approach 8-20% of the radius inside it, for a short time; a negative ``PathStyle.graze_depth_fraction``
-passes it outside instead, ``stiffflop demo --graze-depth -0.15 -0.05``). All of it is built from the
+the route between via-points would be passed closely), and grazes the proscribed sphere from outside
+(closest approach 5-15% of the radius outside its surface: the demonstrator avoids the sphere, so the
+learned mask keeps avoidance at full weight and penalizes the soft arm's trials that enter it, as in the
+paper's §5.1; a positive ``PathStyle.graze_depth_fraction`` enters it instead, ``stiffflop demo
+--graze-depth 0.08 0.20``; a route that crosses the sphere elsewhere is pushed out as far as the knot
+allows). All of it is built from the
 task geometry in the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
 recording is in the demonstrator's frame relative to its task origin (the point the soft arm's base maps
 to), axes parallel to the soft arm's base frame, so a reader recovers soft-arm coordinates by multiplying
@@ -217,7 +220,7 @@ class PathStyle:
     """How sub-optimal and how noisy the human's path is (fractions are of task lengths, see module doc)."""
 
     via_offset_fraction: tuple[float, float] = (0.15, 0.35)  # of the distance to the nearest via-point
-    graze_depth_fraction: tuple[float, float] = (0.08, 0.20)  # of the sphere radius; < 0: outside it
+    graze_depth_fraction: tuple[float, float] = (-0.15, -0.05)  # of the sphere radius; < 0: outside it
     timing_jitter_fraction: float = 0.03  # of the duration, on each via-knot time
     wobble_fraction: float = 0.02  # smooth 0.3-1.5 Hz wobble amplitude, of the via-point spacing
     tremor_fraction: float = 0.002  # 8-12 Hz tremor amplitude, of the via-point spacing

@@ -241,39 +241,45 @@ def test_demonstration_is_near_but_not_through_via_points(which: str, seed: int)
 
 
 @pytest.mark.parametrize("seed", [0, 3])
-def test_a_negative_graze_depth_passes_the_sphere_outside(seed: int) -> None:
-    """PathStyle(graze_depth_fraction=(-0.15, -0.05)): the hand's path comes within 5-15 % of the radius of
-    the sphere's surface without entering it, the recording stays outside too, so the learned mask keeps
-    the avoidance reward at full weight throughout (with the default it dips where the demo grazes)."""
+def test_the_default_graze_passes_the_sphere_outside_and_a_positive_depth_enters_it(seed: int) -> None:
+    """The default PathStyle (graze_depth_fraction (-0.15, -0.05)): the hand's path comes within 5-15 % of
+    the radius of the sphere's surface without entering it, the recording stays outside too, so the learned
+    mask keeps the avoidance reward at full weight throughout, as the paper's learned mask penalizes the
+    trials that enter the sphere (§5.1). A positive depth (0.08, 0.20) enters it instead, and the mask then
+    dips where the demonstration grazes."""
     from stiffflop_mj.kinematics import ContinuumArm
     from stiffflop_mj.transfer import RefinementConfig, demo_path, learn_mask
 
-    task, style = load_task(default_task_path("tip")), PathStyle(graze_depth_fraction=(-0.15, -0.05))
+    task = load_task(default_task_path("tip"))
     c, r = task.sphere_center_m, task.sphere_radius_m
-    ref = build_reference_path(task, REST_TIP, rng=np.random.default_rng(seed), style=style)
+    ref = build_reference_path(task, REST_TIP, rng=np.random.default_rng(seed), style=PathStyle())
     d = np.linalg.norm(ref(np.linspace(0.0, task.duration_s, 4001))[0] - c, axis=1).min()
     assert r * 1.05 - 1e-6 <= d <= r * 1.15 + 1e-6
     masks = {}
-    for name, st in (("outside", style), ("default", PathStyle())):
+    for name, st in (("outside", PathStyle()), ("inside", PathStyle(graze_depth_fraction=(0.08, 0.20)))):
         demo = record_demonstration(task, seed=seed, rest_tip_m=REST_TIP, soft_arm_length_m=0.15, style=st)
         y = demo.demonstration.rescaled(0.15)
-        n_in, _, _ = sphere_incursion(demo.demonstration.t, y, c, r)
-        assert (n_in == 0) == (name == "outside")
+        n_in, _, depth = sphere_incursion(demo.demonstration.t, y, c, r)
+        if name == "outside":
+            assert n_in == 0
+        else:
+            assert 1 <= n_in <= 0.2 * task.steps and 0 < depth < 0.3 * r  # briefly, shallowly
         path = demo_path(ContinuumArm(), task, demo.demonstration)
         _, _, mask = learn_mask(task, path, RefinementConfig(), np.random.default_rng(0))
         masks[name] = mask[:, -1]  # the avoidance candidate
     assert masks["outside"].min() > 0.95
-    assert masks["default"].min() < 0.5
+    assert masks["inside"].min() < 0.5
 
 
 @pytest.mark.parametrize(("which", "seed"), CASES)
-def test_demonstration_grazes_the_sphere_briefly(which: str, seed: int) -> None:
+def test_demonstration_grazes_the_sphere_from_outside(which: str, seed: int) -> None:
+    """The recording's closest approach to the sphere is within 25 % of its radius, never inside it."""
     task, res = _record(which, seed)
     y = res.demonstration.rescaled(0.15)
-    n_in, t_in, depth = sphere_incursion(res.demonstration.t, y, task.sphere_center_m, task.sphere_radius_m)
-    assert 1 <= n_in <= 0.2 * task.steps
-    assert 0 < t_in <= 0.2 * task.duration_s
-    assert 0 < depth < 0.3 * task.sphere_radius_m
+    n_in, _, _ = sphere_incursion(res.demonstration.t, y, task.sphere_center_m, task.sphere_radius_m)
+    d = np.linalg.norm(y - task.sphere_center_m, axis=1).min()
+    assert n_in == 0
+    assert task.sphere_radius_m < d < 1.25 * task.sphere_radius_m
 
 
 def test_samples_at_the_task_times_and_scale() -> None:

@@ -284,7 +284,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--graze-depth", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                         help="how deep the path's closest approach enters the proscribed sphere, as a fraction "
                              "of its radius drawn in [LOW, HIGH]; negative values pass it outside (default "
-                             "-0.15 -0.05: 5-15%% of the radius outside), positive ones enter it, e.g. 0.08 0.20")  # fmt: skip
+                             "-0.15 -0.05: 5-15%% of the radius outside), positive ones enter it, "
+                             "e.g. 0.08 0.20")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

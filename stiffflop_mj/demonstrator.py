@@ -15,11 +15,11 @@ the route between via-points would be passed closely), and grazes the proscribed
 learned mask keeps avoidance at full weight and penalizes the soft arm's trials that enter it, as in the
 paper's §5.1; a positive ``PathStyle.graze_depth_fraction`` enters it instead, ``stiffflop demo
 --graze-depth 0.08 0.20``; a route that crosses the sphere elsewhere is pushed out as far as the knot
-allows). All of it is built from the
-task geometry in the soft arm's frame, then scaled up to the demonstrator by the ratio of the two arms' lengths. The
-recording is in the demonstrator's frame relative to its task origin (the point the soft arm's base maps
-to), axes parallel to the soft arm's base frame, so a reader recovers soft-arm coordinates by multiplying
-by soft_arm_length / demonstrator_length.
+allows). All of it is built from the task geometry in the soft arm's frame, then scaled up to the
+demonstrator by the ratio of the two arms' lengths. The recording is in the demonstrator's frame
+relative to its task origin (the point the soft arm's base maps to), axes parallel to the soft arm's
+base frame, so a reader recovers soft-arm coordinates by multiplying by soft_arm_length /
+demonstrator_length.
 
 At that scale the path spans most of a metre, a large part of the WAM's workspace, so where the task sits
 in front of the robot matters: a geometric pre-selection (wrist distance from the shoulder, clear of the

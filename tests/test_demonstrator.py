@@ -276,9 +276,7 @@ def test_demonstration_grazes_the_sphere_from_outside(which: str, seed: int) -> 
     """The recording's closest approach to the sphere is within 25 % of its radius, never inside it."""
     task, res = _record(which, seed)
     y = res.demonstration.rescaled(0.15)
-    n_in, _, _ = sphere_incursion(res.demonstration.t, y, task.sphere_center_m, task.sphere_radius_m)
-    d = np.linalg.norm(y - task.sphere_center_m, axis=1).min()
-    assert n_in == 0
+    d = np.linalg.norm(y - task.sphere_center_m, axis=1).min()  # over every recorded sample
     assert task.sphere_radius_m < d < 1.25 * task.sphere_radius_m
 
 

@@ -294,11 +294,17 @@ def run(args: argparse.Namespace) -> int:
     from stiffflop_mj.kinematics import ContinuumArm
     from stiffflop_mj.task import load_task
 
+    if args.seed < 0:
+        raise ValueError(f"--seed: must be >= 0, got {args.seed}")
     task = load_task(args.task)
     style = PathStyle()
     if args.graze_depth is not None:
         style = PathStyle(graze_depth_fraction=(args.graze_depth[0], args.graze_depth[1]))
     arm = ContinuumArm()
+    try:
+        task.check_reach(arm.reach_m)
+    except ValueError as err:
+        raise ValueError(f"{args.task}: {err}") from None
     y, _ = arm.forward(arm.rest_q())
     result = record_demonstration(
         task,

@@ -37,7 +37,7 @@ from stiffflop_mj import __version__
 from stiffflop_mj.backends import BACKENDS, Backend, make_backend
 from stiffflop_mj.demonstration import Demonstration, read_demo_csv, write_demo_csv
 from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.objectives import Evaluation
+from stiffflop_mj.objectives import Evaluation, sphere_avoidance
 from stiffflop_mj.task import Task, default_task_path, load_task
 from stiffflop_mj.transfer import (
     CREDITS,
@@ -167,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--runs: must be >= 1, got {runs}")
     if iterations < 0:
         raise ValueError(f"--iterations: must be >= 0, got {iterations}")
+    if args.seed < 0:
+        raise ValueError(f"--seed: must be >= 0, got {args.seed}")
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
@@ -363,13 +365,25 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
         demo_task = tasks[next(iter(tasks))] if len(tasks) == 1 else load_task(default_task_path("tip"))
     else:
         demo_task = load_task(default_task_path(spec.demo_task))
+    arm = settings.arm()
+    point_reach_m = arm.reach_m if settings.point == "tip" else arm.reach_m / 2  # the mid-point: half the links
+    rest_body = arm.backbone(arm.rest_q())[None]  # every motion starts and ends in the straight rest shape
+    for path, task in zip(settings.task_paths, tasks.values(), strict=True):
+        try:
+            task.check_reach(arm.reach_m, point_reach_m, point="tip" if settings.point == "tip" else "mid-point")
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
+        if sphere_avoidance(rest_body, task.sphere_center_m, task.sphere_radius_m)[0] == 0.0:
+            raise ValueError(f"{path}: the sphere (center {task.sphere_center_m.tolist()}, radius "
+                             f"{task.sphere_radius_m} m) holds part of the arm's straight rest shape (the base "
+                             f"to [0, 0, {arm.length_m:.3g}] m), where every motion starts and ends: none can "
+                             "avoid it")
     config = _config_dict(settings, tasks)
     # the user's file is read (and a malformed one refused) before the folder is touched; a recording after
     demo = read_demo_csv(settings.demo_path) if settings.demo_path is not None else None
     new_config = _prepare_out(out, config, resume=resume, overwrite=overwrite)
     demo = demo if demo is not None else load_demonstration(settings, demo_task)
     write_demo_csv(demo, out / "demo.csv")
-    arm = settings.arm()
     rconf = settings.refinement()
     # what is learned from the demonstration: on the demonstration's task, shared by every variant
     prepared = None

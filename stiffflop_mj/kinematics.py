@@ -387,6 +387,12 @@ class ContinuumArm:
         return self.n_links * self.rest_length_m
 
     @property
+    def reach_m(self) -> float:
+        """Farthest distance of the tip from the base: every link straight and fully elongated,
+        K (1 + max_elongation) L0 [m]."""
+        return self.length_m * (1.0 + self.max_elongation)
+
+    @property
     def _offset(self) -> int:
         return 6 if self.with_base else 0
 

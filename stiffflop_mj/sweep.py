@@ -79,6 +79,8 @@ def sweep_cells(
         raise ValueError("sweep: give at least one value for --n-links, --task and --seeds")
     if any(k < 1 for k in n_links):
         raise ValueError(f"--n-links: every value must be >= 1, got {n_links}")
+    if any(s < 0 for s in seeds):
+        raise ValueError(f"--seeds: every value must be >= 0, got {seeds}")
     stems = [p.stem for p in task_paths]
     if len(set(stems)) != len(stems):
         raise ValueError("--task: two task files share a name; give them distinct file names")
@@ -122,7 +124,10 @@ def execute_sweep(
     for name, settings in cells:
         cell_out = out / name
         done = resume and (cell_out / "summary.json").exists()
-        plan = plan_experiment(settings, cell_out, resume=resume or done, overwrite=overwrite and not done)
+        try:
+            plan = plan_experiment(settings, cell_out, resume=resume or done, overwrite=overwrite and not done)
+        except ValueError as err:
+            raise ValueError(f"sweep cell {name}: {err}") from None
         plans.append((name, plan))
     jobs, owners = [], []
     for c, (_, plan) in enumerate(plans):

@@ -117,6 +117,28 @@ class Task:
         set_(self, "steps", int(n))
         if self.cut_m is not None:
             set_(self, "cut_m", _points(np.asarray(self.cut_m).tolist(), "cut", min_count=2))
+        inside = np.linalg.norm(self.via_points_m - self.sphere_center_m, axis=1) < r
+        if np.any(inside):
+            i = int(np.flatnonzero(inside)[0])
+            raise ValueError(f"via_points[{i}] {self.via_points_m[i].tolist()} lies inside the proscribed "
+                             f"sphere (center {self.sphere_center_m.tolist()}, radius {r} m): the task cannot be met")
+
+    def check_reach(self, tip_reach_m: float, via_reach_m: float | None = None, *, point: str = "tip") -> None:
+        """Refuse points the arm cannot touch: candidates (via-points and irrelevant ones) farther than
+        ``via_reach_m`` from the base (the reach of the controlled ``point``; default ``tip_reach_m``) and
+        cut points farther than ``tip_reach_m`` [m]. ValueError naming the point, its distance and the reach."""
+        via_reach = tip_reach_m if via_reach_m is None else via_reach_m
+        groups = [("via_points", self.via_points_m, via_reach, point),
+                  ("irrelevant", self.irrelevant_m, via_reach, point)]  # fmt: skip
+        if self.cut_m is not None:
+            groups.append(("cut", self.cut_m, tip_reach_m, "tip"))
+        for name, pts, reach, who in groups:
+            dist = np.linalg.norm(pts, axis=1)
+            far = np.flatnonzero(dist > reach)
+            if far.size:
+                i = int(far[0])
+                raise ValueError(f"{name}[{i}] {pts[i].tolist()} is {dist[i]:.3f} m from the arm's base, beyond "
+                                 f"the {who}'s reach of {reach:.3f} m (every link straight and fully elongated)")
 
     @property
     def times_s(self) -> Array:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from stiffflop_mj import cli
 from stiffflop_mj.demonstration import MIN_ROWS, Demonstration, read_demo_csv, write_demo_csv
+from stiffflop_mj.task import default_task_path
 
 
 def _demo(n: int = 25, *, quats: bool = True, seed: int = 0) -> Demonstration:
@@ -153,6 +155,15 @@ def test_demo_cli_errors_are_clean(tmp_path: Path, capsys: pytest.CaptureFixture
     assert cli.main(["demo", "--task", str(bad), "--out", str(tmp_path / "d.csv")]) == 2
     err = capsys.readouterr().err
     assert "missing key(s)" in err and "Traceback" not in err
+    assert not (tmp_path / "d.csv").exists()
+    assert cli.main(["demo", "--seed", "-1", "--out", str(tmp_path / "d.csv")]) == 2
+    assert "--seed: must be >= 0, got -1" in capsys.readouterr().err
+    far = json.loads(default_task_path("tip").read_text())
+    far["irrelevant"] = [[0.0, 0.3, 0.1]]
+    (tmp_path / "far.json").write_text(json.dumps(far))
+    assert cli.main(["demo", "--task", str(tmp_path / "far.json"), "--out", str(tmp_path / "d.csv")]) == 2
+    assert "irrelevant[0] [0.0, 0.3, 0.1] is 0.316 m from the arm's base, beyond the tip's reach of 0.270 m" in (
+        capsys.readouterr().err)
     assert not (tmp_path / "d.csv").exists()
 
 

@@ -201,12 +201,27 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     assert main([*quick, "--demo", str(demo_csv)]) == 0  # so the corrected call needs no --overwrite
     assert (tmp_path / "o" / "config.json").exists()
     assert main(["experiment", "tip", "--quick", "--runs", "0", "--out", str(tmp_path / "o2")]) == 2
+    assert main(["experiment", "tip", "--quick", "--seed", "-1", "--out", str(tmp_path / "o2")]) == 2
+    assert "--seed: must be >= 0, got -1" in capsys.readouterr().err
     assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2
     capsys.readouterr()
     assert main(["experiment", "midpoint", "--quick", "--policy-space", "pressure", "--out", str(tmp_path / "o4")]) == 2
     assert "policy_space: the mid-point experiment" in capsys.readouterr().err
     assert main(["experiment", "midpoint", "--quick", "--floor-shape", "motion", "--out", str(tmp_path / "o5")]) == 2
     assert "floor_shape: 'motion'" in capsys.readouterr().err
+    far = json.loads(default_task_path("tip").read_text())
+    far["via_points"][1] = [0.1, 0.2, 0.2]  # 0.30 m from the base; 3 links of 0.05 m, +80 %: 0.27 m
+    (tmp_path / "far.json").write_text(json.dumps(far))
+    assert main([*quick, "--task", str(tmp_path / "far.json"), "--out", str(tmp_path / "o6")]) == 2
+    assert "via_points[1] [0.1, 0.2, 0.2] is 0.300 m from the arm's base, beyond the tip's reach of 0.270 m" in (
+        capsys.readouterr().err)
+    assert not (tmp_path / "o6").exists()  # refused before the folder is touched or a demonstration recorded
+    far["via_points"][1] = [0.0, 0.05, 0.12]
+    far["sphere"] = {"center": [0.01, 0.0, 0.12], "radius": 0.02}  # around the straight rest shape
+    (tmp_path / "blocked.json").write_text(json.dumps(far))
+    assert main([*quick, "--task", str(tmp_path / "blocked.json"), "--out", str(tmp_path / "o7")]) == 2
+    assert "holds part of the arm's straight rest shape" in capsys.readouterr().err
+    assert not (tmp_path / "o7").exists()
 
 
 def test_cli_pressure_policy_space(demo_csv, tmp_path):

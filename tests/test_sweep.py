@@ -56,3 +56,4 @@ def test_ray_executor_matches_local_byte_for_byte(demo_csv, tmp_path):
 def test_cli_errors(tmp_path):
     assert main(["sweep", "--n-links", "0", "--out", str(tmp_path)]) == 2
     assert main(["sweep", "--runs", "0", "--out", str(tmp_path)]) == 2
+    assert main(["sweep", "--seeds", "0", "-1", "--out", str(tmp_path)]) == 2

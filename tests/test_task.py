@@ -148,6 +148,28 @@ def test_direct_construction_validates() -> None:
     assert task.irrelevant_m.shape == (0, 3)
 
 
+def test_a_via_point_inside_the_sphere_is_refused(tmp_path: Path) -> None:
+    center = GOOD["sphere"]["center"]
+    inside = [center[0] + 0.02, center[1], center[2]]  # 0.02 m from the center, radius 0.025 m
+    with pytest.raises(ValueError, match=r"via_points\[1\] .* inside the proscribed sphere"):
+        load_task(_write(tmp_path, _with(via_points=[GOOD["via_points"][0], inside])))
+    on_surface = [center[0] + 0.025, center[1], center[2]]  # touching it is allowed, as is an irrelevant inside
+    task = load_task(_write(tmp_path, _with(via_points=[on_surface], irrelevant=[inside]), "ok.json"))
+    assert task.via_points_m.shape == (1, 3)
+
+
+def test_check_reach_names_the_point_beyond_the_reach() -> None:
+    task = Task.from_dict({**GOOD, "cut": [[0.0, 0.0, 0.15], [0.0, 0.0, 0.25]]})
+    distances = np.linalg.norm(task.via_points_m, axis=1)  # 0.145 and 0.158 m
+    task.check_reach(0.25, float(distances.max()))  # every point exactly within: accepted
+    with pytest.raises(ValueError, match=r"via_points\[1\] .* 0\.158 m .* beyond the mid-point's reach of 0\.150 m"):
+        task.check_reach(0.27, 0.15, point="mid-point")
+    with pytest.raises(ValueError, match=r"irrelevant\[0\] .* 0\.131 m .* beyond the tip's reach of 0\.120 m"):
+        Task.from_dict({**GOOD, "via_points": [[0.0, 0.0, 0.1]]}).check_reach(0.12)
+    with pytest.raises(ValueError, match=r"cut\[1\] .* 0\.250 m .* beyond the tip's reach of 0\.240 m"):
+        task.check_reach(0.24, 0.2)
+
+
 def test_default_task_path_rejects_paths() -> None:
     assert default_task_path("tip.json") == default_task_path("tip")
     with pytest.raises(ValueError, match="name: expected a bare task name"):

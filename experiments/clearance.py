@@ -1,0 +1,80 @@
+"""Where do an experiment's final motions pass each via-point, and how close is the body to the sphere then?
+
+Run: .venv/bin/python experiments/clearance.py OUT_DIR [--task FILE]
+
+OUT_DIR is one experiment's (or one variant's) output folder: its ``arrays.npz`` (the final bodies of every
+run) and the task in its ``config.json`` (or ``--task``). Per run, prints each relevant via-point's closest
+tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the closest
+body point's distance from the sphere's surface; negative inside) at the first via-point's closest step and
+over the whole motion, and whether the run succeeds (every via-point within 2 % of the arm length, no step
+inside the sphere). Then the clearance at the first via-point for the runs that succeed and for those that
+miss it by more than 10 mm: the question is whether the runs that stop short of a via-point next to the
+sphere are held off by the body against the sphere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stiffflop_mj.task import Task, load_task
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, help="an experiment's output folder (with arrays.npz)")
+    parser.add_argument("--task", type=Path, default=None, help="task JSON (default: from config.json)")
+    args = parser.parse_args(argv)
+    arrays = args.out / "arrays.npz"
+    if not arrays.exists():
+        parser.error(f"{arrays}: not found (give one experiment's or one variant's output folder)")
+    config = None
+    for cfg in (args.out / "config.json", args.out.parent / "config.json"):
+        if cfg.exists():
+            config = json.loads(cfg.read_text())
+            break
+    if args.task is not None:
+        task, label = load_task(args.task), str(args.task)
+    elif config is not None:
+        tasks = config["tasks"]
+        label = args.out.name if args.out.name in tasks else next(iter(tasks))
+        task = Task.from_dict(tasks[label])
+    else:
+        parser.error("no config.json in or above the folder: give --task")
+    with np.load(arrays) as data:
+        body = data["final_body"]  # (runs, T, points, 3) [m]
+        runs = data["runs"]
+    if config is not None:
+        arm_length_m = config["n_links"] * config["rest_length_m"]
+    else:  # the straight rest shape at t = 0
+        arm_length_m = float(np.linalg.norm(body[0, 0, -1] - body[0, 0, 0]))
+    tolerance_m = 0.02 * arm_length_m
+    tip = body[:, :, -1]
+    via = np.linalg.norm(tip[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
+    clearance = np.linalg.norm(body - task.sphere_center_m, axis=-1).min(axis=-1) - task.sphere_radius_m  # (runs, T)
+    closest = via.min(axis=1)  # (runs, V)
+    step1 = via[:, :, 0].argmin(axis=1)
+    ok = np.all(closest <= tolerance_m, axis=1) & np.all(clearance >= 0.0, axis=1)
+    at_v1 = clearance[np.arange(len(runs)), step1]
+    print(f"{label}: {len(runs)} runs, tolerance {1e3 * tolerance_m:.1f} mm")
+    print("run  via-points [mm] (step)            clearance at via-point 1 / min [mm]  success")
+    for i, r in enumerate(runs):
+        vias = ", ".join(f"{1e3 * closest[i, v]:5.1f} ({int(via[i, :, v].argmin()):3d})" for v in range(via.shape[2]))
+        print(f"{int(r):3d}  {vias:<34} {1e3 * at_v1[i]:6.1f} / {1e3 * clearance[i].min():6.1f}"
+              f"                 {'yes' if ok[i] else 'no'}")  # fmt: skip
+    far = closest[:, 0] > 0.010
+    for name, sel in (("succeed", ok), ("miss via-point 1 by > 10 mm", far)):
+        if np.any(sel):
+            c = 1e3 * at_v1[sel]
+            print(f"runs that {name}: {int(sel.sum())}, clearance at via-point 1 median {np.median(c):.1f} mm, "
+                  f"range {c.min():.1f}-{c.max():.1f} mm")  # fmt: skip
+        else:
+            print(f"runs that {name}: none")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

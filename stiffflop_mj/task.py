@@ -124,12 +124,12 @@ class Task:
                              f"sphere (center {self.sphere_center_m.tolist()}, radius {r} m): the task cannot be met")
 
     def check_reach(self, tip_reach_m: float, via_reach_m: float | None = None, *, point: str = "tip") -> None:
-        """Refuse points the arm cannot touch: candidates (via-points and irrelevant ones) farther than
-        ``via_reach_m`` from the base (the reach of the controlled ``point``; default ``tip_reach_m``) and
-        cut points farther than ``tip_reach_m`` [m]. ValueError naming the point, its distance and the reach."""
+        """Refuse points the arm must touch and cannot: via-points farther than ``via_reach_m`` from the base
+        (the reach of the controlled ``point``; default ``tip_reach_m``) and cut points farther than
+        ``tip_reach_m`` [m]. Irrelevant candidates may lie anywhere. ValueError naming the point, its
+        distance and the reach."""
         via_reach = tip_reach_m if via_reach_m is None else via_reach_m
-        groups = [("via_points", self.via_points_m, via_reach, point),
-                  ("irrelevant", self.irrelevant_m, via_reach, point)]  # fmt: skip
+        groups = [("via_points", self.via_points_m, via_reach, point)]
         if self.cut_m is not None:
             groups.append(("cut", self.cut_m, tip_reach_m, "tip"))
         for name, pts, reach, who in groups:

@@ -159,10 +159,10 @@ def test_demo_cli_errors_are_clean(tmp_path: Path, capsys: pytest.CaptureFixture
     assert cli.main(["demo", "--seed", "-1", "--out", str(tmp_path / "d.csv")]) == 2
     assert "--seed: must be >= 0, got -1" in capsys.readouterr().err
     far = json.loads(default_task_path("tip").read_text())
-    far["irrelevant"] = [[0.0, 0.3, 0.1]]
+    far["via_points"][0] = [0.0, 0.3, 0.1]
     (tmp_path / "far.json").write_text(json.dumps(far))
     assert cli.main(["demo", "--task", str(tmp_path / "far.json"), "--out", str(tmp_path / "d.csv")]) == 2
-    assert "irrelevant[0] [0.0, 0.3, 0.1] is 0.316 m from the arm's base, beyond the tip's reach of 0.270 m" in (
+    assert "via_points[0] [0.0, 0.3, 0.1] is 0.316 m from the arm's base, beyond the tip's reach of 0.270 m" in (
         capsys.readouterr().err)
     assert not (tmp_path / "d.csv").exists()
 

@@ -164,8 +164,7 @@ def test_check_reach_names_the_point_beyond_the_reach() -> None:
     task.check_reach(0.25, float(distances.max()))  # every point exactly within: accepted
     with pytest.raises(ValueError, match=r"via_points\[1\] .* 0\.158 m .* beyond the mid-point's reach of 0\.150 m"):
         task.check_reach(0.27, 0.15, point="mid-point")
-    with pytest.raises(ValueError, match=r"irrelevant\[0\] .* 0\.131 m .* beyond the tip's reach of 0\.120 m"):
-        Task.from_dict({**GOOD, "via_points": [[0.0, 0.0, 0.1]]}).check_reach(0.12)
+    Task.from_dict({**GOOD, "via_points": [[0.0, 0.0, 0.1]]}).check_reach(0.12)  # the irrelevant one at 0.131 m
     with pytest.raises(ValueError, match=r"cut\[1\] .* 0\.250 m .* beyond the tip's reach of 0\.240 m"):
         task.check_reach(0.24, 0.2)
 

@@ -351,6 +351,25 @@ class Plan:
     t_start: float
 
 
+def _check_variants(demo_task: Task, tasks: dict[str, Task]) -> None:
+    """Refuse a variant the mask and policy learned on ``demo_task`` do not fit: the mask has one column per
+    candidate of the demonstration's task and one row per time step, and the policy spans its duration."""
+
+    def shape(t: Task) -> str:
+        return (f"{len(t.via_points_m)} via-point(s), {len(t.irrelevant_m)} irrelevant candidate(s), "
+                f"{t.duration_s:g} s in {t.steps} steps")  # fmt: skip
+
+    for path, task in tasks.items():
+        same = (len(task.via_points_m) == len(demo_task.via_points_m)
+                and len(task.irrelevant_m) == len(demo_task.irrelevant_m)
+                and task.duration_s == demo_task.duration_s and task.steps == demo_task.steps)  # fmt: skip
+        if not same:
+            raise ValueError(f"{path}: a variant is refined with the mask and policy learned on the "
+                             f"demonstration's task ({shape(demo_task)}); this one has {shape(task)}. Move "
+                             "the points but keep their number and the timing, or run it as its own tip "
+                             "experiment (stiffflop experiment tip --task FILE)")  # fmt: skip
+
+
 def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = False, overwrite: bool = False) -> Plan:
     """Everything before the runs: the output folder, the demonstration, what is learned from it, and the
     jobs of every sub-experiment (one per task)."""
@@ -378,6 +397,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
                              f"{task.sphere_radius_m} m) holds part of the arm's straight rest shape (the base "
                              f"to [0, 0, {arm.length_m:.3g}] m), where every motion starts and ends: none can "
                              "avoid it")
+    if settings.point == "tip":  # every variant is refined from what is learned on the demonstration's task
+        _check_variants(demo_task, dict(zip(settings.task_paths, tasks.values(), strict=True)))
     config = _config_dict(settings, tasks)
     # the user's file is read (and a malformed one refused) before the folder is touched; a recording after
     demo = read_demo_csv(settings.demo_path) if settings.demo_path is not None else None

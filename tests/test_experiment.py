@@ -222,6 +222,18 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     assert main([*quick, "--task", str(tmp_path / "blocked.json"), "--out", str(tmp_path / "o7")]) == 2
     assert "holds part of the arm's straight rest shape" in capsys.readouterr().err
     assert not (tmp_path / "o7").exists()
+    variant = json.loads(default_task_path("generalize_1").read_text())
+    variant["via_points"].append([0.0, -0.05, 0.13])  # a third via-point: the mask learned on tip.json has two
+    (tmp_path / "three.json").write_text(json.dumps(variant))
+    generalize = ["experiment", "generalize", *quick[2:], "--task", str(tmp_path / "three.json")]
+    assert main([*generalize, "--out", str(tmp_path / "o8")]) == 2
+    assert "this one has 3 via-point(s), 1 irrelevant candidate(s), 4 s in 100 steps" in capsys.readouterr().err
+    variant["via_points"].pop()
+    variant["steps"] = 80
+    (tmp_path / "steps.json").write_text(json.dumps(variant))
+    assert main([*generalize[:-1], str(tmp_path / "steps.json"), "--out", str(tmp_path / "o9")]) == 2
+    assert "4 s in 80 steps. Move the points but keep their number and the timing" in capsys.readouterr().err
+    assert not (tmp_path / "o8").exists() and not (tmp_path / "o9").exists()
 
 
 def test_cli_pressure_policy_space(demo_csv, tmp_path):

@@ -148,6 +148,8 @@ def read_demo_csv(path: str | Path) -> Demonstration:
         text = path.read_text().removeprefix("\ufeff")  # tolerate a UTF-8 byte-order mark
     except FileNotFoundError:
         raise FileNotFoundError(f"demonstration file not found: {path}") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a folder, not a demonstration CSV") from None
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text file") from None
 

@@ -296,6 +296,8 @@ def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: 
     """Check ``out`` against --resume / --overwrite (clearing it for --overwrite) and create it. Returns
     whether config.json is still to be written: the caller writes it once planning has succeeded, so a
     start refused for bad input leaves no experiment behind that the next, corrected call would refuse."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
     cfg_path = out / "config.json"
     if cfg_path.exists():
         if resume:

@@ -201,6 +201,10 @@ def load_task(path: str | Path) -> Task:
         text = path.read_text()
     except FileNotFoundError:
         raise FileNotFoundError(f"task file not found: {path}") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a folder, not a task JSON file") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:

@@ -234,6 +234,14 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     assert main([*generalize[:-1], str(tmp_path / "steps.json"), "--out", str(tmp_path / "o9")]) == 2
     assert "4 s in 80 steps. Move the points but keep their number and the timing" in capsys.readouterr().err
     assert not (tmp_path / "o8").exists() and not (tmp_path / "o9").exists()
+    (tmp_path / "a_file").write_text("not a folder")
+    assert main([*quick[:-1], str(tmp_path / "a_file")]) == 2
+    assert "--out " + str(tmp_path / "a_file") + ": exists and is not a folder" in capsys.readouterr().err
+    assert main([*quick, "--demo", str(tmp_path)]) == 2
+    assert "is a folder, not a demonstration CSV" in capsys.readouterr().err
+    (tmp_path / "binary.json").write_bytes(b"\x80\x81")
+    assert main([*quick, "--task", str(tmp_path / "binary.json")]) == 2
+    assert "binary.json: not a text file" in capsys.readouterr().err
 
 
 def test_cli_pressure_policy_space(demo_csv, tmp_path):

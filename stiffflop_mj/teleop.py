@@ -1017,8 +1017,8 @@ def _make_source(
             raise ValueError("--input replay needs --replay CSV (a session recorded with --record)")
         src = ReplayInput.from_csv(args.replay)
         return src, (src.duration_s if args.duration is None else args.duration)
-    if args.step_mm <= 0:
-        raise ValueError(f"--step-mm: must be > 0, got {args.step_mm}")
+    if not (np.isfinite(args.step_mm) and args.step_mm > 0):
+        raise ValueError(f"--step-mm: must be a finite number > 0, got {args.step_mm}")
     return KeyboardInput(step_m=1e-3 * args.step_mm), args.duration
 
 

@@ -453,3 +453,14 @@ def test_keyboard_viewer_under_xvfb(tmp_path):
     demo = read_demo_csv(out)
     assert np.ptp(demo.positions[:, 0]) == pytest.approx(0.015, abs=1e-3)  # 5 presses of 3 mm in +x
     assert len(json.loads(demo.metadata["via_points_m"])) == 1
+
+
+@pytest.mark.parametrize("step_mm", [0.0, -1.0, float("nan"), float("inf")])
+def test_keyboard_step_must_be_a_finite_positive_length(step_mm: float) -> None:
+    import argparse
+
+    from stiffflop_mj.teleop import _make_source
+
+    args = argparse.Namespace(input="keyboard", step_mm=step_mm, duration=None, replay=None)
+    with pytest.raises(ValueError, match="--step-mm: must be a finite number > 0"):
+        _make_source(args, None, None)  # type: ignore[arg-type]

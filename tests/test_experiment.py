@@ -341,3 +341,22 @@ def test_policy_space_defaults_follow_the_backend():
     assert floor(point="midpoint", experiment="midpoint") == "policy"
     assert floor(floor_shape="policy") == "policy"
     assert floor(backend="kinematic", floor_shape="isotropic") == "isotropic"
+
+
+@pytest.mark.parametrize("n_links", [2, 4])
+@pytest.mark.parametrize("backend", ["physics", "pneumatic"])
+def test_other_arm_designs_run_end_to_end(demo_csv, tmp_path, n_links, backend):
+    """The tip experiment on arms of 2 and 4 segments: the model, the chambers' range, the pressure policy
+    and its exploration floor are built for any K (1 run x 12 trials)."""
+    out = tmp_path / "o"
+    code = main(["experiment", "tip", "--backend", backend, "--n-links", str(n_links), "--runs", "1",
+                 "--iterations", "12", "--workers", "1", "--no-video", "--no-progress", "--demo", str(demo_csv),
+                 "--out", str(out)])  # fmt: skip
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["arm_length_m"] == pytest.approx(0.05 * n_links) and summary["backend"] == backend
+    with np.load(out / "arrays.npz") as data:
+        assert data["final_q"].shape == (1, 100, 3 * n_links) and np.all(np.isfinite(data["final_body"]))
+    returns = np.loadtxt(out / "returns.csv", delimiter=",", skiprows=1)
+    assert returns.shape == (13, 3) and np.all(np.isfinite(returns[:, 2]))
+    assert np.isfinite(summary["final"]["return_mean"]) and summary["demo"]["return"] == pytest.approx(returns[0, 2])

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stiffflop_mj.objectives import sphere_avoidance
 from stiffflop_mj.task import Task, load_task
 
 
@@ -57,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     clearance = np.linalg.norm(body - task.sphere_center_m, axis=-1).min(axis=-1) - task.sphere_radius_m  # (runs, T)
     closest = via.min(axis=1)  # (runs, V)
     step1 = via[:, :, 0].argmin(axis=1)
-    ok = np.all(closest <= tolerance_m, axis=1) & np.all(clearance >= 0.0, axis=1)
+    avoided = np.stack([sphere_avoidance(b, task.sphere_center_m, task.sphere_radius_m) for b in body])
+    ok = np.all(closest <= tolerance_m, axis=1) & np.all(avoided == 1.0, axis=1)  # the experiment's success
     at_v1 = clearance[np.arange(len(runs)), step1]
     print(f"{label}: {len(runs)} runs, tolerance {1e3 * tolerance_m:.1f} mm")
     print("run  via-points [mm] (step)            clearance at via-point 1 / min [mm]  success")

@@ -389,7 +389,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     arm = settings.arm()
     point_reach_m = arm.reach_m if settings.point == "tip" else arm.reach_m / 2  # the mid-point: half the links
     rest_body = arm.backbone(arm.rest_q())[None]  # every motion starts and ends in the straight rest shape
-    for path, task in zip(settings.task_paths, tasks.values(), strict=True):
+    by_path = dict(zip(settings.task_paths, tasks.values(), strict=True))
+    for path, task in by_path.items():
         try:
             task.check_reach(arm.reach_m, point_reach_m, point="tip" if settings.point == "tip" else "mid-point")
         except ValueError as err:
@@ -400,7 +401,7 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
                              f"to [0, 0, {arm.length_m:.3g}] m), where every motion starts and ends: none can "
                              "avoid it")
     if settings.point == "tip":  # every variant is refined from what is learned on the demonstration's task
-        _check_variants(demo_task, dict(zip(settings.task_paths, tasks.values(), strict=True)))
+        _check_variants(demo_task, by_path)
     config = _config_dict(settings, tasks)
     # the user's file is read (and a malformed one refused) before the folder is touched; a recording after
     demo = read_demo_csv(settings.demo_path) if settings.demo_path is not None else None

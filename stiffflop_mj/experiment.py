@@ -129,6 +129,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="success (default with --credit phase): the exploration floor Sigma_0 widens by the "
                              "one-fifth success rule while trials keep improving; fixed (default with --credit "
                              "episode): Eq. 3's constant Sigma_0")
+    parser.add_argument("--floor-scale-min", type=float, default=None, metavar="S",
+                        help="with --floor success: the smallest scale of Sigma_0's std, in (0, 1] (default 1: "
+                             "Sigma_0 is the minimum exploration; below 1 a stalled phase explores less than "
+                             "Sigma_0, a finer finish near a via-point but less escape from the sphere)")
     parser.add_argument("--policy-space", choices=POLICY_SPACES, default=None,
                         help="pressure (default on the physics and pneumatic backends): the policy over the "
                              "chambers' pressures, where their range is a box (tip and generalize); q (default on "
@@ -184,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
         n_links=args.n_links,
         credit=args.credit,
         floor=args.floor,
+        floor_scale_min=args.floor_scale_min,
         policy_space=args.policy_space,
         floor_shape=args.floor_shape,
         task_paths=tuple(str(p) for p in task_paths),
@@ -212,6 +217,7 @@ class ExperimentSettings:
     n_links: int = 3
     credit: str = "phase"
     floor: str | None = None
+    floor_scale_min: float | None = None  # None: RefinementConfig's default
     policy_space: str | None = None  # None: "pressure" on the backends with the chambers' range, else "q"
     floor_shape: str | None = None  # None: RefinementConfig's default (motion; policy for the mid-point)
     rest_length_m: float = 0.05
@@ -235,9 +241,10 @@ class ExperimentSettings:
 
     def refinement(self) -> RefinementConfig:
         point_s = None if self.point == "tip" else self.n_links / 2
+        extra = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
         return RefinementConfig(iterations=self.iterations, point_s=point_s, credit=self.credit,
                                 floor=self.floor, policy_space=self.resolved_policy_space(),
-                                floor_shape=self.floor_shape)  # fmt: skip
+                                floor_shape=self.floor_shape, **extra)  # fmt: skip
 
     def resolved_policy_space(self) -> str:
         """The policy's coordinates: as given, else "pressure" for the tip experiments on the backends that

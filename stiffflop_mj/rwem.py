@@ -24,7 +24,9 @@ shrinks onto them). The success rule scales each group's Sigma_0 by s_g^2, with 
 one-fifth success rule of the (1+1)-ES: s_g <- s_g exp(1/3) when a rollout enters the group's M best and
 s_g exp(-1/12) when it does not (a stationary success rate of 1/5), clipped to [1, ``floor_scale_max``].
 Sigma_0 stays the minimum exploration; consistent progress widens it and stalling shrinks it back, so the
-final precision is that of the fixed floor. ``floor_rule="fixed"`` (the default) is Eq. 3 as written.
+final precision is that of the fixed floor. ``floor_scale_min`` < 1 lets stalling shrink it below Sigma_0
+too (a finer finish, and less exploration where a search is stuck). ``floor_rule="fixed"`` (the default)
+is Eq. 3 as written.
 """
 
 from __future__ import annotations
@@ -182,7 +184,8 @@ class RewardWeightedEM(RolloutHistory):
     groups: None (one group: Eq. 3 on the whole of theta) or (P,) integer labels 0..G-1, every label
     used: the credit groups; ``tell`` then takes ``credits`` (G,).
     floor_rule: "fixed" (Sigma_0 as given, Eq. 3) or "success" (each group's Sigma_0 scaled by s_g^2, the
-    one-fifth success rule, s_g in [1, floor_scale_max]; see the module docstring).
+    one-fifth success rule, s_g in [floor_scale_min, floor_scale_max], floor_scale_min in (0, 1], 1 by
+    default; see the module docstring).
     Returns must be finite and >= 0. A group whose M best credits sum to zero keeps its mean and its block
     of the covariance (with one group: the whole distribution is kept unchanged).
     """
@@ -199,6 +202,7 @@ class RewardWeightedEM(RolloutHistory):
         groups: object = None,
         floor_rule: Literal["fixed", "success"] = "fixed",
         floor_scale_max: float = 10.0,
+        floor_scale_min: float = 1.0,
         rng: np.random.Generator | int | None = None,
     ) -> None:
         mean = np.array(mean0, dtype=float)
@@ -221,6 +225,12 @@ class RewardWeightedEM(RolloutHistory):
             raise ValueError(f"floor_scale_max must be a number >= 1, got {floor_scale_max!r}") from None
         if not (np.isfinite(scale_max) and scale_max >= 1.0):
             raise ValueError(f"floor_scale_max must be a finite number >= 1, got {floor_scale_max!r}")
+        try:
+            scale_min = float(floor_scale_min)
+        except (TypeError, ValueError):
+            raise ValueError(f"floor_scale_min must be a number in (0, 1], got {floor_scale_min!r}") from None
+        if not (np.isfinite(scale_min) and 0.0 < scale_min <= 1.0):
+            raise ValueError(f"floor_scale_min must be a finite number in (0, 1], got {floor_scale_min!r}")
         self._P = P
         self._groups = _as_groups(groups, P)
         self._G = int(self._groups.max()) + 1
@@ -233,6 +243,7 @@ class RewardWeightedEM(RolloutHistory):
         self.cov_around: str = cov_around
         self.floor_rule: str = floor_rule
         self.floor_scale_max = scale_max
+        self.floor_scale_min = scale_min
         self._floor_scales = np.ones(self._G)
         self.rng = _as_rng(rng)
         self._mean = mean.copy()
@@ -278,7 +289,9 @@ class RewardWeightedEM(RolloutHistory):
         entered = [self._insert_best(g, n) for g in range(self._G)]
         if self.floor_rule == "success" and n >= self.n_initial:  # sampled from an updated distribution
             step = (np.asarray(entered, dtype=float) - _SUCCESS_TARGET) / (_SUCCESS_DAMPING * (1 - _SUCCESS_TARGET))
-            self._floor_scales = np.clip(self._floor_scales * np.exp(step), 1.0, self.floor_scale_max)
+            self._floor_scales = np.clip(
+                self._floor_scales * np.exp(step), self.floor_scale_min, self.floor_scale_max
+            )
         if n + 1 >= self.n_initial:
             self._update()
 
@@ -399,6 +412,7 @@ class RewardWeightedEM(RolloutHistory):
             "groups": self._groups.copy(),
             "floor_rule": self.floor_rule,
             "floor_scale_max": np.asarray(self.floor_scale_max),
+            "floor_scale_min": np.asarray(self.floor_scale_min),
             "floor_scales": self._floor_scales.copy(),
             "credits": self.credits,
             "mean": self._mean.copy(),
@@ -444,6 +458,7 @@ class RewardWeightedEM(RolloutHistory):
             groups=None if groups is None else np.asarray(groups),
             floor_rule=str(np.asarray(state["floor_rule"])) if version >= 3 else "fixed",  # type: ignore[arg-type]
             floor_scale_max=float(np.asarray(state["floor_scale_max"])) if version >= 3 else 10.0,
+            floor_scale_min=float(np.asarray(state["floor_scale_min"])) if "floor_scale_min" in state else 1.0,
             rng=rng_from_json(str(np.asarray(state["rng_state"]))),
         )
         P = obj._P
@@ -476,7 +491,8 @@ class RewardWeightedEM(RolloutHistory):
         obj._cov, obj._chol = _spd("state cov", state["cov"], P)
         if version >= 3:
             scales = np.asarray(state["floor_scales"], dtype=float).reshape(-1)
-            if scales.shape != (obj._G,) or not np.all(np.isfinite(scales)) or np.any(scales < 1.0):
-                raise ValueError(f"state floor_scales must be ({obj._G},) finite values >= 1")
+            if scales.shape != (obj._G,) or not np.all(np.isfinite(scales)) or np.any(scales < obj.floor_scale_min):
+                msg = f"state floor_scales must be ({obj._G},) finite values >= floor_scale_min {obj.floor_scale_min}"
+                raise ValueError(msg)
             obj._floor_scales = scales.copy()
         return obj

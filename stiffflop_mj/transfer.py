@@ -163,6 +163,11 @@ class RefinementConfig:
     policy_space: the policy's output coordinates (``PolicyCoordinates``). "q" (default): the paper's
     internal variables Q_i / L0. "pressure": the chambers' spring pressures, scaled to the same step
     size, where the chambers' range is a box per sample (tip and generalize; not the mid-point policy).
+    floor_scale_min: the smallest scale of Sigma_0's std under the success floor, in (0, 1]. 1 (default):
+    Sigma_0 is the minimum exploration, as in Eq. 3. Below 1 a stalled phase's floor shrinks below Sigma_0:
+    a finer finish where the search is near a via-point, less exploration where it is stuck against the
+    sphere (docs/method_notes.md: 0.1 lifts generalize_1 at seed 0 from 0.77 to 0.93 on the physics arm
+    and lowers generalize_3 at seed 2 from 0.53 to 0.40).
     """
 
     iterations: int = 300
@@ -183,6 +188,7 @@ class RefinementConfig:
     credit: str = "phase"
     floor: str | None = None
     policy_space: str = "q"
+    floor_scale_min: float = 1.0
 
     def __post_init__(self) -> None:
         if self.n_best is None:
@@ -214,6 +220,11 @@ class RefinementConfig:
             raise ValueError(f"credit: one of {', '.join(map(repr, CREDITS))}, got {self.credit!r}")
         if self.floor not in FLOOR_RULES:
             raise ValueError(f"floor: one of {', '.join(map(repr, FLOOR_RULES))}, got {self.floor!r}")
+        smin = self.floor_scale_min
+        if isinstance(smin, bool) or not (isinstance(smin, float | int) and np.isfinite(smin) and 0 < smin <= 1):
+            raise ValueError(f"floor_scale_min: must be a number in (0, 1], got {self.floor_scale_min!r}")
+        if smin != 1 and self.floor != "success":
+            raise ValueError(f"floor_scale_min {smin!r}: only the success floor scales (floor is {self.floor!r})")
         if self.policy_space not in POLICY_SPACES:
             raise ValueError(f"policy_space: one of {', '.join(map(repr, POLICY_SPACES))}, "
                              f"got {self.policy_space!r}")  # fmt: skip
@@ -487,6 +498,7 @@ def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> Ru
         cov_around=config.cov_around,  # type: ignore[arg-type]
         groups=_credit_groups(prepared, config),
         floor_rule=config.floor,  # type: ignore[arg-type]
+        floor_scale_min=config.floor_scale_min,
         rng=np.random.default_rng(seed),
     )
     return RunState(optimizer=opt.state_dict())

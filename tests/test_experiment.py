@@ -209,6 +209,12 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     assert "policy_space: the mid-point experiment" in capsys.readouterr().err
     assert main(["experiment", "midpoint", "--quick", "--floor-shape", "motion", "--out", str(tmp_path / "o5")]) == 2
     assert "floor_shape: 'motion'" in capsys.readouterr().err
+    assert main(["experiment", "tip", "--quick", "--floor-scale-min", "0", "--out", str(tmp_path / "o6")]) == 2
+    assert "floor_scale_min: must be a number in (0, 1], got 0.0" in capsys.readouterr().err
+    assert main(["experiment", "tip", "--quick", "--credit", "episode", "--floor-scale-min", "0.5",
+                 "--out", str(tmp_path / "o6")]) == 2  # fmt: skip
+    assert "only the success floor scales" in capsys.readouterr().err
+    assert not (tmp_path / "o6").exists()
     far = json.loads(default_task_path("tip").read_text())
     far["via_points"][1] = [0.1, 0.2, 0.2]  # 0.30 m from the base; 3 links of 0.05 m, +80 %: 0.27 m
     (tmp_path / "far.json").write_text(json.dumps(far))

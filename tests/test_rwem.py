@@ -411,6 +411,49 @@ def test_success_rule_reaches_a_far_optimum_that_the_fixed_floor_walks_to() -> N
     assert np.median(scales) < 3.0  # near the optimum the floor has shrunk back towards Sigma_0
 
 
+def test_a_floor_that_may_shrink_below_sigma0_finishes_more_precisely() -> None:
+    """Near the optimum a fixed Sigma_0 limits the precision (its trials rarely improve on the M best);
+    letting the success rule shrink it (floor_scale_min < 1) converges closer, and a far optimum is
+    reached as before (the floor widens the same way)."""
+    P = 10
+    near = np.full(P, 0.5 / np.sqrt(P))  # 5 floor-stds away, as wide as it is far
+    far = np.full(P, 12.0 / np.sqrt(P))
+    err: dict[tuple[str, float], list[float]] = {}
+    scales: list[float] = []
+    for name, peak, width in (("near", near, 0.5), ("far", far, 6.0)):
+        reward = _gauss_reward(peak, width)
+        for scale_min in (1.0, 0.1):
+            for seed in range(8):
+                es = RewardWeightedEM(np.zeros(P), 0.01 * np.eye(P), n_best=3, min_cov=0.01, rng=seed,
+                                      floor_rule="success", floor_scale_min=scale_min)  # fmt: skip
+                _run(es, reward, 300)
+                err.setdefault((name, scale_min), []).append(float(np.linalg.norm(es.mean - peak)))
+                if name == "near" and scale_min == 0.1:
+                    scales.append(float(es.floor_scales[0]))
+    med = {k: float(np.median(v)) for k, v in err.items()}
+    assert med["near", 0.1] < 0.5 * med["near", 1.0]  # about 0.04 against 0.13
+    assert np.median(scales) < 0.5  # the floor did shrink below Sigma_0
+    assert med["far", 0.1] < 1.2 * med["far", 1.0] and med["far", 0.1] < 1.0
+
+
+def test_floor_scale_min_is_validated_and_checkpointed() -> None:
+    for bad in (0.0, 1.5, np.nan, "x"):
+        with pytest.raises(ValueError, match="floor_scale_min"):
+            RewardWeightedEM(np.zeros(2), np.eye(2), floor_rule="success", floor_scale_min=bad)  # type: ignore[arg-type]
+    es = RewardWeightedEM(np.zeros(2), np.eye(2), n_initial=2, floor_rule="success", floor_scale_min=0.1, rng=3)
+    for _ in range(40):  # a constant return: nothing enters the M best after the first, so the floor shrinks
+        es.tell(es.ask(), 1.0)
+    assert es.floor_scales[0] < 1.0
+    for transport in (_roundtrip_npz, _roundtrip_json):
+        resumed = RewardWeightedEM.from_state_dict(transport(es.state_dict()))
+        assert resumed.floor_scale_min == 0.1
+        np.testing.assert_array_equal(resumed.floor_scales, es.floor_scales)
+    old = es.state_dict()
+    del old["floor_scale_min"]  # a state written before the option: the floor never went below Sigma_0
+    with pytest.raises(ValueError, match="floor_scales"):
+        RewardWeightedEM.from_state_dict(old)
+
+
 def test_floor_rule_is_validated_and_checkpointed() -> None:
     with pytest.raises(ValueError, match="floor_rule"):
         RewardWeightedEM(np.zeros(2), np.eye(2), floor_rule="adaptive")  # type: ignore[arg-type]

@@ -174,6 +174,16 @@ def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared
     assert fixed.floor_rule == "fixed"
     with pytest.raises(ValueError, match="floor"):
         RefinementConfig(floor="adaptive")
+    assert es.floor_scale_min == 1.0  # by default Sigma_0 is the minimum exploration (Eq. 3's meaning)
+    finer = RewardWeightedEM.from_state_dict(new_run_state(p, RefinementConfig(floor_scale_min=0.1), 0).optimizer)
+    assert finer.floor_scale_min == 0.1
+    for bad in (0.0, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="floor_scale_min"):
+            RefinementConfig(floor_scale_min=bad)
+    with pytest.raises(ValueError, match="only the success floor"):
+        RefinementConfig(floor="fixed", floor_scale_min=0.5)
+    with pytest.raises(ValueError, match="only the success floor"):
+        RefinementConfig(credit="episode", floor_scale_min=0.5)  # the episode credit's floor is fixed
 
 
 def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int = 8) -> list[float]:

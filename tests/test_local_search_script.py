@@ -1,0 +1,56 @@
+"""experiments/local_search.py: it rebuilds each run's final policy exactly and searches around it."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.cli import main
+
+SCRIPT = Path(__file__).resolve().parent.parent / "experiments" / "local_search.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("local_search", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ls") / "tip"
+    args = ["experiment", "tip", "--backend", "kinematic", "--runs", "2", "--iterations", "15", "--workers", "1",
+            "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    return out
+
+
+def test_the_final_policy_is_rebuilt_and_the_search_never_reports_worse(
+    quick: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("cma")
+    capsys.readouterr()
+    assert _script().main([str(quick), "--runs", "all", "--evals", "6", "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    lines = [line for line in out.splitlines() if line.startswith("run_")]
+    assert len(lines) == 2
+    for line in lines:
+        with np.load(quick / "runs" / line[:7] / "result.npz") as r:
+            final, via = float(r["final_return"]), 1e3 * r["final_via_m"]
+        assert f"final return {final:.2f}, via {np.round(via, 1).tolist()} mm" in line  # the experiment's own figures
+        best = float(line.split("best nearby ")[1].split(",")[0])
+        assert best >= round(final, 2)
+    assert "return gain median" in out
+
+
+def test_bad_input_is_refused(quick: Path, tmp_path: Path) -> None:
+    pytest.importorskip("cma")
+    q = str(quick)
+    for argv in ([str(tmp_path)], [q, "--runs", "7"], [q, "--runs", "x"], [q, "--evals", "0"], [q, "--seed", "-1"]):
+        with pytest.raises(SystemExit) as err:
+            _script().main(argv)
+        assert err.value.code == 2

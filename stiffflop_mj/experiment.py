@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -299,6 +299,16 @@ _RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links",
                "scene", "tasks", "demo_path", "refinement")  # fmt: skip
 
 
+def _with_new_defaults(old: Any, new: dict[str, Any]) -> Any:
+    """An older config's refinement settings with the settings added since at their defaults, when the new
+    run keeps those defaults (so that an experiment started before a setting existed can be resumed)."""
+    if not isinstance(old, dict):
+        return old
+    defaults = {f.name: f.default for f in fields(RefinementConfig)}
+    added = {k: v for k, v in new.items() if k not in old and k in defaults and v == defaults[k]}
+    return {**old, **added}
+
+
 def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: bool) -> bool:
     """Check ``out`` against --resume / --overwrite (clearing it for --overwrite) and create it. Returns
     whether config.json is still to be written: the caller writes it once planning has succeeded, so a
@@ -309,6 +319,7 @@ def _prepare_out(out: Path, config: dict[str, Any], *, resume: bool, overwrite: 
     if cfg_path.exists():
         if resume:
             old = json.loads(cfg_path.read_text())
+            old["refinement"] = _with_new_defaults(old.get("refinement"), config["refinement"])
             diff = [k for k in _RERUN_KEYS if old.get(k) != config.get(k)]
             if diff:
                 raise ValueError(

@@ -22,7 +22,8 @@ Exploration floor (optional, ``floor_rule="success"``): Eq. 3 has no step-size c
 optimum lies far from the initial policy walks there in steps of about Sigma_0 (the scatter of the M best
 shrinks onto them). The success rule scales each group's Sigma_0 by s_g^2, with s_g adapted by the
 one-fifth success rule of the (1+1)-ES: s_g <- s_g exp(1/3) when a rollout enters the group's M best and
-s_g exp(-1/12) when it does not (a stationary success rate of 1/5), clipped to [1, ``floor_scale_max``].
+s_g exp(-1/12) when it does not (a stationary success rate of 1/5), clipped to [``floor_scale_min``,
+``floor_scale_max``] ([1, 10] by default).
 Sigma_0 stays the minimum exploration; consistent progress widens it and stalling shrinks it back, so the
 final precision is that of the fixed floor. ``floor_scale_min`` < 1 lets stalling shrink it below Sigma_0
 too (a finer finish, and less exploration where a search is stuck). ``floor_rule="fixed"`` (the default)

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -106,6 +107,14 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
     np.testing.assert_array_equal(load_returns(tmp_path / "full"), load_returns(tmp_path / "cut"))
     with pytest.raises(ValueError, match="differs in iterations"):
         ex.execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
+    # a folder written before a refinement setting existed resumes while the new run keeps its default
+    cfg_path = tmp_path / "cut" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["refinement"]["floor_scale_min"]
+    cfg_path.write_text(json.dumps(cfg))
+    ex.execute_experiment(s, tmp_path / "cut", resume=True)
+    with pytest.raises(ValueError, match="differs in refinement"):
+        ex.execute_experiment(replace(s, floor_scale_min=0.5), tmp_path / "cut", resume=True)
 
 
 def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch):

@@ -8,9 +8,11 @@ OUT_DIR is one experiment's (or one variant's) output folder, with its ``runs/ru
 its ``--demo`` file). For each chosen run (default: the runs that fail), pycma's CMA-ES (the ``cma`` extra)
 starts at the run's final policy (the search mean) with the run's own last exploration floor as its
 covariance and maximizes the same return on the same backend for ``--evals`` trials. Per run it prints the
-final policy's return and via-point distances, the best return the local search found and its via-point
-distances, and how many of its trials succeed (every via-point within 2 % of the arm length, no step inside
-the sphere) with the best return among them. A run whose best nearby policy succeeds had not finished its
+share of the run's last 100 trials that entered their phase's M best (the success rate that the floor's
+one-fifth rule steers to 1/5; well below it, the floor sits at its lower clip), the final policy's return
+and via-point distances, the best return the local search found and its via-point distances, and how many
+of its trials succeed (every via-point within 2 % of the arm length, no step inside the sphere) with the
+best return among them. A run whose best nearby policy succeeds had not finished its
 search; a run where no nearby trial succeeds sits at a local maximum of the return that is not a success.
 """
 
@@ -70,6 +72,18 @@ def _evaluate(theta: np.ndarray) -> tuple[float, np.ndarray, bool]:
     return float(ev.ret), 1e3 * ev.via_point_distance_m, ok
 
 
+def entered_rate(credits: np.ndarray, n_best: int, n_initial: int, last: int = 100) -> float:
+    """Share of the last ``last`` trials (n, G) that entered their credit group's M best so far, mean over
+    the groups: the success rate that the floor's one-fifth rule steers to 1/5."""
+    n = credits.shape[0]
+    start = max(n_initial, n - last)
+    if start >= n:
+        return float("nan")
+    entered = [credits[i] > np.sort(credits[:i], axis=0)[-n_best] if i >= n_best else np.ones(credits.shape[1], bool)
+               for i in range(start, n)]  # fmt: skip
+    return float(np.mean(entered))
+
+
 def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
     """CMA-ES from a run's final search mean with its last exploration floor; the figures printed per run."""
     from stiffflop_mj.cmaes import CMAES
@@ -78,6 +92,7 @@ def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
         mean = c["opt_mean"]
         scale = c["opt_floor_scales"][c["opt_groups"].astype(int)]
         floor = c["opt_min_cov"] * np.outer(scale, scale)
+        rate = entered_rate(c["opt_credits"], int(c["opt_n_best"]), int(c["opt_n_initial"]))
     ret0, via0, ok0 = _evaluate(mean)
     opt = CMAES(mean, floor, rng=np.random.default_rng(seed))
     best = (ret0, via0, ok0)
@@ -92,8 +107,8 @@ def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
         if ok:
             n_ok += 1
             best_ok = ret if best_ok is None else max(best_ok, ret)
-    return {"return": ret0, "via_mm": via0, "ok": ok0, "best_return": best[0], "best_via_mm": best[1],
-            "best_ok": best[2], "successes": n_ok, "best_success_return": best_ok}  # fmt: skip
+    return {"entered_rate": rate, "return": ret0, "via_mm": via0, "ok": ok0, "best_return": best[0],
+            "best_via_mm": best[1], "best_ok": best[2], "successes": n_ok, "best_success_return": best_ok}  # fmt: skip
 
 
 def _job(args: tuple[Path, int, int]) -> dict[str, Any]:
@@ -163,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         for p, r in zip(runs, results, strict=True):
             rows.append(r)
             best_ok = "none" if r["best_success_return"] is None else f"{r['best_success_return']:.2f}"
-            print(f"{p.name}: final return {r['return']:.2f}, via {np.round(r['via_mm'], 1).tolist()} mm, "
+            print(f"{p.name}: last 100 trials entered the M best {100 * r['entered_rate']:.0f} %, "
+                  f"final return {r['return']:.2f}, via {np.round(r['via_mm'], 1).tolist()} mm, "
                   f"{'succeeds' if r['ok'] else 'fails'} | best nearby {r['best_return']:.2f}, via "
                   f"{np.round(r['best_via_mm'], 1).tolist()} mm, {'succeeds' if r['best_ok'] else 'fails'} | "
                   f"{r['successes']}/{args.evals} trials succeed, best of them {best_ok}", flush=True)  # fmt: skip
@@ -174,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     found = sum(r["best_ok"] for r in rows)
     any_ok = sum(r["successes"] > 0 for r in rows)
     gains = np.array([r["best_return"] - r["return"] for r in rows])
+    rates = 100 * np.array([r["entered_rate"] for r in rows])
+    print(f"last 100 trials entered the M best: median {np.nanmedian(rates):.0f} % "
+          f"(range {np.nanmin(rates):.0f}-{np.nanmax(rates):.0f} %; the floor's rule steers to 20 %)")
     print(f"best nearby policy succeeds in {found} of {len(rows)} runs; some nearby trial succeeds in {any_ok}; "
           f"return gain median {np.median(gains):.2f} (range {gains.min():.2f}-{gains.max():.2f})")  # fmt: skip
     return 0

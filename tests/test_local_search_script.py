@@ -54,3 +54,22 @@ def test_bad_input_is_refused(quick: Path, tmp_path: Path) -> None:
         with pytest.raises(SystemExit) as err:
             _script().main(argv)
         assert err.value.code == 2
+
+
+def test_entered_rate_is_the_success_rate_the_floor_rule_sees() -> None:
+    """Oracle: the optimizer's own floor scales, unclipped, go up exactly on the trials that entered."""
+    from stiffflop_mj.rwem import RewardWeightedEM
+
+    rng = np.random.default_rng(4)
+    es = RewardWeightedEM(np.zeros(4), np.eye(4), n_best=3, n_initial=5, groups=[0, 0, 1, 1], rng=1,
+                          floor_rule="success", floor_scale_min=1e-12, floor_scale_max=1e12)  # fmt: skip
+    ups = []
+    for _ in range(60):
+        before = es.floor_scales
+        c = rng.uniform(0.0, 1.0, size=2) ** 3
+        es.tell(es.ask(), float(c.sum()), c)
+        ups.append(es.floor_scales > before)
+    ups = np.array(ups[5:])  # the first n_initial trials do not adapt the floor
+    rate = _script().entered_rate(es.credits, es.n_best, es.n_initial, last=40)
+    assert rate == pytest.approx(ups[-40:].mean())
+    assert 0.0 < rate < 0.5

@@ -6,10 +6,12 @@ OUT_DIR is one experiment's (or one variant's) output folder: its ``arrays.npz``
 run) and the task in its ``config.json`` (or ``--task``). Per run, prints each relevant via-point's closest
 tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the closest
 body point's distance from the sphere's surface; negative inside) at the first via-point's closest step and
-over the whole motion, and whether the run succeeds (every via-point within 2 % of the arm length, no step
-inside the sphere). Then the clearance at the first via-point for the runs that succeed and for those that
-miss it by more than 10 mm: the question is whether the runs that stop short of a via-point next to the
-sphere are held off by the body against the sphere.
+over the whole motion, where along the backbone the sphere is nearest at that step (s/K, the paper's
+backbone parameter over the number of segments: 0 the base, 1 the tip), and whether the run succeeds
+(every via-point within 2 % of the arm length, no step inside the sphere). Then the clearance at the first
+via-point, and where along the body it is, for the runs that succeed and for those that miss it by more
+than 10 mm: the question is whether the runs that stop short of a via-point next to the sphere are held
+off by the body against the sphere, and with which part of it.
 """
 
 from __future__ import annotations
@@ -61,18 +63,23 @@ def main(argv: list[str] | None = None) -> int:
     avoided = np.stack([sphere_avoidance(b, task.sphere_center_m, task.sphere_radius_m) for b in body])
     ok = np.all(closest <= tolerance_m, axis=1) & np.all(avoided == 1.0, axis=1)  # the experiment's success
     at_v1 = clearance[np.arange(len(runs)), step1]
+    # where along the backbone (s / K: the body points are evenly spaced in s) the sphere is nearest then
+    gap = np.linalg.norm(body[np.arange(len(runs)), step1] - task.sphere_center_m, axis=-1)  # (runs, points)
+    nearest_s = gap.argmin(axis=1) / (body.shape[2] - 1)
     print(f"{label}: {len(runs)} runs, tolerance {1e3 * tolerance_m:.1f} mm")
-    print("run  via-points [mm] (step)            clearance at via-point 1 / min [mm]  success")
+    print("run  via-points [mm] (step)            clearance at via-point 1 / min [mm]  nearest at s/K  success")
     for i, r in enumerate(runs):
         vias = ", ".join(f"{1e3 * closest[i, v]:5.1f} ({int(via[i, :, v].argmin()):3d})" for v in range(via.shape[2]))
         print(f"{int(r):3d}  {vias:<34} {1e3 * at_v1[i]:6.1f} / {1e3 * clearance[i].min():6.1f}"
-              f"                 {'yes' if ok[i] else 'no'}")  # fmt: skip
+              f"                 {nearest_s[i]:4.2f}            {'yes' if ok[i] else 'no'}")  # fmt: skip
     far = closest[:, 0] > 0.010
     for name, sel in (("succeed", ok), ("miss via-point 1 by > 10 mm", far)):
         if np.any(sel):
             c = 1e3 * at_v1[sel]
+            sn = nearest_s[sel]
             print(f"runs that {name}: {int(sel.sum())}, clearance at via-point 1 median {np.median(c):.1f} mm, "
-                  f"range {c.min():.1f}-{c.max():.1f} mm")  # fmt: skip
+                  f"range {c.min():.1f}-{c.max():.1f} mm; body point nearest the sphere then at s/K "
+                  f"{sn.min():.2f}-{sn.max():.2f}")  # fmt: skip
         else:
             print(f"runs that {name}: none")
     return 0

@@ -43,11 +43,12 @@ def test_clearance_at_the_first_via_point_and_success(tmp_path: Path, capsys: py
     out = capsys.readouterr().out
     assert "tolerance 3.0 mm" in out
     lines = [line.split() for line in out.splitlines() if line[:4].strip() in ("0", "1")]
-    assert lines[0][:5] == ["0", "0.0", "(", "1),", "0.0"] and lines[0][-4:-1] == ["12.0", "/", "12.0"]
-    assert lines[0][-1] == "yes"
-    assert lines[1][1] == "20.0" and lines[1][-4:] == ["1.0", "/", "1.0", "no"]
+    assert lines[0][:5] == ["0", "0.0", "(", "1),", "0.0"] and lines[0][-5:-2] == ["12.0", "/", "12.0"]
+    assert lines[0][-2:] == ["0.50", "yes"]  # the middle of the three body points is nearest the sphere
+    assert lines[1][1] == "20.0" and lines[1][-5:] == ["1.0", "/", "1.0", "0.50", "no"]
     assert "runs that succeed: 1, clearance at via-point 1 median 12.0 mm" in out
     assert "runs that miss via-point 1 by > 10 mm: 1, clearance at via-point 1 median 1.0 mm" in out
+    assert "body point nearest the sphere then at s/K 0.50-0.50" in out
 
 
 def test_a_folder_without_arrays_is_refused(tmp_path: Path) -> None:

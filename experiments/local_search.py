@@ -56,11 +56,10 @@ def _settings(config: dict[str, Any], task_file: Path) -> ExperimentSettings:
 
 
 def _init(config: dict[str, Any], task: dict[str, Any], label: str) -> None:
-    tmp = Path(tempfile.mkdtemp())
-    task_file = tmp / f"{label}.json"
-    task_file.write_text(json.dumps(task))
-    plan = plan_experiment(_settings(config, task_file), tmp / "plan")
-    sub = plan.subs[0]
+    with tempfile.TemporaryDirectory() as tmp:  # planning writes a config and a demo.csv nobody needs here
+        task_file = Path(tmp) / f"{label}.json"
+        task_file.write_text(json.dumps(task))
+        sub = plan_experiment(_settings(config, task_file), Path(tmp) / "plan").subs[0]
     _STATE.update(prepared=sub.prepared, task=sub.task, config=sub.jobs[0].config, backend=_backend_for(sub.jobs[0]))
 
 
@@ -68,8 +67,7 @@ def _evaluate(theta: np.ndarray) -> tuple[float, np.ndarray, bool]:
     """(return, via-point distances [mm], success) of the policy with the search parameters theta."""
     prepared, task = _STATE["prepared"], _STATE["task"]
     ev, _, _ = evaluate_policy(prepared, task, prepared.policy0.with_theta(theta), _STATE["backend"], _STATE["config"])
-    ok = bool(np.all(ev.via_point_distance_m <= 0.02 * prepared.arm.length_m) and ev.violation_steps == 0)
-    return float(ev.ret), 1e3 * ev.via_point_distance_m, ok
+    return float(ev.ret), 1e3 * ev.via_point_distance_m, ev.succeeded(prepared.arm.length_m)
 
 
 def entered_rate(credits: np.ndarray, n_best: int, n_initial: int, last: int = 100) -> float:

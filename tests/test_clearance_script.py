@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -11,17 +10,10 @@ import pytest
 
 from stiffflop_mj.task import default_task_path, load_task
 
-SCRIPT = Path(__file__).resolve().parent.parent / "experiments" / "clearance.py"
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("clearance", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_clearance_at_the_first_via_point_and_success(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_clearance_at_the_first_via_point_and_success(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], experiment_script
+) -> None:
     task = load_task(default_task_path("tip"))
     c, r = task.sphere_center_m, task.sphere_radius_m
     v1, v2 = task.via_points_m
@@ -39,7 +31,7 @@ def test_clearance_at_the_first_via_point_and_success(tmp_path: Path, capsys: py
     np.savez(tmp_path / "arrays.npz", final_body=body, runs=np.arange(2))
     config = {"tasks": {"tip": task.to_dict()}, "n_links": 3, "rest_length_m": 0.05}
     (tmp_path / "config.json").write_text(json.dumps(config))
-    assert _script().main([str(tmp_path)]) == 0
+    assert experiment_script("clearance").main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "tolerance 3.0 mm" in out
     lines = [line.split() for line in out.splitlines() if line[:4].strip() in ("0", "1")]
@@ -51,7 +43,7 @@ def test_clearance_at_the_first_via_point_and_success(tmp_path: Path, capsys: py
     assert "body point nearest the sphere then at s/K 0.50-0.50" in out
 
 
-def test_a_folder_without_arrays_is_refused(tmp_path: Path) -> None:
+def test_a_folder_without_arrays_is_refused(tmp_path: Path, experiment_script) -> None:
     with pytest.raises(SystemExit) as err:
-        _script().main([str(tmp_path)])
+        experiment_script("clearance").main([str(tmp_path)])
     assert err.value.code == 2

@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stiffflop_mj.cli import main
-
-SCRIPT = Path(__file__).resolve().parent.parent / "experiments" / "local_search.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("local_search", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +20,11 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_the_final_policy_is_rebuilt_and_the_search_never_reports_worse(
-    quick: Path, capsys: pytest.CaptureFixture[str]
+    quick: Path, capsys: pytest.CaptureFixture[str], experiment_script
 ) -> None:
     pytest.importorskip("cma")
     capsys.readouterr()
-    assert _script().main([str(quick), "--runs", "all", "--evals", "6", "--workers", "1"]) == 0
+    assert experiment_script("local_search").main([str(quick), "--runs", "all", "--evals", "6", "--workers", "1"]) == 0
     out = capsys.readouterr().out
     lines = [line for line in out.splitlines() if line.startswith("run_")]
     assert len(lines) == 2
@@ -47,16 +37,16 @@ def test_the_final_policy_is_rebuilt_and_the_search_never_reports_worse(
     assert "return gain median" in out
 
 
-def test_bad_input_is_refused(quick: Path, tmp_path: Path) -> None:
+def test_bad_input_is_refused(quick: Path, tmp_path: Path, experiment_script) -> None:
     pytest.importorskip("cma")
     q = str(quick)
     for argv in ([str(tmp_path)], [q, "--runs", "7"], [q, "--runs", "x"], [q, "--evals", "0"], [q, "--seed", "-1"]):
         with pytest.raises(SystemExit) as err:
-            _script().main(argv)
+            experiment_script("local_search").main(argv)
         assert err.value.code == 2
 
 
-def test_entered_rate_is_the_success_rate_the_floor_rule_sees() -> None:
+def test_entered_rate_is_the_success_rate_the_floor_rule_sees(experiment_script) -> None:
     """Oracle: the optimizer's own floor scales, unclipped, go up exactly on the trials that entered."""
     from stiffflop_mj.rwem import RewardWeightedEM
 
@@ -70,6 +60,6 @@ def test_entered_rate_is_the_success_rate_the_floor_rule_sees() -> None:
         es.tell(es.ask(), float(c.sum()), c)
         ups.append(es.floor_scales > before)
     ups = np.array(ups[5:])  # the first n_initial trials do not adapt the floor
-    rate = _script().entered_rate(es.credits, es.n_best, es.n_initial, last=40)
+    rate = experiment_script("local_search").entered_rate(es.credits, es.n_best, es.n_initial, last=40)
     assert rate == pytest.approx(ups[-40:].mean())
     assert 0.0 < rate < 0.5

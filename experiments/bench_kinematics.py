@@ -24,7 +24,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from stiffflop_mj.kinematics import ContinuumArm, link_tip  # noqa: E402
+from stiffflop_mj.kinematics.arm import ContinuumArm  # noqa: E402
+from stiffflop_mj.kinematics.link import link_tip  # noqa: E402
 
 
 def best_time(fn, repeats: int) -> float:

@@ -20,8 +20,8 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from stiffflop_mj.gmm import GMM  # noqa: E402
-from stiffflop_mj.rwem import RewardWeightedEM  # noqa: E402
+from stiffflop_mj.learning.gmm import GMM  # noqa: E402
+from stiffflop_mj.learning.rwem import RewardWeightedEM  # noqa: E402
 
 
 def best_time(fn: Callable[[], object], repeats: int, number: int = 1) -> float:
@@ -151,7 +151,7 @@ def bench_search(repeats: int) -> None:
         print(f"RWEM ask+tell, P={P}, {what}, after {n_hist} rollouts: {t_rwem * 1e6:7.1f} us per iteration  "
               "(target < 1000 us)")
     try:
-        from stiffflop_mj.cmaes import CMAES
+        from stiffflop_mj.learning.cmaes import CMAES
 
         cm = CMAES(np.zeros(P), np.eye(P), rng=1)
 

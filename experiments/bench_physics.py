@@ -18,9 +18,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from stiffflop_mj.arm_model import ArmParams, build_arm_spec
-from stiffflop_mj.control import ShapeController, execute, q_from_shape
-from stiffflop_mj.sim import Simulation
+from stiffflop_mj.physics.arm_model import ArmParams, build_arm_spec
+from stiffflop_mj.physics.control import ShapeController, execute, q_from_shape
+from stiffflop_mj.physics.sim import Simulation
 
 
 def _random_ctrl(model: mujoco.MjModel, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -158,7 +158,7 @@ def main() -> int:
     print("\n== full scene, single thread")
     scene_rtf = float("nan")
     try:
-        from stiffflop_mj.scene import load_scene_model
+        from stiffflop_mj.physics.scene import load_scene_model
 
         scene = load_scene_model()
         rate, warnings = steps_per_second(scene, seconds, rng)
@@ -216,8 +216,8 @@ def main() -> int:
                 print(f"N={n_bodies:>2} dt={dt * 1e3:4.1f} ms: max deviation {dev:.3f} % of K L0")
 
     print("\n== learning backends: CPU s per rollout of a 4 s trajectory, T = 201 (the tip task's), same run")
-    from stiffflop_mj.backends import BACKENDS, make_backend
-    from stiffflop_mj.kinematics import ContinuumArm
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import BACKENDS, make_backend
 
     arm = ContinuumArm()
     brng = np.random.default_rng(2)  # own rng: the figures above are unchanged

@@ -14,11 +14,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from stiffflop_mj.demonstration import write_demo_csv
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.experiment import Progress, execute_runs, plan_experiment
-from stiffflop_mj.sweep import sweep_cells
-from stiffflop_mj.task import default_task_path, load_task
+from stiffflop_mj.experiments.runner import Progress, execute_runs, plan_experiment
+from stiffflop_mj.experiments.sweep import sweep_cells
+from stiffflop_mj.transfer.demonstration import write_demo_csv
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def measure(cells, out: Path, workers: int, executor: str) -> tuple[float, float, list]:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stiffflop_mj.objectives import sphere_avoidance
-from stiffflop_mj.task import Task, load_task
+from stiffflop_mj.transfer.objectives import sphere_avoidance
+from stiffflop_mj.transfer.task import Task, load_task
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,11 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.backends import BACKENDS, make_backend
-from stiffflop_mj.experiment import ExperimentSettings, load_demonstration, run_seeds
-from stiffflop_mj.rwem import FLOOR_RULES, RewardWeightedEM
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import (
+from stiffflop_mj.experiments.runner import ExperimentSettings, load_demonstration, run_seeds
+from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
+from stiffflop_mj.transfer.backends import BACKENDS, make_backend
+from stiffflop_mj.transfer.refinement import (
     FLOOR_SHAPES,
     POLICY_SPACES,
     Prepared,
@@ -42,6 +41,7 @@ from stiffflop_mj.transfer import (
     prepare,
     run_refinement,
 )
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 CHECKPOINTS = (50, 100, 200, 300, 400, 600, 800, 1000, 1500, 2000)
 _setup: dict[tuple[Any, ...], dict[str, Any]] = {}
@@ -83,7 +83,7 @@ def _run(job: tuple[str, str, str, int, str, str | None, str | None, int]) -> di
 
         run_refinement(c["prepared"], c["task"], c["config"], seed, c["backend"], on_iteration=on_iteration)
         return out
-    from stiffflop_mj.cmaes import CMAES
+    from stiffflop_mj.learning.cmaes import CMAES
 
     p: Prepared = c["prepared"]
     rwem = RewardWeightedEM.from_state_dict(new_run_state(p, c["config"], seed).optimizer)

@@ -18,10 +18,10 @@ import dataclasses
 
 import numpy as np
 
-from stiffflop_mj.backends import BACKENDS, make_backend
-from stiffflop_mj.experiment import ExperimentSettings, load_demonstration
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import POLICY_SPACES, motion_floor, point_jacobian, prepare
+from stiffflop_mj.experiments.runner import ExperimentSettings, load_demonstration
+from stiffflop_mj.transfer.backends import BACKENDS, make_backend
+from stiffflop_mj.transfer.refinement import POLICY_SPACES, motion_floor, point_jacobian, prepare
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def main() -> None:

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.experiment import ExperimentSettings, _backend_for, plan_experiment
-from stiffflop_mj.task import Task
-from stiffflop_mj.transfer import evaluate_policy
+from stiffflop_mj.experiments.runner import ExperimentSettings, _backend_for, plan_experiment
+from stiffflop_mj.transfer.refinement import evaluate_policy
+from stiffflop_mj.transfer.task import Task
 
 _STATE: dict[str, Any] = {}
 
@@ -84,7 +84,7 @@ def entered_rate(credits: np.ndarray, n_best: int, n_initial: int, last: int = 1
 
 def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
     """CMA-ES from a run's final search mean with its last exploration floor; the figures printed per run."""
-    from stiffflop_mj.cmaes import CMAES
+    from stiffflop_mj.learning.cmaes import CMAES
 
     with np.load(checkpoint) as c:
         mean = c["opt_mean"]

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from stiffflop_mj.backends import PhysicsBackend
-from stiffflop_mj.collaborative import CollaborativeBackend, prepare_midpoint
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.ik import solve_within_limits
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import RefinementConfig, demo_path, retarget
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.ik import solve_within_limits
+from stiffflop_mj.transfer.backends import PhysicsBackend
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.midpoint import CollaborativeBackend, prepare_midpoint
+from stiffflop_mj.transfer.refinement import RefinementConfig, demo_path, retarget
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def main() -> None:

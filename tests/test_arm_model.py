@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import GENERATED_HEADER, ArmParams, arm_xml, build_arm_spec, joint_names
+from stiffflop_mj.physics.arm_model import GENERATED_HEADER, ArmParams, arm_xml, build_arm_spec, joint_names
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,7 +94,7 @@ def test_three_chambers_elongate_80_percent(n_segments: int) -> None:
 def test_committed_xml_matches_regeneration() -> None:
     committed = (ROOT / "models" / "stiffflop_arm.xml").read_text()
     assert GENERATED_HEADER in committed.splitlines()[1]
-    assert committed == arm_xml(), "models/stiffflop_arm.xml is stale: python -m stiffflop_mj.arm_model"
+    assert committed == arm_xml(), "models/stiffflop_arm.xml is stale: python -m stiffflop_mj.physics.arm_model"
 
 
 def test_xml_round_trip_and_attach() -> None:
@@ -154,8 +154,8 @@ def test_build_rejects_wrong_type() -> None:
 
 
 def test_params_for_an_analytic_arm_round_trip():
-    from stiffflop_mj.arm_model import ArmParams
-    from stiffflop_mj.kinematics import ContinuumArm
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.physics.arm_model import ArmParams
 
     arm = ContinuumArm(n_links=2, rest_length_m=0.04, max_elongation=0.6, max_bend_rad=2.5)
     p = ArmParams.for_arm(arm, n_bodies=5, gravity=False)

@@ -4,11 +4,11 @@ simulated arm."""
 import numpy as np
 import pytest
 
-from stiffflop_mj.backends import BACKENDS, KinematicBackend, PhysicsBackend, PneumaticBackend, make_backend
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import demo_path, retarget
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.backends import BACKENDS, KinematicBackend, PhysicsBackend, PneumaticBackend, make_backend
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.refinement import demo_path, retarget
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_backend_names_and_bad_inputs(request_q):
     assert BACKENDS == ("physics", "pneumatic", "kinematic")
     with pytest.raises(ValueError, match="unknown backend 'rigid'.*pneumatic"):
         make_backend("rigid", arm, duration_s=4.0)
-    from stiffflop_mj.scene import scene_for_task
+    from stiffflop_mj.physics.scene import scene_for_task
 
     with pytest.raises(ValueError, match="only the physics backend"):
         make_backend("pneumatic", arm, duration_s=4.0, scene=scene_for_task(task.via_points_m, arm_radius_m=0.01))

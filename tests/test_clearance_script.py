@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.task import default_task_path, load_task
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def test_clearance_at_the_first_via_point_and_success(

@@ -9,7 +9,7 @@ import pytest
 
 cma = pytest.importorskip("cma")
 
-from stiffflop_mj.cmaes import CMAES, CMAUnavailable  # noqa: E402
+from stiffflop_mj.learning.cmaes import CMAES, CMAUnavailable  # noqa: E402
 
 PEAK = np.array([1.5, -1.0, 0.5])
 

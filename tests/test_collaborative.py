@@ -5,12 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from stiffflop_mj.backends import KinematicBackend
-from stiffflop_mj.collaborative import CollaborativeBackend, cut_path, prepare_midpoint
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import RefinementConfig, evaluate_policy, motion_floor
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.backends import KinematicBackend
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.midpoint import CollaborativeBackend, cut_path, prepare_midpoint
+from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def test_cut_path_visits_every_corner_and_rests_there():
@@ -51,8 +51,8 @@ def test_midpoint_pipeline_keeps_the_tip_on_the_cut():
 def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():
     """On the physics arm (gravity on) the mid-point plan is smooth, within the chambers' pressure range
     under the motion's loads, and the measured tip stays within 1 % of the arm length of the command."""
-    from stiffflop_mj.backends import PhysicsBackend
-    from stiffflop_mj.control import clip_to_actuation
+    from stiffflop_mj.physics.control import clip_to_actuation
+    from stiffflop_mj.transfer.backends import PhysicsBackend
 
     arm = ContinuumArm()
     task = load_task(default_task_path("midpoint"))
@@ -79,9 +79,9 @@ def test_scene_backend_measures_organ_contact_and_the_trocar():
     no organ and the tip follows the cut as on the arm alone; a scene laid out for a shallower cut puts
     the liver in the arm's way: the arm presses on it and the tip is pushed off the cut. The base stays
     on the trocar axis within a millimetre (the insertion servo's compliance)."""
-    from stiffflop_mj.arm_model import ArmParams
-    from stiffflop_mj.backends import PhysicsBackend
-    from stiffflop_mj.scene import scene_for_task
+    from stiffflop_mj.physics.arm_model import ArmParams
+    from stiffflop_mj.physics.scene import scene_for_task
+    from stiffflop_mj.transfer.backends import PhysicsBackend
 
     arm = ContinuumArm()
     task = load_task(default_task_path("midpoint"))
@@ -109,7 +109,7 @@ def test_scene_backend_measures_organ_contact_and_the_trocar():
 def test_midpoint_physics_experiment_reports_the_scene(tmp_path):
     """The physics mid-point experiment runs in the scene: its summary has the measured trocar error and
     the largest arm-organ contact force per organ; the arm alone (scene off) reports neither contact."""
-    from stiffflop_mj import experiment as ex
+    from stiffflop_mj.experiments import runner as ex
 
     settings = ex.ExperimentSettings("midpoint", "physics", runs=1, iterations=1, seed=0, workers=1,
                                      task_paths=(str(default_task_path("midpoint")),), point="midpoint",

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import ArmParams
-from stiffflop_mj.cli import main
-from stiffflop_mj.consistency import evaluate, random_configurations
-from stiffflop_mj.control import ShapeController
-from stiffflop_mj.sim import Simulation
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.consistency import evaluate, random_configurations
+from stiffflop_mj.physics.control import ShapeController
+from stiffflop_mj.physics.sim import Simulation
 
 KEYS = {"n_links", "rest_length_m", "arm_length_m", "gravity", "configs", "open_loop_tip_error_pct",
         "closed_loop_tip_error_pct", "backbone_deviation_pct", "per_config"}

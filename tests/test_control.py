@@ -7,9 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import ArmParams
-from stiffflop_mj.consistency import random_configurations
-from stiffflop_mj.control import (
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.link import link_params
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.consistency import random_configurations
+from stiffflop_mj.physics.control import (
     ShapeController,
     actuation_limits,
     clip_to_actuation,
@@ -21,8 +23,7 @@ from stiffflop_mj.control import (
     q_from_shape,
     shape_from_q,
 )
-from stiffflop_mj.kinematics import ContinuumArm, link_params
-from stiffflop_mj.sim import Simulation
+from stiffflop_mj.physics.sim import Simulation
 
 L0 = 0.05
 

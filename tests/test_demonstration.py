@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from stiffflop_mj import cli
-from stiffflop_mj.demonstration import MIN_ROWS, Demonstration, read_demo_csv, write_demo_csv
-from stiffflop_mj.task import default_task_path
+from stiffflop_mj.transfer.demonstration import MIN_ROWS, Demonstration, read_demo_csv, write_demo_csv
+from stiffflop_mj.transfer.task import default_task_path
 
 
 def _demo(n: int = 25, *, quats: bool = True, seed: int = 0) -> Demonstration:

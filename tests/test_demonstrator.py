@@ -10,8 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.demonstration import read_demo_csv, write_demo_csv
-from stiffflop_mj.demonstrator import (
+from stiffflop_mj.transfer.demonstration import read_demo_csv, write_demo_csv
+from stiffflop_mj.transfer.demonstrator import (
     EE_SITE,
     DemonstratorArm,
     DemonstratorDiverged,
@@ -26,7 +26,7 @@ from stiffflop_mj.demonstrator import (
     record_demonstration,
     sphere_incursion,
 )
-from stiffflop_mj.task import Task, default_task_path, load_task
+from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 
 REST_TIP = np.array([0.0, 0.0, 0.15])
 
@@ -247,8 +247,8 @@ def test_the_default_graze_passes_the_sphere_outside_and_a_positive_depth_enters
     mask keeps the avoidance reward at full weight throughout, as the paper's learned mask penalizes the
     trials that enter the sphere (§5.1). A positive depth (0.08, 0.20) enters it instead, and the mask then
     dips where the demonstration grazes."""
-    from stiffflop_mj.kinematics import ContinuumArm
-    from stiffflop_mj.transfer import RefinementConfig, demo_path, learn_mask
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.refinement import RefinementConfig, demo_path, learn_mask
 
     task = load_task(default_task_path("tip"))
     c, r = task.sphere_center_m, task.sphere_radius_m

@@ -1,4 +1,4 @@
-"""stiffflop_mj.envs: dm_env contract, specs, determinism, time alignment, rewards against independent
+"""stiffflop_mj.envs.soft_arm: dm_env contract, specs, determinism, time alignment, rewards against independent
 oracles, the shape action, and the scene's contact forces."""
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ from absl.testing import absltest
 from dm_env import StepType, test_utils
 
 from stiffflop_mj import envs
-from stiffflop_mj.demonstration import Demonstration
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.objectives import candidate_rewards
-from stiffflop_mj.sim import Simulation
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import RefinementConfig, prepare
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.physics.sim import Simulation
+from stiffflop_mj.transfer.demonstration import Demonstration
+from stiffflop_mj.transfer.objectives import candidate_rewards
+from stiffflop_mj.transfer.refinement import RefinementConfig, prepare
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 TASK = load_task(default_task_path("tip"))
 
@@ -204,7 +204,7 @@ def test_mask_at_other_step_times_is_the_gmr(demo_and_prepared):
 
 
 def test_demo_from_csv(tmp_path, demo_and_prepared):
-    from stiffflop_mj.demonstration import write_demo_csv
+    from stiffflop_mj.transfer.demonstration import write_demo_csv
 
     demo, prep = demo_and_prepared
     path = tmp_path / "demo.csv"
@@ -237,7 +237,7 @@ def test_shape_action_box_bounds_the_reachable_links_and_clips():
     L = arm.rest_length_m * (1 + arm.max_elongation * rng.uniform(size=(2000, 3)))
     beta = arm.max_bend_rad * rng.uniform(size=(2000, 3))
     alpha = rng.uniform(-np.pi, np.pi, size=(2000, 3))
-    from stiffflop_mj.kinematics import link_tip
+    from stiffflop_mj.kinematics.link import link_tip
 
     q = link_tip(L / np.maximum(beta, 1e-9), alpha, beta).reshape(2000, 9)
     assert np.all(q >= spec.minimum - 1e-12) and np.all(q <= spec.maximum + 1e-12)

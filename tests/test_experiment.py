@@ -7,11 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from stiffflop_mj import experiment as ex
-from stiffflop_mj.cli import main
-from stiffflop_mj.demonstration import write_demo_csv
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.task import default_task_path, load_task
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.experiments import runner as ex
+from stiffflop_mj.transfer.demonstration import write_demo_csv
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +118,7 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
 
 
 def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch):
-    from stiffflop_mj.sim import SimulationDiverged
+    from stiffflop_mj.physics.sim import SimulationDiverged
 
     s = settings(demo_csv, runs=3, iterations=6)
     seeds = ex.run_seeds(s.seed, s.runs)
@@ -275,7 +275,7 @@ def test_workers_exit_when_the_experiment_process_is_gone():
     import os
     import threading
 
-    from stiffflop_mj.experiment import _watch_parent
+    from stiffflop_mj.experiments.runner import _watch_parent
 
     exits: list[int] = []
     t = threading.Thread(target=_watch_parent, args=(os.getppid() + 10**6,),
@@ -294,8 +294,8 @@ def test_workers_exit_when_the_experiment_process_is_gone():
 def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_path):
     """``--backend pneumatic`` prepares the initial policy within what the chambers hold, as the physics
     backend does (the kinematic backend does not), and scores trials on the projected shapes."""
-    from stiffflop_mj.backends import PhysicsBackend
-    from stiffflop_mj.kinematics import ContinuumArm
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import PhysicsBackend
 
     summary = ex.execute_experiment(settings(demo_csv, backend="pneumatic", runs=1, iterations=6), tmp_path / "p")
     kin = ex.execute_experiment(settings(demo_csv, runs=1, iterations=6), tmp_path / "k")
@@ -319,8 +319,8 @@ def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_pat
 def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
     """The video renders the best final policy's q(t) as the backend commands it (within the chambers'
     range for the pneumatic and physics arms), not the policy's raw request."""
-    from stiffflop_mj.backends import PhysicsBackend
-    from stiffflop_mj.kinematics import ContinuumArm
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import PhysicsBackend
 
     shown = {}
     monkeypatch.setattr(ex, "write_video", lambda settings, task, q, path, tip=None: shown.update(q=q))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from stiffflop_mj.gmm import GMM, NotFittedError, select_n_components
+from stiffflop_mj.learning.gmm import GMM, NotFittedError, select_n_components
 
 gmr = pytest.importorskip("gmr")
 mixture = pytest.importorskip("sklearn.mixture")

@@ -1,4 +1,4 @@
-"""stiffflop_mj.gym_adapter: Gymnasium's env checker, spaces, action mapping, seeding and truncation."""
+"""stiffflop_mj.envs.gym_adapter: Gymnasium's env checker, spaces, action mapping, seeding and truncation."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ gymnasium = pytest.importorskip(
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from stiffflop_mj import envs, gym_adapter  # noqa: E402
+from stiffflop_mj import envs  # noqa: E402
+from stiffflop_mj.envs import gym_adapter  # noqa: E402
 
 
 def _checker_warnings(env) -> list[str]:

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from stiffflop_mj.ik import IKDidNotConverge, PointTask, TipTask, TrocarTask, solve_position, track
-from stiffflop_mj.kinematics import ContinuumArm, link_params, link_tip
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.ik import IKDidNotConverge, PointTask, TipTask, TrocarTask, solve_position, track
+from stiffflop_mj.kinematics.link import link_params, link_tip
 
 
 def random_feasible(rng, arm, n, bend=0.8):
@@ -121,7 +122,7 @@ def test_track_bad_input():
 @pytest.mark.parametrize("hold_limits", [False, True])
 def test_solve_trajectory_batched_matches_priorities(hold_limits):
     """Tip first, mid-point in its nullspace, every sample at once; feasible; tip unaffected by the mid task."""
-    from stiffflop_mj.ik import solve_trajectory
+    from stiffflop_mj.kinematics.ik import solve_trajectory
 
     arm = ContinuumArm()
     T = 40
@@ -144,7 +145,7 @@ def test_solve_trajectory_batched_matches_priorities(hold_limits):
 def _box_limits(arm, upper_elongation_frac):
     """An oracle-checkable shape limit: the elongation of every link at most a fraction of L0, and the
     bend-x rotation at most 0.5 rad (rows of the identity on (Theta_x, Theta_y, dL / L0))."""
-    from stiffflop_mj.ik import ShapeLimits
+    from stiffflop_mj.kinematics.ik import ShapeLimits
 
     A = np.diag([1.0, 1.0, 1.0 / arm.rest_length_m])
     return ShapeLimits(A, -0.5, upper_elongation_frac)
@@ -167,7 +168,7 @@ def test_shape_limits_margins_match_an_independent_computation():
 
 def test_solve_trajectory_and_track_respect_shape_limits():
     """A tip path that needs +50 % length is kept within +30 % per link and as close as possible."""
-    from stiffflop_mj.ik import solve_trajectory
+    from stiffflop_mj.kinematics.ik import solve_trajectory
 
     arm = ContinuumArm()
     lim = _box_limits(arm, 0.3)
@@ -187,7 +188,7 @@ def test_solve_trajectory_and_track_respect_shape_limits():
 
 
 def test_shape_limits_bad_input():
-    from stiffflop_mj.ik import ShapeLimits
+    from stiffflop_mj.kinematics.ik import ShapeLimits
 
     with pytest.raises(ValueError, match="matrix"):
         ShapeLimits(np.ones((2, 2)), 0.0, 1.0)
@@ -198,7 +199,7 @@ def test_shape_limits_bad_input():
 
 
 def test_step_budget_gives_the_limits_their_share_first():
-    from stiffflop_mj.ik import _rest_budget
+    from stiffflop_mj.kinematics.ik import _rest_budget
 
     rng = np.random.default_rng(4)
     a = rng.normal(size=(50, 9))
@@ -218,7 +219,7 @@ def test_solve_within_limits_removes_the_jumps_of_switching_limits():
     """A tip path that runs into the shape limits: the batched solve alone lands neighbouring samples on
     distant solutions where the limits switch on; smoothing and re-solving keeps the tip exact, the
     motion without such jumps and the limits (nearly) held."""
-    from stiffflop_mj.ik import solve_trajectory, solve_within_limits
+    from stiffflop_mj.kinematics.ik import solve_trajectory, solve_within_limits
 
     arm = ContinuumArm()
     lim = _box_limits(arm, 0.3)

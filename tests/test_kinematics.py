@@ -5,14 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from stiffflop_mj.kinematics import (
-    ContinuumArm,
-    euler_to_matrix,
-    link_params,
-    link_point,
-    link_rotation,
-    link_tip,
-)
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.link import euler_to_matrix, link_params, link_point, link_rotation, link_tip
 
 
 def random_links(rng, n, k, *, arm=None, beta_scale=1.0):
@@ -276,7 +270,7 @@ def test_single_link_functions_bad_input():
 
 
 def test_link_shape_is_the_bend_vector_and_the_elongation():
-    from stiffflop_mj.kinematics import link_shape
+    from stiffflop_mj.kinematics.link import link_shape
 
     rng = np.random.default_rng(11)
     rho, alpha, beta = rng.uniform(0.02, 0.3, 20), rng.uniform(-np.pi, np.pi, 20), rng.uniform(0.0, 3.0, 20)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.cli import main
+from stiffflop_mj.cli.main import main
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_bad_input_is_refused(quick: Path, tmp_path: Path, experiment_script) ->
 
 def test_entered_rate_is_the_success_rate_the_floor_rule_sees(experiment_script) -> None:
     """Oracle: the optimizer's own floor scales, unclipped, go up exactly on the trials that entered."""
-    from stiffflop_mj.rwem import RewardWeightedEM
+    from stiffflop_mj.learning.rwem import RewardWeightedEM
 
     rng = np.random.default_rng(4)
     es = RewardWeightedEM(np.zeros(4), np.eye(4), n_best=3, n_initial=5, groups=[0, 0, 1, 1], rng=1,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stiffflop_mj.objectives import (
+from stiffflop_mj.transfer.objectives import (
     candidate_names,
     candidate_rewards,
     evaluate_motion,
@@ -11,7 +11,7 @@ from stiffflop_mj.objectives import (
     sphere_avoidance,
     via_point_rewards,
 )
-from stiffflop_mj.task import Task
+from stiffflop_mj.transfer.task import Task
 
 
 def make_task(**kw):

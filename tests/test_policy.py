@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stiffflop_mj.gmm import GMM
-from stiffflop_mj.policy import GMMPolicy
+from stiffflop_mj.learning.gmm import GMM
+from stiffflop_mj.learning.policy import GMMPolicy
 
 gmr = pytest.importorskip("gmr")
 

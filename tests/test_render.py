@@ -13,9 +13,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import ArmParams
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.render import (
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.scene import SceneParams, load_scene_model
+from stiffflop_mj.viz.render import (
     _place_chain,
     _shapes,
     clip_states,
@@ -25,7 +26,6 @@ from stiffflop_mj.render import (
     write_png,
     write_video,
 )
-from stiffflop_mj.scene import SceneParams, load_scene_model
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def scene() -> tuple[mujoco.MjModel, mujoco.MjData]:
 
 
 def _simulation_loads_scenes() -> bool:
-    from stiffflop_mj.sim import Simulation
+    from stiffflop_mj.physics.sim import Simulation
 
     try:
         Simulation(load_scene_model())
@@ -172,7 +172,7 @@ def test_short_clip_runs_through_its_phases() -> None:
 
 @needs_scene_simulation
 def test_cli_png_snapshot(tmp_path: Path) -> None:
-    from stiffflop_mj.cli import main
+    from stiffflop_mj.cli.main import main
 
     out = tmp_path / "snap.png"
     code = main(["render", "--out", str(out), "--width", "64", "--height", "48", "--duration", "1",
@@ -183,7 +183,7 @@ def test_cli_png_snapshot(tmp_path: Path) -> None:
 
 
 def test_cli_rejects_bad_output(tmp_path: Path) -> None:
-    from stiffflop_mj.render import run
+    from stiffflop_mj.viz.render import run
 
     args = argparse.Namespace(out=tmp_path / "x.gif", duration=1.0, fps=5.0)
     with pytest.raises(ValueError, match="--out"):
@@ -193,7 +193,7 @@ def test_cli_rejects_bad_output(tmp_path: Path) -> None:
 @pytest.mark.slow
 @needs_scene_simulation
 def test_full_default_clip(tmp_path: Path) -> None:
-    from stiffflop_mj.cli import main
+    from stiffflop_mj.cli.main import main
 
     out = tmp_path / "clip.mp4"
     assert main(["render", "--out", str(out), "--camera", "overview,tip", "--width", "320", "--height", "240"]) == 0
@@ -213,7 +213,7 @@ def test_render_trajectory_physics_mode(tmp_path: Path) -> None:
 
 
 def test_cli_renders_a_saved_trajectory(tmp_path: Path) -> None:
-    from stiffflop_mj.cli import main
+    from stiffflop_mj.cli.main import main
 
     rest = ContinuumArm(n_links=2, rest_length_m=ArmParams().rest_length_m).rest_q()
     bent = rest.copy()
@@ -229,8 +229,8 @@ def test_cli_renders_a_saved_trajectory(tmp_path: Path) -> None:
 def test_markers_show_where_the_task_puts_them(scene: tuple[mujoco.MjModel, mujoco.MjData]) -> None:
     """A marker in the arm base frame lands where the base site maps it: a bright green ball drawn at a
     point the arm's tip would reach colors the pixels there; a malformed marker is refused."""
-    from stiffflop_mj.render import Marker, task_markers
-    from stiffflop_mj.task import default_task_path, load_task
+    from stiffflop_mj.transfer.task import default_task_path, load_task
+    from stiffflop_mj.viz.render import Marker, task_markers
 
     model, data = scene
     site = model.site("base").id

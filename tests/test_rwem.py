@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from stiffflop_mj.rwem import RewardWeightedEM, rng_from_json, rng_state_to_json
+from stiffflop_mj.learning.rwem import RewardWeightedEM, rng_from_json, rng_state_to_json
 
 PEAK_2D = np.array([1.5, -1.0])
 

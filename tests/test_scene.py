@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import ArmParams
-from stiffflop_mj.scene import (
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.scene import (
     GENERATED_HEADER,
     OrganParams,
     PulsatingOrgan,
@@ -295,7 +295,7 @@ def test_pulsation_is_seeded_smooth_and_inflates(scene_model: mujoco.MjModel) ->
 def test_committed_scene_xml_is_regenerated_identically() -> None:
     committed = default_scene_path().read_text()
     assert GENERATED_HEADER in committed.splitlines()[1]
-    assert scene_xml() == committed, "models/scene.xml is stale: run `python -m stiffflop_mj.scene`"
+    assert scene_xml() == committed, "models/scene.xml is stale: run `python -m stiffflop_mj.physics.scene`"
 
 
 def test_committed_scene_xml_loads_like_the_spec(scene_model: mujoco.MjModel) -> None:
@@ -338,7 +338,7 @@ def test_bad_parameters_raise_value_error(scene_model: mujoco.MjModel) -> None:
 
 
 def test_pulsating_organ_as_a_simulation_hook(scene_model: mujoco.MjModel) -> None:
-    from stiffflop_mj.sim import Simulation
+    from stiffflop_mj.physics.sim import Simulation
 
     hook = PulsatingOrgan(scene_model, "balloon", seed=5)
     sim = Simulation(scene_model, hooks=(hook,))
@@ -496,8 +496,8 @@ def test_scene_solver_options(scene_model: mujoco.MjModel) -> None:
 def test_scene_for_task_puts_the_organ_below_the_deepest_point() -> None:
     """A vertical port with the base at the cannula's inner mouth; the liver under the deepest task point,
     its collision surface ``clearance`` below the arm's there; bad input is refused."""
-    from stiffflop_mj.scene import scene_for_task
-    from stiffflop_mj.sim import Simulation
+    from stiffflop_mj.physics.scene import scene_for_task
+    from stiffflop_mj.physics.sim import Simulation
 
     params = ArmParams(base="insertion")
     radius = 0.5 * params.diameter_m

@@ -9,9 +9,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.arm_model import ArmParams, build_arm_spec
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.sim import Simulation, SimulationDiverged, fit_q
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.physics.arm_model import ArmParams, build_arm_spec
+from stiffflop_mj.physics.sim import Simulation, SimulationDiverged, fit_q
 
 
 def _random_pressures(sim: Simulation, rng: np.random.Generator, lo: float = 0.1, hi: float = 0.9

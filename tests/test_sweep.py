@@ -5,11 +5,11 @@ import json
 
 import pytest
 
-from stiffflop_mj.cli import main
-from stiffflop_mj.demonstration import write_demo_csv
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.sweep import execute_sweep, sweep_cells
-from stiffflop_mj.task import default_task_path, load_task
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.experiments.sweep import execute_sweep, sweep_cells
+from stiffflop_mj.transfer.demonstration import write_demo_csv
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.task import Task, default_task_path, load_task, save_task
+from stiffflop_mj.transfer.task import Task, default_task_path, load_task, save_task
 
 GOOD = {
     "via_points": [[0.05, 0.03, 0.13], [-0.02, 0.07, 0.14]],

@@ -18,9 +18,9 @@ import time
 import numpy as np
 import pytest
 
-from stiffflop_mj.demonstration import read_demo_csv, write_demo_csv
-from stiffflop_mj.ik import TrocarTask
-from stiffflop_mj.teleop import (
+from stiffflop_mj.kinematics.ik import TrocarTask
+from stiffflop_mj.teleop.inputs import KEYMAP, KeyboardInput, ReplayInput, ScriptedInput, TipCommand
+from stiffflop_mj.teleop.session import (
     TeleopController,
     TeleopParams,
     _Pose,
@@ -28,7 +28,7 @@ from stiffflop_mj.teleop import (
     run_session,
     session_demonstration,
 )
-from stiffflop_mj.teleop_inputs import KEYMAP, KeyboardInput, ReplayInput, ScriptedInput, TipCommand
+from stiffflop_mj.transfer.demonstration import read_demo_csv, write_demo_csv
 
 TIP_TOL_M = 5e-4
 TROCAR_TOL_M = 1e-4
@@ -116,7 +116,7 @@ def test_sphere_is_not_entered():
 
 
 def test_physics_check_of_the_default_session(marked_session):
-    from stiffflop_mj.teleop import physics_check
+    from stiffflop_mj.teleop.session import physics_check
 
     _, _, log = marked_session[True]
     check = physics_check(log)
@@ -128,8 +128,8 @@ def test_physics_check_of_the_default_session(marked_session):
 
 def test_pressures_match_the_shape_controller():
     """The actuation task's static pressure map is the shape controller's inverse statics (no gravity)."""
-    from stiffflop_mj.arm_model import ArmParams
-    from stiffflop_mj.control import ShapeController
+    from stiffflop_mj.physics.arm_model import ArmParams
+    from stiffflop_mj.physics.control import ShapeController
 
     ctrl = TeleopController(TeleopParams())
     sc = ShapeController(ArmParams())
@@ -159,7 +159,7 @@ def test_actuation_limits_keep_shapes_holdable():
 
 def test_default_script_follows_a_task_cut():
     """With a task 'cut' polyline the script approaches its first point, then follows it at constant speed."""
-    from stiffflop_mj.task import Task
+    from stiffflop_mj.transfer.task import Task
 
     cut = [[0.02, 0.0, 0.15], [0.02, 0.02, 0.15], [0.02, 0.0, 0.15], [0.04, 0.0, 0.15]]
     task = Task([[0.0, 0.0, 0.1]], [], [0.1, 0.1, 0.0], 0.01, 50.0, 4.0, 10, cut_m=cut)
@@ -336,7 +336,7 @@ def test_bad_inputs():
 
 
 def test_cli_scripted_headless(tmp_path, capsys):
-    from stiffflop_mj.cli import main
+    from stiffflop_mj.cli.main import main
 
     out = tmp_path / "session.csv"
     assert main(["teleop", "--input", "scripted", "--duration", "2", "--record", str(out)]) == 0
@@ -349,7 +349,7 @@ def test_cli_scripted_headless(tmp_path, capsys):
 
 
 def test_cli_keyboard_without_display_fails_cleanly(monkeypatch, capsys):
-    from stiffflop_mj.cli import main
+    from stiffflop_mj.cli.main import main
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -361,7 +361,7 @@ def test_cli_keyboard_without_display_fails_cleanly(monkeypatch, capsys):
 
 
 def test_snapshot_render(tmp_path):
-    from stiffflop_mj.teleop import SessionView
+    from stiffflop_mj.teleop.session import SessionView
 
     view = SessionView(TeleopParams(sphere_center_m=(0.04, 0.07, 0.09), sphere_radius_m=0.025))
     q = TeleopParams().start_q()
@@ -372,7 +372,7 @@ def test_snapshot_render(tmp_path):
 
 def test_studio_panel_is_a_viewer_plugin():
     plugin = pytest.importorskip("mujoco.studio.plugin")
-    from stiffflop_mj.teleop_inputs import studio_panel
+    from stiffflop_mj.teleop.inputs import studio_panel
 
     panel = studio_panel(KeyboardInput(), status=lambda: "ok")
     assert isinstance(panel, plugin.ViewerPlugin)
@@ -386,8 +386,8 @@ def test_studio_web_viewer_serves_a_page():
     launch_web = pytest.importorskip("mujoco.studio.launch_web")
     from mujoco.studio import viewer_protocol
 
-    from stiffflop_mj.teleop import SessionView
-    from stiffflop_mj.teleop_inputs import studio_panel
+    from stiffflop_mj.teleop.inputs import studio_panel
+    from stiffflop_mj.teleop.session import SessionView
 
     view = SessionView(TeleopParams())
     view.show(TeleopParams().start_q())
@@ -412,8 +412,8 @@ def test_studio_web_viewer_serves_a_page():
 
 _KEYBOARD_SCRIPT = """
 import sys, threading, time
-import stiffflop_mj.teleop_inputs as ti
-from stiffflop_mj.cli import main
+import stiffflop_mj.teleop.inputs as ti
+from stiffflop_mj.cli.main import main
 made = []
 init = ti.KeyboardInput.__init__
 def record(self, *a, **k):
@@ -459,7 +459,7 @@ def test_keyboard_viewer_under_xvfb(tmp_path):
 def test_keyboard_step_must_be_a_finite_positive_length(step_mm: float) -> None:
     import argparse
 
-    from stiffflop_mj.teleop import _make_source
+    from stiffflop_mj.teleop.session import _make_source
 
     args = argparse.Namespace(input="keyboard", step_mm=step_mm, duration=None, replay=None)
     with pytest.raises(ValueError, match="--step-mm: must be a finite number > 0"):

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from stiffflop_mj.demonstrator import record_demonstration
-from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.rwem import RewardWeightedEM
-from stiffflop_mj.task import default_task_path, load_task
-from stiffflop_mj.transfer import RefinementConfig, new_run_state, prepare
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.learning.rwem import RewardWeightedEM
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.refinement import RefinementConfig, new_run_state, prepare
+from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
 def test_exploration_is_shaped_by_the_policys_own_variances():
@@ -58,8 +58,8 @@ def test_motion_floor_is_isotropic_in_the_tips_motion(space):
     tip still follows), the shaped floor is at least 5x more even in every group (by (m_max + ridge) /
     (m + ridge) >= 5.5, since m_max >= 1; measured 20-50x). The block structure follows the credit
     groups, and prepare computes it once (new_run_state reuses it)."""
-    from stiffflop_mj.backends import KinematicBackend
-    from stiffflop_mj.transfer import motion_floor, policy_trajectory
+    from stiffflop_mj.transfer.backends import KinematicBackend
+    from stiffflop_mj.transfer.refinement import motion_floor, policy_trajectory
 
     task = load_task(default_task_path("tip"))
     arm = ContinuumArm()
@@ -103,7 +103,7 @@ def test_retargeting_within_the_physics_arms_limits():
     motion's loads, and the simulated arm executing it follows the (rescaled) demonstration; the
     kinematic retarget asks for shapes the chambers cannot hold and its executed tip strays far more.
     The kinematic backend (no limits) leaves the retarget unchanged."""
-    from stiffflop_mj.backends import KinematicBackend, PhysicsBackend
+    from stiffflop_mj.transfer.backends import KinematicBackend, PhysicsBackend
 
     task = load_task(default_task_path("tip"))
     arm = ContinuumArm()
@@ -113,7 +113,7 @@ def test_retargeting_within_the_physics_arms_limits():
     held = prepare(arm, task, demo, RefinementConfig(), backend=physics)
     same = prepare(arm, task, demo, RefinementConfig(), backend=KinematicBackend(arm))
     np.testing.assert_array_equal(same.q_retarget, plain.q_retarget)
-    from stiffflop_mj.control import clip_to_actuation, motion_loads
+    from stiffflop_mj.physics.control import clip_to_actuation, motion_loads
 
     assert held.retarget_error_m.max() < 1e-3  # still on the demonstration in the model
 
@@ -139,9 +139,9 @@ def tip_prepared():
 
 
 def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared):
-    from stiffflop_mj.backends import KinematicBackend
-    from stiffflop_mj.objectives import Evaluation
-    from stiffflop_mj.transfer import evaluate_policy, phase_credits
+    from stiffflop_mj.transfer.backends import KinematicBackend
+    from stiffflop_mj.transfer.objectives import Evaluation
+    from stiffflop_mj.transfer.refinement import evaluate_policy, phase_credits
 
     task, arm, p = tip_prepared
     config = RefinementConfig()
@@ -188,8 +188,8 @@ def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared
 
 def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int = 8) -> list[float]:
     """The worse via-point distance [m] of the search mean after a kinematic run, one per seed."""
-    from stiffflop_mj.backends import KinematicBackend
-    from stiffflop_mj.transfer import run_refinement
+    from stiffflop_mj.transfer.backends import KinematicBackend
+    from stiffflop_mj.transfer.refinement import run_refinement
 
     return [
         float(run_refinement(prepared, task, config, seed, KinematicBackend(arm)).final.via_point_distance_m.max())
@@ -235,8 +235,8 @@ def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_fl
     24.8 mm (16 seeds in a scratch run: 4.4 against 30.0 mm at 100 trials, 2.0 against 21.6 mm at 150).
     Kinematic with q, against the policy-shaped floor, the difference (2.0 against 4.9 mm in the ninth
     session) did not hold on another install (2.7 against 2.5 mm), so it is not asserted."""
-    from stiffflop_mj.backends import make_backend
-    from stiffflop_mj.transfer import run_refinement
+    from stiffflop_mj.transfer.backends import make_backend
+    from stiffflop_mj.transfer.refinement import run_refinement
 
     task, moved, arm = load_task(default_task_path("tip")), load_task(default_task_path("generalize_2")), ContinuumArm()
     backend = make_backend("pneumatic", arm, duration_s=task.duration_s)
@@ -254,7 +254,7 @@ def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_fl
 def test_pressure_policy_space(tip_prepared):
     """policy_space="pressure": the policy is fitted on scaled chamber pressures, decodes to the same
     arm configurations, and its scale makes a unit step move a segment tip by L0 (RMS) as in q / L0."""
-    from stiffflop_mj.transfer import PolicyCoordinates, policy_trajectory
+    from stiffflop_mj.transfer.refinement import PolicyCoordinates, policy_trajectory
 
     task, arm, p_q = tip_prepared
     demo = record_demonstration(task, seed=0).demonstration

@@ -1,0 +1,1 @@
+"""Experiments: the registry, settings, runs, executors, checkpoints, summaries and sweeps."""

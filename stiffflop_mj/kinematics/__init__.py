@@ -1,0 +1,47 @@
+"""Kinematics layer: the constant-curvature model (paper §4), IK and nullspace tasks. Pure numpy (no mujoco)."""
+
+from stiffflop_mj.kinematics.arm import (
+    ContinuumArm,
+)
+from stiffflop_mj.kinematics.ik import (
+    IKDidNotConverge,
+    PointTask,
+    ShapeLimits,
+    TipTask,
+    TrackResult,
+    TrocarTask,
+    solve_position,
+    solve_trajectory,
+    solve_within_limits,
+    step_tasks,
+    track,
+)
+from stiffflop_mj.kinematics.link import (
+    euler_to_matrix,
+    link_params,
+    link_point,
+    link_rotation,
+    link_shape,
+    link_tip,
+)
+
+__all__ = [
+    "ContinuumArm",
+    "IKDidNotConverge",
+    "PointTask",
+    "ShapeLimits",
+    "TipTask",
+    "TrackResult",
+    "TrocarTask",
+    "euler_to_matrix",
+    "link_params",
+    "link_point",
+    "link_rotation",
+    "link_shape",
+    "link_tip",
+    "solve_position",
+    "solve_trajectory",
+    "solve_within_limits",
+    "step_tasks",
+    "track",
+]

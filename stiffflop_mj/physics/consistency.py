@@ -1,0 +1,206 @@
+"""Physics versus kinematics: drive the MuJoCo arm to target internal variables and compare with the model.
+
+``stiffflop consistency [--configs FILE.npy] [--n 50] [--seed S] [--gravity on|off] [--json OUT]``
+
+For every target q (``--configs``: an (M, 3K) array in units of the rest length L0, a straight link being
+[0, 0, 1]; otherwise ``--n`` random configurations) the arm is driven there open-loop (feedforward
+pressures only, then settled) and closed-loop (``ShapeController.drive``), and compared with the analytic
+model: tip error and backbone deviation (largest distance between simulated and analytic backbone points
+at equal arc-length fractions, after the closed loop), all in percent of the total rest length K L0.
+
+Random configurations are drawn uniformly in *pressure* space, p ~ U[margin, 1 - margin] p_max per
+chamber, mapped to shapes by the analytic statics without gravity (so every one is kinematically feasible:
+L0 <= L <= 1.8 L0, bend <= 180 deg); with gravity on, configurations whose gravity-compensated
+feedforward pressures leave [0.1, 0.9] p_max are redrawn: the arm could not hold them (the projected
+gravity load of the feedforward underestimates the true one by up to ~15 %, hence the margin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.control import ShapeController, q_from_shape
+from stiffflop_mj.physics.sim import Simulation
+
+__all__ = ["add_arguments", "evaluate", "random_configurations", "run"]
+
+Array = NDArray[np.float64]
+
+
+def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *, margin: float = 0.05,
+                          controller: ShapeController | None = None, reach_margin: float = 0.1,
+                          max_tries: int = 1000) -> Array:
+    """n random reachable targets q (n, 3K) [m], uniform in pressure space (module docstring).
+
+    With a model-based ``controller`` (gravity), a draw is kept only if its feedforward pressures lie in
+    [reach_margin, 1 - reach_margin] p_max.
+    """
+    if not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not 0.0 <= margin < 0.5:
+        raise ValueError(f"margin must lie in [0, 0.5), got {margin!r}")
+    C = params.chamber_matrix()
+    S = np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
+                  params.axial_stiffness_n_per_m])
+    out = np.empty((n, 3 * params.n_segments))
+    for i in range(n):
+        for _ in range(max_tries):
+            p = rng.uniform(margin, 1.0 - margin, (params.n_segments, 3)) * params.p_max_pa
+            q = q_from_shape((p @ C.T) / S, params.rest_length_m)
+            if controller is None or controller.reachable(q, margin=reach_margin):
+                break
+        else:
+            raise ValueError(f"no reachable configuration found in {max_tries} draws (gravity too strong?)")
+        out[i] = q
+    return out
+
+
+def _tip_error(arm: Any, q: Array, tip: Array) -> float:
+    return float(np.linalg.norm(tip - arm.forward(q)[0]))
+
+
+def _backbone_deviation(arm: Any, q: Array, backbone: Array, n_per_link: int) -> float:
+    return float(np.max(np.linalg.norm(backbone - arm.backbone(q, n_per_link), axis=-1)))
+
+
+def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settle_max_s: float = 3.0,
+             drive_max_s: float = 6.0, progress: Any = None) -> dict[str, Any]:
+    """Open- and closed-loop consistency of the physics arm with the analytic model for targets (M, 3K) [m].
+
+    Returns the JSON-ready report (module docstring); errors in percent of K L0.
+    """
+    q_targets = np.asarray(q_targets, dtype=np.float64)
+    K = params.n_segments
+    if q_targets.ndim != 2 or q_targets.shape[1] != 3 * K or q_targets.shape[0] < 1:
+        raise ValueError(f"configs: expected shape (M >= 1, {3 * K}), got {q_targets.shape}")
+    if not np.all(np.isfinite(q_targets)):
+        raise ValueError("configs: contains NaN or inf")
+    arm = params.arm
+    feasible = arm.feasible(q_targets)
+    if not np.all(feasible):
+        bad = np.flatnonzero(~feasible)[:5].tolist()
+        raise ValueError(f"configs: rows {bad} are not kinematically feasible (length in [L0, 1.8 L0], "
+                         f"bend <= {math.degrees(params.max_bend_rad):.0f} deg)")
+    sim = Simulation(params=params)
+    ctrl = ShapeController(sim)
+    scale = 100.0 / params.arm_length_m
+    rows: list[dict[str, Any]] = []
+    for m, q in enumerate(q_targets):
+        sim.reset()
+        ctrl.reset()
+        sim.set_pressures(ctrl.feedforward(q))
+        settled = sim.settle(max_time_s=settle_max_s)
+        open_tip = _tip_error(arm, q, sim.tip()) * scale
+        open_bb = _backbone_deviation(arm, q, sim.backbone(n_per_link), n_per_link) * scale
+        res = ctrl.drive(sim, q, max_time_s=drive_max_s)
+        closed_tip = _tip_error(arm, q, sim.tip()) * scale
+        closed_bb = _backbone_deviation(arm, q, sim.backbone(n_per_link), n_per_link) * scale
+        rows.append({
+            "index": m,
+            "q_over_L0": (q / params.rest_length_m).round(6).tolist(),
+            "reachable": ctrl.reachable(q),
+            "open_loop_settled": settled,
+            "open_loop_tip_error_pct": open_tip,
+            "open_loop_backbone_deviation_pct": open_bb,
+            "closed_loop_converged": res.converged,
+            "closed_loop_time_s": res.time_s,
+            "closed_loop_tip_error_pct": closed_tip,
+            "backbone_deviation_pct": closed_bb,
+            "pressures_kpa": (res.pressures_pa / 1e3).round(3).tolist(),
+        })
+        if progress is not None:
+            progress(rows[-1])
+
+    def stats(key: str) -> dict[str, float]:
+        v = np.array([r[key] for r in rows])
+        return {"mean": float(v.mean()), "max": float(v.max())}
+
+    return {
+        "n_links": K,
+        "n_bodies": params.n_bodies,
+        "rest_length_m": params.rest_length_m,
+        "arm_length_m": params.arm_length_m,
+        "gravity": params.gravity,
+        "timestep_s": params.timestep_s,
+        "mujoco_version": mujoco.__version__,
+        "configs": len(rows),
+        "open_loop_tip_error_pct": stats("open_loop_tip_error_pct"),
+        "closed_loop_tip_error_pct": stats("closed_loop_tip_error_pct"),
+        "backbone_deviation_pct": stats("backbone_deviation_pct"),
+        "open_loop_backbone_deviation_pct": stats("open_loop_backbone_deviation_pct"),
+        "closed_loop_converged": int(sum(r["closed_loop_converged"] for r in rows)),
+        "per_config": rows,
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--configs", type=Path, default=None,
+                        help="(M, 3K) .npy, target internal variables in units of L0 (straight link: 0 0 1)")
+    parser.add_argument("--n", type=int, default=50, help="number of random configurations (no --configs)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random configurations")
+    parser.add_argument("--gravity", choices=("on", "off"), default="off", help="gravity in the simulation")
+    parser.add_argument("--segments", type=int, default=3, help="K, number of segments (without --configs)")
+    parser.add_argument("--bodies", type=int, default=10, help="N, rigid bodies per segment")
+    parser.add_argument("--timestep", type=float, default=None, help="physics step [s] (default: the arm's)")
+    parser.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.configs is not None:
+        if not args.configs.exists():
+            raise FileNotFoundError(f"--configs: no such file {args.configs}")
+        configs = np.load(args.configs, allow_pickle=False)
+        if configs.ndim != 2 or configs.shape[1] % 3 or configs.shape[1] == 0:
+            raise ValueError(f"--configs: expected an (M, 3K) array, got shape {configs.shape}")
+        K = configs.shape[1] // 3
+    else:
+        if args.n < 1:
+            raise ValueError(f"--n must be >= 1, got {args.n}")
+        K = args.segments
+    step = {} if args.timestep is None else {"timestep_s": args.timestep}
+    params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
+    if args.configs is not None:
+        q = configs * params.rest_length_m
+        source = str(args.configs)
+    else:
+        ctrl = ShapeController(Simulation(params=params)) if params.gravity else None
+        q = random_configurations(params, args.n, np.random.default_rng(args.seed), controller=ctrl)
+        source = f"{args.n} random (seed {args.seed})"
+    print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m} m, gravity {args.gravity}, "
+          f"{source}, MuJoCo {mujoco.__version__}")
+    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6}")
+    start = time.perf_counter()
+
+    def show(row: dict[str, Any]) -> None:
+        print(f"{row['index']:>4} {row['open_loop_tip_error_pct']:>10.3f} "
+              f"{row['closed_loop_tip_error_pct']:>12.4f} "
+              f"{row['backbone_deviation_pct']:>10.3f} {'yes' if row['closed_loop_converged'] else 'NO':>5} "
+              f"{row['closed_loop_time_s']:>6.2f}", flush=True)
+
+    report = evaluate(q, params=params, progress=show)
+    report["seed"] = None if args.configs is not None else args.seed
+    report["wall_time_s"] = time.perf_counter() - start
+    o, c, b = (report[k] for k in ("open_loop_tip_error_pct", "closed_loop_tip_error_pct",
+                                   "backbone_deviation_pct"))
+    print(f"summary over {report['configs']} configs (% of K L0 = {params.arm_length_m:g} m): "
+          f"open-loop tip mean {o['mean']:.3f} max {o['max']:.3f} | closed-loop tip mean {c['mean']:.4f} "
+          f"max {c['max']:.4f} | backbone mean {b['mean']:.3f} max {b['max']:.3f} | "
+          f"converged {report['closed_loop_converged']}/{report['configs']} | {report['wall_time_s']:.1f} s")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0

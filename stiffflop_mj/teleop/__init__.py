@@ -1,0 +1,1 @@
+"""Live teleoperation of the tip with nullspace body control (paper §2.2)."""

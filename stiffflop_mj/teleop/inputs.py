@@ -1,0 +1,287 @@
+"""Input sources of ``stiffflop teleop``: what the surgeon asks of the tip, polled once per control step.
+
+A source implements the small ``TipInput`` protocol: ``start(tip_m)`` once with the arm's tip position
+at the start of the session, then ``poll(t_s) -> TipCommand`` every control step. A command carries an
+absolute tip target (``position_m``) or a tip velocity (``velocity_m_per_s``), or neither (hold), plus
+discrete actions: ``mark`` (the current tip position becomes a via-point for the body), ``unmark``
+(drop the last via-point) and ``quit``.
+
+Sources:
+
+* ``ScriptedInput`` — a time-stamped tip path (linear interpolation) with mark times; tests use it.
+* ``ReplayInput`` — a recorded session CSV (``stiffflop teleop --record``) played back, marks included.
+* ``KeyboardInput`` — key presses: each press of a motion key moves the tip target by ``step_m``. Its
+  ``key_callback`` plugs into ``mujoco.viewer.launch_passive(..., key_callback=...)`` (GLFW key codes,
+  see ``KEYMAP``); ``press(action)`` is the same entry point for any other front end, e.g. the buttons of
+  the MuJoCo Studio panel (``studio_panel``). Studio's web mode (``mujoco.studio.launch_web``) needs no
+  display: it serves the viewer at http://localhost:PORT/ and streams the scene and the panel to the
+  browser (the panel is built only while a browser is connected).
+
+Lengths in meters, in the task frame (see ``stiffflop_mj.teleop.session``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.transfer.demonstration import Demonstration, read_demo_csv
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "ACTIONS",
+    "KEYMAP",
+    "KeyboardInput",
+    "ReplayInput",
+    "ScriptedInput",
+    "TipCommand",
+    "TipInput",
+    "studio_panel",
+]
+
+MARKS_KEY = "teleop_marks_t"  # metadata key of a recorded session: the times [s] of the marks (JSON list)
+
+
+@dataclass(frozen=True)
+class TipCommand:
+    """One poll's worth of input: at most one of position_m (3,) [m] / velocity_m_per_s (3,) [m/s]."""
+
+    position_m: Array | None = None
+    velocity_m_per_s: Array | None = None
+    mark: bool = False
+    unmark: bool = False
+    quit: bool = False
+
+    def __post_init__(self) -> None:
+        if self.position_m is not None and self.velocity_m_per_s is not None:
+            raise ValueError("TipCommand: give position_m or velocity_m_per_s, not both")
+        for name in ("position_m", "velocity_m_per_s"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = np.array(v, dtype=float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"TipCommand.{name}: expected 3 finite numbers, got {v!r}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+
+@runtime_checkable
+class TipInput(Protocol):
+    """A source of tip commands."""
+
+    def start(self, tip_m: Array) -> None:
+        """Called once before the first poll with the tip position (3,) [m] at the start."""
+
+    def poll(self, t_s: float) -> TipCommand:
+        """The command for session time t_s [s] (non-decreasing from call to call)."""
+        ...
+
+
+# --------------------------------------------------------------------------------------------------
+# Scripted and replayed paths
+# --------------------------------------------------------------------------------------------------
+class ScriptedInput:
+    """A tip path: positions (N, 3) [m] at times (N,) [s] (strictly increasing), linearly interpolated
+    and held after the end; ``mark_times_s``: a mark fires at the first poll at or after each time.
+    ``relative=True`` adds the start tip position to every path point (a path given as offsets).
+    ``quit_at_end``: a quit command once the path is over (ends the session)."""
+
+    def __init__(
+        self,
+        times_s: ArrayLike,
+        positions_m: ArrayLike,
+        *,
+        mark_times_s: ArrayLike = (),
+        relative: bool = False,
+        quit_at_end: bool = False,
+    ) -> None:
+        t = np.asarray(times_s, dtype=float)
+        p = np.asarray(positions_m, dtype=float)
+        if t.ndim != 1 or t.size < 2:
+            raise ValueError(f"times_s: expected (N >= 2,) times, got shape {t.shape}")
+        if p.shape != (t.size, 3):
+            raise ValueError(f"positions_m: expected shape ({t.size}, 3), got {p.shape}")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError("times_s / positions_m: must be finite")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("times_s: must be strictly increasing")
+        marks = np.sort(np.asarray(mark_times_s, dtype=float).reshape(-1))
+        if not np.all(np.isfinite(marks)):
+            raise ValueError("mark_times_s: must be finite")
+        self.times_s = t
+        self.path_m = p
+        self.mark_times_s = marks
+        self.relative = relative
+        self.quit_at_end = quit_at_end
+        self._offset = np.zeros(3)
+        self._next_mark = 0
+
+    @property
+    def duration_s(self) -> float:
+        """Time of the last path sample [s]."""
+        return float(self.times_s[-1])
+
+    def start(self, tip_m: Array) -> None:
+        self._offset = np.asarray(tip_m, dtype=float).copy() if self.relative else np.zeros(3)
+        self._next_mark = 0
+
+    def position(self, t_s: float) -> Array:
+        """Commanded tip position at t_s (3,) [m] (after ``start``)."""
+        return self._offset + np.array([np.interp(t_s, self.times_s, self.path_m[:, k]) for k in range(3)])
+
+    def poll(self, t_s: float) -> TipCommand:
+        mark = False
+        while self._next_mark < self.mark_times_s.size and t_s >= self.mark_times_s[self._next_mark] - 1e-12:
+            mark = True
+            self._next_mark += 1
+        return TipCommand(position_m=self.position(t_s), mark=mark, quit=self.quit_at_end and t_s > self.duration_s)
+
+
+class ReplayInput(ScriptedInput):
+    """A recorded session (a ``Demonstration``, e.g. from ``read_demo_csv``) played back as a script: its
+    tip positions at its times (shifted to start at 0), and its marks (metadata ``teleop_marks_t``)."""
+
+    def __init__(self, demo: Demonstration, *, quit_at_end: bool = True) -> None:
+        if not isinstance(demo, Demonstration):
+            raise ValueError(f"demo: expected a Demonstration, got {type(demo).__name__}")
+        marks: list[float] = []
+        raw = demo.metadata.get(MARKS_KEY)
+        if raw:
+            try:
+                # null entries are via-points preset before the session (not marked live): not replayed
+                marks = [float(x) for x in json.loads(raw) if x is not None]
+            except (ValueError, TypeError) as err:
+                raise ValueError(f"metadata {MARKS_KEY}: expected a JSON list of times, got {raw!r}") from err
+        t0 = float(demo.t[0])
+        super().__init__(demo.t - t0, demo.positions, mark_times_s=np.asarray(marks) - t0, quit_at_end=quit_at_end)
+        self.demo = demo
+
+    @classmethod
+    def from_csv(cls, path: str | Path, **options: Any) -> ReplayInput:
+        """Read a session (or any demonstration) CSV and replay it."""
+        return cls(read_demo_csv(path), **options)
+
+
+# --------------------------------------------------------------------------------------------------
+# Keyboard (MuJoCo passive viewer) and buttons (MuJoCo Studio)
+# --------------------------------------------------------------------------------------------------
+ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "mark", "unmark", "home", "quit")
+_DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
+
+# GLFW key codes -> actions. Chosen among the keys the MuJoCo viewer leaves alone (its letters toggle
+# rendering flags): arrows, Page Up/Down, Insert/Delete, Home/End and the keypad.
+KEYMAP: dict[int, str] = {
+    262: "+x",  # Right
+    263: "-x",  # Left
+    265: "+y",  # Up
+    264: "-y",  # Down
+    266: "+z",  # Page Up
+    267: "-z",  # Page Down
+    326: "+x",  # KP 6
+    324: "-x",  # KP 4
+    328: "+y",  # KP 8
+    322: "-y",  # KP 2
+    329: "+z",  # KP 9
+    323: "-z",  # KP 3
+    260: "mark",  # Insert
+    335: "mark",  # KP Enter
+    320: "mark",  # KP 0
+    261: "unmark",  # Delete
+    330: "unmark",  # KP decimal
+    268: "home",  # Home
+    269: "quit",  # End
+}
+
+KEY_HELP = (
+    "tip: arrows = x/y, Page Up/Down = z (keypad 4/6, 8/2, 9/3 too); Insert or keypad Enter/0 = mark "
+    "via-point; Delete = remove last via-point; Home = back to the start; End = quit"
+)
+
+
+class KeyboardInput:
+    """Discrete key presses -> an absolute tip target: each motion press moves it by ``step_m`` [m].
+
+    Thread-safe: ``key_callback`` / ``press`` may be called from a viewer thread while the control loop
+    polls. The target is ``start``-ed at the arm's tip; the controller's speed limit smooths the steps.
+    """
+
+    def __init__(self, *, step_m: float = 0.003, keymap: dict[int, str] | None = None) -> None:
+        if not (math.isfinite(step_m) and step_m > 0):
+            raise ValueError(f"step_m: must be > 0, got {step_m!r}")
+        self.step_m = float(step_m)
+        self.keymap = dict(KEYMAP if keymap is None else keymap)
+        bad = sorted(set(self.keymap.values()) - set(ACTIONS))
+        if bad:
+            raise ValueError(f"keymap: unknown action(s) {bad} (known: {', '.join(ACTIONS)})")
+        self._events: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._home = np.zeros(3)
+        self._target = np.zeros(3)
+
+    def start(self, tip_m: Array) -> None:
+        self._home = np.asarray(tip_m, dtype=float).copy()
+        self._target = self._home.copy()
+
+    def press(self, action: str) -> None:
+        """Queue an action (one of ACTIONS)."""
+        if action not in ACTIONS:
+            raise ValueError(f"action: expected one of {', '.join(ACTIONS)}, got {action!r}")
+        self._events.put(action)
+
+    def key_callback(self, keycode: int) -> None:
+        """For ``mujoco.viewer.launch_passive(key_callback=...)``: GLFW key code -> action (others ignored)."""
+        action = self.keymap.get(int(keycode))
+        if action is not None:
+            self._events.put(action)
+
+    def poll(self, t_s: float) -> TipCommand:
+        mark = unmark = quit_ = False
+        while True:
+            try:
+                action = self._events.get_nowait()
+            except queue.Empty:
+                break
+            if action in _DIRECTIONS:
+                self._target = self._target + self.step_m * np.asarray(_DIRECTIONS[action], dtype=float)
+            elif action == "home":
+                self._target = self._home.copy()
+            elif action == "mark":
+                mark = True
+            elif action == "unmark":
+                unmark = True
+            elif action == "quit":
+                quit_ = True
+        return TipCommand(position_m=self._target.copy(), mark=mark, unmark=unmark, quit=quit_)
+
+
+def studio_panel(source: KeyboardInput, *, status: Any = None) -> Any:
+    """A MuJoCo Studio viewer plugin (``mujoco.studio.plugin.ViewerPlugin``) with one button per action
+    of ``source`` and the arrow keys bound as in ``KEYMAP``; ``status()`` (optional) returns a line of
+    text shown in the panel. Pass it in ``plugins=[...]`` to ``mujoco.studio.launch_web.launch``."""
+    from mujoco.studio import messages, plugin
+    from mujoco.studio.dear_imgui import dear_imgui as imgui
+
+    def on_build_gui(self: Any, event: Any) -> None:
+        if imgui.Begin("STIFF-FLOP teleop"):
+            for row in (("-x", "+x"), ("-y", "+y"), ("-z", "+z"), ("mark", "unmark"), ("home", "quit")):
+                for k, action in enumerate(row):
+                    if k:
+                        imgui.SameLine()
+                    if imgui.Button(f"{action:^8}"):
+                        source.press(action)
+            if status is not None:
+                imgui.TextUnformatted(str(status()))
+        imgui.End()
+
+    # the real annotation (this module's postponed annotations would hide the class from Studio)
+    on_build_gui.__annotations__ = {"event": messages.BuildGuiEvent, "return": None}
+    TeleopPanel = type("TeleopPanel", (plugin.ViewerPlugin,), {"on_build_gui": messages.handler(on_build_gui)})
+    return TeleopPanel()

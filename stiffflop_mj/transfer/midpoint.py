@@ -1,0 +1,153 @@
+"""Collaborative control (paper §2.2 and §5.2): the surgeon drives the tip, the arm learns its body motion.
+
+The tip follows a scripted teleoperated cutting motion (the task's ``cut`` polyline: approach, a short
+back-and-forth cut, withdraw). The mid-point P(K/2) is moved in the nullspace of the tip task, the
+paper's q0(t) = integral of (I - J^+ J) J^+(s) dP/dt; what is learned and refined is that mid-point motion.
+
+* The policy Omega over [t, P_mid] (P in units of L0) is initialized from the same demonstration as the
+  tip experiment, mapped onto the mid-point: the demonstration is rescaled to the soft arm (ratio of arm
+  lengths), then by the ratio of the mid-point's and the demonstration's distance from the base at the
+  start (the arm holding the first cut command with its nullspace at rest).
+* The mask is learned from the demonstration's candidates at that scale (mid-point via-point distances
+  and sphere avoidance; no irrelevant candidate, as in the paper).
+* A trial's mid-point path is read out by GMR, turned into q(t) by the batched nullspace solve (tip first,
+  mid-point second), executed by the backend and scored on the measured body.
+
+The base is inserted through the trocar and held during the cut, so the port is the arm's base point;
+the trocar error reported is the distance of the measured backbone from that port.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.ik import PointTask, ShapeLimits, TipTask, solve_position, solve_within_limits, track
+from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.demonstration import Demonstration
+from stiffflop_mj.transfer.objectives import candidate_names
+from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
+from stiffflop_mj.transfer.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = ["CollaborativeBackend", "cut_path", "prepare_midpoint"]
+
+
+def cut_path(task: Task) -> Array:
+    """The surgeon's tip command at the task's sample times: (T, 3) [m].
+
+    The ``cut`` polyline is followed at a speed profile that is uniform in arc length per leg with
+    smooth (minimum-jerk) starts and stops at every corner, legs timed in proportion to their lengths.
+    """
+    if task.cut_m is None:
+        raise ValueError("task: the mid-point experiment needs a 'cut' polyline (the surgeon's tip path)")
+    pts = np.asarray(task.cut_m, dtype=float)
+    legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    if np.any(legs <= 0):
+        raise ValueError("cut: consecutive points must differ")
+    bounds = np.concatenate([[0.0], np.cumsum(legs)]) / legs.sum()
+    u = task.times_s / task.duration_s
+    out = np.empty((len(u), 3))
+    for n, x in enumerate(u):
+        i = min(int(np.searchsorted(bounds, x, side="right")) - 1, len(legs) - 1)
+        w = (x - bounds[i]) / (bounds[i + 1] - bounds[i])
+        w = w * w * w * (10 - 15 * w + 6 * w * w)  # minimum-jerk ease within the leg
+        out[n] = pts[i] + w * (pts[i + 1] - pts[i])
+    return out
+
+
+@dataclass
+class CollaborativeBackend:
+    """Executes a mid-point path (T, 3) [m] over ``duration_s``: nullspace IK with the tip on the cut path,
+    then the inner backend. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve starts
+    from."""
+
+    inner: Backend
+    tip_m: Array
+    q_ref: Array
+    s: float
+    duration_s: float
+    iters: int = 6
+    rounds: int = 2
+    name: str = field(init=False)
+    arm: ContinuumArm = field(init=False)
+    smoothing_s: float = field(init=False)
+    last_q: Array | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.name = self.inner.name
+        self.arm = self.inner.arm
+        self.smoothing_s = self.inner.smoothing_s
+
+    def plan(self, mid_m: ArrayLike) -> Array:
+        """q(t) (T, 3K) putting the tip on its path and the mid-point on ``mid_m`` in its nullspace, within
+        what the backend can hold (its ``limits``; for the physics arm the chambers' pressure range under
+        the loads of the planned motion, smoothed over the backend's ``smoothing_s``: see
+        ``ik.solve_within_limits``)."""
+        sigma = self.smoothing_s / (self.duration_s / (self.q_ref.shape[0] - 1))
+        return solve_within_limits(self.arm, self.q_ref, self.tip_m, self.inner.limits, points=[(self.s, mid_m)],
+                                   iters=self.iters, smoothing_samples=sigma, rounds=self.rounds)  # fmt: skip
+
+    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
+        return self.inner.limits(q_traj)
+
+    def project(self, mid_m: ArrayLike) -> Array:
+        """The q(t) (T, 3K) [m] the arm is commanded for a mid-point path: the plan, as the inner backend
+        executes it."""
+        return self.inner.project(self.plan(mid_m))
+
+    def execute(self, mid_m: ArrayLike) -> Array:
+        q = self.plan(mid_m)
+        self.last_q = q
+        return self.inner.execute(q)
+
+
+def prepare_midpoint(
+    arm: ContinuumArm, task: Task, demo: Demonstration, config: RefinementConfig, *, seed: int = 0
+) -> tuple[Prepared, Array, Array]:
+    """Mask, initial mid-point policy and the tip command from one demonstration.
+
+    Returns (prepared, tip path (T, 3), q_ref (T, 3K)); ``prepared.q_retarget`` is q_ref and
+    ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0].
+    """
+    if config.point_s is None:
+        raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
+    if config.policy_space != "q":
+        raise ValueError("policy_space: the mid-point experiment's policy is the mid-point's path; only 'q' applies")
+    if config.floor_shape == "motion":
+        raise ValueError("floor_shape: 'motion' shapes a policy over the arm's shapes (tip and generalize); the "
+                         "mid-point experiment's policy is the mid-point's path: use 'policy' or 'isotropic'")
+    times = task.times_s
+    tip = cut_path(task)
+    try:
+        q0 = solve_position(arm, tip[0], tol_m=1e-6 * arm.length_m)
+    except Exception:  # noqa: BLE001 - least squares from rest if the first command is out of reach
+        q0 = arm.rest_q()
+    # the demonstration mapped onto the controlled point by the ratio of distances from the base at t = 0
+    path = demo_path(arm, task, demo)
+    ratio = np.linalg.norm(arm.point(q0, config.point_s)) / max(float(np.linalg.norm(path[0])), 1e-9)
+    mid_demo = path * ratio
+    t_norm = times / task.duration_s
+    rng = np.random.default_rng(seed)
+    rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
+    # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
+    ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
+    policy0 = fit_policy(t_norm, mid_demo / arm.rest_length_m, config, rng)
+    prepared = Prepared(
+        arm=arm,
+        task=task,
+        names=candidate_names(task),
+        times_s=times,
+        demo_path_m=mid_demo,
+        demo_rewards=rewards,
+        mask_gmm=mask_gmm,
+        mask=mask,
+        q_retarget=ref.q,
+        retarget_error_m=ref.errors[:, 0],
+        policy0=policy0,
+    )
+    return prepared, tip, ref.q

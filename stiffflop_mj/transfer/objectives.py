@@ -1,0 +1,113 @@
+"""Candidate objective functions of the skill (paper §5.1, Eq. 7) and the masked return (Eq. 3).
+
+Arrays in, arrays out. Candidates are ordered ``[relevant via-points..., irrelevant via-points..., sphere]``;
+:func:`candidate_names` gives their labels. Which of them matters when is *not* known here: that is the
+mask learned from the demonstration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from stiffflop_mj.transfer.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "Evaluation",
+    "candidate_names",
+    "candidate_rewards",
+    "evaluate_motion",
+    "masked_return",
+    "sphere_avoidance",
+    "via_point_rewards",
+]
+
+
+def via_point_rewards(points: ArrayLike, via_points: ArrayLike, alpha_per_m: float) -> Array:
+    """r_{j,n} = exp(-alpha ||y_n - y_j||) (Eq. 7). points (T, 3), via_points (J, 3) [m] -> (T, J)."""
+    p = np.asarray(points, dtype=float)
+    v = np.asarray(via_points, dtype=float).reshape(-1, 3)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points: expected shape (T, 3), got {p.shape}")
+    d = np.linalg.norm(p[:, None, :] - v[None, :, :], axis=-1)
+    return np.exp(-alpha_per_m * d)
+
+
+def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float) -> Array:
+    """Binary avoidance reward: 0 at a time step when *any* body point is inside the sphere, else 1.
+
+    body (T, P, 3) [m] (P points along the backbone, or P = 1 for a tool point) -> (T,).
+    """
+    b = np.asarray(body, dtype=float)
+    if b.ndim != 3 or b.shape[-1] != 3:
+        raise ValueError(f"body: expected shape (T, P, 3), got {b.shape}")
+    inside = np.linalg.norm(b - np.asarray(center_m, dtype=float), axis=-1) < radius_m
+    return 1.0 - np.any(inside, axis=-1).astype(float)
+
+
+def candidate_names(task: Task) -> list[str]:
+    """Labels of the candidates in the order used everywhere: via1.., irrelevant1.., sphere."""
+    names = [f"via{j + 1}" for j in range(len(task.via_points_m))]
+    names += [f"irrelevant{j + 1}" for j in range(len(task.irrelevant_m))]
+    return names + ["sphere"]
+
+
+def candidate_rewards(task: Task, point_path: ArrayLike, body: ArrayLike) -> Array:
+    """All candidate rewards over a motion: point_path (T, 3) (the controlled point: tip or mid-point),
+    body (T, P, 3) -> (T, n_candidates)."""
+    r_via = via_point_rewards(point_path, task.candidates_m, task.alpha_per_m)
+    r_sphere = sphere_avoidance(body, task.sphere_center_m, task.sphere_radius_m)
+    return np.concatenate([r_via, r_sphere[:, None]], axis=1)
+
+
+def masked_return(mask: ArrayLike, rewards: ArrayLike) -> float:
+    """R = sum_n sum_j mask_{n,j} r_{n,j} (Eq. 3). mask and rewards (T, J)."""
+    m = np.asarray(mask, dtype=float)
+    r = np.asarray(rewards, dtype=float)
+    if m.shape != r.shape:
+        raise ValueError(f"mask {m.shape} and rewards {r.shape} must have the same shape")
+    return float(np.sum(m * r))
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """A motion scored against a task: rewards (T, J), the return, and the task figures.
+
+    via_point_distance_m (nv,) and irrelevant_distance_m (ni,): closest approach of the controlled point;
+    violation_steps: time steps with a body point inside the sphere.
+    """
+
+    point_path: Array
+    rewards: Array
+    ret: float
+    via_point_distance_m: Array
+    irrelevant_distance_m: Array
+    violation_steps: int
+
+    def succeeded(self, arm_length_m: float, *, tolerance: float = 0.02) -> bool:
+        """Within ``tolerance`` x arm length of every relevant via-point, with no violation step."""
+        return bool(np.all(self.via_point_distance_m <= tolerance * arm_length_m) and self.violation_steps == 0)
+
+
+def _closest(path: Array, points: Array) -> Array:
+    if len(points) == 0:
+        return np.zeros(0)
+    return np.linalg.norm(path[:, None, :] - points[None, :, :], axis=-1).min(axis=0)
+
+
+def evaluate_motion(task: Task, mask: ArrayLike, point_path: ArrayLike, body: ArrayLike) -> Evaluation:
+    """Score a motion: point_path (T, 3), body (T, P, 3), mask (T, J) -> Evaluation."""
+    path = np.asarray(point_path, dtype=float)
+    rewards = candidate_rewards(task, path, body)
+    return Evaluation(
+        point_path=path,
+        rewards=rewards,
+        ret=masked_return(mask, rewards),
+        via_point_distance_m=_closest(path, task.via_points_m),
+        irrelevant_distance_m=_closest(path, task.irrelevant_m),
+        violation_steps=int(np.sum(rewards[:, -1] == 0.0)),
+    )

@@ -1,0 +1,559 @@
+"""Skill transfer (paper §3 and §5): from a demonstration to a refined policy on the soft arm.
+
+1. ``prepare``: candidate objectives on the (rescaled) demonstration -> GMM Omega^r on [t, r] (BIC) ->
+   mask mu^r(t) by GMR; retarget the demonstration (rescale by the ratio of arm lengths, least-squares
+   IK with a fixed tip axis) -> q(t) -> GMM Omega^q on [t, q] (BIC) = the initial policy.
+2. ``run_refinement``: reward-weighted EM over Theta = {mu_i^q, a_i,1}; each trial's q(t) is read out by
+   GMR, executed by a backend and scored by R = sum_n sum_j mu^r_jn r_jn. One run is a pure function of
+   (prepared, task, config, seed); its state can be checkpointed and resumed to the same result.
+
+Scales: the GMMs live on normalized coordinates — time as t / duration in [0, 1] and internal variables
+in units of the rest length L0 (the paper's "robot links of unit length") — so one exploration scale fits
+every dimension. Files are read and written elsewhere (the experiment layer).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.kinematics.ik import TipTask, solve_position, solve_within_limits, track
+from stiffflop_mj.learning.gmm import GMM, select_n_components
+from stiffflop_mj.learning.policy import GMMPolicy
+from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
+from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.demonstration import Demonstration
+from stiffflop_mj.transfer.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
+from stiffflop_mj.transfer.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "CREDITS",
+    "FLOOR_RULES",
+    "FLOOR_SHAPES",
+    "POLICY_SPACES",
+    "PolicyCoordinates",
+    "Prepared",
+    "RefinementConfig",
+    "RunResult",
+    "motion_floor",
+    "phase_credits",
+    "point_jacobian",
+    "prepare",
+    "retarget",
+    "run_refinement",
+]
+
+
+CREDITS = ("phase", "episode")
+POLICY_SPACES = ("q", "pressure")
+FLOOR_SHAPES = ("policy", "isotropic", "motion")
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyCoordinates:
+    """The policy's output coordinates y (T, 3K) and the arm's internal variables q (T, 3K) [m].
+
+    "q" (the paper's): y = q / L0, the segment tips Q_i in units of the rest length. "pressure": y = c u,
+    with u the chamber pressures / p_max that hold q against the springs (``control.pressures_from_q``;
+    the chambers' range is then a box in y, shifted by the motion's loads) and c the RMS norm of the
+    columns of d(q / L0)/du along the retargeted motion, so a unit step in y moves a segment tip by about
+    L0 in both spaces and the same exploration settings apply.
+    """
+
+    space: str
+    rest_length_m: float
+    scale: float = 1.0
+    params: Any = None  # arm_model.ArmParams of the arm, for "pressure"
+
+    def to_q(self, y: Array) -> Array:
+        """y (..., 3K) -> q (..., 3K) [m]. Pressures beyond the arm's kinematic limits map onto them
+        (``control.q_from_pressures(within_limits=True)``), so that no request wraps around."""
+        if self.space == "q":
+            return np.asarray(y, dtype=float) * self.rest_length_m
+        from stiffflop_mj.physics.control import q_from_pressures
+
+        return q_from_pressures(self.params, np.asarray(y, dtype=float) / self.scale, within_limits=True)
+
+    def from_q(self, q: Array) -> Array:
+        """q (..., 3K) [m] -> y (..., 3K)."""
+        if self.space == "q":
+            return np.asarray(q, dtype=float) / self.rest_length_m
+        from stiffflop_mj.physics.control import pressures_from_q
+
+        return pressures_from_q(self.params, q) * self.scale
+
+    def label(self, d: int) -> str:
+        """Axis label of output coordinate d, plotted times ``plot_scale``."""
+        if self.space == "q":
+            return f"Q{d // 3 + 1},{'xyz'[d % 3]} [L0]"
+        return f"p{d // 3 + 1},{d % 3 + 1} / p_max"
+
+    @property
+    def plot_scale(self) -> float:
+        """Factor from y to the plotted unit (L0, or p_max for the pressures)."""
+        return 1.0 if self.space == "q" else 1.0 / self.scale
+
+    @classmethod
+    def make(cls, space: str, arm: ContinuumArm, q: Array) -> PolicyCoordinates:
+        """The coordinates of ``space`` for an arm, scaled on the motion q (T, 3K) [m] ("pressure")."""
+        if space not in POLICY_SPACES:
+            raise ValueError(f"policy_space: one of {', '.join(map(repr, POLICY_SPACES))}, got {space!r}")
+        if space == "q":
+            return cls("q", arm.rest_length_m)
+        from stiffflop_mj.physics.arm_model import ArmParams
+        from stiffflop_mj.physics.control import pressures_from_q, q_from_pressures
+
+        params = ArmParams.for_arm(arm)
+        u, h = pressures_from_q(params, q), 1e-6
+        sq_norms = [
+            np.sum(((q_from_pressures(params, u + h * e) - q_from_pressures(params, u - h * e)) / (2 * h)) ** 2, -1)
+            for e in np.eye(u.shape[-1])
+        ]
+        return cls("pressure", arm.rest_length_m, float(np.sqrt(np.mean(sq_norms))) / arm.rest_length_m, params)
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """Settings of the learning pipeline (dimensionless exploration in normalized Theta units).
+
+    iterations: refinement trials after the initial policy; n_best: M of Eq. 3 (None: 3 with "phase"
+    credit, where each component is ranked on its own share of the return, and PbDlib's 5 with
+    "episode"); n_initial: trials drawn
+    from the initial distribution before the first update (PbDlib's protocol); init_std: initial
+    exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; exploration: "policy" shapes both per
+    coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean
+    1: means and first axes get noise in proportion to their spread in the demonstration; 0.47 vs 0.33
+    success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
+    (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "motion", "isotropic" or
+    "policy" (None: "motion" with the phase credit when the tip is the controlled point, else as
+    ``exploration``, so that ``credit="episode"`` stays the earlier sessions' Eq. 3 bit for bit). "motion"
+    (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
+    group: the parameters move the tip along four strong directions (0.75-1.71 m per unit, mostly bending
+    the base segment) and two weak ones (0.05-0.31; ``experiments/floor_metric.py``), and an isotropic
+    floor in Theta makes the search crawl along the weak ones. Pneumatic backend, pressure policy,
+    20 x 300: generalize success 0.90 / 0.60 / 0.95 (isotropic) -> 1.00 / 1.00 / 0.95, tip 0.80 ->
+    1.00; floor_ridge: the ridge of that metric, relative to its mean
+    eigenvalue (directions weaker than this are not equalized; 1.0 gave 1.00 / 0.95 / 0.90 and 0.95);
+    cov_around: "new" (paper) or "old";
+    mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
+    point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
+    intermediate trials are stored for the figures; explore_time: also search the time coordinates of
+    mu_i and a_i,1. Off by default: with the time coordinates fixed, every component keeps its phase, the
+    GMR weights h_i(t) stay fixed and q(t) is linear in Theta — smooth motions a pneumatic arm can track,
+    and a better-conditioned search (trials that move components across each other in time make q(t)
+    jump). credit: how the return credits the search parameters. "phase" (default) splits each trial's
+    return over the policy's components by when they act, R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn (the
+    R_i sum to R), and re-estimates each component's {mu_i, a_i,1} by Eq. 3 from the M best trials by
+    R_i (PoWER's per-step credit, at the granularity of the GMM's phases); "episode" is Eq. 3 on the
+    whole of Theta with R, as written in the paper. Kinematic tip task, 20 runs x 300 trials
+    (experiments/convergence.py): success 1.00 ("phase") against 0.50 ("episode").
+    floor: the exploration floor Sigma_0. "success" widens each credit group's Sigma_0 by the one-fifth
+    success rule while its trials keep entering its M best (``RewardWeightedEM(floor_rule="success")``),
+    so via-points moved far from the demonstration are reached in the same budget; "fixed" is Eq. 3's
+    constant Sigma_0. None resolves to "success" with the phase credit and to "fixed" with the episode
+    credit, where one 54-D group's floor widens too much (kinematic tip, 20 x 300: success 0.05 against
+    0.50), so ``credit="episode"`` alone is the paper's update exactly as written.
+    policy_space: the policy's output coordinates (``PolicyCoordinates``). "q" (default): the paper's
+    internal variables Q_i / L0. "pressure": the chambers' spring pressures, scaled to the same step
+    size, where the chambers' range is a box per sample (tip and generalize; not the mid-point policy).
+    floor_scale_min: the smallest scale of Sigma_0's std under the success floor, in (0, 1]. 1 (default):
+    Sigma_0 is the minimum exploration, as in Eq. 3. Below 1 a stalled phase's floor shrinks below Sigma_0:
+    a finer finish where the search is near a via-point, less exploration where it is stuck against the
+    sphere (docs/method_notes.md: 0.1 lifts generalize_1 at seed 0 from 0.77 to 0.93 on the physics arm
+    and lowers generalize_3 at seed 2 from 0.53 to 0.40).
+    """
+
+    iterations: int = 300
+    n_best: int | None = None
+    n_initial: int = 10
+    init_std: float = 0.05
+    min_std: float = 0.01
+    exploration: str = "policy"
+    floor_shape: str | None = None
+    floor_ridge: float = 0.1
+    cov_around: str = "new"
+    mask_components: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
+    policy_components: tuple[int, ...] = (1, 2, 3, 4, 5)
+    n_per_link: int = 10
+    point_s: float | None = None
+    snapshots: int = 8
+    explore_time: bool = False
+    credit: str = "phase"
+    floor: str | None = None
+    policy_space: str = "q"
+    floor_scale_min: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.n_best is None:
+            object.__setattr__(self, "n_best", 3 if self.credit == "phase" else 5)
+        if self.floor is None:
+            object.__setattr__(self, "floor", "success" if self.credit == "phase" else "fixed")
+        for name in ("iterations", "n_best", "n_initial", "n_per_link", "snapshots"):
+            v = getattr(self, name)
+            if not isinstance(v, int | np.integer) or v < (0 if name in ("iterations", "snapshots") else 1):
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        for name in ("init_std", "min_std"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be positive, got {v!r}")
+        if self.exploration not in ("policy", "isotropic"):
+            raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
+        if self.floor_shape is None:
+            motion = self.point_s is None and self.credit == "phase"
+            object.__setattr__(self, "floor_shape", "motion" if motion else self.exploration)
+        if self.floor_shape not in FLOOR_SHAPES:
+            raise ValueError(f"floor_shape: one of {', '.join(map(repr, FLOOR_SHAPES))} or None, "
+                             f"got {self.floor_shape!r}")  # fmt: skip
+        ridge = self.floor_ridge
+        if isinstance(ridge, bool) or not (isinstance(ridge, float | int) and np.isfinite(ridge) and ridge > 0):
+            raise ValueError(f"floor_ridge: must be a positive number, got {self.floor_ridge!r}")
+        if self.cov_around not in ("new", "old"):
+            raise ValueError(f"cov_around: 'new' or 'old', got {self.cov_around!r}")
+        if self.credit not in CREDITS:
+            raise ValueError(f"credit: one of {', '.join(map(repr, CREDITS))}, got {self.credit!r}")
+        if self.floor not in FLOOR_RULES:
+            raise ValueError(f"floor: one of {', '.join(map(repr, FLOOR_RULES))}, got {self.floor!r}")
+        smin = self.floor_scale_min
+        if isinstance(smin, bool) or not (isinstance(smin, float | int) and np.isfinite(smin) and 0 < smin <= 1):
+            raise ValueError(f"floor_scale_min: must be a number in (0, 1], got {self.floor_scale_min!r}")
+        if smin != 1 and self.floor != "success":
+            raise ValueError(f"floor_scale_min {smin!r}: only the success floor scales (floor is {self.floor!r})")
+        if self.policy_space not in POLICY_SPACES:
+            raise ValueError(f"policy_space: one of {', '.join(map(repr, POLICY_SPACES))}, "
+                             f"got {self.policy_space!r}")  # fmt: skip
+        if not self.mask_components or not self.policy_components:
+            raise ValueError("mask_components / policy_components: give at least one candidate")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["mask_components"] = list(self.mask_components)
+        d["policy_components"] = list(self.policy_components)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """Everything learned from the demonstration; identical for every run.
+
+    times_s (T,); demo_path_m (T, 3) the rescaled demonstration; demo_rewards (T, J) its candidates;
+    mask_gmm on [t/duration, r]; mask (T, J) = GMR mean of r given t (clipped at 0); q_retarget (T, 3K)
+    the IK of the demonstration; policy0 the initial GMM policy on [t/duration, q/L0].
+    """
+
+    arm: ContinuumArm
+    task: Task
+    names: list[str]
+    times_s: Array
+    demo_path_m: Array
+    demo_rewards: Array
+    mask_gmm: GMM
+    mask: Array
+    q_retarget: Array
+    retarget_error_m: Array
+    policy0: GMMPolicy
+    coordinates: PolicyCoordinates | None = None
+    floors: dict[tuple[Any, ...], Array] = field(default_factory=dict, repr=False)  # motion_floor's cache
+
+    @property
+    def t_norm(self) -> Array:
+        return self.times_s / self.task.duration_s
+
+    @property
+    def coords(self) -> PolicyCoordinates:
+        """The policy's output coordinates (None: the paper's q / L0)."""
+        return self.coordinates or PolicyCoordinates("q", self.arm.rest_length_m)
+
+
+def _point_path(arm: ContinuumArm, body: Array, point_s: float | None, n_per_link: int) -> Array:
+    """The controlled point's path from the sampled body (T, P, 3): tip, or the sample at s."""
+    if point_s is None:
+        return body[:, -1, :]
+    idx = int(round(point_s * n_per_link))
+    if abs(idx - point_s * n_per_link) > 1e-9:
+        raise ValueError(f"point_s: {point_s} is not on the body sampling grid (1/{n_per_link} per link)")
+    return body[:, idx, :]
+
+
+def retarget(arm: ContinuumArm, path_m: Array, *, direction: Array | None = None) -> tuple[Array, Array]:
+    """Least-squares IK of a tip path (T, 3) with a fixed tip axis (default the base e3).
+
+    Returns q (T, 3K) and the tip position error (T,) [m]; unreachable parts are matched in the
+    least-squares sense (damped, within the arm's limits).
+    """
+    axis = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, dtype=float)
+    try:
+        q0 = solve_position(arm, path_m[0], direction=axis, tol_m=1e-6 * arm.length_m)
+    except Exception:  # noqa: BLE001 - an unreachable start is matched in the least-squares sense below
+        q0 = arm.rest_q()
+    res = track(arm, q0, [TipTask(path_m, directions=axis)], iters_per_step=4)
+    err = np.linalg.norm(arm.forward(res.q)[0] - path_m, axis=-1)
+    return res.q, err
+
+
+def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:
+    """The demonstration rescaled to the arm (ratio of arm lengths) at the task's sample times: (T, 3) [m].
+
+    The demonstration's own time span is mapped onto the task's duration."""
+    t_demo = demo.t[0] + (task.times_s / task.duration_s) * demo.duration_s
+    return Demonstration(demo.t, demo.rescaled(arm.length_m)).resampled(t_demo)
+
+
+def learn_mask(
+    task: Task, path_m: Array, config: RefinementConfig, rng: np.random.Generator
+) -> tuple[Array, GMM, Array]:
+    """Candidate rewards of a demonstrated path (T, 3) (the path is also the body: a demonstrator's tool
+    point), the GMM Omega^r on [t / duration, r] with K^r by BIC, and the mask: the GMR mean of r given t,
+    clipped at 0 so that returns stay non-negative. Returns (rewards (T, J), gmm, mask (T, J))."""
+    rewards = candidate_rewards(task, path_m, path_m[:, None, :])
+    t_norm = task.times_s / task.duration_s
+    candidates = [k for k in config.mask_components if k <= len(t_norm)]
+    gmm = select_n_components(np.column_stack([t_norm, rewards]), candidates, rng=rng)
+    mask, _ = gmm.condition([0], t_norm[:, None], cov=None)
+    return rewards, gmm, np.clip(mask, 0.0, None)
+
+
+def fit_policy(t_norm: Array, outputs: Array, config: RefinementConfig, rng: np.random.Generator) -> GMMPolicy:
+    """The initial policy: a GMM on [t / duration, outputs (T, D)] with K^q by BIC (paper §3)."""
+    candidates = [k for k in config.policy_components if k <= len(t_norm)]
+    gmm = select_n_components(np.column_stack([t_norm, outputs]), candidates, rng=rng)
+    return GMMPolicy.from_gmm(gmm, explore_context=config.explore_time)
+
+
+def prepare(
+    arm: ContinuumArm,
+    task: Task,
+    demo: Demonstration,
+    config: RefinementConfig,
+    *,
+    seed: int = 0,
+    backend: Backend | None = None,
+) -> Prepared:
+    """Learn the mask and the initial policy from one demonstration (deterministic given seed).
+
+    With a ``backend`` that cannot hold every shape within the kinematic limits (``backend.limits``: the
+    physics arm's chambers under the motion's loads), the retargeted q(t) is re-solved for the tip path
+    within them (``ik.solve_within_limits``, smoothed over ``backend.smoothing_s``): the initial policy
+    then asks the arm for shapes it can hold, and its measured tip follows the demonstration wherever
+    the arm can hold the shapes that reach it (not, e.g., near the rest shape under gravity)."""
+    times = task.times_s
+    path = demo_path(arm, task, demo)
+    rng = np.random.default_rng(seed)
+    # 1. candidate objectives on the demonstration and the context-reward model
+    rewards, mask_gmm, mask = learn_mask(task, path, config, rng)
+    t_norm = times / task.duration_s
+    # 2. retarget and the initial policy
+    q, err = retarget(arm, path)
+    if backend is not None and backend.limits(None) is not None:
+        sigma = backend.smoothing_s / (task.duration_s / (len(times) - 1))
+        q = solve_within_limits(arm, q, path, backend.limits, smoothing_samples=sigma)
+        err = np.linalg.norm(arm.forward(q)[0] - path, axis=-1)
+    coords = PolicyCoordinates.make(config.policy_space, arm, q)
+    policy0 = fit_policy(t_norm, coords.from_q(q), config, rng)
+    prepared = Prepared(
+        arm=arm,
+        task=task,
+        names=candidate_names(task),
+        times_s=times,
+        demo_path_m=path,
+        demo_rewards=rewards,
+        mask_gmm=mask_gmm,
+        mask=mask,
+        q_retarget=q,
+        retarget_error_m=err,
+        policy0=policy0,
+        coordinates=coords,
+    )
+    if config.floor_shape == "motion":
+        motion_floor(prepared, config)  # computed once here, carried to every run (and worker) with prepared
+    return prepared
+
+
+def policy_trajectory(prepared: Prepared, policy: GMMPolicy) -> Array:
+    """q(t) (T, 3K) [m] read out of a policy by GMR at the task's sample times (the policy's outputs
+    mapped by ``prepared.coords``)."""
+    return prepared.coords.to_q(policy.predict(prepared.t_norm))
+
+
+def evaluate_policy(
+    prepared: Prepared, task: Task, policy: GMMPolicy, backend: Backend, config: RefinementConfig
+) -> tuple[Evaluation, Array, Array]:
+    """Execute a policy and score it: (evaluation, q (T, 3K), body (T, P, 3))."""
+    q = policy_trajectory(prepared, policy)
+    body = backend.execute(q)
+    path = _point_path(prepared.arm, body, config.point_s, config.n_per_link)
+    return evaluate_motion(task, prepared.mask, path, body), q, body
+
+
+@dataclass
+class RunState:
+    """Resumable state of one refinement run (arrays only; JSON/npz friendly)."""
+
+    optimizer: dict[str, Any]
+    returns: list[float] = field(default_factory=list)
+    snapshot_iters: list[int] = field(default_factory=list)
+    snapshot_rewards: list[Array] = field(default_factory=list)
+
+    @property
+    def iteration(self) -> int:
+        """Trials done so far, the initial policy included."""
+        return len(self.returns)
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """Outcome of one run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
+    policy (the search mean) with its evaluation, q (T, 3K) and body (T, P, 3), and the snapshots."""
+
+    seed: int
+    returns: Array
+    final_theta: Array
+    final: Evaluation
+    final_q: Array
+    final_body: Array
+    final_policy: GMMPolicy
+    snapshot_iters: Array
+    snapshot_rewards: Array
+
+
+def _snapshot_schedule(config: RefinementConfig) -> set[int]:
+    if config.snapshots == 0 or config.iterations == 0:
+        return set()
+    return {int(round(x)) for x in np.linspace(1, config.iterations, config.snapshots)}
+
+
+def _credit_groups(prepared: Prepared, config: RefinementConfig) -> Array | None:
+    """The RWEM credit group of each search parameter (P,) (None: one group, the episode credit)."""
+    return prepared.policy0.component_of_theta() if config.credit == "phase" else None
+
+
+def point_jacobian(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
+    """d(controlled point's path) / d theta at the initial policy (3T, P) [m per unit of theta]: the path
+    (T, 3) flattened, on the analytic model within the kinematic limits, by central differences."""
+    policy, arm = prepared.policy0, prepared.arm
+    theta0 = policy.to_theta()
+
+    def point(theta: Array) -> Array:
+        q = arm.clip_to_limits(policy_trajectory(prepared, policy.with_theta(theta)))  # as every backend does
+        body = arm.backbone(q, config.n_per_link)
+        return _point_path(arm, body, config.point_s, config.n_per_link).reshape(-1)
+
+    eye = np.eye(theta0.size)
+    return np.stack([(point(theta0 + step * e) - point(theta0 - step * e)) / (2 * step) for e in eye], axis=1)
+
+
+def motion_floor(prepared: Prepared, config: RefinementConfig, *, step: float = 1e-4) -> Array:
+    """Sigma_0's "motion" shape (P, P): per credit group, isotropic in the controlled point's motion.
+
+    J_g (3T, P_g): the group's columns of ``point_jacobian``, the derivative of the controlled point's path
+    on the analytic model (the controller's model, within the kinematic limits; no backend) at the
+    initial policy. Its Gauss-Newton metric M_g = J_g^T J_g, normalized to a
+    mean eigenvalue of 1, gives the block (M_g + floor_ridge I)^-1. A step drawn from it moves the point
+    about equally in every direction the point can move, down to directions floor_ridge times weaker
+    than average; directions that hardly move the point (other shapes of the body) keep about the
+    isotropic floor. The matrix is block-diagonal over the groups and normalized to a mean variance of 1,
+    like the other shapes. ``prepare`` computes it once; it is cached on ``prepared``.
+    """
+    key = (config.point_s, config.n_per_link, config.credit, float(config.floor_ridge), step)
+    if key in prepared.floors:
+        return prepared.floors[key].copy()
+    theta0 = prepared.policy0.to_theta()
+    if prepared.policy0.n_outputs != prepared.arm.dof:
+        raise ValueError(f"floor_shape 'motion': the policy must output the arm's {prepared.arm.dof} shape "
+                         f"coordinates, this one outputs {prepared.policy0.n_outputs}")  # fmt: skip
+    J = point_jacobian(prepared, config, step=step)
+    groups = _credit_groups(prepared, config)
+    labels = np.zeros(theta0.size, dtype=int) if groups is None else groups
+    shape = np.zeros((theta0.size, theta0.size))
+    for g in np.unique(labels):
+        ix = np.flatnonzero(labels == g)
+        metric = J[:, ix].T @ J[:, ix]
+        mean_eig = np.trace(metric) / ix.size
+        if not mean_eig > 0:  # the group does not move the point at all: isotropic
+            shape[np.ix_(ix, ix)] = np.eye(ix.size)
+            continue
+        shape[np.ix_(ix, ix)] = np.linalg.inv(metric / mean_eig + config.floor_ridge * np.eye(ix.size))
+    shape = 0.5 * (shape + shape.T)
+    prepared.floors[key] = shape / (np.trace(shape) / theta0.size)
+    return prepared.floors[key].copy()
+
+
+def new_run_state(prepared: Prepared, config: RefinementConfig, seed: int) -> RunState:
+    theta0 = prepared.policy0.to_theta()
+    v = prepared.policy0.theta_variances()
+    shapes = {"policy": np.diag(v / np.mean(v)), "isotropic": np.eye(theta0.size)}
+    floor = motion_floor(prepared, config) if config.floor_shape == "motion" else shapes[str(config.floor_shape)]
+    opt = RewardWeightedEM(
+        theta0,
+        config.init_std**2 * shapes[config.exploration],
+        n_best=int(config.n_best),  # type: ignore[arg-type]
+        min_cov=config.min_std**2 * floor,
+        n_initial=config.n_initial,
+        cov_around=config.cov_around,  # type: ignore[arg-type]
+        groups=_credit_groups(prepared, config),
+        floor_rule=config.floor,  # type: ignore[arg-type]
+        floor_scale_min=config.floor_scale_min,
+        rng=np.random.default_rng(seed),
+    )
+    return RunState(optimizer=opt.state_dict())
+
+
+def phase_credits(prepared: Prepared, policy: GMMPolicy, ev: Evaluation) -> Array:
+    """A trial's return split over the policy's components by when they act (K,):
+    R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn, with h_i(t) the GMR activations (they sum to 1, so the R_i sum
+    to the return)."""
+    per_step = np.sum(prepared.mask * ev.rewards, axis=1)
+    return np.asarray(policy.responsibilities(prepared.t_norm).T @ per_step)
+
+
+def run_refinement(
+    prepared: Prepared,
+    task: Task,
+    config: RefinementConfig,
+    seed: int,
+    backend: Backend,
+    *,
+    state: RunState | None = None,
+    on_iteration: Callable[[RunState], None] | None = None,
+) -> RunResult:
+    """One refinement run (paper Eq. 3): trial 0 is the initial policy, then ``config.iterations`` trials
+    sampled by reward-weighted EM. ``state`` resumes a checkpoint; ``on_iteration(state)`` is called
+    after every trial (the experiment layer checkpoints and reports progress there)."""
+    state = new_run_state(prepared, config, seed) if state is None else state
+    opt = RewardWeightedEM.from_state_dict(state.optimizer)
+    schedule = _snapshot_schedule(config)
+    base = prepared.policy0
+    while state.iteration <= config.iterations:
+        it = state.iteration
+        theta = base.to_theta() if it == 0 else opt.ask()
+        policy = base.with_theta(theta)
+        ev, _, _ = evaluate_policy(prepared, task, policy, backend, config)
+        opt.tell(theta, ev.ret, phase_credits(prepared, policy, ev) if opt.n_groups > 1 else None)
+        state.returns.append(ev.ret)
+        if it in schedule:
+            state.snapshot_iters.append(it)
+            state.snapshot_rewards.append(ev.rewards)
+        state.optimizer = opt.state_dict()
+        if on_iteration is not None:
+            on_iteration(state)
+    final_policy = base.with_theta(opt.mean)
+    final, q, body = evaluate_policy(prepared, task, final_policy, backend, config)
+    n_snap = len(state.snapshot_rewards)
+    snaps = np.stack(state.snapshot_rewards) if n_snap else np.zeros((0,) + prepared.mask.shape)
+    return RunResult(
+        seed=seed,
+        returns=np.asarray(state.returns),
+        final_theta=opt.mean,
+        final=final,
+        final_q=q,
+        final_body=body,
+        final_policy=final_policy,
+        snapshot_iters=np.asarray(state.snapshot_iters, dtype=int),
+        snapshot_rewards=snaps,
+    )

@@ -449,7 +449,7 @@ def test_floor_scale_min_is_validated_and_checkpointed() -> None:
         assert resumed.floor_scale_min == 0.1
         np.testing.assert_array_equal(resumed.floor_scales, es.floor_scales)
     old = es.state_dict()
-    del old["floor_scale_min"]  # a state written before the option: the floor never went below Sigma_0
+    del old["floor_scale_min"]  # an incomplete state is refused, naming what is missing
     with pytest.raises(ValueError, match="floor_scales"):
         RewardWeightedEM.from_state_dict(old)
 

@@ -6,12 +6,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-slow lint wheel clean
 
-$(STAMP): pyproject.toml
+# One pip install: the package (editable, so it reads models/ and experiments/tasks/ in place) and its test extra.
+$(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[test]"
+	$(BIN)/pip install --quiet --disable-pip-version-check -e ".[test]"
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -26,5 +26,9 @@ test-slow: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check stiffflop_mj tests experiments
 
+wheel: $(STAMP)
+	rm -rf build
+	$(BIN)/pip wheel --quiet --no-deps --no-build-isolation -w dist .
+
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out build dist

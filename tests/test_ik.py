@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import IKDidNotConverge, PointTask, TipTask, TrocarTask, solve_position, track
+from stiffflop_mj.kinematics.ik import IKDidNotConverge, rest_budget, solve_position, track
 from stiffflop_mj.kinematics.link import link_params, link_tip
+from stiffflop_mj.kinematics.tasks import PointTask, TipTask, TrocarTask
 
 
 def random_feasible(rng, arm, n, bend=0.8):
@@ -145,7 +146,7 @@ def test_solve_trajectory_batched_matches_priorities(hold_limits):
 def _box_limits(arm, upper_elongation_frac):
     """An oracle-checkable shape limit: the elongation of every link at most a fraction of L0, and the
     bend-x rotation at most 0.5 rad (rows of the identity on (Theta_x, Theta_y, dL / L0))."""
-    from stiffflop_mj.kinematics.ik import ShapeLimits
+    from stiffflop_mj.kinematics.tasks import ShapeLimits
 
     A = np.diag([1.0, 1.0, 1.0 / arm.rest_length_m])
     return ShapeLimits(A, -0.5, upper_elongation_frac)
@@ -188,7 +189,7 @@ def test_solve_trajectory_and_track_respect_shape_limits():
 
 
 def test_shape_limits_bad_input():
-    from stiffflop_mj.kinematics.ik import ShapeLimits
+    from stiffflop_mj.kinematics.tasks import ShapeLimits
 
     with pytest.raises(ValueError, match="matrix"):
         ShapeLimits(np.ones((2, 2)), 0.0, 1.0)
@@ -199,20 +200,18 @@ def test_shape_limits_bad_input():
 
 
 def test_step_budget_gives_the_limits_their_share_first():
-    from stiffflop_mj.kinematics.ik import _rest_budget
-
     rng = np.random.default_rng(4)
     a = rng.normal(size=(50, 9))
     a *= 0.5 / np.linalg.norm(a, axis=1, keepdims=True)  # the limits' part, within the budget
     b = rng.normal(size=(50, 9))
     b *= rng.uniform(0.05, 2.0, (50, 1)) / np.linalg.norm(b, axis=1, keepdims=True)
-    f = _rest_budget(a, b, 1.0)
+    f = rest_budget(a, b, 1.0)
     total = np.linalg.norm(a + f[:, None] * b, axis=-1)
     clipped = f < 1.0
     assert clipped.any() and (~clipped).any()
     np.testing.assert_allclose(total[clipped], 1.0, atol=1e-9)  # exactly the budget where cut
     assert np.all(total[~clipped] <= 1.0 + 1e-12) and np.all(f >= 0.0)
-    assert _rest_budget(np.zeros(3), np.zeros(3), 1.0) == 1.0
+    assert rest_budget(np.zeros(3), np.zeros(3), 1.0) == 1.0
 
 
 def test_solve_within_limits_removes_the_jumps_of_switching_limits():

@@ -5,11 +5,7 @@ from stiffflop_mj.kinematics.arm import (
 )
 from stiffflop_mj.kinematics.ik import (
     IKDidNotConverge,
-    PointTask,
-    ShapeLimits,
-    TipTask,
     TrackResult,
-    TrocarTask,
     solve_position,
     solve_trajectory,
     solve_within_limits,
@@ -23,6 +19,12 @@ from stiffflop_mj.kinematics.link import (
     link_rotation,
     link_shape,
     link_tip,
+)
+from stiffflop_mj.kinematics.tasks import (
+    PointTask,
+    ShapeLimits,
+    TipTask,
+    TrocarTask,
 )
 
 __all__ = [

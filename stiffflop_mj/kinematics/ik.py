@@ -1,28 +1,19 @@
-"""Inverse kinematics of the continuum arm: point IK, trajectory tracking (paper Eq. 6) and nullspace tasks.
+"""Inverse kinematics of the continuum arm: point IK, trajectory tracking (paper Eq. 6), batched solves.
 
 Trajectory tracking integrates ``dq = J^+ dW`` with closed-loop error feedback: at every sample the
 configuration is corrected towards the next task target with damped least squares, several times if
-asked. Secondary tasks are solved in the nullspace of the higher-priority ones (recursive nullspace
-projection), which for a mid-point task is exactly the paper's
-``q0(t) = integral (I - J^+ J) J^+(s) dP/dt``. After each update the link lengths and bends are clipped
-to the arm's limits, so every returned configuration is feasible.
-
-Tasks (highest priority first in the list you pass):
-
-* :class:`TipTask` — tip position, optionally with the tip axis along a direction (paper's W, 5-D).
-* :class:`PointTask` — a backbone point ``P(s)`` follows its own trajectory (mid-point control).
-* :class:`TrocarTask` — the backbone passes through a fixed port point (needs a base: ``with_base``).
-
-Besides the arm's length and bend limits, :class:`ShapeLimits` adds linear bounds on each link's shape
-coordinates (e.g. what the chambers of the pneumatic arm can hold: ``control.actuation_limits``); the
-solvers treat them as they treat the limits (held as top-priority rows while active).
+asked. Secondary tasks (:mod:`stiffflop_mj.kinematics.tasks`, highest priority first in the list you
+pass) are solved in the nullspace of the higher-priority ones (recursive nullspace projection), which for
+a mid-point task is exactly the paper's ``q0(t) = integral (I - J^+ J) J^+(s) dP/dt``. After each update
+the link lengths and bends are clipped to the arm's limits, so every returned configuration is feasible.
+:class:`~stiffflop_mj.kinematics.tasks.ShapeLimits` are treated as the limits are (held as top-priority
+rows while active).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,16 +21,13 @@ from scipy.ndimage import gaussian_filter1d
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.link import shape_unchecked, tip_from_arc
+from stiffflop_mj.kinematics.tasks import PointTask, ShapeLimits, Task, TipTask, finite_array, point_error
 
 Array = NDArray[np.float64]
 
 __all__ = [
     "IKDidNotConverge",
-    "PointTask",
-    "ShapeLimits",
-    "TipTask",
     "TrackResult",
-    "TrocarTask",
     "solve_position",
     "solve_trajectory",
     "solve_within_limits",
@@ -57,18 +45,6 @@ class IKDidNotConverge(RuntimeError):
         self.iters = iters
 
 
-def _finite(x: ArrayLike, name: str, shape_tail: tuple[int, ...]) -> Array:
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name}: expected a numeric array") from err
-    if a.shape[a.ndim - len(shape_tail) :] != shape_tail:
-        raise ValueError(f"{name}: expected trailing shape {shape_tail}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains NaN or inf")
-    return a
-
-
 def _dls(J: Array, damping: float, *, eps: float = 0.05, max_damping: float = 0.05) -> Array:
     """Singularity-robust pseudo-inverse: (m, n) -> (n, m).
 
@@ -80,19 +56,6 @@ def _dls(J: Array, damping: float, *, eps: float = 0.05, max_damping: float = 0.
     smin = sv[-1] if sv.size else 0.0
     lam2 = damping**2 + (max(0.0, 1.0 - (smin / eps) ** 2)) * max_damping**2
     return (Vt.T * (sv / (sv * sv + lam2))) @ U.T
-
-
-def _tip_error(
-    arm: ContinuumArm, q: Array, target: Array, s: float | None, direction: Array | None
-) -> tuple[Array, Array]:
-    """Stacked error (target - current) and Jacobian for a point (+ optional tip axis) task."""
-    if direction is None:
-        p = arm.point(q, arm.n_links if s is None else s)
-        return target - p, arm.jacobian(q, s)
-    W = arm.task(q, direction)
-    J = arm.task_jacobian(q, direction)
-    e = np.concatenate([target - W[:3], -W[3:]])
-    return e, J
 
 
 def _arc_coords(arm: ContinuumArm, q: Array) -> Array:
@@ -110,6 +73,48 @@ def _from_arc_coords(arm: ContinuumArm, x: Array) -> Array:
     arc = x[off:].reshape(arm.n_links, 3)
     Q = tip_from_arc(arc[:, 2], arc[:, 1], arc[:, 0])
     return np.concatenate([x[:off], Q.reshape(-1)])
+
+
+def _arc_jacobian(arm: ContinuumArm, x: Array, J: Array) -> Array:
+    """J (m, dof) w.r.t. q -> (m, dof) w.r.t. the arc coordinates x: the chain rule through dQ/d(beta,
+    alpha, L) per link, by central differences of the closed-form map (cheap, no kinematics involved)."""
+    off = arm.dof - 3 * arm.n_links
+    arc = x[off:].reshape(arm.n_links, 3)
+    dQdx = np.zeros((arm.n_links, 3, 3))
+    for c, h in enumerate((1e-7, 1e-7, 1e-7 * arm.rest_length_m)):
+        dp, dm = arc.copy(), arc.copy()
+        dp[:, c] += h
+        dm[:, c] -= h
+        dQdx[:, :, c] = (
+            tip_from_arc(dp[:, 2], dp[:, 1], dp[:, 0]) - tip_from_arc(dm[:, 2], dm[:, 1], dm[:, 0])
+        ) / (2 * h)
+    Jx = J.copy()
+    for i in range(arm.n_links):
+        cols = slice(off + 3 * i, off + 3 * i + 3)
+        Jx[:, cols] = J[:, cols] @ dQdx[i]
+    return Jx
+
+
+def _ik_starts(arm: ContinuumArm, q0: ArrayLike | None, n_restarts: int) -> list[Array]:
+    """Starting points of solve_position in arc coordinates: q0 (if given), a slightly bent rest pose,
+    then ``n_restarts`` feasible poses drawn from a fixed seed (deterministic)."""
+    off = arm.dof - 3 * arm.n_links
+    L0 = arm.rest_length_m
+    rng = np.random.default_rng(0)
+    starts = []
+    if q0 is not None:
+        starts.append(_arc_coords(arm, arm.clip_to_limits(finite_array(q0, "q0", (arm.dof,)))))
+    x_rest = _arc_coords(arm, arm.rest_q())
+    x_rest[off::3] = 0.1
+    x_rest[off + 2 :: 3] = L0 * (1 + 0.5 * arm.max_elongation)
+    starts.append(x_rest)
+    for _ in range(n_restarts):
+        x = x_rest.copy()
+        x[off::3] = rng.uniform(0.0, arm.max_bend_rad, arm.n_links)
+        x[off + 1 :: 3] = rng.uniform(-np.pi, np.pi, arm.n_links)
+        x[off + 2 :: 3] = rng.uniform(L0, (1 + arm.max_elongation) * L0, arm.n_links)
+        starts.append(x)
+    return starts
 
 
 def solve_position(
@@ -133,8 +138,8 @@ def solve_position(
     """
     from scipy.optimize import least_squares
 
-    tgt = _finite(target, "target", (3,))
-    dirn = None if direction is None else _finite(direction, "direction", (3,))
+    tgt = finite_array(target, "target", (3,))
+    dirn = None if direction is None else finite_array(direction, "direction", (3,))
     if s is not None and not 0.0 <= float(s) <= arm.n_links:
         raise ValueError(f"s: must lie in [0, {arm.n_links}], got {s}")
     if max_iters < 1:
@@ -150,42 +155,14 @@ def solve_position(
     row_scale[3:] = arm.length_m
 
     def residual(x: Array) -> Array:
-        e, _ = _tip_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
+        e, _ = point_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
         return e * row_scale
 
     def jac(x: Array) -> Array:
-        _, J = _tip_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
-        # chain rule through the arc coordinates: dQ/d(beta, alpha, L) per link by central differences
-        # of the closed-form map (cheap, no kinematics involved)
-        arc = x[off:].reshape(arm.n_links, 3)
-        dQdx = np.zeros((arm.n_links, 3, 3))
-        for c, h in enumerate((1e-7, 1e-7, 1e-7 * L0)):
-            dp, dm = arc.copy(), arc.copy()
-            dp[:, c] += h
-            dm[:, c] -= h
-            dQdx[:, :, c] = (
-                tip_from_arc(dp[:, 2], dp[:, 1], dp[:, 0]) - tip_from_arc(dm[:, 2], dm[:, 1], dm[:, 0])
-            ) / (2 * h)
-        Jx = J.copy()
-        for i in range(arm.n_links):
-            cols = slice(off + 3 * i, off + 3 * i + 3)
-            Jx[:, cols] = J[:, cols] @ dQdx[i]
-        return -Jx * row_scale[:, None]
+        _, J = point_error(arm, _from_arc_coords(arm, x), tgt, s, dirn)
+        return -_arc_jacobian(arm, x, J) * row_scale[:, None]
 
-    rng = np.random.default_rng(0)
-    starts = []
-    if q0 is not None:
-        starts.append(_arc_coords(arm, arm.clip_to_limits(_finite(q0, "q0", (arm.dof,)))))
-    x_rest = _arc_coords(arm, arm.rest_q())
-    x_rest[off::3] = 0.1
-    x_rest[off + 2 :: 3] = L0 * (1 + 0.5 * arm.max_elongation)
-    starts.append(x_rest)
-    for _ in range(n_restarts):
-        x = x_rest.copy()
-        x[off::3] = rng.uniform(0.0, arm.max_bend_rad, arm.n_links)
-        x[off + 1 :: 3] = rng.uniform(-np.pi, np.pi, arm.n_links)
-        x[off + 2 :: 3] = rng.uniform(L0, (1 + arm.max_elongation) * L0, arm.n_links)
-        starts.append(x)
+    starts = _ik_starts(arm, q0, n_restarts)
     best_cost, evals = np.inf, 0
     for x_start in starts:
         x_start = np.clip(x_start, lo, hi)
@@ -200,175 +177,6 @@ def solve_position(
         if best_cost <= tol_m:
             return arm.clip_to_limits(_from_arc_coords(arm, best_x))
     raise IKDidNotConverge(best_cost, evals)
-
-
-# --------------------------------------------------------------------------------------------------
-# Trajectory tracking with prioritized nullspace tasks
-# --------------------------------------------------------------------------------------------------
-class Task(Protocol):
-    """A tracking task: error (target - current) and its Jacobian at sample n."""
-
-    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]: ...
-
-    def n_samples(self) -> int | None: ...
-
-
-@dataclass(frozen=True)
-class TipTask:
-    """The tip follows ``positions`` (T, 3) [m]; with ``directions`` (T, 3) or (3,) its axis too."""
-
-    positions: ArrayLike
-    directions: ArrayLike | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "positions", _finite(self.positions, "TipTask.positions", (3,)))
-        if np.ndim(self.positions) != 2:
-            raise ValueError("TipTask.positions: expected shape (T, 3)")
-        if self.directions is not None:
-            d = _finite(self.directions, "TipTask.directions", (3,))
-            d = np.broadcast_to(d, np.shape(self.positions)).copy()
-            if np.any(np.linalg.norm(d, axis=-1) <= 0):
-                raise ValueError("TipTask.directions: zero vector")
-            object.__setattr__(self, "directions", d / np.linalg.norm(d, axis=-1, keepdims=True))
-
-    def n_samples(self) -> int | None:
-        return len(self.positions)  # type: ignore[arg-type]
-
-    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
-        if self.directions is None:
-            return _tip_error(arm, q, self.positions[n], None, None)  # type: ignore[index]
-        e, J = _tip_error(arm, q, self.positions[n], None, self.directions[n])  # type: ignore[index]
-        # orientation rows in meters at the arm's scale, so one damping fits both
-        e[3:] *= arm.length_m
-        J[3:] *= arm.length_m
-        return e, J
-
-
-@dataclass(frozen=True)
-class PointTask:
-    """Backbone point P(s) (s in [0, K]; K/2 = mid-point) follows ``positions`` (T, 3) [m]."""
-
-    s: float
-    positions: ArrayLike
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "positions", _finite(self.positions, "PointTask.positions", (3,)))
-        if np.ndim(self.positions) != 2:
-            raise ValueError("PointTask.positions: expected shape (T, 3)")
-
-    def n_samples(self) -> int | None:
-        return len(self.positions)  # type: ignore[arg-type]
-
-    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
-        return _tip_error(arm, q, self.positions[n], self.s, None)  # type: ignore[index]
-
-
-@dataclass(frozen=True)
-class TrocarTask:
-    """The backbone passes through ``port_m`` (3,) [m]: the backbone point nearest to the port is kept on
-    it, which for an inserting base is a remote-centre-of-motion constraint (2-D, across the body)."""
-
-    port_m: ArrayLike
-    n_search: int = 64
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "port_m", _finite(self.port_m, "TrocarTask.port_m", (3,)))
-
-    def n_samples(self) -> int | None:
-        return None
-
-    def nearest_s(self, arm: ContinuumArm, q: Array) -> float:
-        """Arc coordinate s in [0, K] of the backbone point closest to the port."""
-        pts = arm.backbone(q, self.n_search)
-        port = np.asarray(self.port_m)
-        i = int(np.argmin(np.sum((pts - port) ** 2, axis=-1)))
-        K = arm.n_links
-        h = 1.0 / self.n_search
-        s = i * h
-        # refine by a few Newton steps on |P(s) - port|^2 with dP/ds by central differences
-        for _ in range(3):
-            lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, K)
-            t = (arm.point(q, hi) - arm.point(q, lo)) / (hi - lo)
-            ds = float(np.dot(port - arm.point(q, s), t) / max(np.dot(t, t), 1e-18))
-            s = float(np.clip(s + ds, max(s - h, 0.0), min(s + h, K)))
-        return s
-
-    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
-        s = self.nearest_s(arm, q)
-        lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, arm.n_links)
-        t = arm.point(q, hi) - arm.point(q, lo)
-        t = t / np.linalg.norm(t)
-        # two directions across the body at the port
-        a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
-        a /= np.linalg.norm(a)
-        b = np.cross(t, a)
-        basis = np.stack([a, b])
-        e = basis @ (np.asarray(self.port_m) - arm.point(q, s))
-        return e, basis @ arm.jacobian(q, s)
-
-
-@dataclass(frozen=True, eq=False)
-class ShapeLimits:
-    """Linear bounds on every link's shape ``s = (Theta_x, Theta_y [rad], L - L0 [m])``:
-    ``lower <= matrix @ s + offset <= upper`` row by row (dimensionless, e.g. normalized pressures).
-
-    ``matrix`` (m, 3); ``offset`` (K, m), or (T, K, m) per trajectory sample (None: zero).
-    A margin of 1 in these units counts as ``rest_length_m`` meters in the solvers' error rows.
-    """
-
-    matrix: Array
-    lower: float
-    upper: float
-    offset: Array | None = None
-
-    def __post_init__(self) -> None:
-        A = np.asarray(self.matrix, dtype=np.float64)
-        if A.ndim != 2 or A.shape[1] != 3 or not np.all(np.isfinite(A)):
-            raise ValueError(f"ShapeLimits.matrix: expected a finite (m, 3) array, got shape {A.shape}")
-        try:
-            lo, hi = float(self.lower), float(self.upper)
-        except (TypeError, ValueError) as err:
-            raise ValueError(
-                f"ShapeLimits: lower and upper must be numbers, got {self.lower!r}, {self.upper!r}") from err
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise ValueError(f"ShapeLimits: need finite lower < upper, got {lo}, {hi}")
-        object.__setattr__(self, "matrix", A)
-        object.__setattr__(self, "lower", lo)
-        object.__setattr__(self, "upper", hi)
-        if self.offset is not None:
-            off = np.asarray(self.offset, dtype=np.float64)
-            if off.ndim not in (2, 3) or off.shape[-1] != A.shape[0] or not np.all(np.isfinite(off)):
-                raise ValueError(f"ShapeLimits.offset: expected finite (K, {A.shape[0]}) or (T, K, {A.shape[0]}), "
-                                 f"got shape {off.shape}")
-            object.__setattr__(self, "offset", off)
-
-    def values(self, arm: ContinuumArm, q: Array) -> Array:
-        """The bounded quantities ``matrix @ s + offset``: (..., K, m)."""
-        return self._of_shape(shape_unchecked(arm.links(q), arm.rest_length_m))
-
-    def _of_shape(self, shape: Array) -> Array:
-        u = shape @ self.matrix.T
-        return u if self.offset is None else u + self.offset
-
-    def margins(self, arm: ContinuumArm, q: Array) -> Array:
-        """(..., K, 2m) signed margins [m]: (u - lower, upper - u) x L0, >= 0 inside."""
-        return self.margins_of_shape(shape_unchecked(arm.links(q), arm.rest_length_m), arm.rest_length_m)
-
-    def margins_of_shape(self, shape: Array, rest_length_m: float) -> Array:
-        """margins from the link shapes (..., K, 3) directly."""
-        u = self._of_shape(shape)
-        return np.concatenate([u - self.lower, self.upper - u], axis=-1) * rest_length_m
-
-    def sample(self, n: int) -> ShapeLimits:
-        """The limits of trajectory sample n (the offset's row n if it has one per sample)."""
-        if self.offset is None or self.offset.ndim == 2:
-            return self
-        return ShapeLimits(self.matrix, self.lower, self.upper, self.offset[n])
-
-    def contains(self, arm: ContinuumArm, q: ArrayLike, *, tol: float = 1e-9) -> Array:
-        """Whether every link satisfies the bounds (within tol): bool (...)."""
-        return np.all(self.margins(arm, np.asarray(q, dtype=np.float64)) >= -tol * arm.rest_length_m,
-                      axis=(-1, -2))
 
 
 def _limit_values(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -> Array:
@@ -414,8 +222,11 @@ def _limit_task(
     return e * scale, J * scale[:, None]
 
 
-def _rest_budget(a: Array, b: Array, cap: float) -> Array:
-    """Largest f in [0, 1] with |a + f b| <= cap, given |a| <= cap, for steps a, b (..., n) -> (...)."""
+def rest_budget(a: Array, b: Array, cap: float) -> Array:
+    """Largest f in [0, 1] with |a + f b| <= cap, given |a| <= cap, for steps a, b (..., n) -> (...).
+
+    How much of the tasks' step ``b`` fits in the step budget ``cap`` that the limits' step ``a`` left.
+    """
     aa, ab, bb = np.sum(a * a, -1), np.sum(a * b, -1), np.sum(b * b, -1)
     root = np.sqrt(np.maximum(ab * ab - bb * (aa - cap * cap), 0.0))
     f = (root - ab) / np.where(bb > 0.0, bb, 1.0)
@@ -465,7 +276,7 @@ def step_tasks(
             dq = dq_limits * (max_step_m / top)
         else:
             rest = dq - dq_limits
-            dq = dq_limits + float(_rest_budget(dq_limits, rest, max_step_m)) * rest
+            dq = dq_limits + float(rest_budget(dq_limits, rest, max_step_m)) * rest
         new = [c for c in _violated_limits(arm, q + dq, limits) if c not in active]
         if not new:
             break
@@ -510,8 +321,8 @@ def track(
     T = lengths.pop()
     if iters_per_step < 1:
         raise ValueError("iters_per_step: must be >= 1")
-    q = arm.clip_to_limits(_finite(q0, "q0", (arm.dof,)))
-    posture = arm.rest_q() if q_posture is None else _finite(q_posture, "q_posture", (arm.dof,))
+    q = arm.clip_to_limits(finite_array(q0, "q0", (arm.dof,)))
+    posture = arm.rest_q() if q_posture is None else finite_array(q_posture, "q_posture", (arm.dof,))
     lam = damping * arm.length_m
     step_cap = max_step * arm.rest_length_m
     out = np.empty((T, arm.dof))
@@ -566,6 +377,61 @@ def _limit_rows(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -
     return margins * scale, grads * scale[:, None]
 
 
+def _held_limits_step(
+    arm: ContinuumArm, q: Array, held: list[int], limits: ShapeLimits | None
+) -> tuple[Array, Array]:
+    """The step dq (T, dof) of the held limits and the nullspace N (T, dof, dof) they leave.
+
+    Each link limit ``k`` in ``held`` within a small buffer becomes a 1-row equality task that holds it at
+    the buffer (inactive rows are zero), so the tip and points use the remaining freedom.
+    """
+    T = q.shape[0]
+    off = arm.dof - 3 * arm.n_links
+    dq = np.zeros((T, arm.dof))
+    N = np.broadcast_to(np.eye(arm.dof), (T, arm.dof, arm.dof)).copy()
+    if not held:
+        return dq, N
+    margins, grads = _limit_rows(arm, q, limits)
+    buf = _LIMIT_BUFFER * arm.rest_length_m
+    for i in range(arm.n_links):
+        for k in held:
+            # shape limits are held from a wider zone on (no step may move towards them from there,
+            # since the samples are not re-checked within an iteration), and pushed back only if crossed
+            zone = buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m
+            active = margins[:, i, k] < zone
+            if not np.any(active):
+                continue
+            row = np.zeros((T, arm.dof))
+            row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
+            push = buf - margins[:, i, k]
+            if k >= 3:
+                push = np.maximum(push, 0.0)
+            e_row = np.where(active, push, 0.0)
+            rN = np.einsum("tj,tjk->tk", row, N)
+            n2 = np.sum(rN * rN, axis=-1, keepdims=True)
+            # a row (nearly) dependent on the rows held before it is already held by them: skip it
+            pinv_row = np.where(n2 > 1e-8, rN / np.maximum(n2, 1e-300), 0.0)
+            dq = dq + pinv_row * (e_row - np.sum(row * dq, axis=-1))[:, None]
+            N = N - pinv_row[:, :, None] * rN[:, None, :]
+    return dq, N
+
+
+def _secondary_fraction(
+    arm: ContinuumArm, q: Array, dq: Array, dq_sec: Array, limits: ShapeLimits | None
+) -> Array:
+    """Per sample (T,), the largest fraction (1, 1/2, 1/4, 1/8, else 0) of the secondary step ``dq_sec``
+    that keeps every link within its limits after the primary step ``dq``, so the clip never spoils the
+    tip. A violation below 1e-4 L0 is allowed (the clip then moves the tip by micrometres at most); a
+    shape limit the primary step leaves violated may not get worse."""
+    frac = np.zeros(q.shape[0])
+    tol = -1e-4 * arm.rest_length_m
+    floor = np.minimum(_limit_values(arm, q + dq, limits), tol) if limits is not None else tol
+    for f in (1.0, 0.5, 0.25, 0.125):
+        ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec, limits) >= floor, axis=(-1, -2))
+        frac[ok] = f
+    return frac
+
+
 def solve_trajectory(
     arm: ContinuumArm,
     q_init: ArrayLike,
@@ -591,56 +457,29 @@ def solve_trajectory(
     while active, like the limits with ``hold_limits``, and no secondary step may leave them. Errors:
     (T, 1 + len(points)) residual norms [m].
     """
-    q = arm.clip_to_limits(_finite(q_init, "q_init", (arm.dof,)))
-    tip = _finite(tip_m, "tip_m", (3,))
+    q = arm.clip_to_limits(finite_array(q_init, "q_init", (arm.dof,)))
+    tip = finite_array(tip_m, "tip_m", (3,))
     if q.ndim != 2 or tip.shape != (q.shape[0], 3):
         raise ValueError(f"tip_m: expected shape ({q.shape[0]}, 3) matching q_init, got {tip.shape}")
-    pts = [(float(s), _finite(p, "points", (3,))) for s, p in points]
+    pts = [(float(s), finite_array(p, "points", (3,))) for s, p in points]
     for s, p in pts:
         if p.shape != tip.shape:
             raise ValueError(f"points: path for s = {s} must have shape {tip.shape}, got {p.shape}")
     lam = damping * arm.length_m
-    eye = np.eye(arm.dof)
     step_cap = 0.2 * arm.rest_length_m
-    off = arm.dof - 3 * arm.n_links
-    T = q.shape[0]
+    held = list(range(3)) if hold_limits else []
+    if limits is not None:
+        held += list(range(3, 3 + 2 * limits.matrix.shape[0]))
     for _ in range(iters):
-        # limits first: each link limit within a small buffer becomes a 1-row equality task that holds
-        # it at the buffer (inactive rows are zero), so the tip and points use the remaining freedom
-        dq = np.zeros((T, arm.dof))
-        N = np.broadcast_to(eye, (T, arm.dof, arm.dof)).copy()
-        held = list(range(3)) if hold_limits else []
-        if limits is not None:
-            held += list(range(3, 3 + 2 * limits.matrix.shape[0]))
-        margins, grads = _limit_rows(arm, q, limits) if held else (None, None)
-        buf = _LIMIT_BUFFER * arm.rest_length_m
-        for i in range(arm.n_links if held else 0):
-            for k in held:
-                # shape limits are held from a wider zone on (no step may move towards them from there,
-                # since the samples are not re-checked within an iteration), and pushed back only if crossed
-                zone = buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m
-                active = margins[:, i, k] < zone
-                if not np.any(active):
-                    continue
-                row = np.zeros((T, arm.dof))
-                row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
-                push = buf - margins[:, i, k]
-                if k >= 3:
-                    push = np.maximum(push, 0.0)
-                e_row = np.where(active, push, 0.0)
-                rN = np.einsum("tj,tjk->tk", row, N)
-                n2 = np.sum(rN * rN, axis=-1, keepdims=True)
-                # a row (nearly) dependent on the rows held before it is already held by them: skip it
-                pinv_row = np.where(n2 > 1e-8, rN / np.maximum(n2, 1e-300), 0.0)
-                dq = dq + pinv_row * (e_row - np.sum(row * dq, axis=-1))[:, None]
-                N = N - pinv_row[:, :, None] * rN[:, None, :]
+        # limits first, then the tip in their nullspace, then the points in the tip's
+        dq, N = _held_limits_step(arm, q, held, limits)
         dq_limits = _cap(dq, step_cap)  # the held limits get the step budget first
         e = tip - arm.forward(q)[0]
         J = arm.jacobian(q)
         JN = J @ N
         pinv = _batched_pinv(JN, lam)
         dq_tip = np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
-        dq = dq_limits + _rest_budget(dq_limits, dq_tip, step_cap)[:, None] * dq_tip
+        dq = dq_limits + rest_budget(dq_limits, dq_tip, step_cap)[:, None] * dq_tip
         N = N - pinv @ JN
         dq_sec = np.zeros_like(dq)
         for s, p in pts:
@@ -650,17 +489,8 @@ def solve_trajectory(
             pinv2 = _batched_pinv(J2N, lam)
             dq_sec = dq_sec + np.einsum("tij,tj->ti", pinv2, e2 - np.einsum("tij,tj->ti", J2, dq + dq_sec))
             N = N - pinv2 @ J2N
-        # the secondary tasks may not push the arm into a limit: take the largest fraction of their step
-        # (1, 1/2, ... 0) that keeps every link within its limits, so the clip never spoils the tip
         dq_sec = _cap(dq_sec, step_cap)
-        # (a violation below 1e-4 L0 is allowed: the clip then moves the tip by micrometres at most; a
-        # shape limit the primary step leaves violated may not get worse)
-        frac = np.zeros(T)
-        tol = -1e-4 * arm.rest_length_m
-        floor = np.minimum(_limit_values(arm, q + dq, limits), tol) if limits is not None else tol
-        for f in (1.0, 0.5, 0.25, 0.125):
-            ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec, limits) >= floor, axis=(-1, -2))
-            frac[ok] = f
+        frac = _secondary_fraction(arm, q, dq, dq_sec, limits)
         q = arm.clip_to_limits(q + dq + frac[:, None] * dq_sec)
     tip_err = np.linalg.norm(tip - arm.forward(q)[0], axis=-1)
     if repair_tol_m is not None:

@@ -84,10 +84,18 @@ def test_cli_rejects_bad_configs(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["consistency", "--configs", str(tmp_path / "missing.npy")]) == 2
 
 
+def test_cli_refuses_a_folder_as_json_output_before_any_work(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["consistency", "--n", "1", "--json", str(tmp_path)]) == 2
+    err = capsys.readouterr()
+    assert "--json" in err.err and "folder" in err.err
+    assert "consistency: K=" not in err.out  # refused before the simulation started
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("gravity", [False, True])
 def test_issue_targets_on_100_random_configurations(gravity: bool) -> None:
-    """The issue's acceptance figures: K = 3, N = 10, 100 random feasible configurations."""
+    """The acceptance figures: K = 3, N = 10, 100 random feasible configurations."""
     p = ArmParams(n_segments=3, n_bodies=10, gravity=gravity)
     ctrl = ShapeController(Simulation(params=p)) if gravity else None
     q = random_configurations(p, 100, np.random.default_rng(0), controller=ctrl)

@@ -15,17 +15,11 @@ import pytest
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.control import shape_from_q
 from stiffflop_mj.physics.scene import SceneParams, load_scene_model
-from stiffflop_mj.viz.render import (
-    _place_chain,
-    _shapes,
-    clip_states,
-    iter_frames,
-    render_frames,
-    render_trajectory,
-    write_png,
-    write_video,
-)
+from stiffflop_mj.physics.sim import place_chain
+from stiffflop_mj.viz.frames import Marker, iter_frames, render_frames, write_png, write_video
+from stiffflop_mj.viz.render import clip_states, render_trajectory, task_markers
 
 
 @pytest.fixture(scope="module")
@@ -36,21 +30,6 @@ def scene() -> tuple[mujoco.MjModel, mujoco.MjData]:
     data.qpos[model.jnt_qposadr[model.joint("insertion").id]] = 0.12  # tip above the liver
     mujoco.mj_forward(model, data)
     return model, data
-
-
-def _simulation_loads_scenes() -> bool:
-    from stiffflop_mj.physics.sim import Simulation
-
-    try:
-        Simulation(load_scene_model())
-    except AttributeError:
-        return False
-    return True
-
-
-needs_scene_simulation = pytest.mark.skipif(
-    not _simulation_loads_scenes(), reason="sim.Simulation cannot load the scene model yet (MjModel.flex)"
-)
 
 
 def test_small_frame_is_not_blank_and_shows_the_arm(scene: tuple[mujoco.MjModel, mujoco.MjData]) -> None:
@@ -130,7 +109,7 @@ def test_kinematic_placement_matches_the_analytic_model(n_segments: int, n_bodie
     rho = length / np.maximum(beta, 1e-9)
     q = np.stack([rho * (1 - np.cos(beta)) * np.cos(alpha), rho * (1 - np.cos(beta)) * np.sin(alpha),
                   rho * np.sin(beta)], axis=-1).reshape(-1)
-    _place_chain(model, data, _shapes(q[None], params)[0])
+    place_chain(model, data, shape_from_q(q, params.rest_length_m))
     base = data.site("base")
     R, p0 = base.xmat.reshape(3, 3), base.xpos
     ends = np.array([R.T @ (data.site(f"seg{i}_end").xpos - p0) for i in range(1, n_segments + 1)])
@@ -160,7 +139,6 @@ def test_render_trajectory_kinematic_writes_every_frame(tmp_path: Path) -> None:
                              height=48) == 12
 
 
-@needs_scene_simulation
 def test_short_clip_runs_through_its_phases() -> None:
     events = []
     model, states = clip_states(ArmParams(n_segments=2, n_bodies=5), duration_s=2.0, fps=5, events=events)
@@ -170,7 +148,6 @@ def test_short_clip_runs_through_its_phases() -> None:
     assert all(f.astype(float).std() > 10.0 for f in frames)
 
 
-@needs_scene_simulation
 def test_cli_png_snapshot(tmp_path: Path) -> None:
     from stiffflop_mj.cli.main import main
 
@@ -183,7 +160,7 @@ def test_cli_png_snapshot(tmp_path: Path) -> None:
 
 
 def test_cli_rejects_bad_output(tmp_path: Path) -> None:
-    from stiffflop_mj.viz.render import run
+    from stiffflop_mj.cli.render import run
 
     args = argparse.Namespace(out=tmp_path / "x.gif", duration=1.0, fps=5.0)
     with pytest.raises(ValueError, match="--out"):
@@ -191,7 +168,6 @@ def test_cli_rejects_bad_output(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@needs_scene_simulation
 def test_full_default_clip(tmp_path: Path) -> None:
     from stiffflop_mj.cli.main import main
 
@@ -230,7 +206,6 @@ def test_markers_show_where_the_task_puts_them(scene: tuple[mujoco.MjModel, mujo
     """A marker in the arm base frame lands where the base site maps it: a bright green ball drawn at a
     point the arm's tip would reach colors the pixels there; a malformed marker is refused."""
     from stiffflop_mj.transfer.task import default_task_path, load_task
-    from stiffflop_mj.viz.render import Marker, task_markers
 
     model, data = scene
     site = model.site("base").id

@@ -1,5 +1,105 @@
-"""`stiffflop consistency`."""
+"""`stiffflop consistency`: drive the MuJoCo arm to target internal variables and compare it with the
+analytic model (``physics.consistency.evaluate``), one line per configuration and a summary.
 
-from stiffflop_mj.physics.consistency import add_arguments, run
+``stiffflop consistency [--configs FILE.npy] [--n 50] [--seed S] [--gravity on|off] [--json OUT]``: the
+targets are ``--configs`` (an (M, 3K) array in units of the rest length L0, a straight link being
+[0, 0, 1]) or ``--n`` random configurations; ``--json`` writes the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.consistency import evaluate, random_configurations
+from stiffflop_mj.physics.control import ShapeController
+from stiffflop_mj.physics.sim import Simulation
 
 __all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--configs", type=Path, default=None,
+                        help="(M, 3K) .npy, target internal variables in units of L0 (straight link: 0 0 1); "
+                             "default: --n random configurations")
+    parser.add_argument("--n", type=int, default=50,
+                        help="number of random configurations without --configs (default 50)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random configurations (default 0)")
+    parser.add_argument("--gravity", choices=("on", "off"), default="off",
+                        help="gravity in the simulation (default off)")
+    parser.add_argument("--segments", type=int, default=3,
+                        help="K, number of segments without --configs (default 3)")
+    parser.add_argument("--bodies", type=int, default=10, help="N, rigid bodies per segment (default 10)")
+    parser.add_argument("--timestep", type=float, default=None,
+                        help="physics step [s] (default: the arm's, 0.005)")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="write the report as JSON to this file (default: none)")
+
+
+def _check_output(path: Path | None) -> None:
+    """Refuse an output file that cannot be written, before any work is done."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise ValueError(f"--json: {path} is a folder; give a file name")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"--json: {parent} is not a folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    _check_output(args.json)
+    if args.configs is not None:
+        if not args.configs.exists():
+            raise FileNotFoundError(f"--configs: no such file {args.configs}")
+        configs = np.load(args.configs, allow_pickle=False)
+        if configs.ndim != 2 or configs.shape[1] % 3 or configs.shape[1] == 0:
+            raise ValueError(f"--configs: expected an (M, 3K) array, got shape {configs.shape}")
+        K = configs.shape[1] // 3
+    else:
+        if args.n < 1:
+            raise ValueError(f"--n must be >= 1, got {args.n}")
+        K = args.segments
+    step = {} if args.timestep is None else {"timestep_s": args.timestep}
+    params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
+    if args.configs is not None:
+        q = configs * params.rest_length_m
+        source = str(args.configs)
+    else:
+        ctrl = ShapeController(Simulation(params=params)) if params.gravity else None
+        q = random_configurations(params, args.n, np.random.default_rng(args.seed), controller=ctrl)
+        source = f"{args.n} random (seed {args.seed})"
+    print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m} m, gravity {args.gravity}, "
+          f"{source}, MuJoCo {mujoco.__version__}")
+    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6}")
+    start = time.perf_counter()
+
+    def show(row: dict[str, Any]) -> None:
+        print(f"{row['index']:>4} {row['open_loop_tip_error_pct']:>10.3f} "
+              f"{row['closed_loop_tip_error_pct']:>12.4f} "
+              f"{row['backbone_deviation_pct']:>10.3f} {'yes' if row['closed_loop_converged'] else 'NO':>5} "
+              f"{row['closed_loop_time_s']:>6.2f}", flush=True)
+
+    report = evaluate(q, params=params, progress=show)
+    report["seed"] = None if args.configs is not None else args.seed
+    report["wall_time_s"] = time.perf_counter() - start
+    o, c, b = (report[k] for k in ("open_loop_tip_error_pct", "closed_loop_tip_error_pct",
+                                   "backbone_deviation_pct"))
+    print(f"summary over {report['configs']} configs (% of K L0 = {params.arm_length_m:g} m): "
+          f"open-loop tip mean {o['mean']:.3f} max {o['max']:.3f} | closed-loop tip mean {c['mean']:.4f} "
+          f"max {c['max']:.4f} | backbone mean {b['mean']:.3f} max {b['max']:.3f} | "
+          f"converged {report['closed_loop_converged']}/{report['configs']} | {report['wall_time_s']:.1f} s")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0

@@ -1,5 +1,108 @@
-"""`stiffflop render`."""
+"""`stiffflop render`: the default clip of the surgical scene (MP4, or a PNG snapshot), or a saved
+trajectory of internal variables (MP4)."""
 
-from stiffflop_mj.viz.render import add_arguments, run
+from __future__ import annotations
+
+import argparse
+import collections
+import itertools
+import math
+import sys
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.viz.frames import (
+    Frame,
+    check_cameras,
+    check_frame_size,
+    iter_frames,
+    render_frames,
+    write_png,
+    write_video,
+)
+from stiffflop_mj.viz.render import EMPTY_CAVITY, ClipEvent, clip_scene, clip_states, render_trajectory
 
 __all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("out/render/stiffflop.mp4"),
+                        help="output FILE.mp4 (video) or FILE.png (snapshot); default out/render/stiffflop.mp4")
+    parser.add_argument("--camera", default="overview",
+                        help="camera name(s), comma-separated to tile: overview, side, tip (default overview)")
+    parser.add_argument("--width", type=int, default=640, help="frame width per camera [px] (default 640)")
+    parser.add_argument("--height", type=int, default=480, help="frame height [px] (default 480)")
+    parser.add_argument("--duration", type=float, default=10.0, help="clip length [s] (default 10)")
+    parser.add_argument("--fps", type=float, default=30.0, help="frames per second (default 30)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pulsating organ (default 0)")
+    parser.add_argument("--at", type=float, default=None,
+                        help="PNG mode: clip time of the snapshot [s] (default 70%% of --duration: jammed on "
+                             "the balloon)")
+    parser.add_argument("--segments", type=int, default=3, help="number of segments K (default 3)")
+    parser.add_argument("--bodies", type=int, default=10, help="rigid bodies per segment N (default 10)")
+    parser.add_argument("--gravity", choices=("on", "off"), default="on", help="gravity (default on)")
+    parser.add_argument("--trajectory", type=Path, default=None,
+                        help="render this (T, 3K) .npy trajectory of internal variables [m, base frame] "
+                             "instead of the default clip (MP4 only)")
+    parser.add_argument("--mode", choices=("kinematic", "physics"), default="kinematic",
+                        help="with --trajectory: set the shapes kinematically or drive the physics")
+    parser.add_argument("--with-organs", action="store_true",
+                        help="with --trajectory: keep the organs in the cavity (default: empty cavity)")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    suffix = out.suffix.lower()
+    if suffix not in (".mp4", ".png"):
+        raise ValueError(f"--out: expected a .mp4 or .png file, got {str(out)!r}")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration: must be > 0, got {args.duration}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise ValueError(f"--fps: must be > 0, got {args.fps}")
+    params = ArmParams(n_segments=args.segments, n_bodies=args.bodies, gravity=args.gravity == "on")
+    scene_params = clip_scene(params)
+    if args.trajectory is not None:
+        if suffix != ".mp4":
+            raise ValueError("--trajectory renders a video: give --out FILE.mp4")
+        q = np.load(args.trajectory, allow_pickle=False)
+        n = render_trajectory(q, params, out, fps=args.fps, camera=args.camera, mode=args.mode,
+                              scene_params=scene_params if args.with_organs else EMPTY_CAVITY,
+                              width=args.width, height=args.height, seed=args.seed)
+        print(f"stiffflop render: wrote {out} ({n} frames, trajectory {args.trajectory}, {args.mode})")
+        return 0
+    events: list[ClipEvent] = []
+    model, states = clip_states(params, scene_params, duration_s=args.duration, fps=args.fps, seed=args.seed,
+                                events=events)
+    check_frame_size(model, args.width, args.height)
+    check_cameras(model, args.camera)
+    total = max(1, round(args.duration * args.fps))
+    if suffix == ".png":
+        at = 0.7 * args.duration if args.at is None else float(args.at)
+        if not 0.0 <= at <= args.duration:
+            raise ValueError(f"--at: must lie in [0, --duration], got {at}")
+        index = min(total - 1, round(at * args.fps))
+        last = collections.deque(itertools.islice(states, index + 1), maxlen=1)  # simulate to the snapshot
+        if not last:
+            raise ValueError("--at: no frame to render")
+        frame = render_frames(model, list(last), camera=args.camera, width=args.width, height=args.height)[0]
+        write_png(frame, out)
+        print(f"stiffflop render: wrote {out} (t = {index / args.fps:.2f} s, camera {args.camera})")
+        return 0
+
+    def progress(frames: Iterable[Frame]) -> Iterator[Frame]:
+        step = max(1, total // 10)
+        for i, frame in enumerate(frames, start=1):
+            if i % step == 0 or i == total:
+                print(f"\rrendering {i}/{total} frames", end="", file=sys.stderr, flush=True)
+            yield frame
+        print(file=sys.stderr)
+
+    n = write_video(progress(iter_frames(model, states, camera=args.camera, width=args.width,
+                                         height=args.height)), out, args.fps)
+    phases = ", ".join(f"{e.what}@{e.time_s:.1f}s" for e in events)
+    print(f"stiffflop render: wrote {out} ({n} frames at {args.fps:g} fps, camera {args.camera}; {phases})")
+    return 0
+

@@ -8,10 +8,8 @@ from stiffflop_mj.physics.arm_model import (
     build_arm_spec,
 )
 from stiffflop_mj.physics.consistency import (
-    add_arguments,
     evaluate,
     random_configurations,
-    run,
 )
 from stiffflop_mj.physics.control import (
     DriveResult,
@@ -44,6 +42,7 @@ from stiffflop_mj.physics.sim import (
     SimulationDiverged,
     chain_addresses,
     fit_q,
+    place_chain,
 )
 
 __all__ = [
@@ -59,7 +58,6 @@ __all__ = [
     "Simulation",
     "SimulationDiverged",
     "actuation_limits",
-    "add_arguments",
     "arm_xml",
     "build_arm_spec",
     "build_scene_spec",
@@ -73,11 +71,11 @@ __all__ = [
     "load_scene_model",
     "motion_loads",
     "organ_names",
+    "place_chain",
     "pressures_from_q",
     "q_from_pressures",
     "q_from_shape",
     "random_configurations",
-    "run",
     "scene_for_task",
     "scene_xml",
     "shape_from_q",

@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.physics.arm_model import ArmParams, build_arm_spec
 
-__all__ = ["Hook", "Simulation", "SimulationDiverged", "chain_addresses", "fit_q"]
+__all__ = ["Hook", "Simulation", "SimulationDiverged", "chain_addresses", "fit_q", "place_chain"]
 
 Array = NDArray[np.float64]
 Hook = Callable[[mujoco.MjModel, mujoco.MjData], None]
@@ -134,6 +134,20 @@ def chain_addresses(model: mujoco.MjModel) -> tuple[NDArray[np.int64], ...]:
                      dtype=np.int64).reshape(K, N - 1)
     return (model.jnt_qposadr[hinge], model.jnt_qposadr[slide], model.jnt_dofadr[hinge],
             model.jnt_dofadr[slide])
+
+
+def place_chain(model: mujoco.MjModel, data: mujoco.MjData, shape: ArrayLike) -> None:
+    """Pose the arm's chain on the constant-curvature shape (K, 3) = (Theta_x, Theta_y [rad], dL [m]) per
+    segment (no dynamics): Theta / N on each disk's hinge pair, dL / (N - 1) on each slide; the chain's
+    velocities are zeroed and ``mj_forward`` is run."""
+    hinge_q, slide_q, hinge_v, slide_v = chain_addresses(model)
+    s = np.asarray(shape, dtype=np.float64)
+    N = hinge_q.shape[1]
+    data.qpos[hinge_q] = np.broadcast_to(s[:, None, :2] / N, hinge_q.shape)
+    data.qpos[slide_q] = np.broadcast_to(s[:, 2:3] / (N - 1), slide_q.shape)
+    data.qvel[hinge_v] = 0.0
+    data.qvel[slide_v] = 0.0
+    mujoco.mj_forward(model, data)
 
 
 class Simulation:

@@ -18,7 +18,7 @@ demo: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/stiffflop experiment tip --backend kinematic --overwrite
 
 test: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest
+	MUJOCO_GL=egl $(BIN)/python -m pytest --durations=15
 
 test-slow: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest -m slow

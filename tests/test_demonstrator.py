@@ -12,19 +12,18 @@ import pytest
 
 from stiffflop_mj.transfer.demonstration import read_demo_csv, write_demo_csv
 from stiffflop_mj.transfer.demonstrator import (
-    EE_SITE,
-    DemonstratorArm,
     DemonstratorDiverged,
     DemonstratorResult,
-    HandImpedance,
-    PathStyle,
-    build_demonstrator_spec,
-    build_reference_path,
     closest_approaches,
-    evaluate_minimum_jerk,
-    minimum_jerk_coefficients,
     record_demonstration,
     sphere_incursion,
+)
+from stiffflop_mj.transfer.demonstrator_arm import EE_SITE, DemonstratorArm, HandImpedance, build_demonstrator_spec
+from stiffflop_mj.transfer.reference_path import (
+    PathStyle,
+    build_reference_path,
+    evaluate_minimum_jerk,
+    minimum_jerk_coefficients,
 )
 from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 

@@ -4,11 +4,14 @@ import numpy as np
 import pytest
 
 from stiffflop_mj.transfer.objectives import (
+    SUCCESS_TOLERANCE,
     candidate_names,
     candidate_rewards,
     evaluate_motion,
+    inside_sphere,
     masked_return,
     sphere_avoidance,
+    succeeded,
     via_point_rewards,
 )
 from stiffflop_mj.transfer.task import Task
@@ -71,3 +74,32 @@ def test_mask_shape_mismatch():
         masked_return(np.zeros((3, 2)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="body"):
         sphere_avoidance(np.zeros((3, 3)), [0, 0, 0], 1.0)
+
+
+def test_inside_sphere_is_strict():
+    center, radius = np.array([0.0, 0.0, 0.5]), 0.25
+    points = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.75], [0.0, 0.0, 0.7499], [0.3, 0.0, 0.5]])
+    np.testing.assert_array_equal(inside_sphere(points, center, radius), [True, False, True, False])
+    assert inside_sphere(points.reshape(2, 2, 3), center, radius).shape == (2, 2)  # batched over leading axes
+
+
+def test_success_rule_batched_and_on_an_evaluation():
+    L = 0.15
+    tol = SUCCESS_TOLERANCE * L  # 3 mm
+    d = np.array([[0.001, 0.003], [0.001, 0.0031], [0.0, 0.0], [0.002, 0.001]])  # (runs, via-points) [m]
+    violations = np.array([0, 0, 1, 0])
+    np.testing.assert_array_equal(succeeded(d, violations, L), [True, False, False, True])
+    np.testing.assert_array_equal(succeeded(d, violations, L, tolerance=0.03), [True, True, False, True])
+    assert tol == pytest.approx(0.003)
+    with pytest.raises(ValueError, match="via_point_distance_m"):
+        succeeded(d, violations[:3], L)
+    task = make_task()
+    T = task.steps
+    path = np.tile(task.via_points_m[0], (T, 1))
+    path[-1] = task.via_points_m[1] + [0.0, 0.0, 0.9 * SUCCESS_TOLERANCE]  # 0.9 tolerance x 1 m away
+    body = path[:, None, :]
+    ev = evaluate_motion(task, np.ones((T, 4)), path, body)
+    assert ev.succeeded(1.0) and not ev.succeeded(0.5)
+    inside = body.copy()
+    inside[2, 0] = task.sphere_center_m  # one time step inside the sphere
+    assert not evaluate_motion(task, np.ones((T, 4)), path, inside).succeeded(1.0)

@@ -112,6 +112,12 @@ def test_free_text_keys_are_ignored(tmp_path: Path) -> None:
         (_with(steps="100"), "steps: expected an integer, got '100'"),
         (_with(cut=[[0, 0, 0.1]]), "cut: expected at least 2 point(s), got 1"),
         (_with(viapoints=[[0, 0, 0]]), "unknown key(s): viapoints"),
+        (_with(via_points=[[0.05, 1e12, 0.13]]), "via_points[0][1]: 1e+12 m is beyond any plausible arm "
+                                                  "(|value| <= 10 m; task lengths are metres)"),
+        (_with(irrelevant=[[-60.0, -60.0, 100.0]]), "irrelevant[0][0]: -60 m is beyond any plausible arm"),
+        (_with(cut=[[0, 0, 0.1], [0, 0, 150]]), "cut[1][2]: 150 m is beyond any plausible arm"),
+        (_with(sphere={"center": [0, 0, 0.1], "radius": 25}), "sphere.radius: 25 m is beyond any plausible arm"),
+        (_with(sphere={"center": [0, -10.01, 0.1], "radius": 0.01}), "sphere.center[1]: -10.01 m is beyond"),
         ([GOOD], "expected a JSON object at the top level, got list"),
     ],
 )
@@ -137,6 +143,14 @@ def test_not_json_and_missing_file(tmp_path: Path) -> None:
         load_task(_write(tmp_path, "{via_points: 1"))
     with pytest.raises(FileNotFoundError, match="task file not found"):
         load_task(tmp_path / "nope.json")
+
+
+def test_ten_metres_is_the_largest_coordinate(tmp_path: Path) -> None:
+    task = load_task(_write(tmp_path, _with(irrelevant=[[10.0, -10.0, 0.1]])))
+    np.testing.assert_array_equal(task.irrelevant_m, [[10.0, -10.0, 0.1]])
+    with pytest.raises(ValueError, match=r"via_points\[0\]\[2\]: 11 m is beyond any plausible arm"):
+        Task(via_points_m=[[0, 0, 11.0]], irrelevant_m=[], sphere_center_m=[0, 0, 0], sphere_radius_m=0.01,
+             alpha_per_m=1.0, duration_s=1.0, steps=10)
 
 
 def test_direct_construction_validates() -> None:

@@ -1,31 +1,18 @@
-"""The demonstrator: a gravity-compensated 7-DOF WAM-like rigid arm moved by a simulated human hand.
+"""The recording: the simulated hand moves the demonstrator along its path; the end-effector is sampled.
 
-The paper recorded a kinesthetic demonstration on a Barrett WAM; this module stands in for it. A human
-hand is modelled as a Cartesian impedance at the end-effector (a spring-damper force and a weak rotational
-spring that holds the tool's orientation, both mapped through the Jacobian transpose, plus a weak posture
-term in the nullspace; the joints have their own viscous damping). The hand pulls the end-effector along a
-human-like path: a minimum-jerk trajectory (Flash & Hogan) through via-knots, with a little smooth,
-seeded wobble and tremor on top.
-
-The path is deliberately sub-optimal, as in the paper (section 5.1): it passes *near* each relevant
-via-point (offset by 15-35% of the distance to the nearest other via-point, across the path and never
-toward an irrelevant candidate; the route is not otherwise steered, so an irrelevant candidate placed on
-the route between via-points would be passed closely), and grazes the proscribed sphere from outside
-(closest approach 5-15% of the radius outside its surface: the demonstrator avoids the sphere, so the
-learned mask keeps avoidance at full weight and penalizes the soft arm's trials that enter it, as in the
-paper's §5.1; a positive ``PathStyle.graze_depth_fraction`` enters it instead, ``stiffflop demo
---graze-depth 0.08 0.20``; a route that crosses the sphere elsewhere is pushed out as far as the knot
-allows). All of it is built from the task geometry in the soft arm's frame, then scaled up to the
-demonstrator by the ratio of the two arms' lengths. The recording is in the demonstrator's frame
-relative to its task origin (the point the soft arm's base maps to), axes parallel to the soft arm's
-base frame, so a reader recovers soft-arm coordinates by multiplying by soft_arm_length /
-demonstrator_length.
+The hand's path (``reference_path.build_reference_path``) is built from the task geometry in the soft
+arm's frame, then scaled up to the demonstrator (``demonstrator_arm.DemonstratorArm``) by the ratio of the
+two arms' lengths. The recording is in the demonstrator's frame relative to its task origin (the point the
+soft arm's base maps to), axes parallel to the soft arm's base frame, and states the demonstrator's arm
+length, so that a reader recovers soft-arm coordinates by multiplying by soft_arm_length /
+demonstrator_length (``Demonstration.rescaled``).
 
 At that scale the path spans most of a metre, a large part of the WAM's workspace, so where the task sits
-in front of the robot matters: a geometric pre-selection (wrist distance from the shoulder, clear of the
-yaw axis and of the shoulder-pitch limit) proposes a few origins, a kinematic rehearsal of the path from
-each keeps the one that stays farthest from singularities and joint limits. With it the end-effector
-tracks the hand's path to ~1-5 mm (demonstrator scale) on tasks of the tip experiment's size.
+in front of the robot matters: a geometric pre-selection (``placement_candidates``: wrist distance from
+the shoulder, clear of the yaw axis and of the shoulder-pitch limit) proposes a few origins, a kinematic
+rehearsal of the path from each (``rehearse``) keeps the one that stays farthest from singularities and
+joint limits. With it the end-effector tracks the hand's path to ~1-5 mm (demonstrator scale) on tasks of
+the tip experiment's size.
 """
 
 from __future__ import annotations
@@ -38,21 +25,22 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.transfer.demonstration import Demonstration
+from stiffflop_mj.transfer.demonstrator_arm import (
+    EE_SITE,
+    NOMINAL_Q_RAD,
+    DemonstratorArm,
+    HandImpedance,
+    build_demonstrator_spec,
+)
+from stiffflop_mj.transfer.objectives import inside_sphere
+from stiffflop_mj.transfer.reference_path import PathStyle, ReferencePath, build_reference_path
 from stiffflop_mj.transfer.task import Task
 
 __all__ = [
-    "DemonstratorArm",
     "DemonstratorDidNotReach",
     "DemonstratorDiverged",
     "DemonstratorResult",
-    "HandImpedance",
-    "PathStyle",
-    "ReferencePath",
-    "build_demonstrator_spec",
-    "build_reference_path",
     "closest_approaches",
-    "evaluate_minimum_jerk",
-    "minimum_jerk_coefficients",
     "placement_candidates",
     "record_demonstration",
     "rehearse",
@@ -62,8 +50,7 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-JOINT_NAMES = tuple(f"j{i}" for i in range(1, 8))
-EE_SITE = "ee"
+_DEFAULT_ARM, _DEFAULT_HAND, _DEFAULT_STYLE = DemonstratorArm(), HandImpedance(), PathStyle()  # frozen
 
 
 class DemonstratorDiverged(ValueError):
@@ -80,428 +67,6 @@ class DemonstratorDidNotReach(ValueError):
     def __init__(self, residual_m: float) -> None:
         super().__init__(f"demonstrator cannot reach the start of the path (residual {residual_m:.3g} m)")
         self.residual_m = residual_m
-
-
-# ------------------------------------------------------------------------------------------ the arm
-
-
-@dataclass(frozen=True)
-class DemonstratorArm:
-    """WAM-like 7-DOF arm (joint axes z y z y z y z, pointing up at q = 0). Lengths [m], masses [kg].
-
-    Link lengths follow the Barrett WAM (shoulder 0.346 m above the base, upper arm 0.55, elbow offset
-    0.045, forearm 0.30, wrist 0.06) plus a 0.09 m handle-and-tool, so the arm length from the shoulder
-    to the tool tip is 1.0 m.
-    """
-
-    shoulder_height_m: float = 0.346
-    upper_arm_m: float = 0.55
-    elbow_offset_m: float = 0.045
-    forearm_m: float = 0.30
-    wrist_m: float = 0.06
-    tool_m: float = 0.09
-    link_masses_kg: tuple[float, ...] = (10.8, 3.9, 1.8, 2.4, 0.12, 0.42, 0.37)
-    joint_damping_nms_per_rad: tuple[float, ...] = (0.6, 0.6, 0.3, 0.3, 0.05, 0.05, 0.02)
-    armature_kgm2: tuple[float, ...] = (0.1, 0.1, 0.05, 0.05, 0.01, 0.01, 0.005)
-    timestep_s: float = 1e-3
-
-    def __post_init__(self) -> None:
-        for name in ("shoulder_height_m", "upper_arm_m", "forearm_m", "wrist_m", "tool_m", "timestep_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: must be > 0, got {v}")
-        if not (math.isfinite(self.elbow_offset_m) and self.elbow_offset_m >= 0):
-            raise ValueError(f"elbow_offset_m: must be >= 0, got {self.elbow_offset_m}")
-        for name in ("link_masses_kg", "joint_damping_nms_per_rad", "armature_kgm2"):
-            v = getattr(self, name)
-            if len(v) != 7 or not all(math.isfinite(x) and x >= 0 for x in v):
-                raise ValueError(f"{name}: expected 7 non-negative values, got {v}")
-        if min(self.link_masses_kg) <= 0:
-            raise ValueError(f"link_masses_kg: must be > 0, got {self.link_masses_kg}")
-
-    @property
-    def length_m(self) -> float:
-        """Arm length from the shoulder to the tool tip (straight, q = 0) [m]."""
-        return round(self.upper_arm_m + self.forearm_m + self.wrist_m + self.tool_m, 12)
-
-    @property
-    def shoulder_m(self) -> Array:
-        return np.array([0.0, 0.0, self.shoulder_height_m])
-
-
-# WAM joint limits [rad] (Barrett documentation, rounded inwards).
-_JOINT_RANGES = ((-2.6, 2.6), (-2.0, 2.0), (-2.8, 2.8), (-0.9, 3.1), (-4.7, 1.3), (-1.6, 1.6), (-3.0, 3.0))
-# Preferred posture (elbow bent, upper arm tilted forward, off the shoulder singularity): IK seed and
-# nullspace target when the start posture is chosen.
-_NOMINAL_Q = np.array([0.0, 0.8, 0.0, 1.6, 0.0, 0.4, 0.0])
-
-
-def build_demonstrator_spec(arm: DemonstratorArm = DemonstratorArm()) -> mujoco.MjSpec:
-    """MjSpec of the demonstrator: fixed base, 7 hinges, gravity compensation on every body, no contacts."""
-    spec = mujoco.MjSpec()
-    spec.modelname = "wam_like_demonstrator"
-    spec.option.timestep = arm.timestep_s
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.compiler.autolimits = True
-    spec.compiler.degree = False  # joint ranges below are in radians
-    world = spec.worldbody
-    world.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
-    world.add_camera(name="overview", pos=[2.2, -2.2, 1.6], xyaxes=[0.707, 0.707, 0, -0.3, 0.3, 0.9])
-
-    def geom(
-        body: mujoco.MjsBody, fromto: list[float], radius: float, mass: float, rgba: list[float]
-    ) -> None:
-        body.add_geom(
-            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-            fromto=fromto,
-            size=[radius, 0, 0],
-            mass=mass,
-            rgba=rgba,
-            contype=0,
-            conaffinity=0,
-        )
-
-    grey, light, dark = [0.55, 0.55, 0.6, 1], [0.85, 0.85, 0.88, 1], [0.2, 0.2, 0.25, 1]
-    base = world.add_body(name="base")
-    base.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-        pos=[0, 0, arm.shoulder_height_m / 2 - 0.05],
-        size=[0.09, arm.shoulder_height_m / 2 - 0.05, 0],
-        rgba=dark,
-        contype=0,
-        conaffinity=0,
-    )
-    axes = ([0, 0, 1], [0, 1, 0]) * 4
-    positions = (
-        [0, 0, arm.shoulder_height_m],  # j1 shoulder yaw
-        [0, 0, 0],  # j2 shoulder pitch
-        [0, 0, 0],  # j3 upper-arm twist
-        [arm.elbow_offset_m, 0, arm.upper_arm_m],  # j4 elbow
-        [-arm.elbow_offset_m, 0, arm.forearm_m],  # j5 wrist yaw
-        [0, 0, 0],  # j6 wrist pitch
-        [0, 0, 0],  # j7 wrist roll
-    )
-    shapes = (
-        ([0, 0, -0.04, 0, 0, 0.04], 0.08, grey),
-        ([0, -0.05, 0, 0, 0.05, 0], 0.07, grey),
-        ([0, 0, 0.0, 0, 0, arm.upper_arm_m - 0.02], 0.045, light),
-        ([0, 0, 0, -arm.elbow_offset_m, 0, arm.forearm_m - 0.02], 0.035, light),
-        ([0, 0, -0.02, 0, 0, 0.02], 0.03, grey),
-        ([0, -0.03, 0, 0, 0.03, 0], 0.028, grey),
-        ([0, 0, 0, 0, 0, arm.wrist_m + arm.tool_m], 0.012, dark),
-    )
-    parent = world
-    for i in range(7):
-        body = parent.add_body(name=f"link{i + 1}", pos=positions[i], gravcomp=1.0)
-        body.add_joint(
-            name=JOINT_NAMES[i],
-            type=mujoco.mjtJoint.mjJNT_HINGE,
-            axis=axes[i],
-            range=_JOINT_RANGES[i],
-            damping=arm.joint_damping_nms_per_rad[i],
-            armature=arm.armature_kgm2[i],
-        )
-        fromto, radius, rgba = shapes[i]
-        geom(body, fromto, radius, arm.link_masses_kg[i], rgba)
-        parent = body
-    parent.add_site(name=EE_SITE, pos=[0, 0, arm.wrist_m + arm.tool_m], size=[0.01, 0, 0])
-    return spec
-
-
-# ------------------------------------------------------------------------------------------ the hand
-
-
-@dataclass(frozen=True)
-class HandImpedance:
-    """The simulated hand: Cartesian spring-damper at the end-effector and weak posture term.
-
-    The translational stiffness is that of a firm grip (a few kN/m); the rotational spring only keeps
-    the tool roughly at its initial orientation, as a hand holding a handle loosely does. A person moving
-    a passive arm anticipates its inertia: ``anticipation`` scales a feedforward force Lambda(q) a_ref
-    (Lambda = (J M^-1 J^T)^-1, the end-effector's apparent mass) added to the spring-damper force.
-    """
-
-    stiffness_n_per_m: float = 6000.0
-    damping_ns_per_m: float = 250.0
-    rot_stiffness_nm_per_rad: float = 3.0
-    rot_damping_nms_per_rad: float = 0.4
-    posture_stiffness_nm_per_rad: float = 2.0
-    posture_damping_nms_per_rad: float = 0.3
-    anticipation: float = 1.0  # share of the arm's inertial force the hand supplies ahead (internal model)
-
-    def __post_init__(self) -> None:
-        for name, v in vars(self).items():
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be finite and >= 0, got {v}")
-
-
-@dataclass(frozen=True)
-class PathStyle:
-    """How sub-optimal and how noisy the human's path is (fractions are of task lengths, see module doc)."""
-
-    via_offset_fraction: tuple[float, float] = (0.15, 0.35)  # of the distance to the nearest via-point
-    graze_depth_fraction: tuple[float, float] = (-0.15, -0.05)  # of the sphere radius; < 0: outside it
-    timing_jitter_fraction: float = 0.03  # of the duration, on each via-knot time
-    wobble_fraction: float = 0.02  # smooth 0.3-1.5 Hz wobble amplitude, of the via-point spacing
-    tremor_fraction: float = 0.002  # 8-12 Hz tremor amplitude, of the via-point spacing
-
-    def __post_init__(self) -> None:
-        lo, hi = self.via_offset_fraction
-        if not (0 < lo <= hi < 1):
-            raise ValueError(f"via_offset_fraction: expected 0 < low <= high < 1, got {(lo, hi)}")
-        lo, hi = self.graze_depth_fraction
-        if not (-1 < lo <= hi < 1):  # negative depths pass the sphere outside, that fraction of r away
-            raise ValueError(f"graze_depth_fraction: expected -1 < low <= high < 1, got {(lo, hi)}")
-        for name in ("timing_jitter_fraction", "wobble_fraction", "tremor_fraction"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0 <= v < 0.2):
-                raise ValueError(f"{name}: expected 0 <= value < 0.2, got {v}")
-
-
-# ------------------------------------------------------------------------------------------ the path
-
-
-def minimum_jerk_coefficients(knot_t: ArrayLike, knot_p: ArrayLike) -> Array:
-    """Minimum-jerk trajectory through knots, at rest at both ends (Flash & Hogan 1985).
-
-    The jerk integral is minimal for a piecewise quintic whose derivatives up to the 4th are continuous at
-    interior knots. knot_t: (m+1,) increasing [s]; knot_p: (m+1, D). Returns coefficients (m, 6, D) of
-    p(t) = sum_i c_i (t - t_k)^i on segment k.
-    """
-    t = np.asarray(knot_t, dtype=float)
-    p = np.asarray(knot_p, dtype=float)
-    m = t.size - 1
-    if m < 1 or p.shape[0] != t.size or np.any(np.diff(t) <= 0):
-        raise ValueError(f"knot_t: need >= 2 strictly increasing knot times matching knot_p, got {t}")
-    scale = t[-1] - t[0]
-    h = np.diff(t) / scale  # work in normalized time for conditioning
-
-    def row(hk: float, d: int) -> Array:
-        """Coefficients of the d-th derivative of sum c_i s^i at s = hk."""
-        out = np.zeros(6)
-        for i in range(d, 6):
-            out[i] = math.factorial(i) / math.factorial(i - d) * hk ** (i - d)
-        return out
-
-    A = np.zeros((6 * m, 6 * m))
-    B = np.zeros((6 * m, p.shape[1]))
-    r = 0
-    for d in range(3):  # start: position, zero velocity and acceleration
-        A[r, 0:6] = row(0.0, d)
-        B[r] = p[0] if d == 0 else 0.0
-        r += 1
-    for k in range(m - 1):
-        A[r, 6 * k : 6 * k + 6] = row(h[k], 0)
-        B[r] = p[k + 1]
-        r += 1
-        A[r, 6 * (k + 1) : 6 * (k + 2)] = row(0.0, 0)
-        B[r] = p[k + 1]
-        r += 1
-        for d in range(1, 5):
-            A[r, 6 * k : 6 * k + 6] = row(h[k], d)
-            A[r, 6 * (k + 1) : 6 * (k + 2)] = -row(0.0, d)
-            r += 1
-    for d in range(3):  # end
-        A[r, 6 * (m - 1) : 6 * m] = row(h[-1], d)
-        B[r] = p[-1] if d == 0 else 0.0
-        r += 1
-    c = np.linalg.solve(A, B).reshape(m, 6, -1)
-    return c / (scale ** np.arange(6))[None, :, None]
-
-
-def evaluate_minimum_jerk(knot_t: ArrayLike, coeffs: Array, t: ArrayLike) -> tuple[Array, Array]:
-    """Position and velocity of the piecewise quintic at times t: (M,) -> (M, D), (M, D)."""
-    knot_t = np.asarray(knot_t, dtype=float)
-    t = np.clip(np.asarray(t, dtype=float), knot_t[0], knot_t[-1])
-    k = np.clip(np.searchsorted(knot_t, t, side="right") - 1, 0, coeffs.shape[0] - 1)
-    s = (t - knot_t[k])[:, None]
-    c = coeffs[k]  # (M, 6, D)
-    powers = s ** np.arange(6)[None, :]  # (M, 6)
-    dpowers = np.concatenate(
-        [np.zeros_like(s), np.arange(1, 6)[None, :] * s ** np.arange(5)[None, :]], axis=1
-    )
-    return np.einsum("mi,mid->md", powers, c), np.einsum("mi,mid->md", dpowers, c)
-
-
-@dataclass(frozen=True, eq=False)
-class ReferencePath:
-    """The hand's path in the soft arm's frame and scale [m]: knots plus smooth noise.
-
-    knot_t: (m+1,) [s]; knot_p: (m+1, 3) [m]; noise_terms: (n_terms, 3, 3), per term the rows
-    (amplitude [m], frequency [Hz], phase [rad]) for x, y, z; coeffs: (m, 6, 3) minimum-jerk quintics.
-    """
-
-    knot_t: Array
-    knot_p: Array
-    duration_s: float
-    noise_terms: Array
-    coeffs: Array
-
-    def __call__(self, t: ArrayLike) -> tuple[Array, Array]:
-        """Position and velocity at times t: (M,) -> (M, 3) [m], (M, 3) [m/s]."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        p, v = evaluate_minimum_jerk(self.knot_t, self.coeffs, t)
-        n, dn = _noise(self.noise_terms, t, self.duration_s)
-        return p + n, v + dn
-
-
-def _noise(terms: Array, t: Array, duration_s: float) -> tuple[Array, Array]:
-    """Sum of sinusoids (amplitude, frequency [Hz], phase) per axis, faded in and out by sin^2."""
-    if terms.size == 0:
-        return np.zeros((t.size, 3)), np.zeros((t.size, 3))
-    amp, freq, phase = terms[:, 0], terms[:, 1], terms[:, 2]  # each (n_terms, 3)
-    arg = 2 * np.pi * freq[None] * t[:, None, None] + phase[None]
-    s = np.einsum("mkd->md", amp[None] * np.sin(arg))
-    ds = np.einsum("mkd->md", amp[None] * 2 * np.pi * freq[None] * np.cos(arg))
-    w = np.pi * t / duration_s
-    env, denv = np.sin(w) ** 2, 2 * np.sin(w) * np.cos(w) * np.pi / duration_s
-    return env[:, None] * s, env[:, None] * ds + denv[:, None] * s
-
-
-def _unit(v: Array) -> Array:
-    n = np.linalg.norm(v)
-    return v / n if n > 1e-12 else v * 0.0
-
-
-def _perpendicular_part(u: Array, axis: Array) -> Array:
-    """u with its component along axis removed, normalized (u itself if that leaves nothing)."""
-    a = _unit(axis)
-    w = _unit(u - a * (u @ a))
-    return w if np.linalg.norm(w) > 0 else _unit(u)
-
-
-def _random_perpendicular(axis: Array, rng: np.random.Generator) -> Array:
-    u = rng.normal(size=3)
-    a = _unit(axis)
-    if np.linalg.norm(a) > 0:
-        u = u - a * (u @ a)
-    return _unit(u)
-
-
-def build_reference_path(
-    task: Task,
-    rest_tip_m: ArrayLike,
-    *,
-    rng: np.random.Generator,
-    style: PathStyle = PathStyle(),
-    n_eval: int = 2001,
-) -> ReferencePath:
-    """The human's sub-optimal path in the soft arm's frame [m] (see module docstring for the recipe).
-
-    Starts and ends at rest at rest_tip_m; passes near via-point j at about (j+1)/(P+1) of the duration;
-    grazes the sphere. n_eval: samples used to measure the path's closest approaches while building it.
-    """
-    start = np.asarray(rest_tip_m, dtype=float)
-    if start.shape != (3,) or not np.all(np.isfinite(start)):
-        raise ValueError(f"rest_tip_m: expected a finite (3,) position, got {rest_tip_m!r}")
-    T = task.duration_s
-    via = task.via_points_m
-    P = via.shape[0]
-    c, r = task.sphere_center_m, task.sphere_radius_m
-
-    # Via-point spacing: distance to the nearest other via-point (to the start if there is only one).
-    pts = np.vstack([via, start[None]]) if P == 1 else via
-    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.diag(np.full(len(pts), np.inf))
-    spacing = dist.min(axis=1)[:P]
-    if np.any(spacing < 1e-6):
-        raise ValueError("task: two via-points (or the only via-point and the start) coincide")
-
-    # Knot times near (j+1)/(P+1) T.
-    jitter = style.timing_jitter_fraction * T
-    knot_t = np.concatenate([[0.0], T * np.arange(1, P + 1) / (P + 1) + rng.uniform(-jitter, jitter, P), [T]])
-
-    # Via-knots: offset from each via-point, roughly across the route, not into the sphere, not toward the
-    # irrelevant candidates.
-    route = np.vstack([start, via, start])
-    knots = [start]
-    lo, hi = style.via_offset_fraction
-    for j in range(P):
-        mag = rng.uniform(lo, hi) * spacing[j]
-        tangent = route[j + 2] - route[j]
-        best, best_score = None, -np.inf
-        for _ in range(32):
-            w = via[j] + mag * _random_perpendicular(tangent, rng)
-            clear = np.linalg.norm(w - c) - r - 0.5 * mag  # keep the knot itself outside the sphere
-            away = min(
-                (np.linalg.norm(w - q) - np.linalg.norm(via[j] - q) for q in task.irrelevant_m), default=0.0
-            )
-            score = min(clear, 0.0) + min(away, 0.0)
-            if score > best_score:
-                best, best_score = w, score
-            if score >= 0:
-                break
-        knots.append(best)
-    knots.append(start)
-    knot_p = np.asarray(knots)
-    # The hand passes each via-knot moving across its offset, so the offset is the closest approach:
-    # re-project the offsets perpendicular to the path's actual velocity there (a fixed point, few sweeps).
-    offsets = knot_p[1:-1] - via
-    mags = np.linalg.norm(offsets, axis=1)
-    for _ in range(4):
-        _, vel = evaluate_minimum_jerk(knot_t, minimum_jerk_coefficients(knot_t, knot_p), knot_t[1:-1])
-        for j in range(P):
-            knot_p[j + 1] = via[j] + mags[j] * _perpendicular_part(offsets[j], vel[j])
-
-    # Smooth wobble (0.3-1.5 Hz) and tremor (8-12 Hz), amplitudes scaled by the via-point spacing.
-    scale = float(np.min(spacing))
-    terms = []
-    for amp_frac, (f_lo, f_hi), n_terms in (
-        (style.wobble_fraction, (0.3, 1.5), 3),
-        (style.tremor_fraction, (8.0, 12.0), 2),
-    ):
-        for _ in range(n_terms):
-            terms.append(
-                np.stack(
-                    [
-                        np.full(3, amp_frac * scale / math.sqrt(n_terms)),
-                        rng.uniform(f_lo, f_hi, 3),
-                        rng.uniform(0, 2 * np.pi, 3),
-                    ]
-                )
-            )
-    noise_terms = np.asarray(terms) if terms else np.zeros((0, 3, 3))
-
-    def path(kt: Array, kp: Array) -> ReferencePath:
-        return ReferencePath(kt, kp, T, noise_terms, minimum_jerk_coefficients(kt, kp))
-
-    # Graze: add a knot where the path comes closest to the sphere (away from the other knots), on the ray
-    # from the centre, at the radius that puts the path's closest approach at the chosen depth.
-    t_eval = np.linspace(0.0, T, n_eval)
-    nominal = path(knot_t, knot_p)
-    d_nom = np.linalg.norm(nominal(t_eval)[0] - c, axis=1)
-    gap = np.min(np.abs(t_eval[:, None] - knot_t[None]), axis=1)
-    allowed = gap >= 0.3 * T / (P + 1)
-    i_g = int(np.argmin(np.where(allowed, d_nom, np.inf)))
-    t_g = t_eval[i_g]
-    ray = _unit(nominal(t_g)[0][0] - c)
-    if np.linalg.norm(ray) == 0:
-        ray = _random_perpendicular(knot_p[-1] - knot_p[0], rng)
-    target = r * (1.0 - rng.uniform(*style.graze_depth_fraction))
-    order = np.argsort(np.append(knot_t, t_g))
-    kt = np.append(knot_t, t_g)[order]
-
-    def closest(rho: float) -> tuple[float, ReferencePath]:
-        kp = np.vstack([knot_p, c + rho * ray])[order]
-        ref = path(kt, kp)
-        return float(np.min(np.linalg.norm(ref(t_eval)[0] - c, axis=1))), ref
-
-    lo_rho, hi_rho = 0.0, max(d_nom[i_g], r) * 1.5
-    d_hi, ref_hi = closest(hi_rho)
-    if d_hi <= target:  # the route crosses the sphere elsewhere: keep the knot that pushes out most
-        return ref_hi
-    for _ in range(40):
-        mid = 0.5 * (lo_rho + hi_rho)
-        d_mid, ref_mid = closest(mid)
-        if d_mid < target:
-            lo_rho = mid
-        else:
-            hi_rho, ref_hi = mid, ref_mid
-        if hi_rho - lo_rho < 1e-6 * r:
-            break
-    return ref_hi
-
-
-# ------------------------------------------------------------------------------------------ recording
 
 
 @dataclass(frozen=True, eq=False)
@@ -648,6 +213,7 @@ def rehearse(
     return sigma, margin, residual
 
 
+
 def record_demonstration(
     task: Task,
     *,
@@ -655,9 +221,9 @@ def record_demonstration(
     rng: np.random.Generator | None = None,
     rest_tip_m: ArrayLike = (0.0, 0.0, 0.15),
     soft_arm_length_m: float | None = None,
-    arm: DemonstratorArm = DemonstratorArm(),
-    hand: HandImpedance = HandImpedance(),
-    style: PathStyle = PathStyle(),
+    arm: DemonstratorArm = _DEFAULT_ARM,
+    hand: HandImpedance = _DEFAULT_HAND,
+    style: PathStyle = _DEFAULT_STYLE,
     task_reference: str = "",
 ) -> DemonstratorResult:
     """Simulate the hand moving the demonstrator along its path; sample at ``task.times_s``.
@@ -679,38 +245,91 @@ def record_demonstration(
     scale = arm.length_m / L_soft
 
     ref = build_reference_path(task, rest, rng=rng, style=style)
-
     model = build_demonstrator_spec(arm).compile()
     data = mujoco.MjData(model)
     site = model.site(EE_SITE).id
-    nv = model.nv
 
     n_sim = int(math.ceil(task.duration_s / arm.timestep_s - 1e-9))
     t_sim = np.arange(n_sim + 1) * arm.timestep_s
     p_ref, v_ref = ref(t_sim)
-    data.qpos[:] = _NOMINAL_Q
+    origin, q_start = _choose_origin(model, data, site, arm, scale * p_ref)
+    x_ref = origin + scale * p_ref
+    xd_ref = scale * v_ref
+    xs, quats, qs = _drive(model, data, site, hand, t_sim, x_ref, xd_ref, q_start)
+
+    err = np.linalg.norm(xs - x_ref, axis=1)
+    t_s = task.times_s
+    pos = np.stack([np.interp(t_s, t_sim, xs[:, d] - origin[d]) for d in range(3)], axis=-1)
+    qout = np.stack([np.interp(t_s, t_sim, qs[:, d]) for d in range(model.nv)], axis=-1)
+    quats[np.einsum("nd,d->n", quats, quats[0]) < 0] *= -1  # one hemisphere before interpolating
+    qq = np.stack([np.interp(t_s, t_sim, quats[:, d]) for d in range(4)], axis=-1)
+    qq /= np.linalg.norm(qq, axis=1, keepdims=True)
+    meta = {
+        "generator": "stiffflop demo: WAM-like 7-DOF arm, impedance-driven hand, minimum-jerk path",
+        "soft_arm_length_m": f"{L_soft:.12g}",
+        "soft_arm_rest_tip_m": " ".join(f"{v:.12g}" for v in rest),
+        "task": task_reference or "(in memory)",
+        "seed": "rng" if seed is None else str(seed),
+        "frame": "demonstrator base axes, relative to the task origin; soft-arm coordinates = xyz * "
+        "soft_arm_length_m / demonstrator_arm_length_m",
+        "task_origin_in_demonstrator_base_m": " ".join(f"{v:.6f}" for v in origin),
+    }
+    demo = Demonstration(
+        t=t_s, positions=pos, quaternions=qq, demonstrator_arm_length_m=arm.length_m, metadata=meta
+    )
+    return DemonstratorResult(
+        demonstration=demo,
+        reference_m=scale * ref(t_s)[0],
+        scale=scale,
+        task_origin_m=origin,
+        tracking_error_max_m=float(err.max()),
+        tracking_error_rms_m=float(np.sqrt(np.mean(err**2))),
+        q=qout,
+        path=ref,
+    )
+
+
+def _choose_origin(
+    model: mujoco.MjModel, data: mujoco.MjData, site: int, arm: DemonstratorArm, path_m: Array
+) -> tuple[Array, Array]:
+    """Where to place the task: rehearse the path (M, 3) [m] (demonstrator scale, relative to the origin)
+    kinematically from each of a few geometrically good origins, keep the one whose worst Jacobian
+    conditioning is best. Returns (origin (3,) [m] in the base frame, start posture (7,) [rad])."""
+    data.qpos[:] = NOMINAL_Q_RAD
     mujoco.mj_forward(model, data)
     tool_dir = data.site_xmat[site].reshape(3, 3)[:, 2].copy()
-    # Place the task where the arm stays most dexterous: rehearse the path kinematically from each of a
-    # few geometrically good origins, keep the one whose worst Jacobian conditioning is best.
-    candidates = placement_candidates(scale * p_ref, arm, tool_dir_m=(arm.wrist_m + arm.tool_m) * tool_dir)
+    candidates = placement_candidates(path_m, arm, tool_dir_m=(arm.wrist_m + arm.tool_m) * tool_dir)
     stride = max(1, int(round(0.05 / arm.timestep_s)))
-    best_score, origin, q_start = -np.inf, candidates[0], _NOMINAL_Q
+    best_score, origin, q_start = -np.inf, candidates[0], NOMINAL_Q_RAD
     for cand in candidates:
-        q0, res0 = _ik(model, data, site, cand + scale * p_ref[0], _NOMINAL_Q)
+        q0, res0 = _ik(model, data, site, cand + path_m[0], NOMINAL_Q_RAD)
         if res0 > 1e-4:
             continue
-        sigma, margin, residual = rehearse(model, data, site, cand + scale * p_ref[::stride], q0)
+        sigma, margin, residual = rehearse(model, data, site, cand + path_m[::stride], q0)
         score = sigma - 10.0 * max(0.0, 0.05 - margin) - 10.0 * max(0.0, residual - 1e-3)
         if score > best_score:
             best_score, origin, q_start = score, cand, q0
-    x_ref = origin + scale * p_ref
-    xd_ref = scale * v_ref
-    xdd_ref = np.gradient(xd_ref, arm.timestep_s, axis=0)
-
-    q_start, residual = _ik(model, data, site, x_ref[0], q_start, posture_iters=0)
+    q_start, residual = _ik(model, data, site, origin + path_m[0], q_start, posture_iters=0)
     if residual > 1e-4:
         raise DemonstratorDidNotReach(residual)
+    return origin, q_start
+
+
+def _drive(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    site: int,
+    hand: HandImpedance,
+    t_sim: Array,
+    x_ref: Array,
+    xd_ref: Array,
+    q_start: Array,
+) -> tuple[Array, Array, Array]:
+    """Simulate the hand's impedance pulling the end-effector along x_ref / xd_ref (M, 3) [m], [m/s] at the
+    simulation times t_sim (M,) [s], from q_start. Returns the end-effector positions (M, 3) [m],
+    orientations (M, 4) and joint angles (M, 7) [rad]; DemonstratorDiverged if the simulation blows up."""
+    nv, n_sim = model.nv, t_sim.size - 1
+    xdd_ref = np.gradient(xd_ref, model.opt.timestep, axis=0)
     mujoco.mj_resetData(model, data)
     data.qpos[:] = q_start
     mujoco.mj_forward(model, data)
@@ -753,38 +372,7 @@ def record_demonstration(
         # MuJoCo resets the state on a bad acceleration and counts a warning instead of returning NaN
         if data.warning[bad_qacc].number or not np.all(np.isfinite(data.qpos)):
             raise DemonstratorDiverged(float(t_sim[k + 1]))
-
-    err = np.linalg.norm(xs - x_ref, axis=1)
-    t_s = task.times_s
-    pos = np.stack([np.interp(t_s, t_sim, xs[:, d] - origin[d]) for d in range(3)], axis=-1)
-    qout = np.stack([np.interp(t_s, t_sim, qs[:, d]) for d in range(nv)], axis=-1)
-    quats[np.einsum("nd,d->n", quats, quats[0]) < 0] *= -1  # one hemisphere before interpolating
-    qq = np.stack([np.interp(t_s, t_sim, quats[:, d]) for d in range(4)], axis=-1)
-    qq /= np.linalg.norm(qq, axis=1, keepdims=True)
-    meta = {
-        "generator": "stiffflop demo: WAM-like 7-DOF arm, impedance-driven hand, minimum-jerk path",
-        "soft_arm_length_m": f"{L_soft:.12g}",
-        "soft_arm_rest_tip_m": " ".join(f"{v:.12g}" for v in rest),
-        "task": task_reference or "(in memory)",
-        "seed": "rng" if seed is None else str(seed),
-        "frame": "demonstrator base axes, relative to the task origin; soft-arm coordinates = xyz * "
-        "soft_arm_length_m / demonstrator_arm_length_m",
-        "task_origin_in_demonstrator_base_m": " ".join(f"{v:.6f}" for v in origin),
-    }
-    demo = Demonstration(
-        t=t_s, positions=pos, quaternions=qq, demonstrator_arm_length_m=arm.length_m, metadata=meta
-    )
-    return DemonstratorResult(
-        demonstration=demo,
-        reference_m=scale * ref(t_s)[0],
-        scale=scale,
-        task_origin_m=origin,
-        tracking_error_max_m=float(err.max()),
-        tracking_error_rms_m=float(np.sqrt(np.mean(err**2))),
-        q=qout,
-        path=ref,
-    )
-
+    return xs, quats, qs
 
 # ------------------------------------------------------------------------------------------ summary
 
@@ -802,7 +390,7 @@ def sphere_incursion(
 ) -> tuple[int, float, float]:
     """Samples inside the sphere, time inside [s] (samples x mean step) and deepest penetration [m]."""
     d = np.linalg.norm(positions_m - center_m, axis=1)
-    inside = d < radius_m
+    inside = inside_sphere(positions_m, center_m, radius_m)
     dt = float(np.mean(np.diff(t_s))) if t_s.size > 1 else 0.0
     return int(inside.sum()), float(inside.sum() * dt), float(max(0.0, radius_m - d.min()))
 

@@ -1,30 +1,47 @@
-"""Candidate objective functions of the skill (paper §5.1, Eq. 7) and the masked return (Eq. 3).
+"""Candidate objective functions of the skill (paper §5.1, Eq. 7), the masked return (Eq. 3), and the
+success rule.
 
 Arrays in, arrays out. Candidates are ordered ``[relevant via-points..., irrelevant via-points..., sphere]``;
 :func:`candidate_names` gives their labels. Which of them matters when is *not* known here: that is the
 mask learned from the demonstration.
+
+The rules every part of the package judges a motion by live here and nowhere else:
+
+- **the sphere rule** (:func:`inside_sphere`): a point is inside the proscribed sphere when its distance
+  from the centre is strictly less than the radius; a time step *violates* the task when any body point is
+  inside (:func:`sphere_avoidance` is 0 there);
+- **the success rule** (:func:`succeeded`, :meth:`Evaluation.succeeded`): a motion succeeds when the
+  controlled point comes within ``SUCCESS_TOLERANCE`` (2 %) of the arm length of *every* relevant
+  via-point and no time step violates the sphere. Irrelevant candidates play no part.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from stiffflop_mj.transfer.task import Task
+if TYPE_CHECKING:
+    from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
 __all__ = [
+    "SUCCESS_TOLERANCE",
     "Evaluation",
     "candidate_names",
     "candidate_rewards",
     "evaluate_motion",
+    "inside_sphere",
     "masked_return",
     "sphere_avoidance",
+    "succeeded",
     "via_point_rewards",
 ]
+
+SUCCESS_TOLERANCE = 0.02  # closest approach to each relevant via-point, as a fraction of the arm length
 
 
 def via_point_rewards(points: ArrayLike, via_points: ArrayLike, alpha_per_m: float) -> Array:
@@ -37,6 +54,15 @@ def via_point_rewards(points: ArrayLike, via_points: ArrayLike, alpha_per_m: flo
     return np.exp(-alpha_per_m * d)
 
 
+def inside_sphere(points: ArrayLike, center_m: ArrayLike, radius_m: float) -> NDArray[np.bool_]:
+    """The sphere rule: a point is inside when strictly closer to the centre than the radius.
+
+    points (..., 3) [m], center_m (3,) [m], radius_m [m] -> (...) bool.
+    """
+    p = np.asarray(points, dtype=float)
+    return np.linalg.norm(p - np.asarray(center_m, dtype=float), axis=-1) < radius_m
+
+
 def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float) -> Array:
     """Binary avoidance reward: 0 at a time step when *any* body point is inside the sphere, else 1.
 
@@ -45,8 +71,27 @@ def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float) -> A
     b = np.asarray(body, dtype=float)
     if b.ndim != 3 or b.shape[-1] != 3:
         raise ValueError(f"body: expected shape (T, P, 3), got {b.shape}")
-    inside = np.linalg.norm(b - np.asarray(center_m, dtype=float), axis=-1) < radius_m
-    return 1.0 - np.any(inside, axis=-1).astype(float)
+    return 1.0 - np.any(inside_sphere(b, center_m, radius_m), axis=-1).astype(float)
+
+
+def succeeded(
+    via_point_distance_m: ArrayLike,
+    violation_steps: ArrayLike,
+    arm_length_m: float,
+    *,
+    tolerance: float = SUCCESS_TOLERANCE,
+) -> NDArray[np.bool_]:
+    """The success rule, batched over leading axes: every relevant via-point reached within
+    ``tolerance`` x ``arm_length_m`` and no time step with a body point inside the sphere.
+
+    via_point_distance_m (..., P) [m] closest approach of the controlled point to each relevant
+    via-point; violation_steps (...) time steps with a body point inside the sphere -> (...) bool.
+    """
+    d = np.asarray(via_point_distance_m, dtype=float)
+    v = np.asarray(violation_steps)
+    if d.ndim < 1 or d.shape[:-1] != v.shape:
+        raise ValueError(f"via_point_distance_m {d.shape} must be (..., P) over violation_steps {v.shape}")
+    return np.all(d <= tolerance * arm_length_m, axis=-1) & (v == 0)
 
 
 def candidate_names(task: Task) -> list[str]:
@@ -88,9 +133,11 @@ class Evaluation:
     irrelevant_distance_m: Array
     violation_steps: int
 
-    def succeeded(self, arm_length_m: float, *, tolerance: float = 0.02) -> bool:
-        """Within ``tolerance`` x arm length of every relevant via-point, with no violation step."""
-        return bool(np.all(self.via_point_distance_m <= tolerance * arm_length_m) and self.violation_steps == 0)
+    def succeeded(self, arm_length_m: float, *, tolerance: float = SUCCESS_TOLERANCE) -> bool:
+        """The success rule (module docstring): the controlled point within ``tolerance`` x
+        ``arm_length_m`` [m] of every relevant via-point, and no time step with a body point inside the
+        sphere."""
+        return bool(succeeded(self.via_point_distance_m, self.violation_steps, arm_length_m, tolerance=tolerance))
 
 
 def _closest(path: Array, points: Array) -> Array:

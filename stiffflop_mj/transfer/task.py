@@ -10,7 +10,11 @@ A task file is JSON, lengths in meters in the soft arm's base frame (base at the
      "cut": [[x, y, z], ...]}                 # optional: polyline (>= 2 points) of the tip's cutting
                                               # motion, used by the mid-point experiment (paper 5.2)
 
-``load_task`` refuses malformed files with a ValueError naming the file, the field and the problem.
+``name``, ``description``, ``comment``, ``notes`` and keys starting with ``_`` are free text and ignored;
+any other key is refused. Every coordinate and the radius are metres no larger than ``MAX_COORDINATE_M``
+(10 m) in magnitude: a larger value is in other units or a typo, and is refused.
+
+``load_task`` refuses malformed files with a one-line ValueError ``<path>: <field>: <problem>``.
 """
 
 from __future__ import annotations
@@ -25,8 +29,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stiffflop_mj import data_path
+from stiffflop_mj.transfer.objectives import inside_sphere
 
 __all__ = [
+    "MAX_COORDINATE_M",
     "TASKS_DIR",
     "Task",
     "default_task_path",
@@ -37,7 +43,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 TASKS_DIR = data_path("tasks")
-
+MAX_COORDINATE_M = 10.0  # beyond any plausible arm: a larger coordinate [m] is refused as wrong units
 _KEYS = ("via_points", "irrelevant", "sphere", "alpha", "duration_s", "steps")
 _OPTIONAL = ("cut",)
 _DOC_KEYS = ("name", "description", "comment", "notes")  # free text, ignored (as is any key starting with _)
@@ -65,9 +71,18 @@ def _vector(value: Any, name: str) -> Array:
         raise ValueError(f"{name}: expected 3 coordinates [x, y, z], got {len(value)}")
     out = np.empty(3)
     for k, c in enumerate(value):
-        out[k] = _number(c, f"{name}[{k}]")
+        out[k] = _length(c, f"{name}[{k}]")
     out.setflags(write=False)
     return out
+
+
+def _length(value: Any, name: str) -> float:
+    """A finite coordinate or length [m] within +-MAX_COORDINATE_M."""
+    x = _number(value, name)
+    if abs(x) > MAX_COORDINATE_M:
+        raise ValueError(f"{name}: {x:g} m is beyond any plausible arm (|value| <= {MAX_COORDINATE_M:g} m; "
+                         "task lengths are metres)")
+    return x
 
 
 def _number(value: Any, name: str) -> float:
@@ -103,7 +118,7 @@ class Task:
         irr = np.asarray(self.irrelevant_m, dtype=float).reshape(-1, 3).tolist()
         set_(self, "irrelevant_m", _points(irr, "irrelevant", min_count=0).reshape(-1, 3))
         set_(self, "sphere_center_m", _vector(np.asarray(self.sphere_center_m).tolist(), "sphere.center"))
-        r = _number(self.sphere_radius_m, "sphere.radius")
+        r = _length(self.sphere_radius_m, "sphere.radius")
         if r <= 0:
             raise ValueError(f"sphere.radius: must be > 0 m, got {r}")
         set_(self, "sphere_radius_m", r)
@@ -127,7 +142,7 @@ class Task:
         set_(self, "steps", int(n))
         if self.cut_m is not None:
             set_(self, "cut_m", _points(np.asarray(self.cut_m).tolist(), "cut", min_count=2))
-        inside = np.linalg.norm(self.via_points_m - self.sphere_center_m, axis=1) < r
+        inside = inside_sphere(self.via_points_m, self.sphere_center_m, r)
         if np.any(inside):
             i = int(np.flatnonzero(inside)[0])
             raise ValueError(f"via_points[{i}] {self.via_points_m[i].tolist()} lies inside the proscribed "

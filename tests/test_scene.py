@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.mjspec import quiet_flex_warning
+from stiffflop_mj.physics.organs import OrganParams, PulsatingOrgan
 from stiffflop_mj.physics.scene import (
     GENERATED_HEADER,
-    OrganParams,
-    PulsatingOrgan,
     SceneParams,
-    _quiet_flex_warning,
     build_scene_spec,
     default_scene_path,
     load_scene_model,
@@ -27,7 +26,7 @@ G = 9.81
 
 
 def _compile(spec: mujoco.MjSpec) -> mujoco.MjModel:
-    with _quiet_flex_warning():
+    with quiet_flex_warning():
         return spec.compile()
 
 
@@ -299,7 +298,7 @@ def test_committed_scene_xml_is_regenerated_identically() -> None:
 
 
 def test_committed_scene_xml_loads_like_the_spec(scene_model: mujoco.MjModel) -> None:
-    with _quiet_flex_warning():
+    with quiet_flex_warning():
         loaded = mujoco.MjModel.from_xml_path(str(default_scene_path()))
     for attr in ("nq", "nv", "nu", "nbody", "ngeom", "nflex", "nflexvert", "nsensor", "ncam", "nlight"):
         assert getattr(loaded, attr) == getattr(scene_model, attr), attr

@@ -302,11 +302,9 @@ class SoftArmTask(base.Task):
         noise_seed, organ_seed = self._episode_seed.spawn(2)
         sim.rng = np.random.default_rng(noise_seed)
         if self.options.scene and self.options.pulsating:
-            from stiffflop_mj.physics.scene import PulsatingOrgan, SceneParams
+            from stiffflop_mj.physics.scene import SceneParams, scene_hooks
 
-            name = SceneParams().pulsating
-            if name is not None:
-                sim.hooks = (PulsatingOrgan(sim.model, name, seed=int(organ_seed.generate_state(1)[0])),)
+            sim.hooks = scene_hooks(sim.model, SceneParams(), seed=int(organ_seed.generate_state(1)[0]))
         if self.controller is not None:
             self.controller.reset()
         physics.substep = None

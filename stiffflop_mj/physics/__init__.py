@@ -24,15 +24,21 @@ from stiffflop_mj.physics.control import (
     q_from_shape,
     shape_from_q,
 )
-from stiffflop_mj.physics.scene import (
+from stiffflop_mj.physics.mjspec import (
+    quiet_flex_warning,
+)
+from stiffflop_mj.physics.organs import (
     OrganParams,
     PulsatingOrgan,
+)
+from stiffflop_mj.physics.scene import (
     SceneParams,
     build_scene_spec,
     default_scene_path,
     load_scene_model,
     organ_names,
     scene_for_task,
+    scene_hooks,
     scene_xml,
     write_scene_xml,
 )
@@ -75,8 +81,10 @@ __all__ = [
     "pressures_from_q",
     "q_from_pressures",
     "q_from_shape",
+    "quiet_flex_warning",
     "random_configurations",
     "scene_for_task",
+    "scene_hooks",
     "scene_xml",
     "shape_from_q",
     "write_scene_xml",

@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.control import ShapeController, shape_from_q
-from stiffflop_mj.physics.scene import PulsatingOrgan, SceneParams, load_scene_model
+from stiffflop_mj.physics.scene import SceneParams, load_scene_model, scene_hooks
 from stiffflop_mj.physics.sim import Simulation, place_chain
 from stiffflop_mj.viz.frames import Marker, check_cameras, check_frame_size, iter_frames, write_video
 
@@ -75,12 +75,6 @@ def default_insertion_m(params: ArmParams, scene_params: SceneParams) -> float:
     return float(min(max(depth, lo), hi))
 
 
-def _hooks(model: mujoco.MjModel, scene_params: SceneParams, seed: int) -> tuple[PulsatingOrgan, ...]:
-    if scene_params.pulsating is None:
-        return ()
-    return (PulsatingOrgan(model, scene_params.pulsating, seed=seed),)
-
-
 def _check_q_traj(q_traj: ArrayLike, params: ArmParams) -> NDArray[np.float64]:
     q = np.asarray(q_traj, dtype=np.float64)
     K = params.n_segments
@@ -117,7 +111,7 @@ def _physics_states(
 ) -> Iterator[mujoco.MjData]:
     """The simulated arm settled at targets[0] for ``settle_s``, then tracking the targets (T, 3K) linearly
     interpolated between frames (1 / fps apart) with the shape controller at 100 Hz; one state per frame."""
-    sim = Simulation(model, params=params, seed=seed, hooks=_hooks(model, sp, seed))
+    sim = Simulation(model, params=params, seed=seed, hooks=scene_hooks(model, sp, seed=seed))
     sim.set_insertion(depth)
     sim.data.qpos[model.jnt_qposadr[model.joint("insertion").id]] = depth
     ctrl = ShapeController(sim)
@@ -325,7 +319,7 @@ def clip_states(
     if not sp.organs:
         raise ValueError("scene_params: the clip needs at least one organ")
     model = load_scene_model(params, sp)
-    sim = Simulation(model, params=params, seed=seed, hooks=_hooks(model, sp, seed))
+    sim = Simulation(model, params=params, seed=seed, hooks=scene_hooks(model, sp, seed=seed))
     ctrl = ShapeController(sim)
     depth = default_insertion_m(params, sp)
     q_rest = params.arm.rest_q()

@@ -9,7 +9,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from stiffflop_mj.physics.arm_model import GENERATED_HEADER, ArmParams, arm_xml, build_arm_spec, joint_names
+from stiffflop_mj.physics.arm_model import (
+    GENERATED_HEADER,
+    ArmParams,
+    arm_xml,
+    build_arm_spec,
+    default_arm_path,
+    joint_names,
+    main,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -95,6 +103,14 @@ def test_committed_xml_matches_regeneration() -> None:
     committed = (ROOT / "models" / "stiffflop_arm.xml").read_text()
     assert GENERATED_HEADER in committed.splitlines()[1]
     assert committed == arm_xml(), "models/stiffflop_arm.xml is stale: python -m stiffflop_mj.physics.arm_model"
+    assert default_arm_path().read_text() == committed
+
+
+def test_regeneration_command_writes_the_committed_xml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "models" / "arm.xml"
+    assert main(["--write", str(out)]) == 0
+    assert out.read_text() == default_arm_path().read_text()
+    assert str(out) in capsys.readouterr().out
 
 
 def test_xml_round_trip_and_attach() -> None:

@@ -6,6 +6,8 @@ from stiffflop_mj.physics.arm_model import (
     ArmParams,
     arm_xml,
     build_arm_spec,
+    default_arm_path,
+    write_arm_xml,
 )
 from stiffflop_mj.physics.consistency import (
     evaluate,
@@ -69,6 +71,7 @@ __all__ = [
     "build_scene_spec",
     "chain_addresses",
     "clip_to_actuation",
+    "default_arm_path",
     "default_scene_path",
     "evaluate",
     "execute",
@@ -87,5 +90,6 @@ __all__ = [
     "scene_hooks",
     "scene_xml",
     "shape_from_q",
+    "write_arm_xml",
     "write_scene_xml",
 ]

@@ -52,10 +52,20 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
+from stiffflop_mj import data_path
+
 if TYPE_CHECKING:
     from stiffflop_mj.kinematics.arm import ContinuumArm
 
-__all__ = ["ArmParams", "build_arm_spec", "arm_xml", "CHAMBER_ANGLES_RAD", "GENERATED_HEADER"]
+__all__ = [
+    "CHAMBER_ANGLES_RAD",
+    "GENERATED_HEADER",
+    "ArmParams",
+    "arm_xml",
+    "build_arm_spec",
+    "default_arm_path",
+    "write_arm_xml",
+]
 
 CHAMBER_ANGLES_RAD: tuple[float, float, float] = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)
 GENERATED_HEADER = (
@@ -244,10 +254,26 @@ def build_arm_spec(params: ArmParams | None = None) -> mujoco.MjSpec:
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.gravity = [0.0, 0.0, -9.81] if p.gravity else [0.0, 0.0, 0.0]
     _add_defaults(spec)
-    visual_cls = spec.find_default("visual")
-    collision_cls = spec.find_default("collision")
-    site_cls = spec.find_default("site")
+    root = _add_base(spec, p)
+    _add_segments(spec, root, p)
+    _add_chambers(spec, p)
+    if p.base == "insertion":
+        ins = spec.add_actuator(name="insertion", target="insertion", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        ins.set_to_position(kp=p.insertion_kp_n_per_m)
+        ins.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        ins.ctrlrange = list(p.insertion_range_m)
+    nq = 3 * p.n_bodies * p.n_segments - p.n_segments + (1 if p.base == "insertion" else 0)
+    nu = 3 * p.n_segments + (1 if p.base == "insertion" else 0)
+    key = spec.add_key(name="home", qpos=[0.0] * nq, ctrl=[0.0] * nu)
+    if p.pressure_timeconst_s is not None:
+        key.act = [0.0] * (3 * p.n_segments)
+    return spec
 
+
+def _add_base(spec: mujoco.MjSpec, p: ArmParams) -> mujoco.MjsBody:
+    """Body ``mount`` and, with ``base="insertion"``, the ``carriage`` on its slide; returns the body that
+    carries the arm (site ``base``)."""
+    visual_cls = spec.find_default("visual")
     mount = spec.worldbody.add_body(name="mount", pos=list(p.mount_pos_m),
                                     quat=list(np.asarray(p.mount_quat) / np.linalg.norm(p.mount_quat)))
     mount.add_geom(name="mount_plate", default=visual_cls, type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -266,8 +292,15 @@ def build_arm_spec(params: ArmParams | None = None) -> mujoco.MjSpec:
         carriage.ipos = [0.0, 0.0, 0.0]
         carriage.explicitinertial = True
         root = carriage
-    root.add_site(name="base", default=site_cls)
+    root.add_site(name="base", default=spec.find_default("site"))
+    return root
 
+
+def _add_segments(spec: mujoco.MjSpec, root: mujoco.MjsBody, p: ArmParams) -> None:
+    """The K segments of N disks each under ``root``, with their joints, geoms and end sites."""
+    visual_cls = spec.find_default("visual")
+    collision_cls = spec.find_default("collision")
+    site_cls = spec.find_default("site")
     ds = p.ds_m
     m_disk = p.mass_per_segment_kg / p.n_bodies
     radius = 0.5 * p.diameter_m
@@ -303,7 +336,9 @@ def build_arm_spec(params: ArmParams | None = None) -> mujoco.MjSpec:
         offset = ds
     parent.add_site(name="tip", default=site_cls, pos=[0.0, 0.0, 0.5 * ds], rgba=[0.1, 0.8, 0.1, 1.0])
 
-    # Chambers: fixed tendons (constant moment arms) and pressure actuators that lengthen them.
+
+def _add_chambers(spec: mujoco.MjSpec, p: ArmParams) -> None:
+    """Chambers: fixed tendons (constant moment arms) and pressure actuators that lengthen them."""
     r = p.chamber_radius_m
     for i in range(1, p.n_segments + 1):
         for j, psi in enumerate(CHAMBER_ANGLES_RAD, start=1):
@@ -332,18 +367,6 @@ def build_arm_spec(params: ArmParams | None = None) -> mujoco.MjSpec:
                 dyn = np.zeros(10)
                 dyn[0] = p.pressure_timeconst_s
                 act.dynprm = dyn
-    if p.base == "insertion":
-        ins = spec.add_actuator(name="insertion", target="insertion", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        ins.set_to_position(kp=p.insertion_kp_n_per_m)
-        ins.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        ins.ctrlrange = list(p.insertion_range_m)
-
-    nq = 3 * p.n_bodies * p.n_segments - p.n_segments + (1 if p.base == "insertion" else 0)
-    nu = 3 * p.n_segments + (1 if p.base == "insertion" else 0)
-    key = spec.add_key(name="home", qpos=[0.0] * nq, ctrl=[0.0] * nu)
-    if p.pressure_timeconst_s is not None:
-        key.act = [0.0] * (3 * p.n_segments)
-    return spec
 
 
 def arm_xml(params: ArmParams | None = None) -> str:
@@ -351,13 +374,25 @@ def arm_xml(params: ArmParams | None = None) -> str:
     return build_arm_spec(params).to_xml()
 
 
+def default_arm_path() -> Path:
+    """Path of the committed, generated ``models/stiffflop_arm.xml`` (shipped with the package)."""
+    return data_path("models") / "stiffflop_arm.xml"
+
+
+def write_arm_xml(path: str | Path | None = None) -> Path:
+    """Regenerate the robot-only XML for the default parameters at ``path`` (default
+    ``models/stiffflop_arm.xml``); returns the path."""
+    out = default_arm_path() if path is None else Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(arm_xml())
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Write the generated robot-only arm XML (default params).")
-    parser.add_argument("--write", type=Path, default=Path("models/stiffflop_arm.xml"), help="output path")
+    parser.add_argument("--write", type=Path, default=None, help="output path (default models/stiffflop_arm.xml)")
     args = parser.parse_args(argv)
-    args.write.parent.mkdir(parents=True, exist_ok=True)
-    args.write.write_text(arm_xml())
-    print(f"wrote {args.write}")
+    print(f"wrote {write_arm_xml(args.write)}")
     return 0
 
 

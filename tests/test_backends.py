@@ -28,9 +28,9 @@ def test_pneumatic_predicts_the_simulated_arm_far_better_than_the_kinematic_mode
     measured = physics.execute(q)[:, -1]
     err_pneumatic = np.linalg.norm(pneumatic.execute(q)[:, -1] - measured, axis=1)
     err_kinematic = np.linalg.norm(KinematicBackend(arm).execute(q)[:, -1] - measured, axis=1)
-    # the chambers' range is most of what the kinematic model misses (measured: median 3.0 against
-    # 15.1 mm, 90th percentile 11.8 against 54.2 mm); the rest is the simulated arm's tracking with
-    # saturated chambers (gravity sag, the motion's lag)
+    # the chambers' range is most of what the kinematic model misses (medians about 3 against 15 mm,
+    # 90th percentiles about 12 against 54 mm); the rest is the simulated arm's tracking with saturated
+    # chambers (gravity sag, the motion's lag)
     assert np.median(err_kinematic) > 0.05 * arm.length_m  # the request is really out of range
     assert np.median(err_pneumatic) < 0.25 * np.median(err_kinematic)
     assert np.percentile(err_pneumatic, 90) < 0.3 * np.percentile(err_kinematic, 90)
@@ -46,7 +46,7 @@ def test_project_is_what_each_backend_commands(request_q):
     np.testing.assert_array_equal(pneumatic.execute(q), arm.backbone(held, 10))
     moved = np.linalg.norm(arm.forward(held)[0] - arm.forward(q)[0], axis=1)
     assert 0.3 < np.mean(moved > 1e-3) < 1.0  # part of the request is projected, not all of it
-    # the same limits, so transfer.prepare retargets both to the same initial policy
+    # the same limits, so refinement.prepare retargets both to the same initial policy
     a, b = physics.limits(q), pneumatic.limits(q)
     np.testing.assert_array_equal(a.matrix, b.matrix)
     np.testing.assert_array_equal(a.offset, b.offset)
@@ -58,7 +58,7 @@ def test_backend_names_and_bad_inputs(request_q):
     assert BACKENDS == ("physics", "pneumatic", "kinematic")
     with pytest.raises(ValueError, match="unknown backend 'rigid'.*pneumatic"):
         make_backend("rigid", arm, duration_s=4.0)
-    from stiffflop_mj.physics.scene import scene_for_task
+    from stiffflop_mj.physics import scene_for_task
 
     with pytest.raises(ValueError, match="only the physics backend"):
         make_backend("pneumatic", arm, duration_s=4.0, scene=scene_for_task(task.via_points_m, arm_radius_m=0.01))
@@ -69,3 +69,19 @@ def test_backend_names_and_bad_inputs(request_q):
         pneumatic.execute(bad)
     with pytest.raises(ValueError, match="q_traj: expected shape"):
         pneumatic.project(q[:, :4])
+
+
+def test_the_scene_backend_records_organ_contacts_and_the_trocar_error():
+    """At rest in the scene, the arm touches no organ and its base stays at the cannula's inner mouth."""
+    from stiffflop_mj.physics import scene_for_task
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("tip"))
+    backend = make_backend("physics", arm, duration_s=0.2, scene=scene_for_task(task.via_points_m, arm_radius_m=0.01))
+    rest = np.tile(arm.rest_q(), (5, 1))
+    body = backend.execute(rest)
+    assert body.shape == arm.backbone(rest, 10).shape  # (T, K x 10 + 1, 3)
+    assert np.abs(body - arm.backbone(rest, 10)).max() < 0.02 * arm.length_m
+    assert set(backend.last_contact_n) == {"organ_liver", "organ_balloon"}
+    assert max(backend.last_contact_n.values()) == 0.0
+    assert 0.0 <= backend.last_trocar_error_m < 1e-3

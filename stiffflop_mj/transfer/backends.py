@@ -1,23 +1,21 @@
 """Execution backends behind one small interface: ``execute(q_traj (T, 3K)) -> body points (T, P, 3)``.
 
-* :class:`KinematicBackend` — the analytic constant-curvature model (fast; the configuration is clipped
-  to the arm's limits, as the real arm cannot leave them).
+* :class:`KinematicBackend` — the analytic constant-curvature model; the configuration is clipped to the
+  arm's limits, as the real arm cannot leave them.
 * :class:`PneumaticBackend` — the analytic model restricted to what the chambers can hold: the physics
   backend's commanded q(t) (``PhysicsBackend.project``) on the constant-curvature backbone, without
-  simulating it (15 ms against 125 ms of CPU for a 4 s rollout, experiments/bench_physics.py). The
-  chambers' range is most of what separates the physics arm's learning from the kinematic model's;
-  this backend has it at 8x less cost (the README compares their learning results).
+  simulating it. The chambers' range is most of what separates the physics arm's learning from the
+  kinematic model's; this backend has it at a fraction of a simulation's cost
+  (``experiments/bench_physics.py`` measures both).
 * :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
-  body points are measured on the simulated chain. Built lazily, once per process. For the thousands
-  of rollouts of an experiment it uses ``control.fast_execute_params`` (N = 5 bodies per segment, 5 ms
-  step: ~3.5x faster than N = 10 at 2 ms for ~0.13 % vs ~0.11 % mean tip error against the analytic
-  model, measured by experiments/bench_physics.py), and the commanded q(t) is first projected onto what
-  the chambers can hold under the motion's own gravity, inertia and damping loads
-  (``control.clip_to_actuation``: inflation always elongates, so a bend needs length the kinematic
-  limits alone would not ask for).
+  body points are measured on the simulated chain. Built lazily, once per process, with N = 5 bodies per
+  segment and a 5 ms step (the settings of ``physics.control.fast_execute_params``, made for many
+  rollouts). The commanded q(t) is first projected onto what the chambers can hold under the motion's own
+  gravity, inertia and damping loads (``physics.control.clip_to_actuation``: inflation always elongates,
+  so a bend needs length the kinematic limits alone would not ask for).
 
-Planners ask a backend what it can hold (``limits``: ``ik.ShapeLimits`` or None) and over what time
-to smooth a plan for it (``smoothing_s``); see ``collaborative.CollaborativeBackend.plan``.
+Planners ask a backend what it can hold (``limits``: a ``kinematics.ik.ShapeLimits`` or None) and over
+what time to smooth a plan for it (``smoothing_s``); see ``midpoint.MidpointPlanner``.
 
 Body points are sampled ``n_per_link`` per segment, base first, in the arm base frame [m].
 """
@@ -31,8 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import ShapeLimits
+from stiffflop_mj.kinematics import ContinuumArm, ShapeLimits
 
 Array = NDArray[np.float64]
 
@@ -89,9 +86,9 @@ class KinematicBackend:
 
 @dataclass
 class PhysicsBackend:
-    """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (control.execute).
+    """The MuJoCo arm tracking q(t) over ``duration_s`` with the shape controller (``physics.execute``).
 
-    ``scene`` (a ``scene.SceneParams``, e.g. from ``scene.scene_for_task``): the arm runs in the surgical
+    ``scene`` (a ``physics.SceneParams``, e.g. from ``physics.scene_for_task``): the arm runs in the surgical
     scene instead of alone: through the trocar (its base held at the cannula's inner mouth) among the
     soft organs, the pulsating one driven. After each ``execute``, ``last_contact_n`` holds the largest
     arm-organ contact force [N] per organ and ``last_trocar_error_m`` the largest distance [m] of the
@@ -123,16 +120,14 @@ class PhysicsBackend:
 
     def __post_init__(self) -> None:
         if self.scene is not None:
-            from stiffflop_mj.physics.scene import SceneParams
+            from stiffflop_mj.physics import SceneParams
 
             if not isinstance(self.scene, SceneParams):
                 raise ValueError(f"scene: expected a SceneParams or None, got {type(self.scene).__name__}")
 
     def _ensure(self) -> None:
         if self._sim is None:
-            from stiffflop_mj.physics.arm_model import ArmParams
-            from stiffflop_mj.physics.control import ShapeController
-            from stiffflop_mj.physics.sim import Simulation
+            from stiffflop_mj.physics import ArmParams, ShapeController, Simulation
 
             params = ArmParams.for_arm(self.arm, n_bodies=self.n_bodies, timestep_s=self.timestep_s,
                                        gravity=self.gravity)  # fmt: skip
@@ -144,9 +139,9 @@ class PhysicsBackend:
             self._controller = ShapeController(self._sim)
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
-        """The chambers' pressure range (``control.actuation_limits``, headroom ``pressure_margin``); with
+        """The chambers' pressure range (``physics.actuation_limits``, headroom ``pressure_margin``); with
         q_traj (T, 3K), per sample and including the gravity, inertia and damping loads of that motion."""
-        from stiffflop_mj.physics.control import actuation_limits, motion_loads
+        from stiffflop_mj.physics import actuation_limits, motion_loads
 
         self._ensure()
         loads = None
@@ -158,7 +153,7 @@ class PhysicsBackend:
     def project(self, q_traj: ArrayLike) -> Array:
         """The q(t) (T, 3K) [m] the arm is commanded for a requested q_traj: clipped to the kinematic limits,
         then projected onto what the chambers hold (under the motion's own loads if ``gravity_aware_clip``)."""
-        from stiffflop_mj.physics.control import clip_to_actuation, motion_loads
+        from stiffflop_mj.physics import clip_to_actuation, motion_loads
 
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         self._ensure()
@@ -167,7 +162,7 @@ class PhysicsBackend:
         return clip_to_actuation(self._params, q)
 
     def execute(self, q_traj: ArrayLike) -> Array:
-        from stiffflop_mj.physics.control import execute
+        from stiffflop_mj.physics import execute
 
         q = self.project(q_traj)
         if self._recorder is not None:
@@ -184,9 +179,9 @@ class PneumaticBackend:
     """The analytic model within the chambers' range: body = backbone(``PhysicsBackend.project(q)``).
 
     What the physics arm is commanded, on the constant-curvature backbone, without the simulation: the
-    same limits and smoothing as :class:`PhysicsBackend` (so ``transfer.prepare`` gives both the same
+    same limits and smoothing as :class:`PhysicsBackend` (so ``refinement.prepare`` gives both the same
     initial policy), none of its tracking error or dynamics. The chambers' range under the motion's
-    gravity, inertia and damping loads still needs the MuJoCo model (``control.motion_loads``), built
+    gravity, inertia and damping loads still needs the MuJoCo model (``physics.motion_loads``), built
     lazily once per process; no step is simulated.
     """
 
@@ -218,8 +213,16 @@ class _SceneRecorder:
     the arm's base from its place on the trocar axis, over the steps since ``clear``."""
 
     def __init__(self, sim: Any, port_m: Array, axis: Array, depth_m: float) -> None:
+        import mujoco
+
         self.sim = sim
         self.home_m = port_m + depth_m * axis
+        model, obj = sim.model, mujoco.mjtObj
+        self.base_site = mujoco.mj_name2id(model, obj.mjOBJ_SITE, sim.prefix + "base")
+        disks = [mujoco.mj_name2id(model, obj.mjOBJ_BODY, f"{sim.prefix}seg{i}/disk{k}")
+                 for i in range(1, sim.n_segments + 1) for k in range(1, sim.n_bodies + 1)]  # fmt: skip
+        # by geom id, with a last entry False for the id -1 of a contact without a geom (a flex vertex)
+        self.is_arm_geom = np.append(np.isin(model.geom_bodyid, disks), False)
         self.max_force_n: dict[str, float] = {}
         self.max_trocar_error_m = 0.0
 
@@ -228,13 +231,12 @@ class _SceneRecorder:
         self.max_trocar_error_m = 0.0
 
     def __call__(self, model: Any, data: Any) -> None:  # noqa: ARG002 - the hook signature
-        sim = self.sim
         # runs before every physics step: read the contacts only when the arm touches something
-        if data.ncon and sim._is_arm_geom[data.contact.geom[: data.ncon]].any():
-            forces = sim.contact_forces()
+        if data.ncon and self.is_arm_geom[data.contact.geom[: data.ncon]].any():
+            forces = self.sim.contact_forces()
             for name in self.max_force_n:
                 self.max_force_n[name] = max(self.max_force_n[name], forces[name])
-        err = math.dist(data.site_xpos[sim._site_base], self.home_m)
+        err = math.dist(data.site_xpos[self.base_site], self.home_m)
         if err > self.max_trocar_error_m:
             self.max_trocar_error_m = err
 
@@ -247,8 +249,7 @@ def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:
 
     import mujoco
 
-    from stiffflop_mj.physics.scene import PulsatingOrgan, load_scene_model
-    from stiffflop_mj.physics.sim import Simulation
+    from stiffflop_mj.physics import Simulation, load_scene_model, scene_hooks
 
     depth = 0.5 * scene.trocar_length_m
     scene = dataclasses.replace(scene, base_standoff_m=0.0)  # insertion 0: the base at the port centre
@@ -261,10 +262,7 @@ def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:
     act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "insertion")
     model.key_qpos[key, model.jnt_qposadr[joint]] = depth  # start inserted: no insertion transient
     model.key_ctrl[key, act] = depth
-    hooks: list[Any] = []
-    if scene.pulsating is not None:
-        hooks.append(PulsatingOrgan(model, scene.pulsating, seed=0))
-    sim = Simulation(model, params=params, hooks=hooks)
+    sim = Simulation(model, params=params, hooks=scene_hooks(model, scene, seed=0))
     recorder = _SceneRecorder(sim, scene.port_center_m, scene.port_axis, depth)
     sim.hooks = (*sim.hooks, recorder)
     recorder.clear()

@@ -82,6 +82,12 @@ def test_cli_rejects_bad_configs(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["consistency", "--configs", str(infeasible)]) == 2
     assert "feasible" in capsys.readouterr().err
     assert main(["consistency", "--configs", str(tmp_path / "missing.npy")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.npy"
+    garbage.write_bytes(b"\x93NUMPY truncated")
+    assert main(["consistency", "--configs", str(garbage)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(garbage) in err
 
 
 def test_cli_refuses_a_folder_as_json_output_before_any_work(tmp_path: Path,

@@ -159,6 +159,23 @@ def test_cli_png_snapshot(tmp_path: Path) -> None:
     assert image.shape[:2] == (48, 64) and image[..., :3].astype(float).std() > 10.0
 
 
+def test_cli_names_an_unreadable_trajectory_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from stiffflop_mj.cli.main import main
+
+    garbage = tmp_path / "q.npy"
+    garbage.write_bytes(b"not an array at all")
+    assert main(["render", "--trajectory", str(garbage), "--out", str(tmp_path / "q.mp4")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--trajectory" in err and str(garbage) in err
+    assert main(["render", "--trajectory", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "q.mp4")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    folder = tmp_path / "video.mp4"
+    folder.mkdir()
+    assert main(["render", "--out", str(folder)]) == 2  # a folder, not a file name
+    assert "folder" in capsys.readouterr().err
+    assert not (tmp_path / "q.mp4").exists()
+
+
 def test_cli_rejects_bad_output(tmp_path: Path) -> None:
     from stiffflop_mj.cli.render import run
 

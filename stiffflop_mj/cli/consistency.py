@@ -17,6 +17,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from stiffflop_mj.cli.render import load_npy
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.consistency import evaluate, random_configurations
 from stiffflop_mj.physics.control import ShapeController
@@ -59,9 +60,7 @@ def _check_output(path: Path | None) -> None:
 def run(args: argparse.Namespace) -> int:
     _check_output(args.json)
     if args.configs is not None:
-        if not args.configs.exists():
-            raise FileNotFoundError(f"--configs: no such file {args.configs}")
-        configs = np.load(args.configs, allow_pickle=False)
+        configs = load_npy(args.configs, "--configs")
         if configs.ndim != 2 or configs.shape[1] % 3 or configs.shape[1] == 0:
             raise ValueError(f"--configs: expected an (M, 3K) array, got shape {configs.shape}")
         K = configs.shape[1] // 3

@@ -14,8 +14,9 @@ from stiffflop_mj.kinematics.link import link_tip
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-links", type=int, default=3, help="number of segments K (default 3)")
-    parser.add_argument("--rest-length", type=float, default=0.05, help="rest length per segment [m]")
-    parser.add_argument("--out", type=Path, default=Path("out/kinematics"), help="output folder")
+    parser.add_argument("--rest-length", type=float, default=0.05, help="rest length per segment [m] (default 0.05)")
+    parser.add_argument("--out", type=Path, default=Path("out/kinematics"),
+                        help="output folder for kinematics.png (default out/kinematics)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -25,7 +25,7 @@ from stiffflop_mj.viz.frames import (
 )
 from stiffflop_mj.viz.render import EMPTY_CAVITY, ClipEvent, clip_scene, clip_states, render_trajectory
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "load_npy", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,11 +46,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gravity", choices=("on", "off"), default="on", help="gravity (default on)")
     parser.add_argument("--trajectory", type=Path, default=None,
                         help="render this (T, 3K) .npy trajectory of internal variables [m, base frame] "
-                             "instead of the default clip (MP4 only)")
+                             "instead of the default clip (MP4 only; default: the clip)")
     parser.add_argument("--mode", choices=("kinematic", "physics"), default="kinematic",
-                        help="with --trajectory: set the shapes kinematically or drive the physics")
+                        help="with --trajectory: set the shapes kinematically or drive the physics (default kinematic)")
     parser.add_argument("--with-organs", action="store_true",
                         help="with --trajectory: keep the organs in the cavity (default: empty cavity)")
+
+
+def load_npy(path: Path, option: str) -> np.ndarray:
+    """A numeric array from a .npy file; one-line ValueError naming the option, the file and the problem."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except FileNotFoundError as err:
+        raise ValueError(f"{option}: no such file {path}") from err
+    except (OSError, ValueError, EOFError) as err:
+        raise ValueError(f"{option}: {path} is not a readable .npy array ({str(err).splitlines()[0]})") from err
+    if not isinstance(arr, np.ndarray) or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{option}: {path} does not hold a numeric array")
+    return arr
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     suffix = out.suffix.lower()
     if suffix not in (".mp4", ".png"):
         raise ValueError(f"--out: expected a .mp4 or .png file, got {str(out)!r}")
+    if out.is_dir():
+        raise ValueError(f"--out: {out} is a folder; give a file name")
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration: must be > 0, got {args.duration}")
     if not (math.isfinite(args.fps) and args.fps > 0):
@@ -67,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     if args.trajectory is not None:
         if suffix != ".mp4":
             raise ValueError("--trajectory renders a video: give --out FILE.mp4")
-        q = np.load(args.trajectory, allow_pickle=False)
+        q = load_npy(args.trajectory, "--trajectory")
         n = render_trajectory(q, params, out, fps=args.fps, camera=args.camera, mode=args.mode,
                               scene_params=scene_params if args.with_organs else EMPTY_CAVITY,
                               width=args.width, height=args.height, seed=args.seed)

@@ -45,6 +45,7 @@ _SMALL = 1e-4  # |x| below which the series expansions of the sinc-like function
 # Input checking
 # --------------------------------------------------------------------------------------------------
 def as_float(x: ArrayLike, name: str) -> Array:
+    """x as a float array, all finite; ValueError naming ``name`` otherwise."""
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -55,6 +56,7 @@ def as_float(x: ArrayLike, name: str) -> Array:
 
 
 def check_trailing(a: Array, size: int, name: str) -> None:
+    """Require a trailing dimension of ``size``; ValueError naming ``name`` otherwise."""
     if a.ndim == 0 or a.shape[-1] != size:
         raise ValueError(f"{name}: expected trailing dimension {size}, got shape {a.shape}")
 
@@ -169,7 +171,7 @@ def link_shape(Q: ArrayLike, rest_length_m: float) -> Array:
     return shape_unchecked(Qa, float(rest_length_m))
 
 
-def rotation_unchecked(Q: Array) -> Array:
+def _rotation_unchecked(Q: Array) -> Array:
     """The paper's matrix M(Q) / |Q|^2 without input checks: (..., 3) -> (..., 3, 3)."""
     x, y, z = Q[..., 0], Q[..., 1], Q[..., 2]
     xx, yy, zz = x * x, y * y, z * z
@@ -184,7 +186,7 @@ def link_rotation(Q: ArrayLike) -> Array:
     Qa = as_float(Q, "Q")
     check_trailing(Qa, 3, "Q")
     check_links(Qa)
-    return rotation_unchecked(Qa)
+    return _rotation_unchecked(Qa)
 
 
 def point_terms(Q: Array, gamma: Array) -> tuple[Array, ...]:

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import ShapeLimits
-from stiffflop_mj.kinematics.link import shape_unchecked
+from stiffflop_mj.kinematics.link import shape_unchecked, sinc
+from stiffflop_mj.kinematics.tasks import ShapeLimits
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.sim import Simulation, chain_addresses
 
@@ -52,12 +52,6 @@ Array = NDArray[np.float64]
 # --------------------------------------------------------------------------------------------------
 # Shape coordinates
 # --------------------------------------------------------------------------------------------------
-def sinc(x: Array) -> Array:
-    small = np.abs(x) < 1e-4
-    xs = np.where(small, 1.0, x)
-    return np.where(small, 1.0 - x * x / 6.0, np.sin(xs) / xs)
-
-
 def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
     """Shape coordinates of each link: q (..., 3K) [m] -> s (..., K, 3) = (Theta_x, Theta_y [rad], dL [m])."""
     Q = np.asarray(q, dtype=np.float64)

@@ -135,6 +135,10 @@ for command in COMMANDS:  # every command module imports from the installed copy
     with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):
         main([command, "--help"])
     assert f"usage: stiffflop {command}" in text.getvalue(), (command, text.getvalue())
+text = io.StringIO()
+with contextlib.redirect_stdout(text):
+    assert main(["list"]) == 0
+assert text.getvalue().startswith("tip "), text.getvalue()
 """
 
 
@@ -148,7 +152,6 @@ def test_installed_wheel_runs_from_any_directory(built: tuple[Path, Path], tmp_p
     env = {**os.environ, "PYTHONPATH": str(site), "MUJOCO_GL": "egl"}
     _run([sys.executable, "-c", CHECK_INSTALLED, str(site)], cwd=elsewhere, env=env)
     stiffflop = [sys.executable, str(site / "bin" / "stiffflop")]  # the console script pip wrote
-    assert "tip" in _run([*stiffflop, "list"], cwd=elsewhere, env=env)
     out = elsewhere / "quick"
     quick = ["experiment", "tip", "--quick", "--no-video", "--workers", "1", "--out", str(out)]
     printed = _run([*stiffflop, *quick], cwd=elsewhere, env=env)

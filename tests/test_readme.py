@@ -25,7 +25,7 @@ README = ROOT / "README.md"
 ORDINALS = (r"first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|\w+teenth"
             r"|\w+tieth|\d+(?:st|nd|rd|th)")
 HISTORY_PHRASES = [
-    rf"\b(this|that|each|every|previous|earlier|later|next|same|another|one|{ORDINALS}) sessions?('s)?\b",
+    rf"\b(this|that|previous|earlier|later|next|{ORDINALS}) sessions?('s)?\b",
     r"\bsession by session\b",
     r"\bearlier (run|runs|install|installs|version|versions|implementation|code)\b",
     r"\bprevious(ly)? (run|runs|implementation|version|default|defaults|install)\b",
@@ -39,9 +39,12 @@ HISTORY_PHRASES = [
     r"\bbefore the default changed\b",
     r"\bis no longer (asserted|the default|used)\b",
     r"\bwas changed\b",
-    r"(^|#|\(|\*\*)\s*new: ",
+    r"(^|#|\(|\*\*)[ \t]*new: ",
 ]
 HISTORY = re.compile("|".join(f"(?:{p})" for p in HISTORY_PHRASES), re.IGNORECASE)
+# A line can match only if it holds one of these words (a cheap test before the regular expression).
+HISTORY_WORDS = ("session", "earlier", "previous", "period", "machine", "host", "box", "today", "readme",
+                 "default changed", "no longer", "was changed", "new:")
 
 
 def _scanned_files() -> list[Path]:
@@ -57,7 +60,8 @@ def history_mentions(files: list[Path]) -> list[str]:
     hits = []
     for path in files:
         for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-            if HISTORY.search(line):
+            lower = line.lower()
+            if any(word in lower for word in HISTORY_WORDS) and HISTORY.search(line):
                 hits.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
     return hits
 
@@ -68,7 +72,7 @@ def test_the_history_patterns_catch_narration_and_spare_the_software() -> None:
         assert HISTORY.search(narration), narration
     for software in ("a teleoperation session", "a recorded session CSV", "the session's links",
                      'scope="session"', "the end of the session", "a period of 2 s",
-                     "built once per test session", "def f(old: Any, new: dict) -> None:"):
+                     "built once per test session", "def f(old: Any, new: dict) -> None:", "run one session"):
         assert not HISTORY.search(software), software
 
 

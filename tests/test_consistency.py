@@ -100,7 +100,7 @@ def test_cli_refuses_a_folder_as_json_output_before_any_work(tmp_path: Path,
 
 @pytest.mark.slow
 @pytest.mark.parametrize("gravity", [False, True])
-def test_issue_targets_on_100_random_configurations(gravity: bool) -> None:
+def test_acceptance_targets_on_100_random_configurations(gravity: bool) -> None:
     """The acceptance figures: K = 3, N = 10, 100 random feasible configurations."""
     p = ArmParams(n_segments=3, n_bodies=10, gravity=gravity)
     ctrl = ShapeController(Simulation(params=p)) if gravity else None

@@ -184,11 +184,6 @@ class ArmParams:
         """Stiffness of each of the N-1 slides of a segment (in series give K_a) [N/m]."""
         return self.axial_stiffness_n_per_m * (self.n_bodies - 1)
 
-    @property
-    def n_chambers(self) -> int:
-        """Number of chamber actuators 3K."""
-        return 3 * self.n_segments
-
     @classmethod
     def for_arm(cls, arm: ContinuumArm, **overrides: Any) -> ArmParams:
         """Parameters matching an analytic model (segments, rest length, limits); ``overrides`` sets the

@@ -130,7 +130,7 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
 
 
 def actuation_limits(params: ArmParams, *, margin: float = 0.05, load_offset: ArrayLike | None = None) -> ShapeLimits:
-    """The chambers' pressure range as shape limits for the IK solvers (``ik.ShapeLimits``).
+    """The chambers' pressure range as shape limits for the IK solvers (``kinematics.tasks.ShapeLimits``).
 
     Bounded quantity: each chamber's pressure / p_max holding the link shape, C^-1 (S s + G) / p_max,
     kept within [margin, 1 - margin] (the margin is headroom for the feedback to correct model errors).
@@ -259,7 +259,7 @@ class ShapeController:
 
         Per configuration, the feedforward pressures are clipped to [0, p_max] and the shape they hold is
         solved by a relaxed fixed-point iteration on the load (approximate: the projected load of the
-        uniform shape; ~2 ms per clipped configuration).
+        uniform shape).
         """
         qa = np.asarray(q, dtype=np.float64)
         flat = qa.reshape(-1, qa.shape[-1]) if qa.ndim > 1 else qa[None]
@@ -406,9 +406,9 @@ class _ChainLoads:
 def fast_execute_params(**overrides: object) -> ArmParams:
     """ArmParams for many fast rollouts: N = 5 bodies per segment and a 5 ms step (``overrides`` win).
 
-    With K = 3 and gravity, ``execute`` of T = 100 samples over 4 s costs ~0.12 s of CPU instead of ~0.53 s
-    (N = 10, 2 ms), for a tip error vs the analytic model of ~0.13 % (max ~0.43 %) of K L0 instead of ~0.11 %
-    (max ~0.29 %) on smooth trajectories (experiments/bench_physics.py, MuJoCo 4.0.1, this session's host).
+    With K = 3 and gravity, ``execute`` of T = 100 samples over 4 s costs about a quarter of the CPU time of
+    N = 10 at 2 ms, for a tip error vs the analytic model of ~0.13 % (max ~0.43 %) of K L0 instead of ~0.11 %
+    (max ~0.29 %) on smooth trajectories (experiments/bench_physics.py measures both).
     """
     kwargs: dict[str, object] = {"n_bodies": 5, "timestep_s": 0.005}
     kwargs.update(overrides)

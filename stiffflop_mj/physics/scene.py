@@ -104,7 +104,7 @@ class SceneParams:
     ``base_standoff_m`` outside the port centre. ``pulsating`` names the organ meant to be driven by
     ``PulsatingOrgan`` (used by the render command). ``timestep_s`` overrides the arm's timestep in the
     scene (None keeps ``ArmParams.timestep_s``); the scene is stable at 4-8 ms and its cost per step hardly
-    changes, so a larger step buys real-time factor at some accuracy (see the notes on timestep accuracy).
+    changes, so a larger step buys real-time factor at some accuracy.
     ``organ_tether_n_per_m`` > 0 ties every organ node to its rest position with a spring (MuJoCo allows
     no joint damping on flex nodes), like connective tissue: needed to keep the organs in place when
     gravity is off (then nothing holds them on their plates); with gravity on it takes a small part of the
@@ -525,7 +525,7 @@ def load_scene_model(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Regenerate models/scene.xml from stiffflop_mj.scene.")
+    parser = argparse.ArgumentParser(description="Regenerate models/scene.xml from stiffflop_mj.physics.scene.")
     parser.add_argument("--out", type=Path, default=None, help="output path (default models/scene.xml)")
     args = parser.parse_args(argv)
     print(write_scene_xml(args.out))

@@ -32,11 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated hand's path (default: 0)")
     parser.add_argument("--out", type=Path, required=True,
                         help="CSV file to write (t,x,y,z,qw,qx,qy,qz; required); its folder is created")
-    parser.add_argument("--graze-depth", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+    low, high = PathStyle().graze_depth_fraction
+    parser.add_argument("--graze-depth", type=float, nargs=2, metavar=("LOW", "HIGH"), default=[low, high],
                         help="how deep the path's closest approach enters the proscribed sphere, as a fraction "
                              "of its radius drawn in [LOW, HIGH]; negative values pass it outside, positive "
-                             "ones enter it, e.g. 0.08 0.20 (default: -0.15 -0.05, 5-15%% of the radius "
-                             "outside)")  # fmt: skip
+                             f"ones enter it, e.g. 0.08 0.20 (default: {low:g} {high:g}, "
+                             f"{-100 * high:g}-{-100 * low:g}%% of the radius outside)")  # fmt: skip
 
 
 def check_output_file(path: Path, option: str = "--out") -> None:
@@ -59,9 +60,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed: must be >= 0, got {args.seed}")
     check_output_file(args.out)
     task = load_task(args.task)
-    style = PathStyle()
-    if args.graze_depth is not None:
-        style = PathStyle(graze_depth_fraction=(args.graze_depth[0], args.graze_depth[1]))
+    style = PathStyle(graze_depth_fraction=(args.graze_depth[0], args.graze_depth[1]))
     arm = ContinuumArm()
     try:
         task.check_reach(arm.reach_m)

@@ -24,7 +24,7 @@ test-slow: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest -m slow
 
 lint: $(STAMP)
-	$(BIN)/ruff check stiffflop_mj tests experiments
+	$(BIN)/ruff check stiffflop_mj tests experiments setup.py
 
 wheel: $(STAMP)
 	rm -rf build

@@ -1,7 +1,7 @@
 """Live teleoperation: the per-step nullspace controller, the input sources, recording and the CLI.
 
 Tolerances (arm of 3 x 50 mm, 100 Hz control, tip speeds <= 5 cm/s, i.e. <= 0.5 mm per step):
-- tip: 0.5 mm (0.33 % of the arm length, well inside the issue's 1 %): one damped Gauss-Newton
+- tip: 0.5 mm (0.33 % of the arm length, well inside 1 %): one damped Gauss-Newton
   correction per step leaves a second-order residual of a 0.5 mm move plus what the lower-priority
   tasks' switching costs; measured max ~0.02-0.15 mm.
 - trocar: 0.1 mm (1e-4 m): the top-priority task, solved exactly up to linearization; measured ~0.005-0.04 mm.
@@ -18,17 +18,24 @@ import time
 import numpy as np
 import pytest
 
-from stiffflop_mj.kinematics.ik import TrocarTask
-from stiffflop_mj.teleop.inputs import KEYMAP, KeyboardInput, ReplayInput, ScriptedInput, TipCommand
-from stiffflop_mj.teleop.session import (
+from stiffflop_mj.kinematics import TrocarTask
+from stiffflop_mj.teleop import (
+    KEYMAP,
+    ArmPose,
+    KeyboardInput,
+    ReplayInput,
+    ScriptedInput,
+    SessionView,
     TeleopController,
     TeleopParams,
-    _Pose,
+    TipCommand,
     default_script,
+    physics_check,
     run_session,
     session_demonstration,
+    studio_panel,
 )
-from stiffflop_mj.transfer.demonstration import read_demo_csv, write_demo_csv
+from stiffflop_mj.transfer import read_demo_csv, write_demo_csv
 
 TIP_TOL_M = 5e-4
 TROCAR_TOL_M = 1e-4
@@ -46,16 +53,17 @@ def marked_session():
 
 
 def test_pose_matches_the_kinematics():
-    """The controller's fast evaluation equals ContinuumArm(with_base=True) (points, tip, Jacobians)."""
+    """The controller's per-configuration evaluation equals ContinuumArm(with_base=True) (points, tip,
+    Jacobians)."""
     params = TeleopParams()
     arm = params.arm()
-    local = TeleopController(params)._local
     rng = np.random.default_rng(3)
     for _ in range(4):
         q = arm.rest_q()
         q[:6] = rng.normal(0.0, 0.4, 6)
         q[6:] += rng.normal(0.0, 0.02, 9)
-        pose = _Pose(local, q)
+        pose = TeleopController(params).pose(q)
+        assert isinstance(pose, ArmPose)
         s = np.array([0.0, 0.37, 1.0, 1.5, 2.99, 3.0])
         np.testing.assert_allclose(pose.points(s), arm.point(q, s), atol=1e-14)
         np.testing.assert_allclose(pose.tip(), arm.forward(q)[0], atol=1e-14)
@@ -116,8 +124,6 @@ def test_sphere_is_not_entered():
 
 
 def test_physics_check_of_the_default_session(marked_session):
-    from stiffflop_mj.teleop.session import physics_check
-
     _, _, log = marked_session[True]
     check = physics_check(log)
     assert check["tip_error_m"]["mean"] < 2e-3
@@ -361,8 +367,6 @@ def test_cli_keyboard_without_display_fails_cleanly(monkeypatch, capsys):
 
 
 def test_snapshot_render(tmp_path):
-    from stiffflop_mj.teleop.session import SessionView
-
     view = SessionView(TeleopParams(sphere_center_m=(0.04, 0.07, 0.09), sphere_radius_m=0.025))
     q = TeleopParams().start_q()
     view.show(q, np.array([0.0, 0.0, 0.13]), [np.array([0.0, 0.0, 0.1])])
@@ -372,8 +376,6 @@ def test_snapshot_render(tmp_path):
 
 def test_studio_panel_is_a_viewer_plugin():
     plugin = pytest.importorskip("mujoco.studio.plugin")
-    from stiffflop_mj.teleop.inputs import studio_panel
-
     panel = studio_panel(KeyboardInput(), status=lambda: "ok")
     assert isinstance(panel, plugin.ViewerPlugin)
 
@@ -385,9 +387,6 @@ def test_studio_web_viewer_serves_a_page():
 
     launch_web = pytest.importorskip("mujoco.studio.launch_web")
     from mujoco.studio import viewer_protocol
-
-    from stiffflop_mj.teleop.inputs import studio_panel
-    from stiffflop_mj.teleop.session import SessionView
 
     view = SessionView(TeleopParams())
     view.show(TeleopParams().start_q())
@@ -456,11 +455,9 @@ def test_keyboard_viewer_under_xvfb(tmp_path):
 
 
 @pytest.mark.parametrize("step_mm", [0.0, -1.0, float("nan"), float("inf")])
-def test_keyboard_step_must_be_a_finite_positive_length(step_mm: float) -> None:
-    import argparse
+def test_keyboard_step_must_be_a_finite_positive_length(step_mm: float, capsys) -> None:
+    from stiffflop_mj.cli.main import main
 
-    from stiffflop_mj.teleop.session import _make_source
-
-    args = argparse.Namespace(input="keyboard", step_mm=step_mm, duration=None, replay=None)
-    with pytest.raises(ValueError, match="--step-mm: must be a finite number > 0"):
-        _make_source(args, None, None)  # type: ignore[arg-type]
+    assert main(["teleop", "--input", "keyboard", f"--step-mm={step_mm}"]) == 2
+    err = capsys.readouterr().err
+    assert "--step-mm: must be a finite number > 0" in err and len(err.strip().splitlines()) == 1

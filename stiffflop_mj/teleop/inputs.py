@@ -9,7 +9,7 @@ discrete actions: ``mark`` (the current tip position becomes a via-point for the
 Sources:
 
 * ``ScriptedInput`` — a time-stamped tip path (linear interpolation) with mark times; tests use it.
-* ``ReplayInput`` — a recorded session CSV (``stiffflop teleop --record``) played back, marks included.
+* ``ReplayInput`` (``stiffflop_mj.teleop.recording``) — a recorded session played back, marks included.
 * ``KeyboardInput`` — key presses: each press of a motion key moves the tip target by ``step_m``. Its
   ``key_callback`` plugs into ``mujoco.viewer.launch_passive(..., key_callback=...)`` (GLFW key codes,
   see ``KEYMAP``); ``press(action)`` is the same entry point for any other front end, e.g. the buttons of
@@ -17,37 +17,31 @@ Sources:
   display: it serves the viewer at http://localhost:PORT/ and streams the scene and the panel to the
   browser (the panel is built only while a browser is connected).
 
-Lengths in meters, in the task frame (see ``stiffflop_mj.teleop.session``).
+Lengths in meters, in the task frame (see ``stiffflop_mj.teleop.params``).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import queue
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-
-from stiffflop_mj.transfer.demonstration import Demonstration, read_demo_csv
 
 Array = NDArray[np.float64]
 
 __all__ = [
     "ACTIONS",
     "KEYMAP",
+    "KEY_HELP",
     "KeyboardInput",
-    "ReplayInput",
     "ScriptedInput",
     "TipCommand",
     "TipInput",
     "studio_panel",
 ]
-
-MARKS_KEY = "teleop_marks_t"  # metadata key of a recorded session: the times [s] of the marks (JSON list)
 
 
 @dataclass(frozen=True)
@@ -87,7 +81,7 @@ class TipInput(Protocol):
 
 
 # --------------------------------------------------------------------------------------------------
-# Scripted and replayed paths
+# Scripted paths
 # --------------------------------------------------------------------------------------------------
 class ScriptedInput:
     """A tip path: positions (N, 3) [m] at times (N,) [s] (strictly increasing), linearly interpolated
@@ -144,31 +138,6 @@ class ScriptedInput:
             mark = True
             self._next_mark += 1
         return TipCommand(position_m=self.position(t_s), mark=mark, quit=self.quit_at_end and t_s > self.duration_s)
-
-
-class ReplayInput(ScriptedInput):
-    """A recorded session (a ``Demonstration``, e.g. from ``read_demo_csv``) played back as a script: its
-    tip positions at its times (shifted to start at 0), and its marks (metadata ``teleop_marks_t``)."""
-
-    def __init__(self, demo: Demonstration, *, quit_at_end: bool = True) -> None:
-        if not isinstance(demo, Demonstration):
-            raise ValueError(f"demo: expected a Demonstration, got {type(demo).__name__}")
-        marks: list[float] = []
-        raw = demo.metadata.get(MARKS_KEY)
-        if raw:
-            try:
-                # null entries are via-points preset before the session (not marked live): not replayed
-                marks = [float(x) for x in json.loads(raw) if x is not None]
-            except (ValueError, TypeError) as err:
-                raise ValueError(f"metadata {MARKS_KEY}: expected a JSON list of times, got {raw!r}") from err
-        t0 = float(demo.t[0])
-        super().__init__(demo.t - t0, demo.positions, mark_times_s=np.asarray(marks) - t0, quit_at_end=quit_at_end)
-        self.demo = demo
-
-    @classmethod
-    def from_csv(cls, path: str | Path, **options: Any) -> ReplayInput:
-        """Read a session (or any demonstration) CSV and replay it."""
-        return cls(read_demo_csv(path), **options)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,0 +1,118 @@
+"""`stiffflop teleop` at its edges: the viewer's MjSpec model, replayed files, options and output paths."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.teleop import (
+    BODIES_PER_LINK,
+    MARKS_KEY,
+    MAX_VIA_MARKERS,
+    ReplayInput,
+    TeleopParams,
+    build_view_spec,
+)
+from stiffflop_mj.transfer import Demonstration, write_demo_csv
+
+
+@pytest.mark.parametrize("n_links", [1, 3])
+def test_view_model_names_and_classes(n_links: int) -> None:
+    params = TeleopParams(n_links=n_links, sphere_center_m=(0.03, 0.0, 0.07), sphere_radius_m=0.01)
+    model = build_view_spec(params).compile()
+    n_bb = n_links * BODIES_PER_LINK + 1
+    names = [f"bb{i}" for i in range(n_bb)] + [f"via{k}" for k in range(MAX_VIA_MARKERS)] + ["target"]
+    assert all(model.body_mocapid[model.body(name).id] >= 0 for name in names)
+    assert model.nmocap == len(names) and model.nq == 0
+    assert {model.camera(i).name for i in range(model.ncam)} == {"overview", "side"}
+    assert {"floor", "wall", "port", "proscribed"} <= {model.geom(i).name for i in range(model.ngeom)}
+    # every geom is visual only: group 2, no contacts
+    assert np.all(model.geom_group == 2)
+    assert not np.any(model.geom_contype) and not np.any(model.geom_conaffinity)
+    assert model.geom_size[model.geom("proscribed").id][0] == pytest.approx(0.01)
+    # without a sphere there is no sphere geom
+    plain = build_view_spec(TeleopParams(n_links=n_links)).compile()
+    assert "proscribed" not in {plain.geom(i).name for i in range(plain.ngeom)}
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert np.all(np.isfinite(data.xpos))
+
+
+def _demo_file(tmp_path, name, *, marks=None, scale=1.0):
+    t = np.linspace(0.0, 1.0, 20)
+    pos = np.stack([0.01 * t, 0.0 * t, 0.13 + 0.01 * t], axis=1) * scale
+    meta = {"source": "stiffflop teleop"} if marks is None else {"source": "stiffflop teleop", MARKS_KEY: marks}
+    path = tmp_path / name
+    write_demo_csv(Demonstration(t=t, positions=pos, metadata=meta), path)
+    return path
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("stiffflop teleop: error: ") and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_replay_errors_are_one_line(tmp_path, capsys) -> None:
+    missing = tmp_path / "missing.csv"
+    assert main(["teleop", "--input", "replay", "--replay", str(missing)]) == 2
+    assert str(missing) in _one_line_error(capsys)
+    garbage = tmp_path / "garbage.csv"
+    garbage.write_text("not,a,demonstration\n1,2,3\n")
+    assert main(["teleop", "--input", "replay", "--replay", str(garbage)]) == 2
+    assert str(garbage) in _one_line_error(capsys)
+    bad_marks = _demo_file(tmp_path, "marks.csv", marks="[0.2, oops")
+    assert main(["teleop", "--input", "replay", "--replay", str(bad_marks)]) == 2
+    err = _one_line_error(capsys)
+    assert str(bad_marks) in err and MARKS_KEY in err
+    far = tmp_path / "far.csv"
+    far.write_text(_demo_file(tmp_path, "near.csv").read_text().replace("0.13", "130000000000.0", 1))
+    assert main(["teleop", "--input", "replay", "--replay", str(far)]) == 2
+    assert str(far) in _one_line_error(capsys)
+
+
+def test_replay_marks_and_errors_through_the_api(tmp_path) -> None:
+    path = _demo_file(tmp_path, "ok.csv", marks=json.dumps([None, 0.25]))
+    replay = ReplayInput.from_csv(path)
+    assert replay.mark_times_s.tolist() == [0.25] and replay.duration_s == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="marks.csv: metadata teleop_marks_t"):
+        ReplayInput.from_csv(_demo_file(tmp_path, "marks.csv", marks='{"a": 1}'))
+    with pytest.raises(ValueError, match="demo: expected a Demonstration"):
+        ReplayInput("session.csv")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--duration", "0"], "--duration: must be a finite number > 0"),
+        (["--rate", "nan"], "--rate: must be a finite number > 0"),
+        (["--speed", "-1"], "--speed: must be a finite number > 0"),
+        (["--links", "0"], "--links: must be >= 1"),
+        (["--record-every", "0"], "--record-every: must be >= 1"),
+        (["--sphere", "0", "0", "0.1", "0"], "--sphere: expected a finite centre and a radius > 0"),
+    ],
+)
+def test_bad_options_fail_before_the_session(options, message, capsys) -> None:
+    assert main(["teleop", *options]) == 2
+    assert message in _one_line_error(capsys)
+
+
+def test_output_paths_are_checked_before_the_session(tmp_path, capsys) -> None:
+    assert main(["teleop", "--record", str(tmp_path)]) == 2
+    assert "--record" in _one_line_error(capsys)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["teleop", "--video", str(blocker / "session.mp4")]) == 2
+    assert "is not a folder" in _one_line_error(capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # nothing left behind
+
+
+def test_help_shows_every_default(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["teleop", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in ("(default: scripted)", "(default: 100.0)", "(default: 0.05)", "(default: 3.0)", "(default: 3)",
+                  "tip.json)"):
+        assert shown in text, shown

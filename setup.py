@@ -33,6 +33,8 @@ class BuildPyWithData(build_py):
     """build_py that also copies the shipped models and task files into stiffflop_mj/data/."""
 
     def run(self) -> None:
+        if not self.editable_mode:  # a stale build folder would ship modules removed from the source
+            shutil.rmtree(Path(self.build_lib) / "stiffflop_mj", ignore_errors=True)
         super().run()
         if self.editable_mode:
             return

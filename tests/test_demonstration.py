@@ -258,7 +258,8 @@ def test_descriptive_keys_round_trip_and_others_are_refused(tmp_path: Path) -> N
     with pytest.raises(ValueError, match="metadata: the value of 'notes' must be a single line"):
         Demonstration(t=t, positions=np.zeros((MIN_ROWS, 3)), metadata={"notes": "a\nb"})
     # free text with a colon but no one-word key is a comment, not a header entry
-    lines = ["# recorded on 2024-05-01: by hand", "# notes: second take"] + _lines()
+    lines = ["# recorded on 2024-05-01: by hand", "# https://example.org/recording", "# notes: second take"]
+    lines += _lines()
     assert read_demo_csv(_write(tmp_path, lines)).metadata == {"notes": "second take"}
 
 

@@ -26,7 +26,8 @@ lengths from the base cannot be a motion of that arm and is refused: typically a
 without its ``demonstrator_arm_length_m`` entry.
 
 **Header.** Lines starting with ``#`` are comments. A comment ``# key: value`` whose key is one word
-(letters, digits, ``_``) is a header entry; header entries come before the column line, each key once:
+(letters, digits, ``_``; not an address such as ``https://...``) is a header entry; header entries come
+before the column line, each key once:
 
 - format keys, which change how the file is read: ``demonstrator_arm_length_m`` (a length in metres,
   > 0 and <= 10) and ``length_unit`` (``m``, ``cm`` or ``mm``: the unit of x, y, z; default ``m``);
@@ -119,7 +120,8 @@ class Demonstration:
     t: (N,) [s] strictly increasing; positions: (N, 3) [m], |coordinate| <= MAX_COORDINATE_M;
     quaternions: optional (N, 4) unit (w, x, y, z); demonstrator_arm_length_m: length of the arm that
     recorded it (None: already at the scale of the arm it is transferred to); metadata: descriptive
-    header entries (``DESCRIPTIVE_KEYS``); source: where it was read from, named in error messages.
+    header entries (``DESCRIPTIVE_KEYS``); file_path: the file it was read from ('' if built in memory),
+    named in error messages.
     """
 
     t: Array
@@ -127,7 +129,7 @@ class Demonstration:
     quaternions: Array | None = None
     demonstrator_arm_length_m: float | None = None
     metadata: dict[str, str] = field(default_factory=dict)
-    source: str = ""
+    file_path: str = ""
 
     def __post_init__(self) -> None:
         t = np.array(self.t, dtype=float)
@@ -161,7 +163,7 @@ class Demonstration:
         object.__setattr__(self, "quaternions", q)
         object.__setattr__(self, "demonstrator_arm_length_m", L)
         object.__setattr__(self, "metadata", metadata)
-        object.__setattr__(self, "source", str(self.source))
+        object.__setattr__(self, "file_path", str(self.file_path))
 
     @property
     def n_samples(self) -> int:
@@ -194,7 +196,7 @@ class Demonstration:
             else:
                 why = (f"{ARM_LENGTH_KEY} is {self.demonstrator_arm_length_m:g} m: is that the length of the "
                        "arm it was recorded on?")
-            raise ValueError(f"{self.source or 'demonstration'}: sample {i} (t = {self.t[i]:g} s) lies "
+            raise ValueError(f"{self.file_path or 'demonstration'}: sample {i} (t = {self.t[i]:g} s) lies "
                              f"{dist[i]:.3g} m from the base of the {L:g} m arm, beyond {MAX_REACH_RATIO:g} arm "
                              f"lengths: the motion is at another scale ({why})")
         return out
@@ -268,8 +270,8 @@ class _CsvReader:
     def _comment(self, lineno: int, body: str) -> None:
         key, colon, value = body.partition(":")
         key, value = key.strip(), value.strip()
-        if not colon or not _KEY.fullmatch(key):
-            return  # free text
+        if not colon or not _KEY.fullmatch(key) or value.startswith("//"):
+            return  # free text (an address such as https://... included)
         if self.columns is not None:
             raise self.error(lineno, f"header entry {key!r} after the column names (line {self.columns_line}); "
                                      "header entries come first")
@@ -367,7 +369,7 @@ class _CsvReader:
             quaternions=quats,
             demonstrator_arm_length_m=None if length is None else float(length[0]),
             metadata={k: v for k, (v, _) in self.entries.items() if k not in _FORMAT_KEYS},
-            source=str(self.path),
+            file_path=str(self.path),
         )
 
 

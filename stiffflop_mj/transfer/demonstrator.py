@@ -374,6 +374,7 @@ def _drive(
             raise DemonstratorDiverged(float(t_sim[k + 1]))
     return xs, quats, qs
 
+
 # ------------------------------------------------------------------------------------------ summary
 
 

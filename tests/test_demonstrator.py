@@ -59,7 +59,7 @@ CASES = [("tip", 0), ("tip", 1), ("gen0", 0), ("gen1", 2), ("gen2", 3)]
 # ------------------------------------------------------------------------------------------ model
 
 
-def test_arm_is_wam_like_and_one_meter_long() -> None:
+def test_arm_is_wam_like_and_one_metre_long() -> None:
     arm = DemonstratorArm()
     model = build_demonstrator_spec(arm).compile()
     assert model.nq == model.nv == 7 and model.njnt == 7 and model.nu == 0
@@ -308,7 +308,7 @@ def test_same_seed_same_csv_different_seed_different(tmp_path: Path) -> None:
     assert a == b
     assert a != c
     diff = np.abs(read_demo_csv(tmp_path / "a.csv").positions - read_demo_csv(tmp_path / "c.csv").positions)
-    assert diff.max() > 0.01  # different seeds: visibly different paths (meters, demonstrator scale)
+    assert diff.max() > 0.01  # different seeds: visibly different paths (metres, demonstrator scale)
 
 
 def test_csv_round_trip_of_a_recording(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """Task geometry of a skill-transfer experiment: via-points, distractors, the proscribed sphere.
 
-A task file is JSON, lengths in meters in the soft arm's base frame (base at the origin, arm along +z)::
+A task file is JSON, lengths in metres in the soft arm's base frame (base at the origin, arm along +z)::
 
     {"via_points": [[x, y, z], ...],          # relevant candidates (at least one)
      "irrelevant": [[x, y, z], ...],          # irrelevant candidate via-points (may be empty)

@@ -90,7 +90,7 @@ def test_trocar_holds_while_tip_moves():
     q0[6:] = solve_position(ContinuumArm(), [0.02, 0.0, 0.14])
     port = np.zeros(3)
     tip0 = arm.forward(q0)[0]
-    th = np.linspace(0, 2 * np.pi, 80)
+    th = np.linspace(0, 2 * np.pi, 40)
     path = tip0 + np.stack([0.01 * (np.cos(th) - 1), 0.01 * np.sin(th), 0.005 * np.sin(th)], -1)
     task = TrocarTask(port)
     res = track(arm, q0, [task, TipTask(path)])

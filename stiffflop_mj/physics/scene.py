@@ -113,11 +113,11 @@ class SceneParams:
     spheres of ``stride = round(arm_capsule_length_m / ds)`` consecutive disks (ds = disk spacing) are
     replaced by one capsule through their centres, attached to the first of them: the envelope of the
     spheres without their 0.2 mm ripple, touching an organ through fewer contacts (two overlapping spheres
-    each made their own contacts with the same organ elements). With stride 2 (the default for N = 10
+    each make their own contacts with the same organ elements). With stride 2 (the default for N = 10
     disks of 5 mm) the capsule stays on the backbone in any shape: disk k+1's centre lies on disk k's z
     axis (the slide between them is along it, the hinges turn about disk k+1's centre), at ds at the rest
     length and beyond it when the segment elongates, when the gap between consecutive capsules grows like
-    the spheres' spacing did (at +80% the dip between two capsules is 1.4 mm, 0.7 mm between spheres).
+    the spheres' spacing would (at +80% the dip between two capsules is 1.4 mm, 0.7 mm between spheres).
     Longer runs are exact only while straight. ``stride`` 1 (e.g. N = 5 disks of 10 mm) keeps the
     spheres; 0 disables the merging.
     ``solver_tolerance`` is the scene's ``option/tolerance``: under the discrete integrator it ends both the

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -295,6 +296,14 @@ def test_committed_scene_xml_is_regenerated_identically() -> None:
     committed = default_scene_path().read_text()
     assert GENERATED_HEADER in committed.splitlines()[1]
     assert scene_xml() == committed, "models/scene.xml is stale: run `python -m stiffflop_mj.physics.scene`"
+
+
+def test_regeneration_command_writes_the_committed_scene(tmp_path: Path) -> None:
+    from stiffflop_mj.physics.scene import main
+
+    out = tmp_path / "models" / "scene.xml"
+    assert main(["--out", str(out)]) == 0
+    assert out.read_text() == default_scene_path().read_text()
 
 
 def test_committed_scene_xml_loads_like_the_spec(scene_model: mujoco.MjModel) -> None:

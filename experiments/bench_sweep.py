@@ -14,7 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from stiffflop_mj.experiments.runner import Progress, execute_runs, plan_experiment
+from stiffflop_mj.experiments.executors import execute_runs
+from stiffflop_mj.experiments.plan import plan_experiment
+from stiffflop_mj.experiments.progress import RunProgress
 from stiffflop_mj.experiments.sweep import sweep_cells
 from stiffflop_mj.transfer.demonstration import write_demo_csv
 from stiffflop_mj.transfer.demonstrator import record_demonstration
@@ -27,10 +29,9 @@ def measure(cells, out: Path, workers: int, executor: str) -> tuple[float, float
     jobs = [j for p in plans for sub in p.subs for j in sub.jobs]
     t_setup = time.perf_counter() - t0
     t1 = time.perf_counter()
-    results, failures, _ = execute_runs(jobs, workers, Progress(len(jobs), 1, label="bench", enabled=False),
-                                        executor=executor)  # fmt: skip
+    outcomes = execute_runs(jobs, workers, RunProgress(len(jobs), 1, label="bench", enabled=False), executor=executor)
     t_runs = time.perf_counter() - t1
-    returns = [results[k]["returns"].tolist() for k in sorted(results)]
+    returns = [o.record.returns.tolist() for o in outcomes if o.record is not None]
     return t_setup, t_runs, returns
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stiffflop_mj.transfer.objectives import sphere_avoidance
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, sphere_avoidance, succeeded
 from stiffflop_mj.transfer.task import Task, load_task
 
 
@@ -54,14 +54,14 @@ def main(argv: list[str] | None = None) -> int:
         arm_length_m = config["n_links"] * config["rest_length_m"]
     else:  # the straight rest shape at t = 0
         arm_length_m = float(np.linalg.norm(body[0, 0, -1] - body[0, 0, 0]))
-    tolerance_m = 0.02 * arm_length_m
+    tolerance_m = SUCCESS_TOLERANCE * arm_length_m
     tip = body[:, :, -1]
     via = np.linalg.norm(tip[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
     clearance = np.linalg.norm(body - task.sphere_center_m, axis=-1).min(axis=-1) - task.sphere_radius_m  # (runs, T)
     closest = via.min(axis=1)  # (runs, V)
     step1 = via[:, :, 0].argmin(axis=1)
     avoided = np.stack([sphere_avoidance(b, task.sphere_center_m, task.sphere_radius_m) for b in body])
-    ok = np.all(closest <= tolerance_m, axis=1) & np.all(avoided == 1.0, axis=1)  # the experiment's success
+    ok = succeeded(closest, np.sum(avoided == 0.0, axis=1), arm_length_m)  # the experiment's success rule
     at_v1 = clearance[np.arange(len(runs)), step1]
     # where along the backbone (s / K: the body points are evenly spaced in s) the sphere is nearest then
     gap = np.linalg.norm(body[np.arange(len(runs)), step1] - task.sphere_center_m, axis=-1)  # (runs, points)

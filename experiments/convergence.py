@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.experiments.runner import ExperimentSettings, load_demonstration, run_seeds
+from stiffflop_mj.experiments.plan import load_demonstration
+from stiffflop_mj.experiments.settings import ExperimentSettings, run_seeds
 from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.transfer.backends import BACKENDS, make_backend
 from stiffflop_mj.transfer.refinement import (

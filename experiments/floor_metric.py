@@ -18,7 +18,8 @@ import dataclasses
 
 import numpy as np
 
-from stiffflop_mj.experiments.runner import ExperimentSettings, load_demonstration
+from stiffflop_mj.experiments.plan import load_demonstration
+from stiffflop_mj.experiments.settings import ExperimentSettings
 from stiffflop_mj.transfer.backends import BACKENDS, make_backend
 from stiffflop_mj.transfer.refinement import POLICY_SPACES, motion_floor, point_jacobian, prepare
 from stiffflop_mj.transfer.task import default_task_path, load_task

@@ -27,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.experiments.runner import ExperimentSettings, _backend_for, plan_experiment
+from stiffflop_mj.experiments.checkpoints import RunIdentity, load_result
+from stiffflop_mj.experiments.plan import plan_experiment
+from stiffflop_mj.experiments.settings import ExperimentSettings
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE
 from stiffflop_mj.transfer.refinement import evaluate_policy
 from stiffflop_mj.transfer.task import Task
 
@@ -49,24 +52,28 @@ def _settings(config: dict[str, Any], task_file: Path) -> ExperimentSettings:
     return ExperimentSettings(
         experiment=config["experiment"], backend=config["backend"], runs=1, iterations=1, seed=config["seed"],
         workers=1, n_links=config["n_links"], credit=r["credit"], floor=r["floor"],
-        floor_scale_min=r.get("floor_scale_min"), policy_space=r["policy_space"], floor_shape=r["floor_shape"],
+        floor_scale_min=r["floor_scale_min"], policy_space=r["policy_space"], floor_shape=r["floor_shape"],
         rest_length_m=config["rest_length_m"], task_paths=(str(task_file),), demo_path=config["demo_path"],
-        point=config["point"], video=False, progress=False, scene=config["scene"],
+        video=False, progress=False, scene=config["scene"],
     )  # fmt: skip
 
 
 def _init(config: dict[str, Any], task: dict[str, Any], label: str) -> None:
-    with tempfile.TemporaryDirectory() as tmp:  # planning writes a config and a demo.csv nobody needs here
+    with tempfile.TemporaryDirectory() as tmp:  # the settings read the task from a file
         task_file = Path(tmp) / f"{label}.json"
         task_file.write_text(json.dumps(task))
-        sub = plan_experiment(_settings(config, task_file), Path(tmp) / "plan").subs[0]
-    _STATE.update(prepared=sub.prepared, task=sub.task, config=sub.jobs[0].config, backend=_backend_for(sub.jobs[0]))
+        sub = plan_experiment(_settings(config, task_file), Path(tmp) / "plan").subs[0]  # plans, writes nothing
+    job = sub.jobs[0]
+    backend = job.backend()
+    _STATE.update(prepared=sub.prepared, task=sub.task, config=job.config, backend=backend,
+                  planner=job.planner(backend))  # fmt: skip
 
 
 def _evaluate(theta: np.ndarray) -> tuple[float, np.ndarray, bool]:
     """(return, via-point distances [mm], success) of the policy with the search parameters theta."""
     prepared, task = _STATE["prepared"], _STATE["task"]
-    ev, _, _ = evaluate_policy(prepared, task, prepared.policy0.with_theta(theta), _STATE["backend"], _STATE["config"])
+    ev, _, _ = evaluate_policy(prepared, task, prepared.policy0.with_theta(theta), _STATE["backend"], _STATE["config"],
+                               planner=_STATE["planner"])  # fmt: skip
     return float(ev.ret), 1e3 * ev.via_point_distance_m, ev.succeeded(prepared.arm.length_m)
 
 
@@ -113,20 +120,22 @@ def _job(args: tuple[Path, int, int]) -> dict[str, Any]:
     return local_search(*args)
 
 
-def _chosen_runs(out: Path, spec: str, tolerance_m: float) -> list[Path]:
+def _chosen_runs(out: Path, spec: str, config: dict[str, Any]) -> list[Path]:
     runs = sorted(p for p in (out / "runs").glob("run_*") if (p / "checkpoint.npz").exists())
     if not runs:
         raise ValueError(f"{out / 'runs'}: no run checkpoints (give one experiment's or one variant's output folder)")
     if spec == "all":
         return runs
     if spec == "failing":
+        arm_length_m = config["n_links"] * config["rest_length_m"]
         chosen = []
         for p in runs:
             if not (p / "result.npz").exists():
                 continue  # a run that did not finish
-            with np.load(p / "result.npz") as r:
-                if np.any(r["final_via_m"] > tolerance_m) or int(r["final_violation_steps"]) > 0:
-                    chosen.append(p)
+            run = int(p.name.split("_")[1])
+            identity = RunIdentity(run, int(config["run_seeds"][run]), config["config_hash"])
+            if not load_result(p / "result.npz", identity).final.succeeded(arm_length_m):
+                chosen.append(p)
         return chosen
     try:
         wanted = [int(x) for x in spec.split(",")]
@@ -156,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config, label = _config_for(args.out)
         task = Task.from_dict(config["tasks"][label])
-        tolerance_m = 0.02 * config["n_links"] * config["rest_length_m"]
-        runs = _chosen_runs(args.out, args.runs, tolerance_m)
+        tolerance_m = SUCCESS_TOLERANCE * config["n_links"] * config["rest_length_m"]
+        runs = _chosen_runs(args.out, args.runs, config)
     except (ValueError, KeyError, OSError, json.JSONDecodeError) as exc:
         parser.error(str(exc))
     print(f"{label} ({config['backend']}): local search of {args.evals} trials from the final policy of "

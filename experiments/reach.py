@@ -25,7 +25,7 @@ from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import solve_within_limits
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import CollaborativeBackend, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import MidpointPlanner, prepare_midpoint
 from stiffflop_mj.transfer.refinement import RefinementConfig, demo_path, retarget
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -76,7 +76,7 @@ def main() -> None:
             for smoothing in args.smoothing:  # the experiment's own planner and the simulated arm
                 physics.smoothing_s = smoothing
                 if midpoint:
-                    measured = CollaborativeBackend(physics, tip, q_ref, s, task.duration_s).execute(target)
+                    measured = physics.execute(MidpointPlanner(physics, tip, q_ref, s, task.duration_s).plan(target))
                 else:
                     q = solve_within_limits(arm, q_ref, target, physics.limits, iters=10,
                                             smoothing_samples=smoothing / dt)

@@ -1,4 +1,4 @@
-"""Mid-point control: the surgeon's cut path, the mid-point pipeline and its backend."""
+"""Mid-point control: the surgeon's cut path, the mid-point pipeline and its planner on each backend."""
 
 import dataclasses
 
@@ -8,7 +8,7 @@ import pytest
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import CollaborativeBackend, cut_path, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import MidpointPlanner, cut_path, prepare_midpoint
 from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -34,8 +34,10 @@ def test_midpoint_pipeline_keeps_the_tip_on_the_cut():
     assert prep.names == ["via1", "via2", "sphere"]
     assert prep.mask.shape == (task.steps, 3) and np.all(prep.mask >= 0)
     assert prep.policy0.n_outputs == 3  # the policy is over the mid-point path
-    backend = CollaborativeBackend(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s)
-    ev, mid, body = evaluate_policy(prep, task, prep.policy0, backend, config)
+    backend = KinematicBackend(arm)
+    planner = MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s)
+    ev, mid, body = evaluate_policy(prep, task, prep.policy0, backend, config, planner=planner)
+    assert mid.shape == (task.steps, 3)  # the policy's motion is the mid-point's path
     assert np.abs(np.linalg.norm(body[:, -1] - tip, axis=1)).max() < 1e-4  # the tip follows the surgeon
     np.testing.assert_allclose(ev.point_path, body[:, 15])  # s = 1.5 with 10 samples per link
     with pytest.raises(ValueError, match="point_s"):
@@ -60,17 +62,17 @@ def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():
     config = RefinementConfig(point_s=1.5)
     prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
     physics = PhysicsBackend(arm, duration_s=task.duration_s)
-    backend = CollaborativeBackend(physics, tip, q_ref, 1.5, task.duration_s)
+    planner = MidpointPlanner(physics, tip, q_ref, 1.5, task.duration_s)
     mid = prep.policy0.predict(prep.t_norm) * arm.rest_length_m
-    unlimited = CollaborativeBackend(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s).plan(mid)
-    q = backend.plan(mid)
+    unlimited = MidpointPlanner(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s).plan(mid)
+    q = planner.plan(mid)
     assert np.linalg.norm(arm.forward(q)[0] - tip, axis=1).max() < 1e-4  # still exact in the model
     lim = physics.limits(q)
     assert not lim.contains(arm, unlimited, tol=0.0).all()  # the kinematic plan asks too much of the chambers
     assert lim.values(arm, q).min() > 0.0 and lim.values(arm, q).max() < 1.0
     y_clip = arm.forward(clip_to_actuation(physics._params, unlimited))[0]
     assert np.linalg.norm(y_clip - tip, axis=1).max() > 0.01  # clipping it afterwards would spoil the cut
-    body = backend.execute(mid)
+    body = physics.execute(q)
     assert np.linalg.norm(body[:, -1] - tip, axis=1).max() < 0.01 * arm.length_m
 
 
@@ -90,7 +92,7 @@ def test_scene_backend_measures_organ_contact_and_the_trocar():
     radius = 0.5 * ArmParams().diameter_m
     mid = prep.policy0.predict(prep.t_norm) * arm.rest_length_m
     alone = PhysicsBackend(arm, duration_s=task.duration_s)
-    q = CollaborativeBackend(alone, tip, q_ref, 1.5, task.duration_s).plan(mid)
+    q = MidpointPlanner(alone, tip, q_ref, 1.5, task.duration_s).plan(mid)
     body_alone = alone.execute(q)
     clear = PhysicsBackend(arm, duration_s=task.duration_s, scene=scene_for_task(tip, arm_radius_m=radius))
     body = clear.execute(q)
@@ -109,16 +111,18 @@ def test_scene_backend_measures_organ_contact_and_the_trocar():
 def test_midpoint_physics_experiment_reports_the_scene(tmp_path):
     """The physics mid-point experiment runs in the scene: its summary has the measured trocar error and
     the largest arm-organ contact force per organ; the arm alone (scene off) reports neither contact."""
-    from stiffflop_mj.experiments import runner as ex
+    from stiffflop_mj.experiments.runner import execute_experiment
+    from stiffflop_mj.experiments.settings import ExperimentSettings
+    from stiffflop_mj.experiments.summary import one_line_summary
 
-    settings = ex.ExperimentSettings("midpoint", "physics", runs=1, iterations=1, seed=0, workers=1,
-                                     task_paths=(str(default_task_path("midpoint")),), point="midpoint",
-                                     video=False, progress=False, scene=True)  # fmt: skip
-    summary = ex.execute_experiment(settings, tmp_path / "scene")
+    settings = ExperimentSettings("midpoint", "physics", runs=1, iterations=1, seed=0, workers=1,
+                                  task_paths=(str(default_task_path("midpoint")),), video=False, progress=False,
+                                  scene=True)  # fmt: skip
+    summary = execute_experiment(settings, tmp_path / "scene")
     assert set(summary["organ_contact_n_max"]) == {"organ_liver", "organ_balloon"}
     assert 0.0 < summary["trocar_error_m_max"] < 2e-3
-    assert "organ contact max" in ex.one_line_summary(summary)
+    assert "organ contact max" in one_line_summary(summary)
     config = (tmp_path / "scene" / "config.json").read_text()
     assert '"scene": true' in config
-    alone = ex.execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
+    alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
     assert "organ_contact_n_max" not in alone and alone["trocar_error_m_max"] == 0.0

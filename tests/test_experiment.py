@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 
 from stiffflop_mj.cli.main import main
-from stiffflop_mj.experiments import runner as ex
+from stiffflop_mj.experiments import jobs, outputs, runner
+from stiffflop_mj.experiments.executors import watch_parent
+from stiffflop_mj.experiments.runner import execute_experiment
+from stiffflop_mj.experiments.settings import ExperimentSettings, run_seeds
+from stiffflop_mj.experiments.summary import one_line_summary, success_interval
 from stiffflop_mj.transfer.demonstration import write_demo_csv
 from stiffflop_mj.transfer.demonstrator import record_demonstration
 from stiffflop_mj.transfer.task import default_task_path, load_task
@@ -35,7 +39,7 @@ def settings(demo_csv, **kw):
         progress=False,
     )
     base.update(kw)
-    return ex.ExperimentSettings(**base)
+    return ExperimentSettings(**base)
 
 
 def load_returns(out):
@@ -46,7 +50,7 @@ def load_returns(out):
 
 def test_files_and_summary(demo_csv, tmp_path):
     s = settings(demo_csv)
-    summary = ex.execute_experiment(s, tmp_path)
+    summary = execute_experiment(s, tmp_path)
     for name in ("config.json", "returns.csv", "arrays.npz", "summary.json", "demo.csv", "returns.png",
                  "rewards.png", "policy.png", "paths.png"):  # fmt: skip
         assert (tmp_path / name).exists(), name
@@ -68,12 +72,12 @@ def test_files_and_summary(demo_csv, tmp_path):
         assert data["mask"].shape == (100, 4)
         assert data["final_q"].shape == (2, 100, 9)
     cfg = json.loads((tmp_path / "config.json").read_text())
-    assert cfg["run_seeds"] == ex.run_seeds(5, 2) and "mujoco" in cfg["version"]
+    assert cfg["run_seeds"] == run_seeds(5, 2) and "mujoco" in cfg["version"]
 
 
 def test_results_do_not_depend_on_worker_count(demo_csv, tmp_path):
-    ex.execute_experiment(settings(demo_csv, workers=1), tmp_path / "one")
-    ex.execute_experiment(settings(demo_csv, workers=2), tmp_path / "two")
+    execute_experiment(settings(demo_csv, workers=1), tmp_path / "one")
+    execute_experiment(settings(demo_csv, workers=2), tmp_path / "two")
     np.testing.assert_array_equal(load_returns(tmp_path / "one"), load_returns(tmp_path / "two"))
 
 
@@ -90,39 +94,40 @@ class _Interrupt:
 
 def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
     s = settings(demo_csv, runs=1)
-    ex.execute_experiment(s, tmp_path / "full")
-    original = ex.execute_runs
+    execute_experiment(s, tmp_path / "full")
+    original = runner.execute_runs
 
-    def interrupted(jobs, workers, progress, **kw):
-        return original(jobs, workers, _Interrupt(after=7), **kw)
+    def interrupted(run_jobs, workers, progress, **kw):
+        return original(run_jobs, workers, _Interrupt(after=7), **kw)
 
-    monkeypatch.setattr(ex, "execute_runs", interrupted)
+    monkeypatch.setattr(runner, "execute_runs", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        ex.execute_experiment(s, tmp_path / "cut")
+        execute_experiment(s, tmp_path / "cut")
     assert (tmp_path / "cut" / "runs" / "run_000" / "checkpoint.npz").exists()
-    monkeypatch.setattr(ex, "execute_runs", original)
+    monkeypatch.setattr(runner, "execute_runs", original)
     with pytest.raises(ValueError, match="--resume"):
-        ex.execute_experiment(s, tmp_path / "cut")  # refuses to overwrite silently
-    ex.execute_experiment(s, tmp_path / "cut", resume=True)
+        execute_experiment(s, tmp_path / "cut")  # refuses to overwrite silently
+    execute_experiment(s, tmp_path / "cut", resume=True)
     np.testing.assert_array_equal(load_returns(tmp_path / "full"), load_returns(tmp_path / "cut"))
     with pytest.raises(ValueError, match="differs in iterations"):
-        ex.execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
-    # a folder written before a refinement setting existed resumes while the new run keeps its default
+        execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
+    with pytest.raises(ValueError, match="differs in refinement"):
+        execute_experiment(replace(s, floor_scale_min=0.5), tmp_path / "cut", resume=True)
+    # a config lacking a setting is another configuration: resume continues only the same one
     cfg_path = tmp_path / "cut" / "config.json"
     cfg = json.loads(cfg_path.read_text())
     del cfg["refinement"]["floor_scale_min"]
     cfg_path.write_text(json.dumps(cfg))
-    ex.execute_experiment(s, tmp_path / "cut", resume=True)
     with pytest.raises(ValueError, match="differs in refinement"):
-        ex.execute_experiment(replace(s, floor_scale_min=0.5), tmp_path / "cut", resume=True)
+        execute_experiment(s, tmp_path / "cut", resume=True)
 
 
 def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch):
     from stiffflop_mj.physics.sim import SimulationDiverged
 
     s = settings(demo_csv, runs=3, iterations=6)
-    seeds = ex.run_seeds(s.seed, s.runs)
-    original = ex.run_refinement
+    seeds = run_seeds(s.seed, s.runs)
+    original = jobs.run_refinement
     doomed = {seeds[1]}
 
     def diverging(prepared, task, config, seed, backend, **kw):
@@ -130,8 +135,8 @@ def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_c
             raise SimulationDiverged(1.23, "nan in qacc (test)")
         return original(prepared, task, config, seed, backend, **kw)
 
-    monkeypatch.setattr(ex, "run_refinement", diverging)
-    summary = ex.execute_experiment(s, tmp_path / "one")
+    monkeypatch.setattr(jobs, "run_refinement", diverging)
+    summary = execute_experiment(s, tmp_path / "one")
     assert summary["failed_runs"] == {"1": "simulation diverged at t = 1.2300 s: nan in qacc (test)"}
     assert sorted(set(load_returns(tmp_path / "one")[:, 0].astype(int))) == [0, 2]  # the others went on
     with np.load(tmp_path / "one" / "arrays.npz", allow_pickle=False) as data:
@@ -142,15 +147,15 @@ def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_c
     assert final["success_runs"] <= 2
     low, high = final["success_rate_ci95"]
     assert 0.0 <= low <= final["success_rate"] <= high <= 1.0
-    assert "1 failed" in ex.one_line_summary(summary)
+    assert "1 failed" in one_line_summary(summary)
 
     doomed.update(seeds)  # every run diverges: the summary is still written, with nothing to average
-    summary = ex.execute_experiment(s, tmp_path / "all")
+    summary = execute_experiment(s, tmp_path / "all")
     assert sorted(summary["failed_runs"]) == ["0", "1", "2"]
     on_disk = json.loads((tmp_path / "all" / "summary.json").read_text())
     assert on_disk["final"]["success_rate"] == 0.0 and on_disk["final"]["return_mean"] is None
     assert on_disk["final"]["success_rate_ci95"][0] == 0.0
-    assert "3 failed" in ex.one_line_summary(summary)
+    assert "3 failed" in one_line_summary(summary)
 
 
 def test_success_interval_is_wilsons():
@@ -159,15 +164,15 @@ def test_success_interval_is_wilsons():
     z, n, p = 1.959964, 30, 25 / 30
     centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
     half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / (1 + z**2 / n)
-    np.testing.assert_allclose(ex.success_interval(25, 30), [centre - half, centre + half], rtol=1e-6)
-    assert ex.success_interval(30, 30)[1] == pytest.approx(1.0) and ex.success_interval(0, 30)[0] == 0.0
-    assert ex.success_interval(0, 0) is None
-    line = ex.one_line_summary({"experiment": "tip", "backend": "kinematic", "runs": 30, "iterations": 300,
+    np.testing.assert_allclose(success_interval(25, 30), [centre - half, centre + half], rtol=1e-6)
+    assert success_interval(30, 30)[1] == pytest.approx(1.0) and success_interval(0, 30)[0] == 0.0
+    assert success_interval(0, 0) is None
+    line = one_line_summary({"experiment": "tip", "backend": "kinematic", "runs": 30, "iterations": 300,
                                 "wall_time_s": 1.0, "failed_runs": {},
                                 "demo": {"return": 90.0, "via_point_distance_m": [0.01]},
                                 "final": {"return_mean": 95.0, "via_point_distance_m_mean": [0.001],
                                           "violation_steps_mean": 0.0, "success_rate": 25 / 30,
-                                          "success_runs": 25, "success_rate_ci95": ex.success_interval(25, 30)}})
+                                          "success_runs": 25, "success_rate_ci95": success_interval(25, 30)}})
     assert "success 0.83 (25/30, 95% CI 0.66-0.93)" in line
 
 
@@ -275,16 +280,14 @@ def test_workers_exit_when_the_experiment_process_is_gone():
     import os
     import threading
 
-    from stiffflop_mj.experiments.runner import _watch_parent
-
     exits: list[int] = []
-    t = threading.Thread(target=_watch_parent, args=(os.getppid() + 10**6,),
+    t = threading.Thread(target=watch_parent, args=(os.getppid() + 10**6,),
                          kwargs={"poll_s": 0.01, "exit_fn": exits.append})
     t.start()
     t.join(timeout=5)
     assert exits == [1]  # a parent pid that is not ours: exit at once
     alive: list[int] = []
-    t = threading.Thread(target=_watch_parent, args=(os.getppid(),),
+    t = threading.Thread(target=watch_parent, args=(os.getppid(),),
                          kwargs={"poll_s": 0.01, "exit_fn": alive.append}, daemon=True)
     t.start()
     t.join(timeout=0.2)
@@ -297,8 +300,8 @@ def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_pat
     from stiffflop_mj.kinematics.arm import ContinuumArm
     from stiffflop_mj.transfer.backends import PhysicsBackend
 
-    summary = ex.execute_experiment(settings(demo_csv, backend="pneumatic", runs=1, iterations=6), tmp_path / "p")
-    kin = ex.execute_experiment(settings(demo_csv, runs=1, iterations=6), tmp_path / "k")
+    summary = execute_experiment(settings(demo_csv, backend="pneumatic", runs=1, iterations=6), tmp_path / "p")
+    kin = execute_experiment(settings(demo_csv, runs=1, iterations=6), tmp_path / "k")
     assert summary["backend"] == "pneumatic"
     arm = ContinuumArm()
     physics = PhysicsBackend(arm, duration_s=4.0)
@@ -323,8 +326,8 @@ def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
     from stiffflop_mj.transfer.backends import PhysicsBackend
 
     shown = {}
-    monkeypatch.setattr(ex, "write_video", lambda settings, task, q, path, tip=None: shown.update(q=q))
-    summary = ex.execute_experiment(settings(demo_csv, backend="pneumatic", runs=2, iterations=6, video=True),
+    monkeypatch.setattr(outputs, "write_video", lambda settings, task, q, path, tip=None: shown.update(q=q))
+    summary = execute_experiment(settings(demo_csv, backend="pneumatic", runs=2, iterations=6, video=True),
                                     tmp_path)  # fmt: skip
     assert "video.mp4" in summary["figures"]
     with np.load(tmp_path / "arrays.npz") as data:
@@ -340,20 +343,20 @@ def test_policy_space_defaults_follow_the_backend():
     shaped by the tip's motion in both spaces; the mid-point policy keeps the policy-shaped floor."""
     def refinement(**kw):
         base = dict(experiment="tip", backend="physics", runs=1, iterations=1, seed=0, workers=1)
-        return ex.ExperimentSettings(**{**base, **kw}).refinement()
+        return ExperimentSettings(**{**base, **kw}).refinement()
 
     def space(**kw):
         return refinement(**kw).policy_space
 
     assert space() == space(backend="pneumatic") == "pressure"
-    assert space(backend="kinematic") == space(point="midpoint", experiment="midpoint") == "q"
+    assert space(backend="kinematic") == space(experiment="midpoint") == "q"
     assert space(policy_space="q") == "q" and space(backend="kinematic", policy_space="pressure") == "pressure"
 
     def floor(**kw):
         return refinement(**kw).floor_shape
 
     assert floor() == floor(backend="pneumatic") == floor(backend="kinematic") == floor(policy_space="q") == "motion"
-    assert floor(point="midpoint", experiment="midpoint") == "policy"
+    assert floor(experiment="midpoint") == "policy"
     assert floor(floor_shape="policy") == "policy"
     assert floor(backend="kinematic", floor_shape="isotropic") == "isotropic"
 

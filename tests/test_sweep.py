@@ -21,7 +21,7 @@ def demo_csv(tmp_path_factory):
 
 def cells(demo_csv, workers=1):
     return sweep_cells("tip", n_links=[2, 3], task_paths=[default_task_path("tip")], seeds=[0], runs=2,
-                       iterations=4, backend="kinematic", workers=workers, demo_path=demo_csv)  # fmt: skip
+                       iterations=4, backend="kinematic", workers=workers, demo_path=str(demo_csv))  # fmt: skip
 
 
 def files(out):

@@ -1,109 +1,100 @@
-"""`stiffflop sweep`: a grid of experiments (arm designs x task geometries x seeds), run as one pool of runs.
+"""Sweeps: a grid of experiments (arm designs x task geometries x seeds), run as one pool of runs.
 
 Each cell is a full experiment in its own folder (``<out>/<cell>/``: config, runs, summary, figures). The
 work units are whole runs of all cells together, dispatched to the local process pool or to Ray, so a
 slow cell does not hold back the others; the results are identical whatever the executor and the
-worker count. ``sweep.csv`` has one row per cell and ``sweep.png`` compares the cells.
+worker count. ``sweep.csv`` has one row per cell and ``sweep.png`` compares the cells. Every cell is
+validated and planned before the first folder is created, so a refused sweep leaves nothing behind.
 
-Varying ``--n-links`` transfers the same demonstration to arms with different numbers of segments (the
+Varying ``n_links`` transfers the same demonstration to arms with different numbers of segments (the
 paper's "one-to-many" transfer): the demonstration is rescaled to each arm's length and retargeted by
 that arm's IK.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import itertools
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.experiments.runner import (
-    EXECUTORS,
-    EXPERIMENTS,
-    ExperimentSettings,
-    Plan,
-    Progress,
-    _write_json,
-    execute_runs,
-    finish_experiment,
-    finish_sub_experiment,
-    plan_experiment,
-)
-from stiffflop_mj.transfer.backends import BACKENDS
+from stiffflop_mj.experiments.executors import execute_runs
+from stiffflop_mj.experiments.outputs import check_writable, open_out, write_json
+from stiffflop_mj.experiments.plan import Plan, open_plan, plan_experiment
+from stiffflop_mj.experiments.progress import RunProgress
+from stiffflop_mj.experiments.registry import EXPERIMENTS
+from stiffflop_mj.experiments.results import RunOutcome, RunSet
+from stiffflop_mj.experiments.runner import finish_experiment, finish_sub_experiment
+from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.task import default_task_path
 
-__all__ = ["Cell", "execute_sweep", "sweep_cells"]
+__all__ = ["SWEEP_FILES", "Cell", "execute_sweep", "sweep_cells"]
 
 Cell = tuple[str, ExperimentSettings]
+SWEEP_FILES = ("sweep.csv", "sweep.png", "sweep.json")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--experiment", default="tip", choices=sorted(EXPERIMENTS), help="experiment of every cell")
-    parser.add_argument("--n-links", type=int, nargs="+", default=[3], help="numbers of segments to grid over")
-    parser.add_argument("--task", type=Path, nargs="+", help="task files to grid over (default: the experiment's)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="master seeds to grid over")
-    parser.add_argument("--runs", type=int, default=4, help="runs per cell (default 4)")
-    parser.add_argument("--iterations", type=int, default=100, help="trials per run (default 100)")
-    parser.add_argument("--backend", choices=BACKENDS, default="kinematic",
-                        help="kinematic (default), pneumatic or physics")
-    parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
-    parser.add_argument("--executor", choices=EXECUTORS, default="local", help="local process pool or Ray")
-    parser.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
-    parser.add_argument("--demo", type=Path, help="demonstration CSV for every cell")
-    parser.add_argument("--out", type=Path, default=Path("out/sweep"), help="output folder")
-    parser.add_argument("--resume", action="store_true", help="skip finished cells and runs")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing sweep in --out")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+def _unique(values: list[Any]) -> list[Any]:
+    return list(dict.fromkeys(values))
 
 
-def sweep_cells(
-    experiment: str,
-    *,
-    n_links: list[int],
-    task_paths: list[Path],
-    seeds: list[int],
-    runs: int,
-    iterations: int,
-    backend: str,
-    workers: int,
-    demo_path: Path | None = None,
-    progress: bool = False,
-) -> list[Cell]:
-    """The grid: one ExperimentSettings per (n_links, task, seed), named ``K{k}_{task}_s{seed}``."""
-    if not n_links or not task_paths or not seeds:
+def sweep_cells(experiment: str, *, n_links: list[int], task_paths: list[Path | str], seeds: list[int],
+                **options: Any) -> list[Cell]:  # fmt: skip
+    """The grid, one validated ExperimentSettings per (n_links, task, seed), named ``K{k}_{task}_s{seed}``;
+    repeated values are merged. ``options`` are the other settings (as ``settings.build_settings`` takes
+    them), the same for every cell; without a video by default."""
+    n_links, seeds = _unique(list(n_links)), _unique(list(seeds))
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"--experiment: one of {', '.join(sorted(EXPERIMENTS))}, got {experiment!r}")
+    if not task_paths:  # the experiment's own task files
+        task_paths = [default_task_path(t) for t in EXPERIMENTS[experiment].tasks]
+    paths = _unique([str(Path(p)) for p in task_paths])
+    if not n_links or not paths or not seeds:
         raise ValueError("sweep: give at least one value for --n-links, --task and --seeds")
-    if any(k < 1 for k in n_links):
-        raise ValueError(f"--n-links: every value must be >= 1, got {n_links}")
-    if any(s < 0 for s in seeds):
-        raise ValueError(f"--seeds: every value must be >= 0, got {seeds}")
-    stems = [p.stem for p in task_paths]
+    stems = [Path(p).stem for p in paths]
     if len(set(stems)) != len(stems):
         raise ValueError("--task: two task files share a name; give them distinct file names")
-    spec = EXPERIMENTS[experiment]
+    options = {"video": False, **options}
     cells = []
-    for k, path, seed in itertools.product(n_links, task_paths, seeds):
-        settings = ExperimentSettings(
-            experiment=experiment,
-            backend=backend,
-            runs=runs,
-            iterations=iterations,
-            seed=seed,
-            workers=workers,
-            n_links=k,
-            task_paths=(str(path),),
-            demo_path=None if demo_path is None else str(demo_path),
-            point=spec.point,
-            video=False,
-            progress=progress,
-            scene=spec.point == "midpoint",
-        )
-        cells.append((f"K{k}_{path.stem}_s{seed}", settings))
+    for k, path, seed in itertools.product(n_links, paths, seeds):
+        name = f"K{k}_{Path(path).stem}_s{seed}"
+        try:
+            settings = build_settings(experiment, n_links=k, task_paths=(path,), seed=seed, **options)
+        except ValueError as err:
+            raise ValueError(f"sweep cell {name}: {err}") from None
+        cells.append((name, settings))
     return cells
+
+
+def _check_root(out: Path, cells: list[Cell], *, overwrite: bool) -> bool:
+    """Whether the sweep folder must be emptied: it holds something other than this sweep's cells and files
+    (refused without ``overwrite``)."""
+    check_writable(out)
+    if not out.exists():
+        return False
+    mine = {name for name, _ in cells} | set(SWEEP_FILES)
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in mine)
+    if foreign and not overwrite:
+        raise ValueError(f"--out {out}: holds {', '.join(foreign[:3])}{' ...' if len(foreign) > 3 else ''}, which "
+                         "is not part of this sweep; give another --out, or --overwrite to delete it")  # fmt: skip
+    return bool(foreign)
+
+
+def _plans(cells: list[Cell], out: Path, *, resume: bool, overwrite: bool) -> list[Plan]:
+    plans = []
+    for name, settings in cells:
+        cell_out = out / name
+        done = resume and (cell_out / "summary.json").exists()
+        try:
+            plans.append(plan_experiment(settings, cell_out, resume=resume or done, overwrite=overwrite and not done))
+        except ValueError as err:
+            raise ValueError(f"sweep cell {name}: {err}") from None
+    return plans
 
 
 def execute_sweep(
@@ -117,44 +108,44 @@ def execute_sweep(
     overwrite: bool = False,
     progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """Plan every cell, run all their runs as one pool, finish each cell; write sweep.csv and sweep.png."""
+    """Plan every cell, run all their runs as one pool, finish each cell; write sweep.csv, sweep.png and
+    sweep.json. Returns one row per cell."""
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    plans: list[tuple[str, Plan]] = []
-    for name, settings in cells:
-        cell_out = out / name
-        done = resume and (cell_out / "summary.json").exists()
-        try:
-            plan = plan_experiment(settings, cell_out, resume=resume or done, overwrite=overwrite and not done)
-        except ValueError as err:
-            raise ValueError(f"sweep cell {name}: {err}") from None
-        plans.append((name, plan))
+    empty_root = _check_root(out, cells, overwrite=overwrite)
+    plans = _plans(cells, out, resume=resume, overwrite=overwrite)
+    if empty_root:
+        shutil.rmtree(out)
+    open_out(out, "new")
+    for plan in plans:
+        open_plan(plan)
     jobs, owners = [], []
-    for c, (_, plan) in enumerate(plans):
+    for c, plan in enumerate(plans):
         for s, sub in enumerate(plan.subs):
-            for job in sub.jobs:
-                jobs.append(job)
-                owners.append((c, s, job.index))
-    iterations = cells[0][1].iterations if cells else 0
-    bar = Progress(len(jobs), iterations + 1, label="sweep", enabled=progress)
-    results, failures, _ = execute_runs(jobs, workers, bar, executor=executor, address=address)
-    bar.close()
-    rows = []
-    for c, (name, plan) in enumerate(plans):
-        summaries = {}
-        for s, sub in enumerate(plan.subs):
-            mine = [pos for pos, o in enumerate(owners) if o[:2] == (c, s)]
-            res = {owners[p][2]: results[p] for p in mine if p in results}
-            fail = {owners[p][2]: failures[p] for p in mine if p in failures}
-            cell_time = sum((np.asarray(r["time_s"]) for r in res.values()), np.zeros(2))
-            summaries[sub.name] = finish_sub_experiment(plan.settings, sub, res, fail, cell_time, float(cell_time[1]))
-        summary = finish_experiment(plan, summaries)
-        rows.append(_row(name, plan.settings, summary))
+            jobs.extend(sub.jobs)
+            owners.extend((c, s, job.index) for job in sub.jobs)
+    iterations = max((int(p.settings.iterations or 0) for p in plans), default=0)
+    bar = RunProgress(len(jobs), iterations + 1, label="sweep", enabled=progress)
+    try:
+        outcomes = execute_runs(jobs, workers, bar, executor=executor, address=address)
+    finally:
+        bar.close()
+    names = [name for name, _ in cells]
+    rows = [_finish_cell(names[c], plan, c, outcomes, owners) for c, plan in enumerate(plans)]
     _write_csv(out / "sweep.csv", rows)
     _plot(rows, out / "sweep.png")
-    _write_json(out / "sweep.json", {"cells": rows, "wall_time_s": time.perf_counter() - t0,
-                                      "executor": executor, "workers": workers})  # fmt: skip
+    write_json(out / "sweep.json", {"cells": rows, "wall_time_s": time.perf_counter() - t0,
+                                     "executor": executor, "workers": workers})  # fmt: skip
     return rows
+
+
+def _finish_cell(name: str, plan: Plan, c: int, outcomes: list[RunOutcome],
+                 owners: list[tuple[int, int, int]]) -> dict[str, Any]:  # fmt: skip
+    summaries = {}
+    for s, sub in enumerate(plan.subs):
+        mine = [o for o in outcomes if owners[o.key][:2] == (c, s)]
+        runs = RunSet.from_outcomes(mine, {o.key: owners[o.key][2] for o in mine})
+        summaries[sub.name] = finish_sub_experiment(plan.settings, sub, runs, float(runs.timing_s[1]))
+    return _row(name, plan.settings, finish_experiment(plan, summaries))
 
 
 def _row(name: str, settings: ExperimentSettings, summary: dict[str, Any]) -> dict[str, Any]:
@@ -201,7 +192,7 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     names = [r["cell"] for r in rows]
     x = np.arange(len(rows))
     fig, axes = plt.subplots(1, 3, figsize=(max(8, 1.2 * len(rows) + 4), 3.6))
-    axes[0].bar(x, [r["return_mean"] / r["demo_return"] for r in rows], color="0.4")
+    axes[0].bar(x, [(r["return_mean"] or np.nan) / r["demo_return"] for r in rows], color="0.4")
     axes[0].axhline(1.0, color="tab:blue", ls=":")
     axes[0].set_ylabel("final / initial return")
     axes[1].bar(x, [1e3 * (r["via_point_distance_m_mean"] or np.nan) for r in rows], color="tab:red")
@@ -215,34 +206,3 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def run(args: argparse.Namespace) -> int:
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ValueError(f"--workers: must be >= 1, got {workers}")
-    if args.runs < 1 or args.iterations < 0:
-        raise ValueError("--runs must be >= 1 and --iterations >= 0")
-    spec = EXPERIMENTS[args.experiment]
-    tasks = args.task or [default_task_path(t) for t in spec.tasks]
-    cells = sweep_cells(
-        args.experiment,
-        n_links=args.n_links,
-        task_paths=[Path(t) for t in tasks],
-        seeds=args.seeds,
-        runs=args.runs,
-        iterations=args.iterations,
-        backend=args.backend,
-        workers=workers,
-        demo_path=args.demo,
-    )
-    t0 = time.perf_counter()
-    rows = execute_sweep(cells, args.out, workers=workers, executor=args.executor, address=args.address,
-                     resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress)  # fmt: skip
-    wall = time.perf_counter() - t0
-    n_runs = sum(r["runs"] for r in rows)
-    print(f"sweep: {len(rows)} cells, {n_runs} runs in {wall:.0f}s ({60 * n_runs / wall:.1f} runs/min) "
-          f"-> {args.out / 'sweep.csv'}")  # fmt: skip
-    for r in rows:
-        print(f"  {r['cell']:<28} success {r['success_rate']:.2f}  return x{r['return_mean'] / r['demo_return']:.3f}")
-    return 0

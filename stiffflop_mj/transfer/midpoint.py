@@ -10,8 +10,8 @@ paper's q0(t) = integral of (I - J^+ J) J^+(s) dP/dt; what is learned and refine
   start (the arm holding the first cut command with its nullspace at rest).
 * The mask is learned from the demonstration's candidates at that scale (mid-point via-point distances
   and sphere avoidance; no irrelevant candidate, as in the paper).
-* A trial's mid-point path is read out by GMR, turned into q(t) by the batched nullspace solve (tip first,
-  mid-point second), executed by the backend and scored on the measured body.
+* A trial's mid-point path is read out by GMR, turned into q(t) by the ``MidpointPlanner`` (the batched
+  nullspace solve: tip first, mid-point second), executed by a backend and scored on the measured body.
 
 The base is inserted through the trocar and held during the cut, so the port is the arm's base point;
 the trocar error reported is the distance of the measured backbone from that port.
@@ -19,13 +19,13 @@ the trocar error reported is the distance of the measured backbone from that por
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import PointTask, ShapeLimits, TipTask, solve_position, solve_within_limits, track
+from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import candidate_names
@@ -34,7 +34,7 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["CollaborativeBackend", "cut_path", "prepare_midpoint"]
+__all__ = ["MidpointPlanner", "check_midpoint_config", "cut_path", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -60,50 +60,40 @@ def cut_path(task: Task) -> Array:
     return out
 
 
-@dataclass
-class CollaborativeBackend:
-    """Executes a mid-point path (T, 3) [m] over ``duration_s``: nullspace IK with the tip on the cut path,
-    then the inner backend. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve starts
-    from."""
+@dataclass(frozen=True, eq=False)
+class MidpointPlanner:
+    """Maps a mid-point path (T, 3) [m] to q(t) (T, 3K) [m] for a backend: the tip on the surgeon's cut
+    path ``tip_m`` (T, 3), the backbone point at ``s`` on the mid-point path in the tip task's nullspace,
+    within what ``backend`` can hold. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve
+    starts from; the backend itself executes the plan (``refinement.evaluate_policy(planner=...)``)."""
 
-    inner: Backend
+    backend: Backend
     tip_m: Array
     q_ref: Array
     s: float
     duration_s: float
     iters: int = 6
     rounds: int = 2
-    name: str = field(init=False)
-    arm: ContinuumArm = field(init=False)
-    smoothing_s: float = field(init=False)
-    last_q: Array | None = field(default=None, init=False)
 
-    def __post_init__(self) -> None:
-        self.name = self.inner.name
-        self.arm = self.inner.arm
-        self.smoothing_s = self.inner.smoothing_s
+    def plan(self, motion_m: ArrayLike) -> Array:
+        """q(t) (T, 3K) putting the tip on its path and the mid-point on ``motion_m`` in its nullspace, within
+        the backend's ``limits`` (for the physics arm the chambers' pressure range under the loads of the
+        planned motion), smoothed over the backend's ``smoothing_s`` (see ``ik.solve_within_limits``)."""
+        sigma = self.backend.smoothing_s / (self.duration_s / (self.q_ref.shape[0] - 1))
+        return solve_within_limits(self.backend.arm, self.q_ref, self.tip_m, self.backend.limits,
+                                   points=[(self.s, motion_m)], iters=self.iters, smoothing_samples=sigma,
+                                   rounds=self.rounds)  # fmt: skip
 
-    def plan(self, mid_m: ArrayLike) -> Array:
-        """q(t) (T, 3K) putting the tip on its path and the mid-point on ``mid_m`` in its nullspace, within
-        what the backend can hold (its ``limits``; for the physics arm the chambers' pressure range under
-        the loads of the planned motion, smoothed over the backend's ``smoothing_s``: see
-        ``ik.solve_within_limits``)."""
-        sigma = self.smoothing_s / (self.duration_s / (self.q_ref.shape[0] - 1))
-        return solve_within_limits(self.arm, self.q_ref, self.tip_m, self.inner.limits, points=[(self.s, mid_m)],
-                                   iters=self.iters, smoothing_samples=sigma, rounds=self.rounds)  # fmt: skip
 
-    def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None:
-        return self.inner.limits(q_traj)
-
-    def project(self, mid_m: ArrayLike) -> Array:
-        """The q(t) (T, 3K) [m] the arm is commanded for a mid-point path: the plan, as the inner backend
-        executes it."""
-        return self.inner.project(self.plan(mid_m))
-
-    def execute(self, mid_m: ArrayLike) -> Array:
-        q = self.plan(mid_m)
-        self.last_q = q
-        return self.inner.execute(q)
+def check_midpoint_config(config: RefinementConfig) -> None:
+    """Refuse refinement settings that do not apply to a policy over the mid-point's path (ValueError)."""
+    if config.point_s is None:
+        raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
+    if config.policy_space != "q":
+        raise ValueError("policy_space: the mid-point experiment's policy is the mid-point's path; only 'q' applies")
+    if config.floor_shape == "motion":
+        raise ValueError("floor_shape: 'motion' shapes a policy over the arm's shapes (tip and generalize); the "
+                         "mid-point experiment's policy is the mid-point's path: use 'policy' or 'isotropic'")
 
 
 def prepare_midpoint(
@@ -114,13 +104,7 @@ def prepare_midpoint(
     Returns (prepared, tip path (T, 3), q_ref (T, 3K)); ``prepared.q_retarget`` is q_ref and
     ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0].
     """
-    if config.point_s is None:
-        raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
-    if config.policy_space != "q":
-        raise ValueError("policy_space: the mid-point experiment's policy is the mid-point's path; only 'q' applies")
-    if config.floor_shape == "motion":
-        raise ValueError("floor_shape: 'motion' shapes a policy over the arm's shapes (tip and generalize); the "
-                         "mid-point experiment's policy is the mid-point's path: use 'policy' or 'isotropic'")
+    check_midpoint_config(config)
     times = task.times_s
     tip = cut_path(task)
     try:

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import TipTask, solve_position, solve_within_limits, track
@@ -38,13 +38,21 @@ __all__ = [
     "FLOOR_RULES",
     "FLOOR_SHAPES",
     "POLICY_SPACES",
+    "Planner",
     "PolicyCoordinates",
     "Prepared",
     "RefinementConfig",
     "RunResult",
+    "RunState",
+    "demo_path",
+    "evaluate_policy",
+    "fit_policy",
+    "learn_mask",
     "motion_floor",
+    "new_run_state",
     "phase_credits",
     "point_jacobian",
+    "policy_trajectory",
     "prepare",
     "retarget",
     "run_refinement",
@@ -133,7 +141,7 @@ class RefinementConfig:
     success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
     (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "motion", "isotropic" or
     "policy" (None: "motion" with the phase credit when the tip is the controlled point, else as
-    ``exploration``, so that ``credit="episode"`` stays the earlier sessions' Eq. 3 bit for bit). "motion"
+    ``exploration``, so that ``credit="episode"`` is the paper's Eq. 3 bit for bit). "motion"
     (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
     group: the parameters move the tip along four strong directions (0.75-1.71 m per unit, mostly bending
     the base segment) and two weak ones (0.05-0.31; ``experiments/floor_metric.py``), and an isotropic
@@ -381,14 +389,30 @@ def policy_trajectory(prepared: Prepared, policy: GMMPolicy) -> Array:
     return prepared.coords.to_q(policy.predict(prepared.t_norm))
 
 
+class Planner(Protocol):
+    """Maps the policy's motion (T, D) [m] to the q(t) (T, 3K) [m] a backend executes (the mid-point
+    planner: ``midpoint.MidpointPlanner``)."""
+
+    def plan(self, motion_m: ArrayLike) -> Array: ...
+
+
 def evaluate_policy(
-    prepared: Prepared, task: Task, policy: GMMPolicy, backend: Backend, config: RefinementConfig
+    prepared: Prepared,
+    task: Task,
+    policy: GMMPolicy,
+    backend: Backend,
+    config: RefinementConfig,
+    *,
+    planner: Planner | None = None,
 ) -> tuple[Evaluation, Array, Array]:
-    """Execute a policy and score it: (evaluation, q (T, 3K), body (T, P, 3))."""
-    q = policy_trajectory(prepared, policy)
-    body = backend.execute(q)
+    """Execute a policy and score it: (evaluation, the policy's motion (T, D), body (T, P, 3)).
+
+    The motion is q(t) (T, 3K) [m], executed as it is; with a ``planner`` it is the controlled point's path,
+    mapped to q(t) by the planner first."""
+    motion = policy_trajectory(prepared, policy)
+    body = backend.execute(motion if planner is None else planner.plan(motion))
     path = _point_path(prepared.arm, body, config.point_s, config.n_per_link)
-    return evaluate_motion(task, prepared.mask, path, body), q, body
+    return evaluate_motion(task, prepared.mask, path, body), motion, body
 
 
 @dataclass
@@ -521,10 +545,12 @@ def run_refinement(
     *,
     state: RunState | None = None,
     on_iteration: Callable[[RunState], None] | None = None,
+    planner: Planner | None = None,
 ) -> RunResult:
     """One refinement run (paper Eq. 3): trial 0 is the initial policy, then ``config.iterations`` trials
     sampled by reward-weighted EM. ``state`` resumes a checkpoint; ``on_iteration(state)`` is called
-    after every trial (the experiment layer checkpoints and reports progress there)."""
+    after every trial (the experiment layer checkpoints and reports progress there); ``planner`` maps the
+    policy's motion to q(t) (``evaluate_policy``)."""
     state = new_run_state(prepared, config, seed) if state is None else state
     opt = RewardWeightedEM.from_state_dict(state.optimizer)
     schedule = _snapshot_schedule(config)
@@ -533,7 +559,7 @@ def run_refinement(
         it = state.iteration
         theta = base.to_theta() if it == 0 else opt.ask()
         policy = base.with_theta(theta)
-        ev, _, _ = evaluate_policy(prepared, task, policy, backend, config)
+        ev, _, _ = evaluate_policy(prepared, task, policy, backend, config, planner=planner)
         opt.tell(theta, ev.ret, phase_credits(prepared, policy, ev) if opt.n_groups > 1 else None)
         state.returns.append(ev.ret)
         if it in schedule:
@@ -543,7 +569,7 @@ def run_refinement(
         if on_iteration is not None:
             on_iteration(state)
     final_policy = base.with_theta(opt.mean)
-    final, q, body = evaluate_policy(prepared, task, final_policy, backend, config)
+    final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
     n_snap = len(state.snapshot_rewards)
     snaps = np.stack(state.snapshot_rewards) if n_snap else np.zeros((0,) + prepared.mask.shape)
     return RunResult(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -11,7 +11,23 @@ from stiffflop_mj.transfer.objectives import Evaluation
 from stiffflop_mj.transfer.refinement import Prepared
 from stiffflop_mj.transfer.task import Task
 
-__all__ = ["experiment_figures", "plot_paths", "plot_policy", "plot_returns", "plot_rewards"]
+__all__ = ["RunFigures", "experiment_figures", "plot_paths", "plot_policy", "plot_returns", "plot_rewards"]
+
+
+class RunFigures(Protocol):
+    """What the figures read of one run (``experiments.results.RunFigures`` has it): returns (trials,),
+    the final evaluation, motion (T, D) and body (T, P, 3) [m], the final GMM and the snapshots' rewards."""
+
+    returns: np.ndarray
+    final: Evaluation
+    final_q: np.ndarray
+    final_body: np.ndarray
+    policy_means: np.ndarray
+    policy_covariances: np.ndarray
+    snapshot_rewards: np.ndarray
+
+    @property
+    def final_return(self) -> float: ...
 
 
 def _plt() -> Any:
@@ -111,9 +127,11 @@ def plot_rewards(
     plt.close(fig)
 
 
-def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.ndarray, path: Path) -> None:
+def plot_policy(prepared: Prepared, final: RunFigures, path: Path) -> None:
     """Fig. 6c: the policy's outputs over time (internal variables q in units of L0 or scaled chamber
-    pressures, or the mid-point path in units of L0) with the initial (green) and refined (gray) GMMs."""
+    pressures, or the mid-point path in units of L0) with the initial (green) and refined (gray, the run
+    ``final``'s) GMMs."""
+    final_q = final.final_q
     plt = _plt()
     arm = prepared.arm
     D = prepared.policy0.n_outputs
@@ -135,7 +153,7 @@ def plot_policy(prepared: Prepared, final: dict[str, np.ndarray], final_q: np.nd
         for i in range(p0.n_components):
             _ellipse(ax, p0.means[i, idx], p0.covariances[i][np.ix_(idx, idx)], color="tab:green", alpha=0.2,
                      scale=(dur, k))  # fmt: skip
-            _ellipse(ax, final["policy_means"][i, idx], final["policy_covariances"][i][np.ix_(idx, idx)],
+            _ellipse(ax, final.policy_means[i, idx], final.policy_covariances[i][np.ix_(idx, idx)],
                      color="0.3", alpha=0.2, scale=(dur, k))  # fmt: skip
         ax.plot(t, demo[:, d], color="tab:blue", lw=0.8, ls=":", label="demonstration" if mid else "retargeted demo")
         ax.plot(t, q0[:, d], color="tab:green", lw=1.2, label="initial policy")
@@ -216,26 +234,25 @@ def experiment_figures(
     initial: Evaluation,
     q_init: np.ndarray,
     body_init: np.ndarray,
-    results: dict[int, dict[str, np.ndarray]],
+    records: dict[int, RunFigures],
     out: Path,
     *,
     point_index: int = -1,
     tip_command: np.ndarray | None = None,
 ) -> list[str]:
-    """Write returns.png, rewards.png, policy.png and paths.png; returns their names.
-
-    point_index: the controlled point's index in the body arrays (-1 = tip)."""
-    if not results:
+    """Write returns.png, rewards.png, policy.png and paths.png from the runs' records (by run index);
+    returns their names. point_index: the controlled point's index in the body arrays (-1 = tip)."""
+    if not records:
         return []
-    runs = sorted(results)
-    best = max(runs, key=lambda i: float(results[i]["final_return"]))
-    returns = np.stack([results[i]["returns"] for i in runs])
+    runs = sorted(records)
+    best = max(runs, key=lambda i: records[i].final_return)
+    returns = np.stack([records[i].returns for i in runs])
     plot_returns(returns, initial.ret, out / "returns.png", title=f"returns over {len(runs)} runs")
-    plot_rewards(prepared, initial, results[best]["snapshot_rewards"], results[best]["final_rewards"],
+    plot_rewards(prepared, initial, records[best].snapshot_rewards, records[best].final.rewards,
                  out / "rewards.png")  # fmt: skip
-    plot_policy(prepared, results[best], results[best]["final_q"], out / "policy.png")
+    plot_policy(prepared, records[best], out / "policy.png")
     order = [best] + [r for r in runs if r != best]
-    final_paths = [results[i]["final_body"][:, point_index, :] for i in order]
-    plot_paths(task, prepared, initial.point_path, final_paths, results[best]["final_body"], out / "paths.png",
+    final_paths = [records[i].final_body[:, point_index, :] for i in order]
+    plot_paths(task, prepared, initial.point_path, final_paths, records[best].final_body, out / "paths.png",
                title="demonstration, initial and refined paths", tip_command=tip_command)  # fmt: skip
     return ["returns.png", "rewards.png", "policy.png", "paths.png"]

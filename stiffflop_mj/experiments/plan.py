@@ -1,0 +1,143 @@
+"""Planning an experiment: everything before its runs, computed before any file is written.
+
+``plan_experiment`` checks the output folder, reads or records the demonstration, learns what the
+controlled point's strategy learns from it and builds the jobs of every sub-experiment (one per task);
+``open_plan`` then creates the folder and writes config.json and demo.csv. A refused start therefore
+leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stiffflop_mj import __version__
+from stiffflop_mj.experiments.jobs import RunJob, shared_backend
+from stiffflop_mj.experiments.outputs import check_out, open_out, write_json
+from stiffflop_mj.experiments.points import PointControl
+from stiffflop_mj.experiments.settings import ExperimentSettings, run_seeds
+from stiffflop_mj.transfer.demonstration import Demonstration, read_demo_csv, write_demo_csv
+from stiffflop_mj.transfer.objectives import Evaluation
+from stiffflop_mj.transfer.refinement import Prepared, evaluate_policy
+from stiffflop_mj.transfer.task import Task
+
+__all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_demonstration", "open_plan",
+           "plan_experiment"]  # fmt: skip
+
+# what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
+RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
+              "scene", "tasks", "demo_path", "refinement")  # fmt: skip
+
+
+def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
+    """config.json: everything needed to rerun the experiment, with the hash of what defines it."""
+    import mujoco
+
+    config: dict[str, Any] = {
+        "experiment": settings.experiment,
+        "backend": settings.backend,
+        "runs": settings.runs,
+        "iterations": settings.iterations,
+        "seed": settings.seed,
+        "run_seeds": run_seeds(settings.seed, int(settings.runs or 0)),
+        "n_links": settings.n_links,
+        "rest_length_m": settings.rest_length_m,
+        "point": settings.spec.point,
+        "scene": settings.in_scene,
+        "task_paths": list(settings.task_paths),
+        "tasks": {k: t.to_dict() for k, t in settings.tasks.items()},
+        "demo_path": settings.demo_path,
+        "refinement": settings.refinement().to_dict(),
+        "version": {"stiffflop_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__},
+    }
+    config["config_hash"] = config_hash(config)
+    return config
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """SHA-256 of the entries that define an experiment (``RERUN_KEYS``), as canonical JSON."""
+    canonical = json.dumps({k: config.get(k) for k in RERUN_KEYS}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonstration:
+    """The user's CSV, or a recording on the demonstrator arm for the demonstration task (seeded)."""
+    if settings.demo_path is not None:
+        return read_demo_csv(settings.demo_path)
+    from stiffflop_mj.transfer.demonstrator import record_demonstration
+
+    arm = settings.arm()
+    return record_demonstration(demo_task, seed=settings.seed, rest_tip_m=arm.forward(arm.rest_q())[0]).demonstration
+
+
+@dataclass(frozen=True, eq=False)
+class SubPlan:
+    """One sub-experiment (one task) ready to run: its jobs, its controlled point's control and the initial
+    policy's evaluation, motion (T, D) and body (T, P, 3)."""
+
+    name: str
+    task: Task
+    prepared: Prepared
+    control: PointControl
+    out: Path
+    jobs: list[RunJob]
+    initial: Evaluation
+    q_init: np.ndarray
+    body_init: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """An experiment ready to run: settings, folder (and what to do with it), config, demonstration and
+    sub-experiments."""
+
+    settings: ExperimentSettings
+    out: Path
+    action: str
+    config: dict[str, Any]
+    demo: Demonstration
+    subs: list[SubPlan]
+    t_start: float
+
+
+def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = False, overwrite: bool = False) -> Plan:
+    """Everything before the runs, without writing a file (``open_plan`` writes)."""
+    t_start = time.perf_counter()
+    config = config_dict(settings)
+    # the user's file is read (and a malformed one refused) first; a recording only once the folder is checked
+    demo = read_demo_csv(settings.demo_path) if settings.demo_path is not None else None
+    action = check_out(out, config, RERUN_KEYS, resume=resume, overwrite=overwrite)
+    demo = demo if demo is not None else load_demonstration(settings, settings.demo_task)
+    rconf, arm, tasks = settings.refinement(), settings.arm(), settings.tasks
+    backend = shared_backend(settings.backend, arm, settings.demo_task.duration_s, rconf.n_per_link)
+    prepared = settings.point.prepare(arm, settings.demo_task, tasks, demo, rconf, settings.seed, backend)
+    seeds = run_seeds(settings.seed, int(settings.runs or 0))
+    subs = []
+    for name, task in tasks.items():
+        sub_out = out if len(tasks) == 1 else out / name
+        prep, control = prepared[name]
+        scene = settings.scene_params(task)
+        jobs = [RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend_name=settings.backend,
+                       run_dir=str(sub_out / "runs" / f"run_{i:03d}"), config_hash=config["config_hash"],
+                       control=control, scene=scene) for i, sd in enumerate(seeds)]  # fmt: skip
+        run_backend = jobs[0].backend()
+        initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, run_backend, rconf,
+                                                     planner=jobs[0].planner(run_backend))  # fmt: skip
+        subs.append(SubPlan(name, task, prep, control, sub_out, jobs, initial, q_init, body_init))
+    return Plan(settings, out, action, config, demo, subs, t_start)
+
+
+def open_plan(plan: Plan) -> None:
+    """Create the experiment's folders and write config.json (unless resuming) and demo.csv."""
+    open_out(plan.out, plan.action)
+    for sub in plan.subs:
+        sub.out.mkdir(parents=True, exist_ok=True)
+    write_demo_csv(plan.demo, plan.out / "demo.csv")
+    if plan.action != "resume":
+        write_json(plan.out / "config.json", plan.config)

@@ -1,0 +1,191 @@
+"""The controlled point of an experiment, as a strategy object: what is learned from the demonstration,
+how a policy's motion becomes q(t), what the arm must reach, and the figures only that point has.
+
+``TipPoint`` (tip and generalize): the policy is q(t) itself, learned once on the demonstration's task and
+shared by every variant. ``MidpointPoint`` (the mid-point experiment): the policy is the mid-point's path,
+learned per task and turned into q(t) by ``transfer.midpoint.MidpointPlanner`` with the tip on the cut.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stiffflop_mj.experiments.results import RunRecord
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.demonstration import Demonstration
+from stiffflop_mj.transfer.midpoint import MidpointPlanner, check_midpoint_config, cut_path, prepare_midpoint
+from stiffflop_mj.transfer.refinement import Planner, Prepared, RefinementConfig, prepare
+from stiffflop_mj.transfer.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = ["POINTS", "ControlledPoint", "MidpointControl", "MidpointPoint", "PointControl", "TipControl", "TipPoint"]
+
+
+class PointControl(Protocol):
+    """What a run needs beyond its backend: the planner from the policy's motion to q(t) (None: the motion
+    is q(t)), the surgeon's tip command to draw (None: none) and the point's own summary figures."""
+
+    tip_command: Array | None
+
+    def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None: ...
+
+    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]: ...
+
+
+@dataclass(frozen=True)
+class TipControl:
+    """The tip is the controlled point: the policy's motion is q(t)."""
+
+    tip_command: None = None
+
+    def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
+        return None
+
+    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]:
+        return {}
+
+
+@dataclass(frozen=True, eq=False)
+class MidpointControl:
+    """The mid-point is the controlled point: ``tip_command`` (T, 3) [m] the surgeon's cut at the tip,
+    ``q_ref`` (T, 3K) [m] the reference solution the nullspace planner starts from."""
+
+    tip_command: Array
+    q_ref: Array
+
+    def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
+        if config.point_s is None:
+            raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
+        return MidpointPlanner(backend, self.tip_command, self.q_ref, config.point_s, task.duration_s)
+
+    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]:
+        """How far the measured tip strayed from the surgeon's command, and the distance of the measured
+        backbone from the trocar port (the base point, held during the cut); in the scene, the largest
+        arm-organ contact force per organ [N]."""
+        if not records:
+            return {"tip_tracking_error_m": {"mean": None, "max": None}, "trocar_error_m_max": None}
+        tip_err = np.stack([np.linalg.norm(r.final_body[:, -1, :] - self.tip_command, axis=-1)
+                            for r in records.values()])  # fmt: skip
+        out: dict[str, Any] = {"tip_tracking_error_m": {"mean": float(tip_err.mean()), "max": float(tip_err.max())}}
+        scenes = [r.scene for r in records.values()]
+        if all(s is not None for s in scenes):
+            out["trocar_error_m_max"] = max(s.trocar_error_m for s in scenes if s is not None)
+            names = scenes[0].organs if scenes[0] is not None else ()
+            forces = np.stack([s.contact_n for s in scenes if s is not None])
+            out["organ_contact_n_max"] = {k: float(v) for k, v in zip(names, forces.max(axis=0), strict=True)}
+        else:  # the arm alone: the backbone's base point, the base frame's origin
+            out["trocar_error_m_max"] = max(float(np.linalg.norm(r.final_body[:, 0, :], axis=-1).max())
+                                            for r in records.values())  # fmt: skip
+        return out
+
+
+class ControlledPoint(Protocol):
+    """An experiment's controlled point (see the module docstring)."""
+
+    label: str
+    has_scene: bool
+
+    def point_s(self, n_links: int) -> float | None: ...
+
+    def via_reach_m(self, arm: ContinuumArm) -> float: ...
+
+    def policy_space(self, backend: str) -> str: ...
+
+    def check(self, config: RefinementConfig, demo_task: Task, tasks: dict[str, Task]) -> None: ...
+
+    def scene(self, task: Task, arm_radius_m: float) -> Any: ...
+
+    def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
+                config: RefinementConfig, seed: int,
+                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]: ...  # fmt: skip
+
+
+def _shape(t: Task) -> str:
+    return (f"{len(t.via_points_m)} via-point(s), {len(t.irrelevant_m)} irrelevant candidate(s), "
+            f"{t.duration_s:g} s in {t.steps} steps")  # fmt: skip
+
+
+class TipPoint:
+    """The tip experiments: the policy over q(t) (or the chambers' pressures), learned once."""
+
+    label = "tip"
+    has_scene = False
+
+    def point_s(self, n_links: int) -> float | None:
+        return None
+
+    def via_reach_m(self, arm: ContinuumArm) -> float:
+        return arm.reach_m
+
+    def policy_space(self, backend: str) -> str:
+        """"pressure" on the backends that hold only the chambers' range (there it is a box), else "q"."""
+        return "pressure" if backend in ("physics", "pneumatic") else "q"
+
+    def check(self, config: RefinementConfig, demo_task: Task, tasks: dict[str, Task]) -> None:
+        """Refuse a variant the mask and policy learned on ``demo_task`` do not fit: the mask has one column
+        per candidate of the demonstration's task and one row per step, and the policy spans its duration."""
+        for path, task in tasks.items():
+            same = (len(task.via_points_m) == len(demo_task.via_points_m)
+                    and len(task.irrelevant_m) == len(demo_task.irrelevant_m)
+                    and task.duration_s == demo_task.duration_s and task.steps == demo_task.steps)  # fmt: skip
+            if not same:
+                raise ValueError(f"{path}: a variant is refined with the mask and policy learned on the "
+                                 f"demonstration's task ({_shape(demo_task)}); this one has {_shape(task)}. Move "
+                                 "the points but keep their number and the timing, or run it as its own tip "
+                                 "experiment (stiffflop experiment tip --task FILE)")  # fmt: skip
+
+    def scene(self, task: Task, arm_radius_m: float) -> Any:
+        raise ValueError("scene: the tip experiments have no surgical scene")
+
+    def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
+                config: RefinementConfig, seed: int,
+                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
+        """One preparation on the demonstration's task, retargeted within what ``backend`` can hold."""
+        prepared = prepare(arm, demo_task, demo, config, seed=seed, backend=backend)
+        return {name: (prepared, TipControl()) for name in tasks}
+
+
+class MidpointPoint:
+    """The mid-point experiment: the policy over the mid-point's path, learned per task on its cut."""
+
+    label = "mid-point"
+    has_scene = True
+
+    def point_s(self, n_links: int) -> float | None:
+        return n_links / 2
+
+    def via_reach_m(self, arm: ContinuumArm) -> float:
+        return arm.reach_m / 2  # the mid-point: half the links
+
+    def policy_space(self, backend: str) -> str:
+        return "q"
+
+    def check(self, config: RefinementConfig, demo_task: Task, tasks: dict[str, Task]) -> None:
+        check_midpoint_config(config)
+        for path, task in tasks.items():
+            if task.cut_m is None:
+                raise ValueError(f"{path}: the mid-point experiment needs a 'cut' polyline (the surgeon's tip path)")
+
+    def scene(self, task: Task, arm_radius_m: float) -> Any:
+        """The surgical scene laid out around the cut and the via-points."""
+        from stiffflop_mj.physics.scene import scene_for_task
+
+        return scene_for_task(np.vstack([cut_path(task), task.via_points_m]), arm_radius_m=arm_radius_m)
+
+    def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
+                config: RefinementConfig, seed: int,
+                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
+        out: dict[str, tuple[Prepared, PointControl]] = {}
+        for name, task in tasks.items():
+            prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed)
+            out[name] = (prepared, MidpointControl(tip, q_ref))
+        return out
+
+
+POINTS: dict[str, ControlledPoint] = {"tip": TipPoint(), "midpoint": MidpointPoint()}

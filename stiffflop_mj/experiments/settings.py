@@ -1,0 +1,183 @@
+"""The one validated settings object of an experiment, built by the CLI, the sweeps and the scripts.
+
+``ExperimentSettings`` checks everything it can before any work or file: the option values, the task
+files (loaded once), that the arm's segments can reach every point the task asks for, that the sphere
+leaves the arm's straight rest shape free, that every variant fits what is learned on the
+demonstration's task, and the refinement settings the experiment resolves to.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stiffflop_mj.experiments.points import POINTS, ControlledPoint
+from stiffflop_mj.experiments.registry import EXPERIMENTS, QUICK, ExperimentSpec
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.backends import BACKENDS
+from stiffflop_mj.transfer.objectives import sphere_avoidance
+from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES, RefinementConfig
+from stiffflop_mj.transfer.task import Task, default_task_path, load_task
+
+__all__ = ["MAX_LINKS", "ExperimentSettings", "build_settings", "run_seeds"]
+
+MAX_LINKS = 10  # the STIFF-FLOP arm has 2-3 segments; beyond 10 the model (and its IK) is not meant to go
+
+
+def run_seeds(seed: int, runs: int) -> list[int]:
+    """Per-run seeds from SeedSequence(seed).spawn(runs) (independent of the worker count)."""
+    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(runs)]
+
+
+def _int_at_least(name: str, value: Any, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name}: must be an integer, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name}: must be >= {low}, got {value}")
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...], optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if value not in choices:
+        raise ValueError(f"{name}: one of {', '.join(choices)}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """Everything that defines one experiment (validated here; see the module docstring).
+
+    runs / iterations None: the experiment's protocol; workers None: every core; task_paths (): the
+    experiment's task files; demo_path None: record the demonstration on the demonstrator arm; the
+    refinement options None: resolved for the experiment (``refinement``); scene: the mid-point
+    experiment on the physics backend runs in the surgical scene (False: the arm alone).
+    """
+
+    experiment: str
+    backend: str = "physics"
+    runs: int | None = None
+    iterations: int | None = None
+    seed: int = 0
+    workers: int | None = None
+    n_links: int = 3
+    credit: str = "phase"
+    floor: str | None = None
+    floor_scale_min: float | None = None
+    policy_space: str | None = None
+    floor_shape: str | None = None
+    rest_length_m: float = 0.05
+    task_paths: tuple[str, ...] = ()
+    demo_path: str | None = None
+    video: bool = True
+    progress: bool = True
+    scene: bool = True
+    tasks: dict[str, Task] = field(init=False, repr=False, compare=False)
+    demo_task: Task = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.experiment not in EXPERIMENTS:
+            raise ValueError(f"experiment: one of {', '.join(sorted(EXPERIMENTS))}, got {self.experiment!r}")
+        spec = self.spec
+        self._set(runs=spec.runs if self.runs is None else self.runs,
+                  iterations=spec.iterations if self.iterations is None else self.iterations,
+                  workers=(os.cpu_count() or 1) if self.workers is None else self.workers,
+                  task_paths=tuple(str(p) for p in self.task_paths)
+                  or tuple(str(default_task_path(t)) for t in spec.tasks),
+                  demo_path=None if self.demo_path is None else str(self.demo_path))  # fmt: skip
+        _choice("--backend", self.backend, BACKENDS)
+        _int_at_least("--runs", self.runs, 1)
+        _int_at_least("--iterations", self.iterations, 0)
+        _int_at_least("--seed", self.seed, 0)
+        _int_at_least("--workers", self.workers, 1)
+        _int_at_least("--n-links", self.n_links, 1)
+        if self.n_links > MAX_LINKS:
+            raise ValueError(f"--n-links {self.n_links}: at most {MAX_LINKS} segments (a "
+                             f"{self.n_links * self.rest_length_m:.2f} m arm of {self.n_links} segments is beyond "
+                             "what the model is built for)")  # fmt: skip
+        if not (np.isfinite(self.rest_length_m) and 0 < self.rest_length_m <= 1):
+            raise ValueError(f"rest_length_m: must be in (0, 1] m, got {self.rest_length_m!r}")
+        _choice("--credit", self.credit, CREDITS)
+        _choice("--floor", self.floor, FLOOR_RULES, optional=True)
+        _choice("--policy-space", self.policy_space, POLICY_SPACES, optional=True)
+        _choice("--floor-shape", self.floor_shape, FLOOR_SHAPES, optional=True)
+        self._load_tasks()
+        self.point.check(self.refinement(), self.demo_task, dict(zip(self.task_paths, self.tasks.values(),
+                                                                     strict=True)))  # fmt: skip
+
+    def _set(self, **values: Any) -> None:
+        for k, v in values.items():
+            object.__setattr__(self, k, v)
+
+    def _load_tasks(self) -> None:
+        """Load the task files and refuse the ones this arm cannot do (ValueError naming the file)."""
+        stems = [Path(p).stem for p in self.task_paths]
+        if len(set(stems)) != len(stems):
+            raise ValueError("--task: two task files share a name; give them distinct file names")
+        tasks = {Path(p).stem: load_task(p) for p in self.task_paths}
+        spec, arm = self.spec, self.arm()
+        if spec.demo_task is None:
+            demo_task = next(iter(tasks.values())) if len(tasks) == 1 else load_task(default_task_path("tip"))
+        else:
+            demo_task = load_task(default_task_path(spec.demo_task))
+        rest_body = arm.backbone(arm.rest_q())[None]  # every motion starts and ends in the straight rest shape
+        for path, task in zip(self.task_paths, tasks.values(), strict=True):
+            try:
+                task.check_reach(arm.reach_m, self.point.via_reach_m(arm), point=self.point.label)
+            except ValueError as err:
+                raise ValueError(f"{path}: {err}; --n-links {self.n_links} (segments of {self.rest_length_m} m) "
+                                 "cannot reach it") from None  # fmt: skip
+            if sphere_avoidance(rest_body, task.sphere_center_m, task.sphere_radius_m)[0] == 0.0:
+                raise ValueError(f"{path}: the sphere (center {task.sphere_center_m.tolist()}, radius "
+                                 f"{task.sphere_radius_m} m) holds part of the arm's straight rest shape (the "
+                                 f"base to [0, 0, {arm.length_m:.3g}] m), where every motion starts and ends: "
+                                 "none can avoid it")  # fmt: skip
+        self._set(tasks=tasks, demo_task=demo_task)
+
+    @property
+    def spec(self) -> ExperimentSpec:
+        return EXPERIMENTS[self.experiment]
+
+    @property
+    def point(self) -> ControlledPoint:
+        """The experiment's controlled point (the strategy that prepares, plans and reports for it)."""
+        return POINTS[self.spec.point]
+
+    @property
+    def in_scene(self) -> bool:
+        """Whether the runs take place in the surgical scene (the mid-point experiment on physics)."""
+        return self.scene and self.backend == "physics" and self.point.has_scene
+
+    def scene_params(self, task: Task) -> Any:
+        """The surgical scene laid out around the task (``physics.scene.SceneParams``), or None."""
+        if not self.in_scene:
+            return None
+        from stiffflop_mj.physics.arm_model import ArmParams
+
+        return self.point.scene(task, 0.5 * ArmParams().diameter_m)
+
+    def refinement(self) -> RefinementConfig:
+        """The refinement settings (ValueError for a combination that does not apply)."""
+        extra = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
+        return RefinementConfig(iterations=int(self.iterations or 0), point_s=self.point.point_s(self.n_links),
+                                credit=self.credit, floor=self.floor, policy_space=self.resolved_policy_space(),
+                                floor_shape=self.floor_shape, **extra)  # fmt: skip
+
+    def resolved_policy_space(self) -> str:
+        """The policy's coordinates: as given, else the controlled point's default on this backend."""
+        return self.policy_space if self.policy_space is not None else self.point.policy_space(self.backend)
+
+    def arm(self) -> ContinuumArm:
+        return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)
+
+
+def build_settings(experiment: str, *, quick: bool = False, **options: Any) -> ExperimentSettings:
+    """Settings from options as a command line gives them (None: not given): ``quick`` sets the backend,
+    runs and iterations not given to ``registry.QUICK``'s."""
+    given = {k: v for k, v in options.items() if v is not None}
+    if quick:
+        given = {"backend": QUICK.backend, "runs": QUICK.runs, "iterations": QUICK.iterations, **given}
+    return ExperimentSettings(experiment, **given)

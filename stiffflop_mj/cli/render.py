@@ -8,14 +8,13 @@ import collections
 import itertools
 import math
 import sys
-from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.viz.frames import (
-    Frame,
     check_cameras,
     check_frame_size,
     iter_frames,
@@ -107,16 +106,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"stiffflop render: wrote {out} (t = {index / args.fps:.2f} s, camera {args.camera})")
         return 0
 
-    def progress(frames: Iterable[Frame]) -> Iterator[Frame]:
-        step = max(1, total // 10)
-        for i, frame in enumerate(frames, start=1):
-            if i % step == 0 or i == total:
-                print(f"\rrendering {i}/{total} frames", end="", file=sys.stderr, flush=True)
-            yield frame
-        print(file=sys.stderr)
-
-    n = write_video(progress(iter_frames(model, states, camera=args.camera, width=args.width,
-                                         height=args.height)), out, args.fps)
+    frames = iter_frames(model, states, camera=args.camera, width=args.width, height=args.height)
+    with tqdm(frames, total=total, desc="rendering", unit="frame", file=sys.stderr, leave=False) as bar:
+        n = write_video(bar, out, args.fps)
     phases = ", ".join(f"{e.what}@{e.time_s:.1f}s" for e in events)
     print(f"stiffflop render: wrote {out} ({n} frames at {args.fps:g} fps, camera {args.camera}; {phases})")
     return 0

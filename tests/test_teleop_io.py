@@ -2,7 +2,6 @@
 
 import json
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -12,8 +11,10 @@ from stiffflop_mj.teleop import (
     MARKS_KEY,
     MAX_VIA_MARKERS,
     ReplayInput,
+    SessionView,
     TeleopParams,
     build_view_spec,
+    middle_disk,
 )
 from stiffflop_mj.transfer import Demonstration, write_demo_csv
 
@@ -22,22 +23,46 @@ from stiffflop_mj.transfer import Demonstration, write_demo_csv
 def test_view_model_names_and_classes(n_links: int) -> None:
     params = TeleopParams(n_links=n_links, sphere_center_m=(0.03, 0.0, 0.07), sphere_radius_m=0.01)
     model = build_view_spec(params).compile()
-    n_bb = n_links * BODIES_PER_LINK + 1
-    names = [f"bb{i}" for i in range(n_bb)] + [f"via{k}" for k in range(MAX_VIA_MARKERS)] + ["target"]
-    assert all(model.body_mocapid[model.body(name).id] >= 0 for name in names)
-    assert model.nmocap == len(names) and model.nq == 0
+    markers = [f"via{k}" for k in range(MAX_VIA_MARKERS)] + ["target"]
+    assert all(model.body_mocapid[model.body(name).id] >= 0 for name in ["mount", *markers])
+    assert model.nmocap == len(markers) + 1
+    assert model.nbody == 1 + 1 + n_links * BODIES_PER_LINK + len(markers)  # world, mount, disks, markers
+    assert model.body(middle_disk(n_links)).id > 0
     assert {model.camera(i).name for i in range(model.ncam)} == {"overview", "side"}
-    assert {"floor", "wall", "port", "proscribed"} <= {model.geom(i).name for i in range(model.ngeom)}
-    # every geom is visual only: group 2, no contacts
-    assert np.all(model.geom_group == 2)
-    assert not np.any(model.geom_contype) and not np.any(model.geom_conaffinity)
+    added = ["floor", "wall", "port", "proscribed"]
+    ids = [model.geom(name).id for name in added]
+    ids += [i for i in range(model.ngeom) if model.body(int(model.geom_bodyid[i])).name in markers]
+    # the scene and the markers are visual only: group 2, no contacts
+    assert np.all(model.geom_group[ids] == 2)
+    assert not np.any(model.geom_contype[ids]) and not np.any(model.geom_conaffinity[ids])
     assert model.geom_size[model.geom("proscribed").id][0] == pytest.approx(0.01)
-    # without a sphere there is no sphere geom
     plain = build_view_spec(TeleopParams(n_links=n_links)).compile()
     assert "proscribed" not in {plain.geom(i).name for i in range(plain.ngeom)}
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    assert np.all(np.isfinite(data.xpos))
+
+
+@pytest.mark.parametrize("n_links", [1, 3])
+def test_view_poses_the_arm_on_the_kinematic_backbone(n_links: int) -> None:
+    """The shown arm (mount at the base pose, chain on the link shapes) follows ContinuumArm(with_base)."""
+    params = TeleopParams(n_links=n_links)
+    arm = params.arm()
+    view = SessionView(params)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        q = params.start_q()
+        q[:3] = rng.normal(0.0, 0.3, 3)
+        q[6:] += rng.normal(0.0, 0.008, 3 * n_links)
+        q[8::3] += 0.01
+        q = arm.clip_to_limits(q)
+        target = np.array([0.01, -0.02, 0.1])
+        view.show(q, target, [np.array([0.0, 0.0, 0.05])])
+        frames, _ = arm.link_frames(q)
+        np.testing.assert_allclose(view.data.site("base").xpos, frames[0], atol=1e-12)
+        ends = [view.data.site(f"seg{i}_end").xpos for i in range(1, n_links + 1)]
+        np.testing.assert_allclose(ends, frames[1:], atol=2e-4)  # the disk chain's discretization
+        np.testing.assert_allclose(view.data.site("tip").xpos, frames[-1], atol=2e-4)
+        np.testing.assert_allclose(view.data.body("target").xpos, target)
+        np.testing.assert_allclose(view.data.body("via0").xpos, [0.0, 0.0, 0.05])
+        assert view.data.body("via1").xpos[2] == pytest.approx(-1.0)  # unused markers parked
 
 
 def _demo_file(tmp_path, name, *, marks=None, scale=1.0):

@@ -43,6 +43,7 @@ from stiffflop_mj.teleop.scene import (
     MAX_VIA_MARKERS,
     SessionView,
     build_view_spec,
+    middle_disk,
 )
 from stiffflop_mj.teleop.session import (
     SessionLog,
@@ -78,6 +79,7 @@ __all__ = [
     "build_view_spec",
     "cross_basis",
     "default_script",
+    "middle_disk",
     "physics_check",
     "physics_line",
     "run_keyboard",

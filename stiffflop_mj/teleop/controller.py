@@ -117,11 +117,18 @@ class TeleopController:
         self._dense = np.linspace(0.0, K, K * 4 * p.n_search + 1)
         self._s_min = 0.1  # the port stays at least 0.1 link past the base (the base cannot pass it)
         self._s_via_max = K - p.via_release_s
+        self._last_pose: ArmPose | None = None
 
     # ---- state ------------------------------------------------------------------------------------
     def pose(self, q: ArrayLike | None = None) -> ArmPose:
-        """The kinematics of q (default: the current configuration)."""
-        return ArmPose(self.arm, self.q if q is None else q)
+        """The kinematics of q (default: the current configuration). The last one is kept: a step
+        measures the configuration it reached, and the next step starts from it."""
+        qa = np.asarray(self.q if q is None else q, dtype=np.float64)
+        last = self._last_pose
+        if last is not None and np.array_equal(last.q, qa):
+            return last
+        self._last_pose = ArmPose(self.arm, qa.copy())
+        return self._last_pose
 
     @property
     def tip_m(self) -> Array:

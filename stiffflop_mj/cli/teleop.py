@@ -72,8 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--no-nullspace", action="store_true",
         help="tip and trocar only: no via-point or sphere tasks (for comparison)")  # fmt: skip
     add("--duration", type=float, default=None,
-        help=f"session length [s] (None: {SCRIPT_DURATION_S:g} s scripted, the recording's length for "
-        "replay, until quit for the interactive inputs)")  # fmt: skip
+        help=f"session length [s]; unset: {SCRIPT_DURATION_S:g} s scripted, the recording's length for "
+        "replay, until quit for the interactive inputs")  # fmt: skip
     add("--rate", type=float, default=100.0, help="control rate [Hz]")
     add("--speed", type=float, default=0.05, help="max tip speed [m/s]")
     add("--step-mm", type=float, default=3.0, help="tip step per key press [mm] (keyboard, studio)")

@@ -282,3 +282,18 @@ def test_link_shape_is_the_bend_vector_and_the_elongation():
     np.testing.assert_allclose(link_shape([0.0, 0.0, 0.07], 0.05), [0.0, 0.0, 0.02], atol=1e-15)
     with pytest.raises(ValueError, match="zero length"):
         link_shape(np.zeros(3), 0.05)
+
+
+def test_kinematics_command_prints_the_tour_and_writes_its_figure(tmp_path, capsys) -> None:
+    from stiffflop_mj.cli.main import main
+
+    assert main(["kinematics", "--out", str(tmp_path / "k")]) == 0
+    printed = capsys.readouterr().out
+    assert "K = 3 links of L0 = 50 mm" in printed and "max tip error" in printed
+    assert (tmp_path / "k" / "kinematics.png").stat().st_size > 10_000
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    assert main(["kinematics", "--out", str(a_file)]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["kinematics", "--n-links", "1", "--out", str(tmp_path / "one")]) == 2
+    assert "--n-links" in capsys.readouterr().err

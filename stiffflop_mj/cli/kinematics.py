@@ -8,18 +8,24 @@ from pathlib import Path
 import numpy as np
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, track
+from stiffflop_mj.kinematics.ik import IKDidNotConverge, solve_position, track
 from stiffflop_mj.kinematics.link import link_tip
+from stiffflop_mj.kinematics.tasks import PointTask, TipTask
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--n-links", type=int, default=3, help="number of segments K (default 3)")
+    parser.add_argument("--n-links", type=int, default=3, help="number of segments K, 3 or more (default 3)")
     parser.add_argument("--rest-length", type=float, default=0.05, help="rest length per segment [m] (default 0.05)")
     parser.add_argument("--out", type=Path, default=Path("out/kinematics"),
                         help="output folder for kinematics.png (default out/kinematics)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out: {args.out} is a file; give a folder")
+    if args.n_links < 3:
+        raise ValueError(f"--n-links: the tour's tip circle with a vertical tip axis needs 3 or more segments, "
+                         f"got {args.n_links}")
     arm = ContinuumArm(n_links=args.n_links, rest_length_m=args.rest_length)
     K, L0 = arm.n_links, arm.rest_length_m
     poses = {
@@ -41,7 +47,11 @@ def run(args: argparse.Namespace) -> int:
     th = np.linspace(0, 2 * np.pi, T)
     radius, height = 0.2 * arm.length_m, 0.9 * arm.length_m
     circle = np.stack([radius * np.cos(th), radius * np.sin(th), np.full(T, height)], -1)
-    q0 = solve_position(arm, circle[0], direction=[0, 0, 1])
+    try:
+        q0 = solve_position(arm, circle[0], direction=[0, 0, 1])
+    except IKDidNotConverge as err:
+        raise ValueError(f"--n-links: an arm of {K} segments cannot reach the tour's tip circle with a vertical "
+                         f"tip axis ({err})") from err
     res = track(arm, q0, [TipTask(circle, directions=[0, 0, 1])])
     tip_err = np.linalg.norm(arm.forward(res.q)[0] - circle, axis=-1).max()
     hold = np.tile(arm.forward(res.q[-1])[0], (60, 1))

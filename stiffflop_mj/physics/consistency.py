@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.control import ShapeController, q_from_shape
 from stiffflop_mj.physics.sim import Simulation
@@ -58,11 +59,11 @@ def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *
     return out
 
 
-def _tip_error(arm: Any, q: Array, tip: Array) -> float:
+def _tip_error(arm: ContinuumArm, q: Array, tip: Array) -> float:
     return float(np.linalg.norm(tip - arm.forward(q)[0]))
 
 
-def _backbone_deviation(arm: Any, q: Array, backbone: Array, n_per_link: int) -> float:
+def _backbone_deviation(arm: ContinuumArm, q: Array, backbone: Array, n_per_link: int) -> float:
     return float(np.max(np.linalg.norm(backbone - arm.backbone(q, n_per_link), axis=-1)))
 
 

@@ -19,7 +19,7 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -215,7 +215,7 @@ def _smooth(u: float) -> float:
     return u * u * (3.0 - 2.0 * u)
 
 
-def _clip_targets(sim: Any, params: ArmParams, sp: SceneParams, depth: float) -> tuple[NDArray, NDArray]:
+def _clip_targets(sim: Simulation, params: ArmParams, sp: SceneParams, depth: float) -> tuple[NDArray, NDArray]:
     """IK targets (base frame) above and pressing into the pulsating organ (or the first organ)."""
     from stiffflop_mj.kinematics.ik import IKDidNotConverge, solve_position
 

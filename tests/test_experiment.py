@@ -378,3 +378,37 @@ def test_other_arm_designs_run_end_to_end(demo_csv, tmp_path, n_links, backend):
     returns = np.loadtxt(out / "returns.csv", delimiter=",", skiprows=1)
     assert returns.shape == (13, 3) and np.all(np.isfinite(returns[:, 2]))
     assert np.isfinite(summary["final"]["return_mean"]) and summary["demo"]["return"] == pytest.approx(returns[0, 2])
+
+
+def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, capsys):
+    """A user's folder is never overwritten silently; the refusal comes before any work and names --out."""
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "demo.csv").write_text("my data\n")
+    (user / "summary.json").write_text("{}\n")
+    quick = ["experiment", "tip", "--quick", "--runs", "1", "--iterations", "2", "--workers", "1", "--no-video",
+             "--no-progress", "--demo", str(demo_csv)]  # fmt: skip
+    assert main([*quick, "--out", str(user)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"stiffflop experiment: error: --out {user}: the folder is not empty and holds no experiment; "
+                   "give another --out, or --overwrite to delete what it holds")  # fmt: skip
+    assert (user / "demo.csv").read_text() == "my data\n" and sorted(p.name for p in user.iterdir()) == [
+        "demo.csv", "summary.json"]
+    assert main([*quick, "--out", str(user), "--resume"]) == 2  # resume continues only an experiment
+    assert (user / "demo.csv").read_text() == "my data\n"
+    (tmp_path / "a_file").write_text("x")
+    assert main([*quick, "--out", str(tmp_path / "a_file" / "sub")]) == 2
+    assert "a_file is a file, not a folder" in capsys.readouterr().err
+    assert main([*quick, "--out", str(user), "--overwrite"]) == 0
+    assert (user / "config.json").exists() and (user / "demo.csv").read_text() != "my data\n"
+
+
+def test_quick_shows_the_method_working(tmp_path, capsys):
+    """``--quick`` as documented: the printed line shows the return improving on the demonstration and the
+    runs succeeding (the demonstration recorded at seed 0)."""
+    assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress",
+                 "--out", str(tmp_path / "q")]) == 0  # fmt: skip
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("tip (kinematic, 2 x 90): return ")
+    gain = int(line.split("(")[2].split(" %")[0])
+    assert gain > 0 and "success 1.00 (2/2" in line

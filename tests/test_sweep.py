@@ -54,6 +54,32 @@ def test_ray_executor_matches_local_byte_for_byte(demo_csv, tmp_path):
 
 
 def test_cli_errors(tmp_path):
-    assert main(["sweep", "--n-links", "0", "--out", str(tmp_path)]) == 2
-    assert main(["sweep", "--runs", "0", "--out", str(tmp_path)]) == 2
-    assert main(["sweep", "--seeds", "0", "-1", "--out", str(tmp_path)]) == 2
+    assert main(["sweep", "--n-links", "0", "--out", str(tmp_path / "o")]) == 2
+    assert main(["sweep", "--runs", "0", "--out", str(tmp_path / "o")]) == 2
+    assert main(["sweep", "--seeds", "0", "-1", "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_repeated_values_are_merged_and_every_option_reaches_the_cells(demo_csv):
+    grid = sweep_cells("tip", n_links=[2, 2, 3], task_paths=[default_task_path("tip")] * 2, seeds=[0, 0],
+                       runs=1, iterations=2, backend="kinematic", workers=1, demo_path=str(demo_csv),
+                       credit="episode", floor="fixed", policy_space="q", floor_shape="isotropic")  # fmt: skip
+    assert [name for name, _ in grid] == ["K2_tip_s0", "K3_tip_s0"]
+    for _, s in grid:
+        r = s.refinement()
+        assert (r.credit, r.floor, r.policy_space, r.floor_shape) == ("episode", "fixed", "q", "isotropic")
+
+
+def test_a_refused_sweep_leaves_nothing_behind(demo_csv, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--n-links", "3", "1", "--out", str(out)]) == 2  # K = 1 cannot reach the tip task
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("stiffflop sweep: error: sweep cell K1_tip_s0: ") and "beyond the tip's reach" in err
+    assert len(err.splitlines()) == 1 and not out.exists()
+    assert main(["sweep", "--n-links", "2", "11", "--out", str(out)]) == 2
+    assert "--n-links 11: at most 10 segments" in capsys.readouterr().err and not out.exists()
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    with pytest.raises(ValueError, match="notes.txt, which is not part of this sweep"):
+        execute_sweep(cells(demo_csv), out, workers=1)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]

@@ -1,0 +1,96 @@
+"""The experiment settings: validated once, the same for the CLI, sweeps and scripts; --quick; --help."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import pytest
+
+from stiffflop_mj.cli import experiment as cli_experiment
+from stiffflop_mj.cli import sweep as cli_sweep
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.experiments.registry import EXPERIMENTS, QUICK
+from stiffflop_mj.experiments.settings import MAX_LINKS, ExperimentSettings, build_settings
+from stiffflop_mj.transfer.task import default_task_path
+
+
+def test_defaults_follow_the_experiment_and_quick_is_a_fixed_small_setting() -> None:
+    s = ExperimentSettings("generalize", workers=1)
+    spec = EXPERIMENTS["generalize"]
+    assert (s.runs, s.iterations, s.backend) == (spec.runs, spec.iterations, "physics")
+    assert s.task_paths == tuple(str(default_task_path(t)) for t in spec.tasks)
+    assert list(s.tasks) == list(spec.tasks)
+    q = build_settings("tip", quick=True, workers=1)
+    assert (q.backend, q.runs, q.iterations) == (QUICK.backend, QUICK.runs, QUICK.iterations)
+    assert build_settings("tip", quick=True, runs=1, iterations=None, workers=1).runs == 1  # given wins
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"runs": 0}, "--runs: must be >= 1, got 0"),
+        ({"iterations": -1}, "--iterations: must be >= 0, got -1"),
+        ({"workers": 0}, "--workers: must be >= 1, got 0"),
+        ({"n_links": 0}, "--n-links: must be >= 1, got 0"),
+        ({"n_links": 50}, f"--n-links 50: at most {MAX_LINKS} segments (a 2.50 m arm of 50 segments"),
+        ({"backend": "gpu"}, "--backend: one of physics, pneumatic, kinematic, got 'gpu'"),
+        ({"credit": "x"}, "--credit: one of phase, episode, got 'x'"),
+        ({"floor_scale_min": 2.0}, "floor_scale_min: must be a number in (0, 1], got 2.0"),
+    ],
+)
+def test_bad_values_are_refused_with_the_option_named(kw: dict, message: str) -> None:
+    with pytest.raises(ValueError) as err:
+        ExperimentSettings("tip", **{"workers": 1, **kw})
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_an_arm_too_short_for_the_task_is_refused_with_the_reason() -> None:
+    with pytest.raises(ValueError) as err:
+        ExperimentSettings("tip", n_links=1, workers=1)
+    text = str(err.value)
+    assert text.startswith(str(default_task_path("tip")))
+    assert "m from the arm's base, beyond the tip's reach of 0.090 m" in text
+    assert "--n-links 1 (segments of 0.05 m) cannot reach it" in text
+    with pytest.raises(ValueError, match="beyond the mid-point's reach"):
+        ExperimentSettings("midpoint", n_links=1, workers=1)  # the mid-point has half the links
+
+
+def test_cli_refuses_a_bad_arm_before_any_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for n in ("1", "50"):
+        assert main(["experiment", "tip", "--quick", "--n-links", n, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("stiffflop experiment: error: ") and "--n-links" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def _parser(module) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stiffflop x")
+    module.add_arguments(parser)
+    return parser
+
+
+@pytest.mark.parametrize("module", [cli_experiment, cli_sweep])
+def test_help_shows_every_default(module) -> None:
+    parser = _parser(module)
+    text = parser.format_help()
+    for action in parser._actions:  # noqa: SLF001 - argparse's list of options
+        if not action.option_strings or action.nargs == 0:  # positionals and on/off flags
+            continue
+        flag = action.option_strings[-1]
+        block = re.search(rf"^  {re.escape(flag)}\b.*?(?=^  -|\Z)", text, flags=re.M | re.S)
+        assert block is not None, flag
+        assert "default" in block.group(0), f"{flag}: {block.group(0)}"
+
+
+def test_sweep_offers_every_experiment_option_with_the_same_defaults() -> None:
+    exp = vars(_parser(cli_experiment).parse_args(["tip"]))
+    swp = vars(_parser(cli_sweep).parse_args([]))
+    for opt in cli_experiment.SETTING_OPTIONS + cli_experiment.RUN_OPTIONS:
+        dest = opt.flag[2:].replace("-", "_")
+        assert dest in swp and swp[dest] == exp[dest], opt.flag
+    args = _parser(cli_sweep).parse_args(["--credit", "episode", "--floor", "fixed", "--policy-space", "q",
+                                          "--workers", "1"])  # fmt: skip
+    values = cli_experiment.setting_values(args)
+    assert (values["credit"], values["floor"], values["policy_space"]) == ("episode", "fixed", "q")

@@ -23,6 +23,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from stiffflop_mj.cli.experiment import HelpFormatter
 from stiffflop_mj.teleop import (
     KeyboardInput,
     ReplayInput,
@@ -52,11 +53,14 @@ VIDEO_FPS = 30.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``stiffflop teleop``."""
     parser.description = (
-        "Drive the soft arm's tip live while the nullspace controller keeps the body in the trocar, through "
-        "the marked via-points and out of the proscribed sphere; optionally record the session as a "
-        "demonstration CSV (for `stiffflop experiment --demo`)."
+        "Drive the soft arm's tip live while the nullspace controller keeps the body in the trocar,\n"
+        "through the marked via-points and out of the proscribed sphere; optionally record the session\n"
+        "as a demonstration CSV (for `stiffflop experiment --demo`).\n\n"
+        "  stiffflop teleop --input keyboard --record session.csv   # MuJoCo viewer (needs a display)\n"
+        "  stiffflop teleop --input studio --http-port 8080          # headless: http://localhost:8080/\n"
+        "  stiffflop teleop --input replay --replay session.csv      # play a recorded session back"
     )
-    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    parser.formatter_class = HelpFormatter
     add = parser.add_argument
     add("--input", choices=INPUTS, default="scripted",
         help="tip input: scripted surgeon (headless), replay of a recorded CSV, keyboard in the MuJoCo "

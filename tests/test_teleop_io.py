@@ -65,12 +65,12 @@ def test_view_poses_the_arm_on_the_kinematic_backbone(n_links: int) -> None:
         assert view.data.body("via1").xpos[2] == pytest.approx(-1.0)  # unused markers parked
 
 
-def _demo_file(tmp_path, name, *, marks=None, scale=1.0):
+def _demo_file(tmp_path, name, *, marks=None, scale=1.0, arm_length_m=None):
     t = np.linspace(0.0, 1.0, 20)
     pos = np.stack([0.01 * t, 0.0 * t, 0.13 + 0.01 * t], axis=1) * scale
     meta = {"source": "stiffflop teleop"} if marks is None else {"source": "stiffflop teleop", MARKS_KEY: marks}
     path = tmp_path / name
-    write_demo_csv(Demonstration(t=t, positions=pos, metadata=meta), path)
+    write_demo_csv(Demonstration(t=t, positions=pos, metadata=meta, demonstrator_arm_length_m=arm_length_m), path)
     return path
 
 
@@ -106,6 +106,22 @@ def test_replay_marks_and_errors_through_the_api(tmp_path) -> None:
         ReplayInput.from_csv(_demo_file(tmp_path, "marks.csv", marks='{"a": 1}'))
     with pytest.raises(ValueError, match="demo: expected a Demonstration"):
         ReplayInput("session.csv")  # type: ignore[arg-type]
+
+
+def test_replay_scales_a_recording_from_another_arm(tmp_path, capsys) -> None:
+    """A demonstrator recording (1 m arm) is replayed at the session arm's scale; a metre-scale file
+    without its demonstrator length is refused with the file's name."""
+    session = ReplayInput.from_csv(_demo_file(tmp_path, "session.csv"), arm_length_m=0.15)
+    np.testing.assert_array_equal(session.path_m, session.demo.positions)  # recorded at this arm's scale
+    big = _demo_file(tmp_path, "demonstrator.csv", scale=1 / 0.15, arm_length_m=1.0)
+    replay = ReplayInput.from_csv(big, arm_length_m=0.15)
+    np.testing.assert_allclose(replay.path_m, session.path_m, rtol=1e-12)
+    unscaled = _demo_file(tmp_path, "unscaled.csv", scale=1 / 0.15)
+    assert main(["teleop", "--input", "replay", "--replay", str(unscaled)]) == 2
+    err = _one_line_error(capsys)
+    assert str(unscaled) in err and "demonstrator_arm_length_m" in err
+    assert main(["teleop", "--input", "replay", "--replay", str(big), "--duration", "0.2"]) == 0
+    assert "teleop (replay): 21 steps" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

@@ -162,7 +162,7 @@ def _source(args: argparse.Namespace, controller: TeleopController, task: Task |
         duration = SCRIPT_DURATION_S if args.duration is None else args.duration
         return default_script(controller.tip_m, duration_s=duration, task=task), duration
     if args.input == "replay":
-        src = ReplayInput.from_csv(args.replay)
+        src = ReplayInput.from_csv(args.replay, arm_length_m=controller.params.arm_length_m)
         return src, (src.duration_s if args.duration is None else args.duration)
     return KeyboardInput(step_m=1e-3 * args.step_mm), args.duration
 

@@ -68,14 +68,21 @@ def _mark_times(demo: Demonstration) -> list[float]:
 
 class ReplayInput(ScriptedInput):
     """A recorded session (a ``Demonstration``, e.g. from ``read_demo_csv``) played back as a script: its
-    tip positions [m] at its times (shifted to start at 0), and its marks (metadata ``teleop_marks_t``)."""
+    tip positions [m] at its times (shifted to start at 0), and its marks (metadata ``teleop_marks_t``).
 
-    def __init__(self, demo: Demonstration, *, quit_at_end: bool = True) -> None:
+    With ``arm_length_m`` (the session arm's K L0 [m]) the positions are those of
+    ``Demonstration.rescaled``: a recording made on another arm (``demonstrator_arm_length_m``) is scaled to
+    this one, and one that strays beyond the arm's reach from the task origin is refused. A session
+    recorded by ``stiffflop teleop`` carries no demonstrator length and is replayed as recorded.
+    """
+
+    def __init__(self, demo: Demonstration, *, arm_length_m: float | None = None, quit_at_end: bool = True) -> None:
         if not isinstance(demo, Demonstration):
             raise ValueError(f"demo: expected a Demonstration, got {type(demo).__name__}")
         marks = _mark_times(demo)
+        positions = demo.positions if arm_length_m is None else demo.rescaled(arm_length_m)
         t0 = float(demo.t[0])
-        super().__init__(demo.t - t0, demo.positions, mark_times_s=np.asarray(marks) - t0, quit_at_end=quit_at_end)
+        super().__init__(demo.t - t0, positions, mark_times_s=np.asarray(marks) - t0, quit_at_end=quit_at_end)
         self.demo = demo
 
     @classmethod

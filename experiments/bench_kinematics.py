@@ -6,8 +6,8 @@ Pinned to one core through the BLAS/OpenMP thread variables set below before num
 Every figure is measured twice in the same run: with glibc's default allocator settings, which give large
 freed blocks (numpy's temporaries at this batch size) back to the system so that the next temporary
 faults its pages in again, and with the heap kept (``mallopt``: no trimming, no mmap for large blocks),
-which measures the arithmetic. On a host where page faults are expensive (this sandbox) the two differ
-by up to 2x; elsewhere they agree. Without glibc only the first is printed.
+which measures the arithmetic. On a host where page faults are expensive the two differ by up to 2x;
+elsewhere they agree. Without glibc only the first is printed.
 """
 
 from __future__ import annotations

@@ -27,3 +27,12 @@ def experiment_script() -> Callable[[str], ModuleType]:
         return module
 
     return load
+
+
+@pytest.fixture
+def no_figures(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Experiments without their matplotlib figures, for tests that check other outputs (the figures cost
+    most of a small experiment's time; tests/test_experiment.py checks them)."""
+    from stiffflop_mj.viz import plots
+
+    monkeypatch.setattr(plots, "experiment_figures", lambda *args, **kwargs: [])

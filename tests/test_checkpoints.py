@@ -58,7 +58,7 @@ def test_truncated_garbage_and_foreign_checkpoints_are_refused(tmp_path: Path) -
 
 
 def test_a_swapped_checkpoint_stops_the_resume_with_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_figures: None
 ) -> None:
     demo = tmp_path / "demo.csv"
     write_demo_csv(record_demonstration(load_task(default_task_path("tip")), seed=3).demonstration, demo)

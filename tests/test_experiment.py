@@ -75,7 +75,7 @@ def test_files_and_summary(demo_csv, tmp_path):
     assert cfg["run_seeds"] == run_seeds(5, 2) and "mujoco" in cfg["version"]
 
 
-def test_results_do_not_depend_on_worker_count(demo_csv, tmp_path):
+def test_results_do_not_depend_on_worker_count(demo_csv, tmp_path, no_figures):
     execute_experiment(settings(demo_csv, workers=1), tmp_path / "one")
     execute_experiment(settings(demo_csv, workers=2), tmp_path / "two")
     np.testing.assert_array_equal(load_returns(tmp_path / "one"), load_returns(tmp_path / "two"))
@@ -92,7 +92,7 @@ class _Interrupt:
             raise KeyboardInterrupt
 
 
-def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
+def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch, no_figures):
     s = settings(demo_csv, runs=1)
     execute_experiment(s, tmp_path / "full")
     original = runner.execute_runs
@@ -122,7 +122,8 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch):
         execute_experiment(s, tmp_path / "cut", resume=True)
 
 
-def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch):
+def test_a_diverging_run_is_recorded_as_failed_and_counts_against_success(demo_csv, tmp_path, monkeypatch,
+                                                                           no_figures):
     from stiffflop_mj.physics.sim import SimulationDiverged
 
     s = settings(demo_csv, runs=3, iterations=6)
@@ -176,7 +177,7 @@ def test_success_interval_is_wilsons():
     assert "success 0.83 (25/30, 95% CI 0.66-0.93)" in line
 
 
-def test_cli_quick_and_list(demo_csv, tmp_path, capsys):
+def test_cli_quick_and_list(demo_csv, tmp_path, capsys, no_figures):
     assert main(["list"]) == 0
     assert "tip" in capsys.readouterr().out
     code = main(["experiment", "tip", "--quick", "--iterations", "4", "--workers", "1", "--no-video",
@@ -294,7 +295,7 @@ def test_workers_exit_when_the_experiment_process_is_gone():
     assert t.is_alive() and alive == []  # our parent is still there: keep watching
 
 
-def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_path):
+def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_path, no_figures):
     """``--backend pneumatic`` prepares the initial policy within what the chambers hold, as the physics
     backend does (the kinematic backend does not), and scores trials on the projected shapes."""
     from stiffflop_mj.kinematics.arm import ContinuumArm
@@ -319,7 +320,7 @@ def test_pneumatic_backend_retargets_within_the_chambers_range(demo_csv, tmp_pat
     assert summary["demo"]["return"] != kin["demo"]["return"]
 
 
-def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch):
+def test_video_shows_what_the_arm_is_commanded(demo_csv, tmp_path, monkeypatch, no_figures):
     """The video renders the best final policy's q(t) as the backend commands it (within the chambers'
     range for the pneumatic and physics arms), not the policy's raw request."""
     from stiffflop_mj.kinematics.arm import ContinuumArm
@@ -363,7 +364,7 @@ def test_policy_space_defaults_follow_the_backend():
 
 @pytest.mark.parametrize("n_links", [2, 4])
 @pytest.mark.parametrize("backend", ["physics", "pneumatic"])
-def test_other_arm_designs_run_end_to_end(demo_csv, tmp_path, n_links, backend):
+def test_other_arm_designs_run_end_to_end(demo_csv, tmp_path, n_links, backend, no_figures):
     """The tip experiment on arms of 2 and 4 segments: the model, the chambers' range, the pressure policy
     and its exploration floor are built for any K (1 run x 12 trials)."""
     out = tmp_path / "o"
@@ -380,7 +381,7 @@ def test_other_arm_designs_run_end_to_end(demo_csv, tmp_path, n_links, backend):
     assert np.isfinite(summary["final"]["return_mean"]) and summary["demo"]["return"] == pytest.approx(returns[0, 2])
 
 
-def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, capsys):
+def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, capsys, no_figures):
     """A user's folder is never overwritten silently; the refusal comes before any work and names --out."""
     user = tmp_path / "mine"
     user.mkdir()
@@ -403,7 +404,7 @@ def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, ca
     assert (user / "config.json").exists() and (user / "demo.csv").read_text() != "my data\n"
 
 
-def test_quick_shows_the_method_working(tmp_path, capsys):
+def test_quick_shows_the_method_working(tmp_path, capsys, no_figures):
     """``--quick`` as documented: the printed line shows the return improving on the demonstration and the
     runs succeeding (the demonstration recorded at seed 0)."""
     assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress",

@@ -19,17 +19,17 @@ def demo_csv(tmp_path_factory):
     return path
 
 
-def cells(demo_csv, workers=1):
-    return sweep_cells("tip", n_links=[2, 3], task_paths=[default_task_path("tip")], seeds=[0], runs=2,
+def cells(demo_csv, workers=1, n_links=(2, 3)):
+    return sweep_cells("tip", n_links=list(n_links), task_paths=[default_task_path("tip")], seeds=[0], runs=2,
                        iterations=4, backend="kinematic", workers=workers, demo_path=str(demo_csv))  # fmt: skip
 
 
-def files(out):
-    names = ["sweep.csv"] + [f"{c}/returns.csv" for c in ("K2_tip_s0", "K3_tip_s0")]
+def files(out, cell_names=("K2_tip_s0", "K3_tip_s0")):
+    names = ["sweep.csv"] + [f"{c}/returns.csv" for c in cell_names]
     return {n: (out / n).read_bytes() for n in names}
 
 
-def test_grid_names_and_arm_lengths(demo_csv, tmp_path):
+def test_grid_names_and_arm_lengths(demo_csv, tmp_path, no_figures):
     grid = cells(demo_csv)
     assert [name for name, _ in grid] == ["K2_tip_s0", "K3_tip_s0"]
     rows = execute_sweep(grid, tmp_path, workers=1)
@@ -47,10 +47,11 @@ def test_grid_names_and_arm_lengths(demo_csv, tmp_path):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (extra 'distributed')")
-def test_ray_executor_matches_local_byte_for_byte(demo_csv, tmp_path):
-    execute_sweep(cells(demo_csv), tmp_path / "local", workers=2)
-    execute_sweep(cells(demo_csv), tmp_path / "ray", workers=2, executor="ray")  # a local Ray with 2 CPUs
-    assert files(tmp_path / "local") == files(tmp_path / "ray")
+def test_ray_executor_matches_local_byte_for_byte(demo_csv, tmp_path, no_figures):
+    one = cells(demo_csv, n_links=(2,))  # one cell of two runs: the executors' equality, not the grid's
+    execute_sweep(one, tmp_path / "local", workers=2)
+    execute_sweep(one, tmp_path / "ray", workers=2, executor="ray")  # a local Ray with 2 CPUs
+    assert files(tmp_path / "local", ("K2_tip_s0",)) == files(tmp_path / "ray", ("K2_tip_s0",))
 
 
 def test_cli_errors(tmp_path):

@@ -221,7 +221,7 @@ def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_
                                                                 snapshots=0))
         for floor in ("success", "fixed")
     }  # fmt: skip
-    # measured: closer in all 8 seeds, median 6.9 against 13.6 mm (an earlier demonstration: 3.6 against 10.9)
+    # measured: closer in all 8 seeds, median 6.9 against 13.6 mm
     success, fixed = np.array(worse["success"]), np.array(worse["fixed"])
     assert np.sum(success < fixed) >= 7  # paired by seed: the same initial samples
     assert np.median(success) < 0.6 * np.median(fixed)
@@ -232,9 +232,9 @@ def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_fl
     range (pneumatic backend, the pressure policy, as the experiments run it), 6 seeds x 120 trials, both
     with the success rule: the floor isotropic in the tip's motion against the floor isotropic in Theta.
     The worse via-point distance of the search mean, median over the seeds: measured 2.9 mm against
-    24.8 mm (16 seeds in a scratch run: 4.4 against 30.0 mm at 100 trials, 2.0 against 21.6 mm at 150).
-    Kinematic with q, against the policy-shaped floor, the difference (2.0 against 4.9 mm in the ninth
-    session) did not hold on another install (2.7 against 2.5 mm), so it is not asserted."""
+    24.8 mm (16 seeds: 4.4 against 30.0 mm at 100 trials, 2.0 against 21.6 mm at 150). Kinematic with q,
+    against the policy-shaped floor, the difference depends on the install (2.0 against 4.9 mm on one,
+    2.7 against 2.5 mm on another), so it is not asserted."""
     from stiffflop_mj.transfer.backends import make_backend
     from stiffflop_mj.transfer.refinement import run_refinement
 

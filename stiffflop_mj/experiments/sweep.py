@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 import os
 import shutil
 import time
@@ -24,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from stiffflop_mj.experiments.executors import execute_runs
-from stiffflop_mj.experiments.outputs import check_writable, open_out, write_json
-from stiffflop_mj.experiments.plan import Plan, open_plan, plan_experiment
+from stiffflop_mj.experiments.outputs import check_out, check_writable, open_out, write_json
+from stiffflop_mj.experiments.plan import RERUN_KEYS, Plan, config_dict, open_plan, plan_experiment
 from stiffflop_mj.experiments.progress import RunProgress
 from stiffflop_mj.experiments.registry import EXPERIMENTS
 from stiffflop_mj.experiments.results import RunOutcome, RunSet
@@ -85,13 +86,17 @@ def _check_root(out: Path, cells: list[Cell], *, overwrite: bool) -> bool:
     return bool(foreign)
 
 
-def _plans(cells: list[Cell], out: Path, *, resume: bool, overwrite: bool) -> list[Plan]:
-    plans = []
+def _plans(cells: list[Cell], out: Path, *, resume: bool, overwrite: bool) -> list[Plan | None]:
+    """Each cell's plan; None for a finished cell of this configuration kept by ``resume``."""
+    plans: list[Plan | None] = []
     for name, settings in cells:
         cell_out = out / name
-        done = resume and (cell_out / "summary.json").exists()
         try:
-            plans.append(plan_experiment(settings, cell_out, resume=resume or done, overwrite=overwrite and not done))
+            if resume and (cell_out / "summary.json").exists():
+                check_out(cell_out, config_dict(settings), RERUN_KEYS, resume=True, overwrite=False)
+                plans.append(None)
+                continue
+            plans.append(plan_experiment(settings, cell_out, resume=resume, overwrite=overwrite))
         except ValueError as err:
             raise ValueError(f"sweep cell {name}: {err}") from None
     return plans
@@ -116,21 +121,26 @@ def execute_sweep(
     if empty_root:
         shutil.rmtree(out)
     open_out(out, "new")
-    for plan in plans:
-        open_plan(plan)
     jobs, owners = [], []
     for c, plan in enumerate(plans):
+        if plan is None:
+            continue
+        open_plan(plan)
         for s, sub in enumerate(plan.subs):
             jobs.extend(sub.jobs)
             owners.extend((c, s, job.index) for job in sub.jobs)
-    iterations = max((int(p.settings.iterations or 0) for p in plans), default=0)
+    iterations = max((int(settings.iterations or 0) for _, settings in cells), default=0)
     bar = RunProgress(len(jobs), iterations + 1, label="sweep", enabled=progress)
     try:
         outcomes = execute_runs(jobs, workers, bar, executor=executor, address=address)
     finally:
         bar.close()
-    names = [name for name, _ in cells]
-    rows = [_finish_cell(names[c], plan, c, outcomes, owners) for c, plan in enumerate(plans)]
+    rows = []
+    for c, ((name, settings), plan) in enumerate(zip(cells, plans, strict=True)):
+        if plan is None:  # finished before: its summary as written
+            rows.append(_row(name, settings, json.loads((out / name / "summary.json").read_text())))
+        else:
+            rows.append(_finish_cell(name, plan, c, outcomes, owners))
     _write_csv(out / "sweep.csv", rows)
     _plot(rows, out / "sweep.png")
     write_json(out / "sweep.json", {"cells": rows, "wall_time_s": time.perf_counter() - t0,

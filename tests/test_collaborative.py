@@ -108,7 +108,7 @@ def test_scene_backend_measures_organ_contact_and_the_trocar():
     assert np.linalg.norm(body[:, -1] - tip, axis=1).max() > 0.01 * arm.length_m
 
 
-def test_midpoint_physics_experiment_reports_the_scene(tmp_path):
+def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     """The physics mid-point experiment runs in the scene: its summary has the measured trocar error and
     the largest arm-organ contact force per organ; the arm alone (scene off) reports neither contact."""
     from stiffflop_mj.experiments.runner import execute_experiment

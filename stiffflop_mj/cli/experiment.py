@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from stiffflop_mj.experiments.executors import EXECUTORS
+from stiffflop_mj.experiments.outputs import check_writable
 from stiffflop_mj.experiments.registry import EXPERIMENTS, QUICK
 from stiffflop_mj.experiments.runner import execute_experiment
 from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
@@ -129,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     tasks = () if not args.task else tuple(str(p) for p in args.task)
     settings = settings_from_args(args, args.name, seed=args.seed, n_links=args.n_links, task_paths=tasks)
     out = args.out or Path("out") / args.name
+    check_writable(out)  # before any work; the library checks what the folder holds
     summary = execute_experiment(settings, out, resume=args.resume, overwrite=args.overwrite,
                                  executor=args.executor, address=args.address)  # fmt: skip
     print(one_line_summary(summary))

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from stiffflop_mj.cli.experiment import RUN_OPTIONS, SETTING_OPTIONS, HelpFormatter, add_options, setting_values
+from stiffflop_mj.experiments.outputs import check_writable
 from stiffflop_mj.experiments.registry import EXPERIMENTS
 from stiffflop_mj.experiments.sweep import execute_sweep, sweep_cells
 
@@ -31,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
     cells = sweep_cells(args.experiment, n_links=args.n_links, task_paths=args.task or [], seeds=args.seeds,
                         **setting_values(args))  # fmt: skip
     settings = cells[0][1]
+    check_writable(args.out)  # before any work; the library checks what the folder holds
     t0 = time.perf_counter()
     rows = execute_sweep(cells, args.out, workers=int(settings.workers or 1), executor=args.executor,
                          address=args.address, resume=args.resume, overwrite=args.overwrite,

@@ -15,7 +15,8 @@ __all__ = ["RunProgress"]
 
 
 class RunProgress:
-    """Trials done over all runs with the current mean return (``enabled``), else one line per finished run.
+    """Trials done over all runs with the current mean return (``enabled``, on a terminal), else one line
+    per finished run (``--no-progress``, or stderr redirected to a file).
 
     ``put((key, trials done, last return))`` is called after every trial, in process or from a worker's
     queue (``drain``); ``run_done(outcome)`` when a run ends.
@@ -27,7 +28,7 @@ class RunProgress:
         self.last: dict[int, float] = {}
         self.done = 0
         self.bar: Any = None
-        if enabled:
+        if enabled and sys.stderr.isatty():
             self.bar = tqdm(total=n_runs * trials_per_run, desc=label, unit="trial", file=sys.stderr,
                             dynamic_ncols=True, leave=True)  # fmt: skip
 

@@ -242,9 +242,10 @@ def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_fl
     backend = make_backend("pneumatic", arm, duration_s=task.duration_s)
     demo = record_demonstration(task, seed=0).demonstration
     worse = {}
+    prepared = None  # what prepare learns does not depend on the floor's shape: learned once
     for shape in ("motion", "isotropic"):
         config = RefinementConfig(iterations=120, policy_space="pressure", floor_shape=shape, snapshots=0)
-        prepared = prepare(arm, task, demo, config, backend=backend)
+        prepared = prepared or prepare(arm, task, demo, config, backend=backend)
         worse[shape] = [float(run_refinement(prepared, moved, config, seed, backend).final.via_point_distance_m.max())
                         for seed in range(6)]  # fmt: skip
     assert np.median(worse["motion"]) < 0.5 * np.median(worse["isotropic"]), worse

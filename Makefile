@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine (only Python >= 3.11 and pip needed):
 #   make demo   set up .venv and run the main experiment with its plots (out/)
-#   make test   set up .venv and run the test suite (slow tests excluded)
+#   make test   set up .venv and run the test suite on both cores (slow tests excluded)
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -18,10 +18,10 @@ demo: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/stiffflop experiment tip --backend kinematic --overwrite
 
 test: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest --durations=15
+	MUJOCO_GL=egl $(BIN)/python -m pytest -n 2 --durations=15
 
 test-slow: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest -m slow
+	MUJOCO_GL=egl $(BIN)/python -m pytest -n 2 -m slow
 
 lint: $(STAMP)
 	$(BIN)/ruff check stiffflop_mj tests experiments setup.py

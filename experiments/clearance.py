@@ -4,11 +4,11 @@ Run: .venv/bin/python experiments/clearance.py OUT_DIR [--task FILE]
 
 OUT_DIR is one experiment's (or one variant's) output folder: its ``arrays.npz`` (the final bodies of every
 run) and the task in its ``config.json`` (or ``--task``). Per run, prints each relevant via-point's closest
-tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the closest
-body point's distance from the sphere's surface; negative inside) at the first via-point's closest step and
+tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the body's
+surface, 16 mm around the backbone, to the sphere's surface; negative in contact) at the first via-point's closest step and
 over the whole motion, where along the backbone the sphere is nearest at that step (s/K, the paper's
 backbone parameter over the number of segments: 0 the base, 1 the tip), and whether the run succeeds
-(every via-point within 2 % of the arm length, no step inside the sphere). Then the clearance at the first
+(every via-point within 2 % of the arm length, no step in contact with the sphere). Then the clearance at the first
 via-point, and where along the body it is, for the runs that succeed and for those that miss it by more
 than 10 mm: the question is whether the runs that stop short of a via-point next to the sphere are held
 off by the body against the sphere, and with which part of it.
@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, sphere_avoidance, succeeded
+from stiffflop_mj.kinematics import ContinuumArm
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, sphere_clearance_m, succeeded
 from stiffflop_mj.transfer.task import Task, load_task
 
 
@@ -57,11 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     tolerance_m = SUCCESS_TOLERANCE * arm_length_m
     tip = body[:, :, -1]
     via = np.linalg.norm(tip[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
-    clearance = np.linalg.norm(body - task.sphere_center_m, axis=-1).min(axis=-1) - task.sphere_radius_m  # (runs, T)
+    radius_m = ContinuumArm().radius_m  # the experiments' arm
+    clearance = np.stack([sphere_clearance_m(b, task.sphere_center_m, task.sphere_radius_m, body_radius_m=radius_m)
+                          for b in body])  # (runs, T): the body's surface to the sphere's [m]
     closest = via.min(axis=1)  # (runs, V)
     step1 = via[:, :, 0].argmin(axis=1)
-    avoided = np.stack([sphere_avoidance(b, task.sphere_center_m, task.sphere_radius_m) for b in body])
-    ok = succeeded(closest, np.sum(avoided == 0.0, axis=1), arm_length_m)  # the experiment's success rule
+    ok = succeeded(closest, np.sum(clearance < 0.0, axis=1), arm_length_m)  # the experiment's success rule
     at_v1 = clearance[np.arange(len(runs)), step1]
     # where along the backbone (s / K: the body points are evenly spaced in s) the sphere is nearest then
     gap = np.linalg.norm(body[np.arange(len(runs)), step1] - task.sphere_center_m, axis=-1)  # (runs, points)

@@ -10,6 +10,7 @@ from dm_env import StepType, test_utils
 
 from stiffflop_mj import envs
 from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.sim import Simulation
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import candidate_rewards
@@ -189,7 +190,7 @@ def test_masked_reward_uses_the_learned_mask(demo_and_prepared, point):
     steps = _rollout(env, _random_actions(env, 200, seed=6))
     point_path = np.array([s.observation[point] for s in steps])
     body = np.array([s.observation["backbone"] for s in steps])
-    r = candidate_rewards(TASK, point_path, body)
+    r = candidate_rewards(TASK, point_path, body, body_radius_m=0.5 * ArmParams().diameter_m)
     expected = np.sum(prep.mask * r, axis=1)[1:]
     np.testing.assert_allclose([s.reward for s in steps[1:]], expected, rtol=1e-12, atol=1e-15)
     assert np.ptp(expected) > 1e-3

@@ -368,7 +368,8 @@ class SoftArmTask(base.Task):
             (key, np.clip(np.asarray(raw[key], dtype=np.float64), low, high))
             for key, (_, low, high) in bounds.items())
         point = tip if o.point == "tip" else mid
-        self.last_rewards = candidate_rewards(self.task, point[None], backbone[None])[0]
+        self.last_rewards = candidate_rewards(self.task, point[None], backbone[None],
+                                              body_radius_m=0.5 * sim.params.diameter_m)[0]
         super().after_step(physics)
 
     # ---- readouts -----------------------------------------------------------------------------------

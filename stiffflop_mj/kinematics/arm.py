@@ -43,6 +43,7 @@ class ContinuumArm:
     max_elongation: float = 0.8
     max_bend_rad: float = math.pi
     with_base: bool = False
+    radius_m: float = 0.016  # the body's radius about its backbone: its surface is what touches the scene
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_links, int | np.integer) or self.n_links < 1:
@@ -53,6 +54,8 @@ class ContinuumArm:
             raise ValueError(f"max_elongation: must be >= 0, got {self.max_elongation!r}")
         if not (0 < self.max_bend_rad <= math.pi):
             raise ValueError(f"max_bend_rad: must lie in (0, pi], got {self.max_bend_rad!r}")
+        if not (math.isfinite(self.radius_m) and self.radius_m >= 0):
+            raise ValueError(f"radius_m: must be >= 0 and finite, got {self.radius_m!r}")
 
     # ---- sizes and layout ---------------------------------------------------------------------
     @property

@@ -80,7 +80,9 @@ class ArmParams:
 
     ``gravity=False`` switches gravity off in the compiled model (the documented way to turn it off).
     ``pressure_timeconst_s=None`` applies pressures instantly; a value adds a first-order pressure lag
-    (MuJoCo's cylinder dynamics). ``timestep_s`` defaults to 5 ms: implicitfast is stable to 8 ms, static
+    (MuJoCo's cylinder dynamics). ``servo_stiffness_ratio`` > 0 makes each chamber a servo on its own
+    length (the control is then a set-point, see :attr:`servo_gain_pa_per_m`) and adds the body-point
+    sensors the batched rollouts read; 0 keeps the control a pressure. ``timestep_s`` defaults to 5 ms: implicitfast is stable to 8 ms, static
     shapes are unchanged and a moving arm stays within ~0.4 % of the arm length of a 0.5 ms reference
     (0.15 % at 2 ms), for 2.5x the speed of 2 ms (experiments/bench_physics.py).
     """
@@ -106,6 +108,7 @@ class ArmParams:
     armature_timeconst_s: float = 0.004
     mount_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.3)
     mount_quat: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 0.0)
+    servo_stiffness_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_segments, int | np.integer) or self.n_segments < 1:
@@ -142,6 +145,9 @@ class ArmParams:
         if self.pressure_timeconst_s is not None and not (
                 math.isfinite(self.pressure_timeconst_s) and self.pressure_timeconst_s > 0):
             raise ValueError(f"pressure_timeconst_s must be None or > 0, got {self.pressure_timeconst_s!r}")
+        if not (isinstance(self.servo_stiffness_ratio, int | float | np.floating | np.integer)
+                and math.isfinite(self.servo_stiffness_ratio) and self.servo_stiffness_ratio >= 0):
+            raise ValueError(f"servo_stiffness_ratio must be a finite number >= 0, got {self.servo_stiffness_ratio!r}")
         if self.base not in _BASES:
             raise ValueError(f"base must be one of {_BASES}, got {self.base!r}")
         lo, hi = self.insertion_range_m
@@ -184,10 +190,19 @@ class ArmParams:
         """Stiffness of each of the N-1 slides of a segment (in series give K_a) [N/m]."""
         return self.axial_stiffness_n_per_m * (self.n_bodies - 1)
 
+    @property
+    def servo_gain_pa_per_m(self) -> float:
+        """Pressure per metre of chamber-length error of the chamber servos, kp [Pa/m]: the three servos
+        of a segment add ``servo_stiffness_ratio`` K_a to its axial stiffness (and about as much, relative
+        to K_b, to its bending stiffness). Servo pressure: ``p = clip(ctrl - kp (l + tau_r dl/dt), 0, p_max)``
+        with l the chamber length (the tendon's) and tau_r ``relaxation_time_s``."""
+        return self.servo_stiffness_ratio * self.axial_stiffness_n_per_m / (3.0 * self.chamber_area_m2)
+
     @classmethod
     def for_arm(cls, arm: ContinuumArm, **overrides: Any) -> ArmParams:
         """Parameters matching an analytic model (segments, rest length, limits); ``overrides`` sets the
         rest (e.g. n_bodies, timestep_s, gravity). The inverse of :attr:`arm`."""
+        overrides.setdefault("diameter_m", 2.0 * arm.radius_m)
         return cls(n_segments=arm.n_links, rest_length_m=arm.rest_length_m, max_elongation=arm.max_elongation,
                    max_bend_rad=arm.max_bend_rad, **overrides)  # fmt: skip
 
@@ -197,7 +212,8 @@ class ArmParams:
         from stiffflop_mj.kinematics.arm import ContinuumArm
 
         return ContinuumArm(n_links=self.n_segments, rest_length_m=self.rest_length_m,
-                            max_elongation=self.max_elongation, max_bend_rad=self.max_bend_rad)
+                            max_elongation=self.max_elongation, max_bend_rad=self.max_bend_rad,
+                            radius_m=0.5 * self.diameter_m)
 
     def chamber_matrix(self) -> np.ndarray:
         """Static map of one segment's pressures (3,) [Pa] to (M_x, M_y [N m], F [N]): (3, 3)."""
@@ -252,6 +268,8 @@ def build_arm_spec(params: ArmParams | None = None) -> mujoco.MjSpec:
     root = _add_base(spec, p)
     _add_segments(spec, root, p)
     _add_chambers(spec, p)
+    if p.servo_stiffness_ratio > 0:
+        _add_body_sensors(spec, p)
     if p.base == "insertion":
         ins = spec.add_actuator(name="insertion", target="insertion", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         ins.set_to_position(kp=p.insertion_kp_n_per_m)
@@ -357,11 +375,34 @@ def _add_chambers(spec: mujoco.MjSpec, p: ArmParams) -> None:
             gain = np.zeros(10)
             gain[0] = p.chamber_area_m2
             act.gainprm = gain
+            if p.servo_stiffness_ratio > 0:  # servo on the chamber length: set-point in, pressure bounded
+                kp = p.servo_gain_pa_per_m
+                act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+                act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+                bias = np.zeros(10)
+                bias[1] = -p.chamber_area_m2 * kp
+                bias[2] = -p.chamber_area_m2 * kp * p.relaxation_time_s
+                act.biasprm = bias
+                act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                act.forcerange = [0.0, p.chamber_area_m2 * p.p_max_pa]
             if p.pressure_timeconst_s is not None:
                 act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
                 dyn = np.zeros(10)
                 dyn[0] = p.pressure_timeconst_s
                 act.dynprm = dyn
+
+
+def _add_body_sensors(spec: mujoco.MjSpec, p: ArmParams) -> None:
+    """framepos sensors in the arm base frame: per segment its N disks then its end site (``body{i}_{k}``,
+    ``seg{i}_end_pos``), K (N + 1) x 3 values in that order (what ``servo`` rollouts read)."""
+    for i in range(1, p.n_segments + 1):
+        for k in range(1, p.n_bodies + 1):
+            spec.add_sensor(name=f"seg{i}/body{k}_pos", type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                            objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=f"seg{i}/disk{k}",
+                            reftype=mujoco.mjtObj.mjOBJ_SITE, refname="base")
+        spec.add_sensor(name=f"seg{i}_end_pos", type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                        objtype=mujoco.mjtObj.mjOBJ_SITE, objname=f"seg{i}_end",
+                        reftype=mujoco.mjtObj.mjOBJ_SITE, refname="base")
 
 
 def arm_xml(params: ArmParams | None = None) -> str:

@@ -54,6 +54,7 @@ from stiffflop_mj.transfer.objectives import (
     inside_sphere,
     masked_return,
     sphere_avoidance,
+    sphere_clearance_m,
     succeeded,
     via_point_rewards,
 )
@@ -171,6 +172,7 @@ __all__ = [
     "run_refinement",
     "save_task",
     "sphere_avoidance",
+    "sphere_clearance_m",
     "sphere_incursion",
     "succeeded",
     "summarize",

@@ -7,12 +7,14 @@ mask learned from the demonstration.
 
 The rules every part of the package judges a motion by live here and nowhere else:
 
-- **the sphere rule** (:func:`inside_sphere`): a point is inside the proscribed sphere when its distance
-  from the centre is strictly less than the radius; a time step *violates* the task when any body point is
-  inside (:func:`sphere_avoidance` is 0 there);
+- **the sphere rule** (:func:`sphere_clearance_m`, :func:`sphere_avoidance`): the body is the surface of
+  radius ``body_radius_m`` around its backbone polyline (the soft arm's body; a point's ball for the
+  demonstrator's tool); a time step *violates* the task when that surface comes strictly closer to the
+  sphere's centre than its radius, anywhere along the backbone, between sample points included
+  (:func:`inside_sphere` is the same rule for bare points: a task's via-points);
 - **the success rule** (:func:`succeeded`, :meth:`Evaluation.succeeded`): a motion succeeds when the
   controlled point comes within ``SUCCESS_TOLERANCE`` (2 %) of the arm length of *every* relevant
-  via-point and no time step violates the sphere. Irrelevant candidates play no part.
+  via-point and no time step violates the sphere rule. Irrelevant candidates play no part.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ __all__ = [
     "inside_sphere",
     "masked_return",
     "sphere_avoidance",
+    "sphere_clearance_m",
     "succeeded",
     "via_point_rewards",
 ]
@@ -63,15 +66,37 @@ def inside_sphere(points: ArrayLike, center_m: ArrayLike, radius_m: float) -> ND
     return np.linalg.norm(p - np.asarray(center_m, dtype=float), axis=-1) < radius_m
 
 
-def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float) -> Array:
-    """Binary avoidance reward: 0 at a time step when *any* body point is inside the sphere, else 1.
+def sphere_clearance_m(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float) -> Array:
+    """Signed distance between the body's surface and the sphere's surface at each time step [m].
 
-    body (T, P, 3) [m] (P points along the backbone, or P = 1 for a tool point) -> (T,).
+    The body is the capsule of radius ``body_radius_m`` around the polyline of its P points (P = 1: a
+    ball around a tool point), so the distance is judged on the continuous backbone, between samples
+    too. body (T, P, 3) [m], center_m (3,), radius_m, body_radius_m [m] -> (T,); negative: they overlap.
     """
     b = np.asarray(body, dtype=float)
-    if b.ndim != 3 or b.shape[-1] != 3:
-        raise ValueError(f"body: expected shape (T, P, 3), got {b.shape}")
-    return 1.0 - np.any(inside_sphere(b, center_m, radius_m), axis=-1).astype(float)
+    if b.ndim != 3 or b.shape[-1] != 3 or b.shape[1] < 1:
+        raise ValueError(f"body: expected shape (T, P, 3) with P >= 1, got {b.shape}")
+    if not (np.isfinite(body_radius_m) and body_radius_m >= 0):
+        raise ValueError(f"body_radius_m: must be >= 0, got {body_radius_m!r}")
+    c = np.asarray(center_m, dtype=float).reshape(3)
+    if b.shape[1] == 1:
+        dist = np.linalg.norm(b[:, 0] - c, axis=-1)
+    else:
+        a, ab = b[:, :-1], np.diff(b, axis=1)  # (T, P-1, 3) segment starts and directions
+        ab2 = np.sum(ab * ab, axis=-1)
+        s = np.sum((c - a) * ab, axis=-1) / np.where(ab2 > 0, ab2, 1.0)
+        closest = a + np.clip(s, 0.0, 1.0)[..., None] * ab
+        dist = np.linalg.norm(closest - c, axis=-1).min(axis=-1)
+    return dist - radius_m - body_radius_m
+
+
+def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float) -> Array:
+    """Binary avoidance reward: 0 at a time step when the body's surface touches the sphere anywhere,
+    else 1 (the sphere rule, :func:`sphere_clearance_m` < 0).
+
+    body (T, P, 3) [m] (the backbone polyline, or P = 1 for a tool point), body_radius_m [m] -> (T,).
+    """
+    return (sphere_clearance_m(body, center_m, radius_m, body_radius_m=body_radius_m) >= 0.0).astype(float)
 
 
 def succeeded(
@@ -82,10 +107,10 @@ def succeeded(
     tolerance: float = SUCCESS_TOLERANCE,
 ) -> NDArray[np.bool_]:
     """The success rule, batched over leading axes: every relevant via-point reached within
-    ``tolerance`` x ``arm_length_m`` and no time step with a body point inside the sphere.
+    ``tolerance`` x ``arm_length_m`` and no time step with the body in contact with the sphere.
 
     via_point_distance_m (..., P) [m] closest approach of the controlled point to each relevant
-    via-point; violation_steps (...) time steps with a body point inside the sphere -> (...) bool.
+    via-point; violation_steps (...) time steps with the body in contact with the sphere -> (...) bool.
     """
     d = np.asarray(via_point_distance_m, dtype=float)
     v = np.asarray(violation_steps)
@@ -101,11 +126,11 @@ def candidate_names(task: Task) -> list[str]:
     return names + ["sphere"]
 
 
-def candidate_rewards(task: Task, point_path: ArrayLike, body: ArrayLike) -> Array:
+def candidate_rewards(task: Task, point_path: ArrayLike, body: ArrayLike, *, body_radius_m: float) -> Array:
     """All candidate rewards over a motion: point_path (T, 3) (the controlled point: tip or mid-point),
-    body (T, P, 3) -> (T, n_candidates)."""
+    body (T, P, 3) with its surface at body_radius_m [m] from the backbone -> (T, n_candidates)."""
     r_via = via_point_rewards(point_path, task.candidates_m, task.alpha_per_m)
-    r_sphere = sphere_avoidance(body, task.sphere_center_m, task.sphere_radius_m)
+    r_sphere = sphere_avoidance(body, task.sphere_center_m, task.sphere_radius_m, body_radius_m=body_radius_m)
     return np.concatenate([r_via, r_sphere[:, None]], axis=1)
 
 
@@ -123,7 +148,7 @@ class Evaluation:
     """A motion scored against a task: rewards (T, J), the return, and the task figures.
 
     via_point_distance_m (nv,) and irrelevant_distance_m (ni,): closest approach of the controlled point;
-    violation_steps: time steps with a body point inside the sphere.
+    violation_steps: time steps with the body's surface in contact with the sphere.
     """
 
     point_path: Array
@@ -135,8 +160,8 @@ class Evaluation:
 
     def succeeded(self, arm_length_m: float, *, tolerance: float = SUCCESS_TOLERANCE) -> bool:
         """The success rule (module docstring): the controlled point within ``tolerance`` x
-        ``arm_length_m`` [m] of every relevant via-point, and no time step with a body point inside the
-        sphere."""
+        ``arm_length_m`` [m] of every relevant via-point, and no time step with the body in contact with
+        the sphere."""
         return bool(succeeded(self.via_point_distance_m, self.violation_steps, arm_length_m, tolerance=tolerance))
 
 
@@ -146,10 +171,12 @@ def _closest(path: Array, points: Array) -> Array:
     return np.linalg.norm(path[:, None, :] - points[None, :, :], axis=-1).min(axis=0)
 
 
-def evaluate_motion(task: Task, mask: ArrayLike, point_path: ArrayLike, body: ArrayLike) -> Evaluation:
-    """Score a motion: point_path (T, 3), body (T, P, 3), mask (T, J) -> Evaluation."""
+def evaluate_motion(
+    task: Task, mask: ArrayLike, point_path: ArrayLike, body: ArrayLike, *, body_radius_m: float
+) -> Evaluation:
+    """Score a motion: point_path (T, 3), body (T, P, 3) of radius body_radius_m [m], mask (T, J)."""
     path = np.asarray(point_path, dtype=float)
-    rewards = candidate_rewards(task, path, body)
+    rewards = candidate_rewards(task, path, body, body_radius_m=body_radius_m)
     return Evaluation(
         point_path=path,
         rewards=rewards,

@@ -34,6 +34,7 @@ from stiffflop_mj.transfer.task import Task
 Array = NDArray[np.float64]
 
 __all__ = [
+    "DEMO_TOOL_RADIUS_M",
     "CREDITS",
     "FLOOR_RULES",
     "FLOOR_SHAPES",
@@ -62,6 +63,7 @@ __all__ = [
 CREDITS = ("phase", "episode")
 POLICY_SPACES = ("q", "pressure")
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
+DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,10 +318,10 @@ def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:
 def learn_mask(
     task: Task, path_m: Array, config: RefinementConfig, rng: np.random.Generator
 ) -> tuple[Array, GMM, Array]:
-    """Candidate rewards of a demonstrated path (T, 3) (the path is also the body: a demonstrator's tool
-    point), the GMM Omega^r on [t / duration, r] with K^r by BIC, and the mask: the GMR mean of r given t,
+    """Candidate rewards of a demonstrated path (T, 3) (the path is also the body: the demonstrator's tool
+    tip, a point at the soft arm's scale, ``DEMO_TOOL_RADIUS_M``), the GMM Omega^r on [t / duration, r] with K^r by BIC, and the mask: the GMR mean of r given t,
     clipped at 0 so that returns stay non-negative. Returns (rewards (T, J), gmm, mask (T, J))."""
-    rewards = candidate_rewards(task, path_m, path_m[:, None, :])
+    rewards = candidate_rewards(task, path_m, path_m[:, None, :], body_radius_m=DEMO_TOOL_RADIUS_M)
     t_norm = task.times_s / task.duration_s
     candidates = [k for k in config.mask_components if k <= len(t_norm)]
     gmm = select_n_components(np.column_stack([t_norm, rewards]), candidates, rng=rng)
@@ -412,7 +414,7 @@ def evaluate_policy(
     motion = policy_trajectory(prepared, policy)
     body = backend.execute(motion if planner is None else planner.plan(motion))
     path = _point_path(prepared.arm, body, config.point_s, config.n_per_link)
-    return evaluate_motion(task, prepared.mask, path, body), motion, body
+    return evaluate_motion(task, prepared.mask, path, body, body_radius_m=prepared.arm.radius_m), motion, body
 
 
 @dataclass

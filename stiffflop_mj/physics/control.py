@@ -39,6 +39,7 @@ __all__ = [
     "ShapeController",
     "execute",
     "fast_execute_params",
+    "motion_joint_loads",
     "motion_loads",
     "pressures_from_q",
     "q_from_pressures",
@@ -196,7 +197,7 @@ class ShapeController:
         self._CT = self._C.T
         self._S = _stiffness(params)
         self._rne: _ChainLoads | None = None
-        self._motion_cache: tuple[Any, tuple[Array, Array, Array]] | None = None
+        self._motion_cache: tuple[Any, tuple[Array, Array, Array, Array | None]] | None = None
         if model is not None:
             if not isinstance(model, mujoco.MjModel):
                 raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
@@ -235,6 +236,15 @@ class ShapeController:
         if self._rne is not None:
             out = out + self._rne(s, v, a)
         return out
+
+    def joint_loads(self, shape: ArrayLike) -> Array:
+        """Per-joint static loads (J,) of the chain at the uniform shape (K, 3) (gravity; ordered as in
+        :func:`motion_joint_loads`). Needs a controller with a model."""
+        if self._rne is None:
+            raise ValueError("controller: joint loads need a controller built with a model")
+        s = np.asarray(shape, dtype=np.float64)
+        self._rne(s, np.zeros_like(s), np.zeros_like(s))
+        return self._rne.joint_forces.copy()
 
     def pressures_for_load(self, load: ArrayLike) -> tuple[Array, bool]:
         """Pressures (K, 3) [Pa] supplying a generalized load (K, 3), clipped; and whether clipping occurred."""
@@ -380,6 +390,7 @@ class _ChainLoads:
         self._qpos_idx = np.concatenate([self._hinge_qpos.ravel(), self._slide_qpos.ravel()])
         self._dof_idx = np.concatenate([self._hinge_dof.ravel(), self._slide_dof.ravel()])
         self._n_hinge = K * N * 2
+        self.joint_forces = np.zeros(self._dof_idx.size)  # of the last call, ordered as _dof_idx
 
     def __call__(self, s: Array, v: Array, a: Array) -> Array:
         K, N = self.params.n_segments, self.params.n_bodies
@@ -393,11 +404,39 @@ class _ChainLoads:
         mujoco.mj_comVel(m, d)
         mujoco.mj_rne(m, d, 1, self._out)
         f = self._out[self._dof_idx]
+        self.joint_forces = f
         nh = self._n_hinge
         out = np.empty((K, 3))
         out[:, :2] = np.add.reduce(f[:nh].reshape(K, N, 2), axis=1) / N  # = mean, bit for bit
         out[:, 2] = np.add.reduce(f[nh:].reshape(K, N - 1), axis=1) / (N - 1)
         return out
+
+    def batch(self, s: Array, v: Array, a: Array) -> tuple[Array, Array]:
+        """``__call__`` for T states at once: s, v, a (T, K, 3) -> loads (T, K, 3) and joint forces (T, J);
+        the same numbers as T calls (the same operations per row, the MuJoCo calls in one loop)."""
+        K, N = self.params.n_segments, self.params.n_bodies
+        m, d = self.model, self.data
+        T = s.shape[0]
+        g, div = self._gather, self._div
+        qpos = (s.reshape(T, -1) / div)[:, g]
+        qvel = (v.reshape(T, -1) / div)[:, g]
+        qacc = (a.reshape(T, -1) / div)[:, g]
+        qi, di, out_f = self._qpos_idx, self._dof_idx, self._out
+        f = np.empty((T, di.size))
+        for t in range(T):
+            d.qpos[qi] = qpos[t]
+            d.qvel[di] = qvel[t]
+            d.qacc[di] = qacc[t]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
+            mujoco.mj_rne(m, d, 1, out_f)
+            f[t] = out_f[di]
+        nh = self._n_hinge
+        out = np.empty((T, K, 3))
+        out[:, :, :2] = np.add.reduce(f[:, :nh].reshape(T, K, N, 2), axis=2) / N
+        out[:, :, 2] = np.add.reduce(f[:, nh:].reshape(T, K, N - 1), axis=2) / (N - 1)
+        return out, f
 
 
 # --------------------------------------------------------------------------------------------------
@@ -415,8 +454,9 @@ def fast_execute_params(**overrides: object) -> ArmParams:
     return ArmParams(**kwargs)  # type: ignore[arg-type]
 
 
-def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, Array, Array]:
-    """Shapes, shape rates and the generalized loads (T, K, 3) of q(t) (T, 3K) sampled over duration_s."""
+def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, Array, Array, Array | None]:
+    """Shapes, shape rates and the generalized loads (T, K, 3) of q(t) (T, 3K) sampled over duration_s;
+    and, with a model, the chain's joint loads (T, J) (see :func:`motion_joint_loads`)."""
     key = (q.shape, q.tobytes(), float(duration_s))
     cached = ctrl._motion_cache
     if cached is not None and cached[0] == key:  # PhysicsBackend asks twice when clipping changes nothing
@@ -425,11 +465,31 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     sample_dt = duration_s / (q.shape[0] - 1)
     rates = np.gradient(shapes, sample_dt, axis=0)
     accels = np.gradient(rates, sample_dt, axis=0)
-    loads = np.stack([ctrl.load(shapes[j], rates[j], accels[j]) for j in range(q.shape[0])])
-    for a in (shapes, rates, loads):
-        a.flags.writeable = False
-    ctrl._motion_cache = (key, (shapes, rates, loads))
-    return shapes, rates, loads
+    p = ctrl.params
+    loads = ctrl._S * (shapes + p.relaxation_time_s * rates + p.armature_timeconst_s**2 * accels)
+    joints = None
+    if ctrl._rne is not None:
+        chain, joints = ctrl._rne.batch(shapes, rates, accels)
+        loads = loads + chain
+    out = (shapes, rates, loads, joints)
+    for a in out:
+        if a is not None:
+            a.flags.writeable = False
+    ctrl._motion_cache = (key, out)
+    return out
+
+
+def motion_joint_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
+    """Per-joint loads (T, J) [N m or N] of the chain moving uniformly along q(t) (T, 3K) over duration_s:
+    MuJoCo's RNE (gravity, inertia, Coriolis) at every sample, the joints ordered as the hinges
+    (K, N, 2) then the slides (K, N - 1) of ``sim.chain_addresses``. Needs a controller with a model."""
+    q = np.asarray(q_traj, dtype=np.float64)
+    if ctrl._rne is None:
+        raise ValueError("controller: joint loads need a controller built with a model")
+    motion_loads(ctrl, q, duration_s)  # validates q_traj and fills the cache
+    joints = _motion(ctrl, q, duration_s)[3]
+    assert joints is not None
+    return joints
 
 
 def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
@@ -441,7 +501,7 @@ def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) ->
         raise ValueError(f"q_traj: expected shape (T >= 2, {3 * ctrl.n_segments}), got {q.shape}")
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be positive, got {duration_s!r}")
-    shapes, _, loads = _motion(ctrl, q, duration_s)
+    shapes, _, loads, _ = _motion(ctrl, q, duration_s)
     return loads - ctrl._S * shapes
 
 
@@ -478,7 +538,7 @@ def execute(sim_or_params: Simulation | ArmParams, q_traj: ArrayLike, duration_s
         raise ValueError("controller: its arm has a different number of segments than the simulation")
     T = q.shape[0]
     N = p.n_bodies
-    shapes, rates, loads = _motion(ctrl, q, duration_s)
+    shapes, rates, loads, _ = _motion(ctrl, q, duration_s)
     sample_dt = duration_s / (T - 1)
     sim.reset()
     ctrl.reset()

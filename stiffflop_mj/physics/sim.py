@@ -24,8 +24,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.physics.arm_model import ArmParams, build_arm_spec
+from stiffflop_mj.physics.shape_fit import fit_q, fit_shape
 
-__all__ = ["Hook", "Simulation", "SimulationDiverged", "chain_addresses", "fit_q", "place_chain"]
+__all__ = ["Hook", "Simulation", "SimulationDiverged", "arm_prefix", "chain_addresses", "fit_q", "place_chain"]
 
 Array = NDArray[np.float64]
 Hook = Callable[[mujoco.MjModel, mujoco.MjData], None]
@@ -40,67 +41,7 @@ class SimulationDiverged(RuntimeError):
         self.reason = reason
 
 
-def _link_rotation(Q: Array) -> Array:
-    """The paper's R_(i-1)i for one link tip Q (3,) (same as kinematics.link_rotation, unchecked)."""
-    x, y, z = Q
-    xx, yy, zz = x * x, y * y, z * z
-    return np.array([[zz + yy - xx, -2 * x * y, 2 * x * z],
-                     [-2 * x * y, xx + zz - yy, 2 * y * z],
-                     [-2 * x * z, -2 * y * z, zz - xx - yy]]) / (xx + yy + zz)
-
-
-def _fit_shape(ends: Array, rest_length_m: float) -> Array:
-    """Shape coordinates (K, 3) of the fitted q of segment ends (K+1, 3): fit_q + control.shape_from_q,
-    in scalar arithmetic (this runs at every control step)."""
-    K = ends.shape[0] - 1
-    out = np.empty((K, 3))
-    e = ends.tolist()
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
-    for i in range(K):
-        dx, dy, dz = e[i + 1][0] - e[i][0], e[i + 1][1] - e[i][1], e[i + 1][2] - e[i][2]
-        x = r00 * dx + r10 * dy + r20 * dz  # Q = R^T d
-        y = r01 * dx + r11 * dy + r21 * dz
-        z = r02 * dx + r12 * dy + r22 * dz
-        r = math.hypot(x, y)
-        n2 = x * x + y * y + z * z
-        if z > 0 and r < 1e-4 * z:
-            ratio = r / z
-            B = 2.0 / z * (1.0 - ratio * ratio / 3.0)
-        else:
-            B = 2.0 * math.atan2(r, z) / r
-        out[i, 0], out[i, 1], out[i, 2] = -B * y, B * x, 0.5 * n2 * B - rest_length_m
-        if i + 1 < K:  # R <- R @ R(Q)
-            xx, yy, zz, inv = x * x, y * y, z * z, 1.0 / n2
-            a00, a01, a02 = (zz + yy - xx) * inv, -2 * x * y * inv, 2 * x * z * inv
-            a10, a11, a12 = a01, (xx + zz - yy) * inv, 2 * y * z * inv
-            a20, a21, a22 = -a02, -a12, (zz - xx - yy) * inv
-            r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
-                r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21,
-                r00 * a02 + r01 * a12 + r02 * a22, r10 * a00 + r11 * a10 + r12 * a20,
-                r10 * a01 + r11 * a11 + r12 * a21, r10 * a02 + r11 * a12 + r12 * a22,
-                r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21,
-                r20 * a02 + r21 * a12 + r22 * a22)
-    return out
-
-
-def fit_q(ends: ArrayLike) -> Array:
-    """Internal variables whose analytic kinematics passes through the given segment ends.
-
-    ends (K+1, 3) [m] in the base frame (row 0 = base = 0) -> q (3K,): Q_1 = e_1, R_01 = R(Q_1),
-    Q_2 = R_01^T (e_2 - e_1), ...
-    """
-    e = np.asarray(ends, dtype=np.float64)
-    K = e.shape[0] - 1
-    R = np.eye(3)
-    out = np.empty((K, 3))
-    for i in range(K):
-        Q = R.T @ (e[i + 1] - e[i])
-        out[i] = Q
-        R = R @ _link_rotation(Q)
-    return out.reshape(-1)
-
-
-def _find_prefix(model: mujoco.MjModel) -> str:
+def arm_prefix(model: mujoco.MjModel) -> str:
     """The attach prefix of the arm's names ('' when the arm was not renamed)."""
     for i in range(model.nsite):
         name = model.site(i).name
@@ -114,7 +55,7 @@ def _find_prefix(model: mujoco.MjModel) -> str:
 def chain_addresses(model: mujoco.MjModel) -> tuple[NDArray[np.int64], ...]:
     """qpos and dof addresses of the arm's joints: hinge_qpos (K, N, 2) [x, y], slide_qpos (K, N-1),
     hinge_dof (K, N, 2), slide_dof (K, N-1)."""
-    prefix = _find_prefix(model)
+    prefix = arm_prefix(model)
     K = 0
     while mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{prefix}seg{K + 1}_end") >= 0:
         K += 1
@@ -174,7 +115,7 @@ class Simulation:
             raise ValueError(f"pressure_noise_pa must be >= 0, got {pressure_noise_pa!r}")
         self.model = model
         self.data = mujoco.MjData(model)
-        self.prefix = _find_prefix(model)
+        self.prefix = arm_prefix(model)
         self.hooks: tuple[Hook, ...] = tuple(hooks)
         for hook in self.hooks:
             if not callable(hook):
@@ -215,7 +156,11 @@ class Simulation:
                               for i in range(1, K + 1)])
         if np.any(self._act < 0) or np.any(self._disk < 0) or self._site_base < 0:
             raise ValueError("model: the arm is incomplete (missing chamber actuators, disks or base site)")
-        hi = m.actuator_ctrlrange[self._act, 1]
+        self.servo = bool(np.any(m.actuator_biastype[self._act] == mujoco.mjtBias.mjBIAS_AFFINE))
+        if self.servo != (params.servo_stiffness_ratio > 0):
+            raise ValueError("params: servo_stiffness_ratio does not match the model's chamber actuators")
+        hi = (m.actuator_forcerange[self._act, 1] / params.chamber_area_m2 if self.servo
+              else m.actuator_ctrlrange[self._act, 1])
         if not np.allclose(hi, params.p_max_pa, rtol=1e-6):
             raise ValueError(f"params: p_max_pa={params.p_max_pa} differs from the model's range {hi.max()}")
         hinge = self._id(obj.mjOBJ_JOINT, "seg1/hinge_x1")
@@ -285,7 +230,8 @@ class Simulation:
         return float(self.model.opt.timestep)
 
     def set_pressures(self, pressures: ArrayLike) -> None:
-        """Command chamber pressures, (K, 3) or (3K,) [Pa], each in [0, p_max]."""
+        """Command chamber pressures, (K, 3) or (3K,) [Pa], each in [0, p_max] (not on a servo model)."""
+        self._check_pressure_model()
         p = np.asarray(pressures, dtype=np.float64)
         K = self.n_segments
         if p.shape not in ((K, 3), (3 * K,)):
@@ -302,8 +248,14 @@ class Simulation:
             p = np.clip(p + self.rng.normal(0.0, self.pressure_noise_pa, p.shape), 0.0, p_max)
         self.data.ctrl[self._act] = p
 
+    def _check_pressure_model(self) -> None:
+        if self.servo:
+            raise ValueError("model: its chambers are length servos (servo_stiffness_ratio > 0), "
+                             "commanded by set-points (physics.servo), not pressures")
+
     def _set_pressures_clipped(self, p: Array) -> None:
         """set_pressures for a (K, 3) array already clipped to [0, p_max] (control loops)."""
+        self._check_pressure_model()
         if self.pressure_noise_pa > 0:
             p = np.clip(p + self.rng.normal(0.0, self.pressure_noise_pa, p.shape), 0.0, self.params.p_max_pa)
         self.data.ctrl[self._act] = p
@@ -386,6 +338,10 @@ class Simulation:
         pts[1:, 0] = d.site_xpos[self._site_end[:-1]]
         return (pts - o) @ R
 
+    def chain_polylines(self) -> Array:
+        """Chain points per segment in the base frame (K, N+2, 3) (for ``backbone_from_polylines``)."""
+        return self._polylines()
+
     @staticmethod
     def _sample(poly: Array, gamma: Array) -> Array:
         """Points at arc-length fractions gamma (m,) in [0, 1] of polylines (..., K, P, 3) -> (..., K, m, 3).
@@ -451,7 +407,7 @@ class Simulation:
 
     def measured_shape(self) -> Array:
         """Shape coordinates (K, 3) (Theta_x, Theta_y [rad], dL [m]) of the measured q (see control)."""
-        return _fit_shape(self.segment_ends(), self.params.rest_length_m)
+        return fit_shape(self.segment_ends(), self.params.rest_length_m)
 
     def measured_q(self) -> Array:
         """Fitted internal variables [Q_1..Q_K] (3K,) [m], paper convention (see the module docstring)."""

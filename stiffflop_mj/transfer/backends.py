@@ -10,9 +10,13 @@
 * :class:`PhysicsBackend` — the MuJoCo arm (gravity on by default) driven by the shape controller; the
   body points are measured on the simulated chain. Built lazily, once per process, with N = 5 bodies per
   segment and a 5 ms step (the settings of ``physics.control.fast_execute_params``, made for many
-  rollouts). The commanded q(t) is first projected onto what the chambers can hold under the motion's own
-  gravity, inertia and damping loads (``physics.control.clip_to_actuation``: inflation always elongates,
-  so a bend needs length the kinematic limits alone would not ask for).
+  rollouts). The controller is part of the model (``physics.servo``: each chamber a servo on its length,
+  the feedforward its set-point, the pressure range its force range), so a trial is a control sequence
+  known in advance and ``execute_many`` runs a batch of them in one ``mujoco.rollout`` call on
+  ``nthread`` threads (``servo_stiffness_ratio=0`` keeps the per-step Python controller,
+  ``physics.control.execute``). The commanded q(t) is first projected onto what the chambers can hold
+  under the motion's own gravity, inertia and damping loads (``physics.control.clip_to_actuation``:
+  inflation always elongates, so a bend needs length the kinematic limits alone would not ask for).
 
 Planners ask a backend what it can hold (``limits``: a ``kinematics.ik.ShapeLimits`` or None) and over
 what time to smooth a plan for it (``smoothing_s``); see ``midpoint.MidpointPlanner``.
@@ -97,7 +101,9 @@ class PhysicsBackend:
     ``gravity_aware_clip``: the commanded q(t) is projected onto it under the motion's own loads
     (gravity, inertia, damping) rather than the springs alone; ``smoothing_s``: plans for this arm are
     smoothed over 0.15 s, 1.5x the material's relaxation time (0.1 s), the fastest shape change the
-    chambers follow without saturating.
+    chambers follow without saturating. ``servo_stiffness_ratio``: stiffness of the chamber servos over
+    the axial spring (``physics.ArmParams``; 0: the per-step Python controller instead); ``nthread``:
+    rollout threads of ``execute_many`` (the results do not depend on it).
     """
 
     arm: ContinuumArm
@@ -110,6 +116,8 @@ class PhysicsBackend:
     gravity_aware_clip: bool = True
     smoothing_s: float = 0.15
     scene: Any = None
+    servo_stiffness_ratio: float = 2.0
+    nthread: int = 1
     name: str = "physics"
     last_contact_n: dict[str, float] = field(default_factory=dict, init=False)
     last_trocar_error_m: float = field(default=0.0, init=False)
@@ -117,8 +125,12 @@ class PhysicsBackend:
     _params: Any = field(default=None, init=False, repr=False)
     _controller: Any = field(default=None, init=False, repr=False)
     _recorder: Any = field(default=None, init=False, repr=False)
+    _rollouts: Any = field(default=None, init=False, repr=False)
+    _sag: Any = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.nthread, int) or self.nthread < 1:
+            raise ValueError(f"nthread: expected an integer >= 1, got {self.nthread!r}")
         if self.scene is not None:
             from stiffflop_mj.physics import SceneParams
 
@@ -128,15 +140,21 @@ class PhysicsBackend:
     def _ensure(self) -> None:
         if self._sim is None:
             from stiffflop_mj.physics import ArmParams, ShapeController, Simulation
+            from stiffflop_mj.physics.servo import ChainSag, ServoRollouts
 
             params = ArmParams.for_arm(self.arm, n_bodies=self.n_bodies, timestep_s=self.timestep_s,
-                                       gravity=self.gravity)  # fmt: skip
+                                       gravity=self.gravity, servo_stiffness_ratio=self.servo_stiffness_ratio)
             self._params = params
-            if self.scene is None:
-                self._sim = Simulation(params=params)
-            else:
+            if self.scene is not None:
                 self._sim, self._recorder = _scene_simulation(params, self.scene)
-            self._controller = ShapeController(self._sim)
+            elif params.servo_stiffness_ratio > 0:
+                self._rollouts = ServoRollouts(params, nthread=self.nthread)
+                self._sim = self._rollouts.sim
+            else:
+                self._sim = Simulation(params=params)
+            self._controller = ShapeController(self._sim) if self._rollouts is None else self._rollouts.controller
+            if params.servo_stiffness_ratio > 0:
+                self._sag = ChainSag(self._sim.model, params)
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
         """The chambers' pressure range (``physics.actuation_limits``, headroom ``pressure_margin``); with
@@ -163,15 +181,31 @@ class PhysicsBackend:
 
     def execute(self, q_traj: ArrayLike) -> Array:
         from stiffflop_mj.physics import execute
+        from stiffflop_mj.physics.servo import execute_in_simulation
 
         q = self.project(q_traj)
+        if self._rollouts is not None:
+            return self._rollouts.run([q], self.duration_s, self.n_per_link)[0]
         if self._recorder is not None:
             self._recorder.clear()
-        body = execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
+        if self._sag is not None:
+            body = execute_in_simulation(self._sim, self._controller, self._sag, q, self.duration_s,
+                                         n_per_link=self.n_per_link)  # fmt: skip
+        else:
+            body = execute(self._sim, q, self.duration_s, controller=self._controller, n_per_link=self.n_per_link)
         if self._recorder is not None:
             self.last_contact_n = dict(self._recorder.max_force_n)
             self.last_trocar_error_m = self._recorder.max_trocar_error_m
         return body
+
+    def execute_many(self, q_trajs: list[ArrayLike]) -> list[Array]:
+        """``execute`` of several q(t) (T, 3K) of the same T: one ``mujoco.rollout`` batch on ``nthread``
+        threads for the arm alone (each trial simulated on its own: the same bodies as one by one)."""
+        if self._rollouts is None:
+            self._ensure()
+        if self._rollouts is None:
+            return [self.execute(q) for q in q_trajs]
+        return self._rollouts.run([self.project(q) for q in q_trajs], self.duration_s, self.n_per_link)
 
 
 @dataclass

@@ -418,20 +418,25 @@ class _ChainLoads:
         m, d = self.model, self.data
         T = s.shape[0]
         g, div = self._gather, self._div
-        qpos = (s.reshape(T, -1) / div)[:, g]
-        qvel = (v.reshape(T, -1) / div)[:, g]
-        qacc = (a.reshape(T, -1) / div)[:, g]
-        qi, di, out_f = self._qpos_idx, self._dof_idx, self._out
-        f = np.empty((T, di.size))
+        qi, di = self._qpos_idx, self._dof_idx
+        qpos = np.broadcast_to(d.qpos, (T, m.nq)).copy()  # whole state vectors: plain copies in the loop
+        qvel = np.broadcast_to(d.qvel, (T, m.nv)).copy()
+        qacc = np.broadcast_to(d.qacc, (T, m.nv)).copy()
+        qpos[:, qi] = (s.reshape(T, -1) / div)[:, g]
+        qvel[:, di] = (v.reshape(T, -1) / div)[:, g]
+        qacc[:, di] = (a.reshape(T, -1) / div)[:, g]
+        full = np.empty((T, m.nv))
+        dq, dv, da = d.qpos, d.qvel, d.qacc
+        kinematics, com_pos, com_vel, rne = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel, mujoco.mj_rne
         for t in range(T):
-            d.qpos[qi] = qpos[t]
-            d.qvel[di] = qvel[t]
-            d.qacc[di] = qacc[t]
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
-            mujoco.mj_rne(m, d, 1, out_f)
-            f[t] = out_f[di]
+            dq[:] = qpos[t]
+            dv[:] = qvel[t]
+            da[:] = qacc[t]
+            kinematics(m, d)
+            com_pos(m, d)
+            com_vel(m, d)
+            rne(m, d, 1, full[t])
+        f = full[:, di]
         nh = self._n_hinge
         out = np.empty((T, K, 3))
         out[:, :, :2] = np.add.reduce(f[:, :nh].reshape(T, K, N, 2), axis=2) / N

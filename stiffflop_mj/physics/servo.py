@@ -269,11 +269,14 @@ def execute_in_simulation(sim: Simulation, controller: ShapeController, sag: Cha
     poly = np.empty((len(plan.samples), K, N + 2, 3))
     k = 0
     for i, row in enumerate(plan.controls):
-        while k < len(plan.samples) and plan.samples[k] == i:
-            poly[k] = sim.chain_polylines()
-            k += 1
+        if k < len(plan.samples) and plan.samples[k] == i:
+            mujoco.mj_kinematics(sim.model, sim.data)  # positions of this state (mj_step leaves the last)
+            while k < len(plan.samples) and plan.samples[k] == i:
+                poly[k] = sim.chain_polylines()
+                k += 1
         sim.data.ctrl[act] = row
         sim.step(1)
+    mujoco.mj_kinematics(sim.model, sim.data)
     poly[k:] = sim.chain_polylines()
     return Simulation.backbone_from_polylines(poly, n_per_link)
 

@@ -1,18 +1,26 @@
 """Physics benchmark: steps/s and real-time factor of the arm and the scene, batched rollouts on 1 and 2
-threads, and the cost and accuracy of ``control.execute`` (the physics backend of the learning runs).
+threads, the cost and accuracy of ``control.execute`` (the per-step Python controller), and the physics
+backend's rollouts (``physics.servo``: the controller inside the model, trials run by ``mujoco.rollout``)
+against the bare stepping of their model.
 
-    MUJOCO_GL=egl .venv/bin/python experiments/bench_physics.py [--quick]
+    MUJOCO_GL=egl .venv/bin/python experiments/bench_physics.py [--quick] [--json OUT]
 
 Single-thread figures are CPU time of this process (robust to other jobs sharing the machine); the rollout
-thread comparison is wall time, both batches measured back to back in the same run.
+thread comparison and the servo rollouts against bare stepping are wall time, measured interleaved
+trial by trial in the same run. ``--json OUT`` writes the figures (``rollout_to_stepping_ratio``: a
+physics learning rollout, ``PhysicsBackend.execute`` from request to body points, over the bare
+``mj_step`` time of the same number of steps of its model).
 Targets (issue 3): arm K=3, N=10 >= 20x real time; full scene >= 5x; 2-thread batch >= 1.7x 1-thread.
+Target (issue 25): rollout_to_stepping_ratio <= 1.3.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -134,11 +142,70 @@ def execute_cost(
     return per_call, float(tip.mean()), float(tip.max()), float(bb.mean()), float(bb.max())
 
 
+def servo_vs_stepping(trajs: list[np.ndarray], duration_s: float) -> dict[str, float]:
+    """Per trial (wall s, interleaved): bare ``mj_step`` of the backend's model for a rollout's steps
+    (from the trial's start, constant set-points), the trial's time inside ``mujoco.rollout``, the whole
+    ``PhysicsBackend.execute`` and the same request on the per-step Python controller."""
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+
+    arm = ContinuumArm()
+    servo = PhysicsBackend(arm, duration_s=duration_s)
+    python = PhysicsBackend(arm, duration_s=duration_s, servo_stiffness_ratio=0.0)
+    servo.execute(trajs[0])  # warm-up: builds the models
+    python.execute(trajs[0])
+    runner = servo.rollouts
+    model = runner.model
+    steps = round(runner.settle_s / model.opt.timestep) + round(duration_s / model.opt.timestep) + 1
+    data = mujoco.MjData(model)
+    bare = inside = whole = old = 0.0
+    for q in trajs:
+        mujoco.mj_resetDataKeyframe(model, data, 0)
+        data.ctrl[:9] = runner.controller.params.servo_gain_pa_per_m * 0.01 + 0.5e5
+        mujoco.mj_forward(model, data)
+        t0 = time.perf_counter()
+        mujoco.mj_step(model, data, nstep=steps)
+        bare += time.perf_counter() - t0
+        before = runner.rollout_seconds
+        t0 = time.perf_counter()
+        servo.execute(q)
+        whole += time.perf_counter() - t0
+        inside += runner.rollout_seconds - before
+        t0 = time.perf_counter()
+        python.execute(q)
+        old += time.perf_counter() - t0
+    n = len(trajs)
+    return {"steps_per_rollout": steps, "bare_stepping_s": bare / n, "rollout_call_s": inside / n,
+            "rollout_s": whole / n, "python_controller_s": old / n,
+            "rollout_to_stepping_ratio": whole / bare, "rollout_call_to_stepping_ratio": inside / bare,
+            "python_controller_to_rollout_ratio": old / whole}  # fmt: skip
+
+
+def servo_batch_threads(trajs: list[np.ndarray], duration_s: float) -> dict[str, float]:
+    """Wall s per trial of ``PhysicsBackend.execute_many`` on 1 and 2 threads (the same bodies)."""
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+
+    out, bodies = {}, {}
+    for nthread in (1, 2):
+        backend = PhysicsBackend(ContinuumArm(), duration_s=duration_s, nthread=nthread)
+        backend.execute_many(trajs[:2])
+        t0 = time.perf_counter()
+        bodies[nthread] = backend.execute_many(trajs)
+        out[f"batch_{nthread}_thread_s_per_trial"] = (time.perf_counter() - t0) / len(trajs)
+        backend.close()
+    same = all(np.array_equal(a, b) for a, b in zip(bodies[1], bodies[2], strict=True))
+    out["batch_threads_identical"] = float(same)
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter measurements")
     parser.add_argument("--accuracy", action="store_true", help="also compare timesteps (slow, ~1 min)")
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the figures to OUT")
     args = parser.parse_args()
+    figures: dict[str, float] = {}
     rng = np.random.default_rng(0)
     seconds = 1.0 if args.quick else 3.0
     print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} cores (load average {os.getloadavg()[0]:.2f})")
@@ -223,8 +290,11 @@ def main() -> int:
     brng = np.random.default_rng(2)  # own rng: the figures above are unchanged
     trajs = [_trajectory(ArmParams(), 201, 4.0, brng) for _ in range(2 if args.quick else 6)]
     per_rollout = {}
-    for name in BACKENDS:
-        backend = make_backend(name, arm, duration_s=4.0)
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+
+    for name in (*BACKENDS, "physics-python"):
+        backend = (PhysicsBackend(arm, duration_s=4.0, servo_stiffness_ratio=0.0) if name == "physics-python"
+                   else make_backend(name, arm, duration_s=4.0))  # fmt: skip
         backend.execute(trajs[0])  # warm-up: builds the model once per process
         t0 = time.process_time()
         for q in trajs:
@@ -232,6 +302,26 @@ def main() -> int:
         per_rollout[name] = (time.process_time() - t0) / len(trajs)
     print(" | ".join(f"{name} {sec * 1e3:.2f} ms" for name, sec in per_rollout.items())
           + f" | physics / pneumatic {per_rollout['physics'] / per_rollout['pneumatic']:.0f}x")  # fmt: skip
+    figures.update({f"{name}_cpu_s_per_rollout": sec for name, sec in per_rollout.items()})
+
+    print("\n== physics backend rollouts against bare stepping (wall time per trial, interleaved, T = 201 over 4 s)")
+    srng = np.random.default_rng(3)
+    strajs = [_trajectory(ArmParams(), 201, 4.0, srng) for _ in range(4 if args.quick else 10)]
+    sv = servo_vs_stepping(strajs, 4.0)
+    figures.update(sv)
+    print(
+        f"bare mj_step x {sv['steps_per_rollout']}: {sv['bare_stepping_s'] * 1e3:.1f} ms | inside mujoco.rollout "
+        f"{sv['rollout_call_s'] * 1e3:.1f} ms ({sv['rollout_call_to_stepping_ratio']:.2f}x) | whole rollout "
+        f"(PhysicsBackend.execute) {sv['rollout_s'] * 1e3:.1f} ms: ratio {sv['rollout_to_stepping_ratio']:.2f}x "
+        f"bare stepping | per-step Python controller {sv['python_controller_s'] * 1e3:.1f} ms "
+        f"({sv['python_controller_to_rollout_ratio']:.2f}x the rollout)"
+    )
+    bt = servo_batch_threads(strajs, 4.0)
+    figures.update(bt)
+    print(
+        f"execute_many of {len(strajs)}: 1 thread {bt['batch_1_thread_s_per_trial'] * 1e3:.1f} ms/trial, 2 threads "
+        f"{bt['batch_2_thread_s_per_trial'] * 1e3:.1f} ms/trial, identical bodies: {bool(bt['batch_threads_identical'])}"
+    )
 
     print("\n== targets")
     dflt = ArmParams().timestep_s
@@ -241,6 +331,13 @@ def main() -> int:
     )
     print(f"full scene: {scene_rtf:.1f}x real time (target >= 5x)")
     print(f"2-thread rollout batch: {two / one:.2f}x the 1-thread batch (target >= 1.7x)")
+    print(f"physics learning rollout: {sv['rollout_to_stepping_ratio']:.2f}x the bare stepping (target <= 1.3x)")
+    figures.update({"arm_n10_default_dt_real_time_factor": arm_rates[(10, dflt)], "scene_real_time_factor": scene_rtf,
+                    "rollout_2_thread_speedup": two / one, "load_average": os.getloadavg()[0]})  # fmt: skip
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -17,6 +17,7 @@ from stiffflop_mj.physics.control import (
     clip_to_actuation,
     execute,
     fast_execute_params,
+    motion_joint_loads,
     motion_loads,
     pressures_from_q,
     q_from_pressures,
@@ -232,6 +233,16 @@ def test_motion_loads_are_recomputed_for_another_trajectory_or_duration() -> Non
     assert np.abs(slow - b).max() > 1e-6 * np.abs(b).max()  # the inertial and damping loads change
     np.testing.assert_array_equal(motion_loads(ctrl, q1, 2.0), a)
     np.testing.assert_array_equal(motion_loads(ShapeController(sim), q1, 2.0), a)
+    # a q(t) changed at a few samples (as by clipping) reuses the other rows: the same numbers as afresh
+    q3 = q1.copy()
+    q3[[4, 17]] *= 1.01
+    part = motion_loads(ctrl, q3, 2.0)
+    np.testing.assert_array_equal(part, motion_loads(ShapeController(sim), q3, 2.0))
+    changed = np.flatnonzero(np.any(part != a, axis=(1, 2)))
+    assert 4 in changed and 17 in changed and changed.size <= 10
+    joints = motion_joint_loads(ctrl, q3, 2.0)
+    assert joints.shape == (30, 3 * 5 * 2 + 3 * 4)
+    np.testing.assert_array_equal(joints, motion_joint_loads(ShapeController(sim), q3, 2.0))
 
 
 def test_track_follows_a_moving_target() -> None:

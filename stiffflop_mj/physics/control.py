@@ -197,7 +197,7 @@ class ShapeController:
         self._CT = self._C.T
         self._S = _stiffness(params)
         self._rne: _ChainLoads | None = None
-        self._motion_cache: tuple[Any, tuple[Array, Array, Array, Array | None]] | None = None
+        self._motion_cache: tuple[Any, tuple[Any, ...]] | None = None
         if model is not None:
             if not isinstance(model, mujoco.MjModel):
                 raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
@@ -465,7 +465,7 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     key = (q.shape, q.tobytes(), float(duration_s))
     cached = ctrl._motion_cache
     if cached is not None and cached[0] == key:  # PhysicsBackend asks twice when clipping changes nothing
-        return cached[1]
+        return cached[1][:4]
     shapes = shape_from_q(q, ctrl.params.rest_length_m)
     sample_dt = duration_s / (q.shape[0] - 1)
     rates = np.gradient(shapes, sample_dt, axis=0)
@@ -474,14 +474,29 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     loads = ctrl._S * (shapes + p.relaxation_time_s * rates + p.armature_timeconst_s**2 * accels)
     joints = None
     if ctrl._rne is not None:
-        chain, joints = ctrl._rne.batch(shapes, rates, accels)
+        chain, joints = _chain_batch(ctrl._rne, cached, shapes, rates, accels)
         loads = loads + chain
-    out = (shapes, rates, loads, joints)
+    out = (shapes, rates, loads, joints, accels, chain if joints is not None else None)
     for a in out:
         if a is not None:
             a.flags.writeable = False
     ctrl._motion_cache = (key, out)
-    return out
+    return out[:4]
+
+
+def _chain_batch(rne: _ChainLoads, cached: Any, shapes: Array, rates: Array, accels: Array) -> tuple[Array, Array]:
+    """``rne.batch``, reusing the rows of the cached motion whose shape, rate and acceleration are the same
+    (a projected q(t) differs from its request only where it was clipped): the same numbers."""
+    if cached is None or cached[1][0].shape != shapes.shape or cached[1][5] is None:
+        return rne.batch(shapes, rates, accels)
+    old_s, old_v, _, old_j, old_a, old_chain = cached[1]
+    flat = shapes.shape[0], -1
+    redo = np.flatnonzero(np.any((shapes != old_s).reshape(flat) | (rates != old_v).reshape(flat)
+                                 | (accels != old_a).reshape(flat), axis=1))  # fmt: skip
+    chain, joints = old_chain.copy(), old_j.copy()
+    if redo.size:
+        chain[redo], joints[redo] = rne.batch(shapes[redo], rates[redo], accels[redo])
+    return chain, joints
 
 
 def motion_joint_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
@@ -492,9 +507,7 @@ def motion_joint_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: flo
     if ctrl._rne is None:
         raise ValueError("controller: joint loads need a controller built with a model")
     motion_loads(ctrl, q, duration_s)  # validates q_traj and fills the cache
-    joints = _motion(ctrl, q, duration_s)[3]
-    assert joints is not None
-    return joints
+    return _motion(ctrl, q, duration_s)[3]  # type: ignore[return-value]
 
 
 def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:

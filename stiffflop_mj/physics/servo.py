@@ -20,6 +20,7 @@ for ``settle_s``, then started with the target's initial rate. Every trial is si
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import mujoco
@@ -171,6 +172,7 @@ class ServoRollouts:
         self.settle_s = float(settle_s)
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         self._runner: Any = None
+        self.rollout_seconds = 0.0  # wall time spent inside mujoco.rollout (benchmarks)
         self._addr = chain_addresses(self.model)
         self._act = _chamber_actuators(self.sim)
 
@@ -185,7 +187,9 @@ class ServoRollouts:
             self._runner = rollout.Rollout(nthread=self.nthread) if self.nthread > 1 else None
         warm = np.zeros((initial.shape[0], self.model.nv))
         call = rollout.rollout if self._runner is None else self._runner.rollout
+        t0 = time.perf_counter()
         state, sensors = call(self.model, self._datas, initial, controls, initial_warmstart=warm)
+        self.rollout_seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(state)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(state), axis=(1, 2)))[0])
             step = int(np.flatnonzero(~np.all(np.isfinite(state[bad]), axis=1))[0])

@@ -156,6 +156,18 @@ class PhysicsBackend:
             if params.servo_stiffness_ratio > 0:
                 self._sag = ChainSag(self._sim.model, params)
 
+    @property
+    def rollouts(self) -> Any:
+        """The ``physics.servo.ServoRollouts`` running the arm alone (None in a scene or with the per-step
+        Python controller)."""
+        self._ensure()
+        return self._rollouts
+
+    def close(self) -> None:
+        """Stop the rollout threads (``nthread`` > 1); the backend still works afterwards."""
+        if self._rollouts is not None:
+            self._rollouts.close()
+
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits:
         """The chambers' pressure range (``physics.actuation_limits``, headroom ``pressure_margin``); with
         q_traj (T, 3K), per sample and including the gravity, inertia and damping loads of that motion."""

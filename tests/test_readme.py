@@ -76,7 +76,6 @@ def test_the_history_patterns_catch_narration_and_spare_the_software() -> None:
         assert not HISTORY.search(software), software
 
 
-@pytest.mark.xfail(strict=False, reason="history scrub in progress")
 def test_no_development_history_in_docs_and_code() -> None:
     hits = history_mentions(_scanned_files())
     assert not hits, f"{len(hits)} lines narrate development history:\n" + "\n".join(hits)
@@ -115,7 +114,6 @@ def _names_command(heading: str, name: str) -> bool:
     return re.search(rf"(?<![\w-]){re.escape(name)}(?![\w-])", heading) is not None
 
 
-@pytest.mark.xfail(strict=False, reason="README option tables in progress")
 def test_readme_option_tables_match_argparse() -> None:
     tables = readme_option_tables(README.read_text(encoding="utf-8"))
     problems = []

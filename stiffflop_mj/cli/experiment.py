@@ -15,8 +15,9 @@ from stiffflop_mj.experiments.executors import EXECUTORS
 from stiffflop_mj.experiments.outputs import check_writable
 from stiffflop_mj.experiments.registry import EXPERIMENTS, QUICK
 from stiffflop_mj.experiments.runner import execute_experiment
-from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
+from stiffflop_mj.experiments.settings import METHODS, ExperimentSettings, build_settings
 from stiffflop_mj.experiments.summary import one_line_summary
+from stiffflop_mj.transfer.adapt import INITS
 from stiffflop_mj.transfer.backends import BACKENDS
 from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
 
@@ -59,9 +60,18 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                        f"{QUICK.backend}, {QUICK.runs} runs x {QUICK.iterations} trials, about 10 s"}),  # fmt: skip
     Option("--demo", {"type": Path, "help": "demonstration CSV (default: record one on the demonstrator arm)"},
            "demo_path"),
-    Option("--credit", {"choices": CREDITS, "default": "phase",
+    Option("--method", {"choices": METHODS, "default": "default",
+                        "help": "paper: the paper's Eq. 3 as written (--credit episode --floor fixed --floor-shape "
+                                "isotropic --policy-space q --init demo, Theta's time coordinates searched too); "
+                                "default: the refinements documented in docs/method_notes.md"}, "method"),  # fmt: skip
+    Option("--init", {"choices": INITS,
+                      "help": "the initial policy: adapt, the demonstration moved toward each moved via-point "
+                              "while its mask is active; demo, the retargeted demonstration as it is (default: "
+                              "adapt; demo with --method paper)"}, "init"),  # fmt: skip
+    Option("--credit", {"choices": CREDITS,
                         "help": "phase: each policy component is refined on the rewards earned while it acts; "
-                                "episode: the paper's Eq. 3 with the whole return"}, "credit"),  # fmt: skip
+                                "episode: the paper's Eq. 3 with the whole return (default: phase; episode with "
+                                "--method paper)"}, "credit"),  # fmt: skip
     Option("--floor", {"choices": FLOOR_RULES,
                        "help": "success: the exploration floor Sigma_0 widens by the one-fifth success rule while "
                                "trials keep improving; fixed: Eq. 3's constant Sigma_0 (default: success with "

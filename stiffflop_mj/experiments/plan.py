@@ -32,7 +32,7 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 
 # what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
-              "scene", "tasks", "demo_path", "refinement")  # fmt: skip
+              "scene", "tasks", "demo_path", "method", "init", "refinement")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -53,6 +53,8 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         "task_paths": list(settings.task_paths),
         "tasks": {k: t.to_dict() for k, t in settings.tasks.items()},
         "demo_path": settings.demo_path,
+        "method": settings.method,
+        "init": settings.init,
         "refinement": settings.refinement().to_dict(),
         "version": {"stiffflop_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__},
     }
@@ -116,7 +118,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     demo = demo if demo is not None else load_demonstration(settings, settings.demo_task)
     rconf, arm, tasks = settings.refinement(), settings.arm(), settings.tasks
     backend = shared_backend(settings.backend, arm, settings.demo_task.duration_s, rconf.n_per_link)
-    prepared = settings.point.prepare(arm, settings.demo_task, tasks, demo, rconf, settings.seed, backend)
+    prepared = settings.point.prepare(arm, settings.demo_task, tasks, demo, rconf, settings.seed, backend,
+                                      str(settings.init))
     seeds = run_seeds(settings.seed, int(settings.runs or 0))
     subs = []
     for name, task in tasks.items():

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from stiffflop_mj.experiments.results import RunRecord
 from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.adapt import adapt_prepared
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import MidpointPlanner, check_midpoint_config, cut_path, prepare_midpoint
@@ -102,8 +103,8 @@ class ControlledPoint(Protocol):
     def scene(self, task: Task, arm_radius_m: float) -> Any: ...
 
     def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
-                config: RefinementConfig, seed: int,
-                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]: ...  # fmt: skip
+                config: RefinementConfig, seed: int, backend: Backend,
+                init: str) -> dict[str, tuple[Prepared, PointControl]]: ...  # fmt: skip
 
 
 def _shape(t: Task) -> str:
@@ -144,11 +145,15 @@ class TipPoint:
         raise ValueError("scene: the tip experiments have no surgical scene")
 
     def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
-                config: RefinementConfig, seed: int,
-                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
-        """One preparation on the demonstration's task, retargeted within what ``backend`` can hold."""
+                config: RefinementConfig, seed: int, backend: Backend,
+                init: str) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
+        """One preparation on the demonstration's task, retargeted within what ``backend`` can hold; with
+        ``init`` "adapt", each variant's initial policy moved to its via-points (``transfer.adapt``)."""
         prepared = prepare(arm, demo_task, demo, config, seed=seed, backend=backend)
-        return {name: (prepared, TipControl()) for name in tasks}
+        if init == "demo":
+            return {name: (prepared, TipControl()) for name in tasks}
+        return {name: (adapt_prepared(prepared, task, config, seed=seed, backend=backend), TipControl())
+                for name, task in tasks.items()}  # fmt: skip
 
 
 class MidpointPoint:
@@ -179,8 +184,10 @@ class MidpointPoint:
         return scene_for_task(np.vstack([cut_path(task), task.via_points_m]), arm_radius_m=arm_radius_m)
 
     def prepare(self, arm: ContinuumArm, demo_task: Task, tasks: dict[str, Task], demo: Demonstration,
-                config: RefinementConfig, seed: int,
-                backend: Backend) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
+                config: RefinementConfig, seed: int, backend: Backend,
+                init: str) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
+        """Per task, the policy learned on its own cut (``init`` plays no part: each task is prepared on
+        its own via-points)."""
         out: dict[str, tuple[Prepared, PointControl]] = {}
         for name, task in tasks.items():
             prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed)

@@ -18,13 +18,19 @@ import numpy as np
 from stiffflop_mj.experiments.points import POINTS, ControlledPoint
 from stiffflop_mj.experiments.registry import EXPERIMENTS, QUICK, ExperimentSpec
 from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.adapt import INITS
 from stiffflop_mj.transfer.backends import BACKENDS
-from stiffflop_mj.transfer.objectives import sphere_avoidance
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, sphere_avoidance
 from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES, RefinementConfig
 from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 
-__all__ = ["MAX_LINKS", "ExperimentSettings", "build_settings", "run_seeds"]
+__all__ = ["MAX_LINKS", "METHODS", "PAPER_METHOD", "ExperimentSettings", "build_settings", "run_seeds"]
 
+METHODS = ("default", "paper")
+# the paper's method (Eq. 3 as written): the whole return, the constant Sigma_0 = min_std^2 I, the policy
+# over q and the paper's start, the demonstration retargeted as it is (with Theta's time coordinates)
+PAPER_METHOD: dict[str, str] = {"credit": "episode", "floor": "fixed", "floor_shape": "isotropic",
+                                "policy_space": "q", "init": "demo"}  # fmt: skip
 MAX_LINKS = 10  # the STIFF-FLOP arm has 2-3 segments; beyond 10 the model (and its IK) is not meant to go
 
 
@@ -54,7 +60,10 @@ class ExperimentSettings:
     runs / iterations None: the experiment's protocol; workers None: every core; task_paths (): the
     experiment's task files; demo_path None: record the demonstration on the demonstrator arm; the
     refinement options None: resolved for the experiment (``refinement``); scene: the mid-point
-    experiment on the physics backend runs in the surgical scene (False: the arm alone).
+    experiment on the physics backend runs in the surgical scene (False: the arm alone); method: "default"
+    (the extensions of ``RefinementConfig``) or "paper" (``PAPER_METHOD``); init: the initial policy,
+    "adapt" (``transfer.adapt``: moved with the task's via-points; the default method's) or "demo" (the
+    retargeted demonstration, the paper's).
     """
 
     experiment: str
@@ -64,7 +73,7 @@ class ExperimentSettings:
     seed: int = 0
     workers: int | None = None
     n_links: int = 3
-    credit: str = "phase"
+    credit: str | None = None
     floor: str | None = None
     floor_scale_min: float | None = None
     policy_space: str | None = None
@@ -75,6 +84,8 @@ class ExperimentSettings:
     video: bool = True
     progress: bool = True
     scene: bool = True
+    method: str = "default"
+    init: str | None = None
     tasks: dict[str, Task] = field(init=False, repr=False, compare=False)
     demo_task: Task = field(init=False, repr=False, compare=False)
 
@@ -100,6 +111,9 @@ class ExperimentSettings:
                              "what the model is built for)")  # fmt: skip
         if not (np.isfinite(self.rest_length_m) and 0 < self.rest_length_m <= 1):
             raise ValueError(f"rest_length_m: must be in (0, 1] m, got {self.rest_length_m!r}")
+        _choice("--method", self.method, METHODS)
+        _choice("--init", self.init, INITS, optional=True)
+        self._resolve_method()
         _choice("--credit", self.credit, CREDITS)
         _choice("--floor", self.floor, FLOOR_RULES, optional=True)
         _choice("--policy-space", self.policy_space, POLICY_SPACES, optional=True)
@@ -107,6 +121,19 @@ class ExperimentSettings:
         self._load_tasks()
         self.point.check(self.refinement(), self.demo_task, dict(zip(self.task_paths, self.tasks.values(),
                                                                      strict=True)))  # fmt: skip
+
+    def _resolve_method(self) -> None:
+        """--method paper fixes the options of ``PAPER_METHOD`` (refusing a conflicting one); the default
+        method leaves them as given, with the phase credit and the adapted start where not given."""
+        fixed = PAPER_METHOD if self.method == "paper" else {"credit": "phase", "init": "adapt"}
+        for name, value in fixed.items():
+            given = getattr(self, name)
+            if self.method == "paper" and given is not None and given != value:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"--method paper sets {flag} {value} (the paper's Eq. 3 as written); got {flag} "
+                                 f"{given}: drop {flag} or use --method default")  # fmt: skip
+            if given is None:
+                self._set(**{name: value})
 
     def _set(self, **values: Any) -> None:
         for k, v in values.items():
@@ -130,6 +157,7 @@ class ExperimentSettings:
             except ValueError as err:
                 raise ValueError(f"{path}: {err}; --n-links {self.n_links} (segments of {self.rest_length_m} m) "
                                  "cannot reach it") from None  # fmt: skip
+            self._check_room(path, task, arm)
             if sphere_avoidance(rest_body, task.sphere_center_m, task.sphere_radius_m,
                                 body_radius_m=arm.radius_m)[0] == 0.0:
                 raise ValueError(f"{path}: the sphere (center {task.sphere_center_m.tolist()}, radius "
@@ -137,6 +165,18 @@ class ExperimentSettings:
                                  f"(the base to [0, 0, {arm.length_m:.3g}] m, {arm.radius_m * 1e3:.0f} mm in "
                                  "radius), where every motion starts and ends: none can avoid it")  # fmt: skip
         self._set(tasks=tasks, demo_task=demo_task)
+
+    def _check_room(self, path: str, task: Task, arm: ContinuumArm) -> None:
+        """The via-point rule: the controlled point can count as reaching a via-point anywhere within the
+        success tolerance of it, and the body is ``arm.radius_m`` thick there, so a via-point must lie at
+        least ``arm.radius_m + SUCCESS_TOLERANCE x length`` from the sphere's surface."""
+        room = arm.radius_m + SUCCESS_TOLERANCE * arm.length_m
+        gap = np.linalg.norm(task.via_points_m - task.sphere_center_m, axis=1) - task.sphere_radius_m
+        for i in np.flatnonzero(gap < room):
+            raise ValueError(f"{path}: via_points[{i}] {task.via_points_m[i].tolist()} is {gap[i] * 1e3:.1f} mm from "
+                             f"the sphere's surface; the arm's body ({arm.radius_m * 1e3:.0f} mm in radius) reaches "
+                             f"it within the {SUCCESS_TOLERANCE * arm.length_m * 1e3:.0f} mm success tolerance "
+                             f"only from {room * 1e3:.0f} mm on without touching the sphere")  # fmt: skip
 
     @property
     def spec(self) -> ExperimentSpec:
@@ -163,8 +203,10 @@ class ExperimentSettings:
     def refinement(self) -> RefinementConfig:
         """The refinement settings (ValueError for a combination that does not apply)."""
         extra = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
+        if self.method == "paper":  # Theta = {mu_i, a_i1} with their time coordinates; Sigma_0 = min_std^2 I
+            extra.update(explore_time=True, exploration="isotropic")
         return RefinementConfig(iterations=int(self.iterations or 0), point_s=self.point.point_s(self.n_links),
-                                credit=self.credit, floor=self.floor, policy_space=self.resolved_policy_space(),
+                                credit=str(self.credit), floor=self.floor, policy_space=self.resolved_policy_space(),
                                 floor_shape=self.floor_shape, **extra)  # fmt: skip
 
     def resolved_policy_space(self) -> str:

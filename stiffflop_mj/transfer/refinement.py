@@ -48,6 +48,7 @@ __all__ = [
     "demo_path",
     "evaluate_policy",
     "fit_policy",
+    "initial_policy",
     "learn_mask",
     "motion_floor",
     "new_run_state",
@@ -139,18 +140,16 @@ class RefinementConfig:
     from the initial distribution before the first update (PbDlib's protocol); init_std: initial
     exploration std; min_std: Sigma_0 = min_std^2 I of Eq. 3; exploration: "policy" shapes both per
     coordinate of Theta by the initial policy's own variance there (``theta_variances`` normalized to mean
-    1: means and first axes get noise in proportion to their spread in the demonstration; 0.47 vs 0.33
-    success on the kinematic tip task, 30 x 300), "isotropic" uses I, for the initial covariance and
+    1: means and first axes get noise in proportion to their spread in the demonstration), "isotropic"
+    uses I, for the initial covariance and
     (by default) for Sigma_0; floor_shape: the shape of Sigma_0 alone, "motion", "isotropic" or
     "policy" (None: "motion" with the phase credit when the tip is the controlled point, else as
     ``exploration``, so that ``credit="episode"`` is the paper's Eq. 3 bit for bit). "motion"
     (``motion_floor``) is isotropic in the controlled point's motion on the analytic model, per credit
     group: the parameters move the tip along four strong directions (0.75-1.71 m per unit, mostly bending
     the base segment) and two weak ones (0.05-0.31; ``experiments/floor_metric.py``), and an isotropic
-    floor in Theta makes the search crawl along the weak ones. Pneumatic backend, pressure policy,
-    20 x 300: generalize success 0.90 / 0.60 / 0.95 (isotropic) -> 1.00 / 1.00 / 0.95, tip 0.80 ->
-    1.00; floor_ridge: the ridge of that metric, relative to its mean
-    eigenvalue (directions weaker than this are not equalized; 1.0 gave 1.00 / 0.95 / 0.90 and 0.95);
+    floor in Theta makes the search crawl along the weak ones (docs/method_notes.md); floor_ridge: the
+    ridge of that metric, relative to its mean eigenvalue (directions weaker than this are not equalized);
     cov_around: "new" (paper) or "old";
     mask_components / policy_components: BIC candidates for K^r and K^q; n_per_link: body sampling;
     point_s: the controlled backbone point (None = tip; K/2 = mid-point); snapshots: how many
@@ -162,22 +161,20 @@ class RefinementConfig:
     return over the policy's components by when they act, R_i = sum_n h_i(t_n) sum_j mu^r_jn r_jn (the
     R_i sum to R), and re-estimates each component's {mu_i, a_i,1} by Eq. 3 from the M best trials by
     R_i (PoWER's per-step credit, at the granularity of the GMM's phases); "episode" is Eq. 3 on the
-    whole of Theta with R, as written in the paper. Kinematic tip task, 20 runs x 300 trials
-    (experiments/convergence.py): success 1.00 ("phase") against 0.50 ("episode").
+    whole of Theta with R, as written in the paper (``experiments/convergence.py`` compares them).
     floor: the exploration floor Sigma_0. "success" widens each credit group's Sigma_0 by the one-fifth
     success rule while its trials keep entering its M best (``RewardWeightedEM(floor_rule="success")``),
     so via-points moved far from the demonstration are reached in the same budget; "fixed" is Eq. 3's
     constant Sigma_0. None resolves to "success" with the phase credit and to "fixed" with the episode
-    credit, where one 54-D group's floor widens too much (kinematic tip, 20 x 300: success 0.05 against
-    0.50), so ``credit="episode"`` alone is the paper's update exactly as written.
+    credit, where one 54-D group's floor widens too much, so ``credit="episode"`` alone is the paper's
+    update exactly as written.
     policy_space: the policy's output coordinates (``PolicyCoordinates``). "q" (default): the paper's
     internal variables Q_i / L0. "pressure": the chambers' spring pressures, scaled to the same step
     size, where the chambers' range is a box per sample (tip and generalize; not the mid-point policy).
     floor_scale_min: the smallest scale of Sigma_0's std under the success floor, in (0, 1]. 1 (default):
     Sigma_0 is the minimum exploration, as in Eq. 3. Below 1 a stalled phase's floor shrinks below Sigma_0:
     a finer finish where the search is near a via-point, less exploration where it is stuck against the
-    sphere (docs/method_notes.md: 0.1 lifts generalize_1 at seed 0 from 0.77 to 0.93 on the physics arm
-    and lowers generalize_3 at seed 2 from 0.53 to 0.40).
+    sphere (docs/method_notes.md).
     """
 
     iterations: int = 300
@@ -336,6 +333,28 @@ def fit_policy(t_norm: Array, outputs: Array, config: RefinementConfig, rng: np.
     return GMMPolicy.from_gmm(gmm, explore_context=config.explore_time)
 
 
+def initial_policy(
+    arm: ContinuumArm,
+    task: Task,
+    path_m: Array,
+    config: RefinementConfig,
+    rng: np.random.Generator,
+    *,
+    backend: Backend | None = None,
+) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
+    """Retarget a tip path (T, 3) [m] and fit the initial policy to it (see :func:`prepare`).
+
+    Returns q (T, 3K) [m], the tip error (T,) [m], the policy's coordinates and the policy."""
+    q, err = retarget(arm, path_m)
+    if backend is not None and backend.limits(None) is not None:
+        sigma = backend.smoothing_s / (task.duration_s / (len(task.times_s) - 1))
+        q = solve_within_limits(arm, q, path_m, backend.limits, smoothing_samples=sigma)
+        err = np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
+    coords = PolicyCoordinates.make(config.policy_space, arm, q)
+    policy0 = fit_policy(task.times_s / task.duration_s, coords.from_q(q), config, rng)
+    return q, err, coords, policy0
+
+
 def prepare(
     arm: ContinuumArm,
     task: Task,
@@ -357,15 +376,8 @@ def prepare(
     rng = np.random.default_rng(seed)
     # 1. candidate objectives on the demonstration and the context-reward model
     rewards, mask_gmm, mask = learn_mask(task, path, config, rng)
-    t_norm = times / task.duration_s
     # 2. retarget and the initial policy
-    q, err = retarget(arm, path)
-    if backend is not None and backend.limits(None) is not None:
-        sigma = backend.smoothing_s / (task.duration_s / (len(times) - 1))
-        q = solve_within_limits(arm, q, path, backend.limits, smoothing_samples=sigma)
-        err = np.linalg.norm(arm.forward(q)[0] - path, axis=-1)
-    coords = PolicyCoordinates.make(config.policy_space, arm, q)
-    policy0 = fit_policy(t_norm, coords.from_q(q), config, rng)
+    q, err, coords, policy0 = initial_policy(arm, task, path, config, rng, backend=backend)
     prepared = Prepared(
         arm=arm,
         task=task,

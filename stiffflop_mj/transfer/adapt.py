@@ -1,0 +1,100 @@
+"""A start that moves with the task: the initial policy adapted to a task whose via-points moved.
+
+The mask says *when* each candidate matters; the task says *where* it is. For a variant of the
+demonstration's task (the same candidates, moved), the retargeted demonstration is displaced toward each
+moved relevant via-point around the time its mask is active, re-solved within what the backend can hold,
+and the initial policy refitted to it. Nothing else changes: the mask, the candidates and the refinement
+are those learned from the demonstration. The demonstration's own task keeps the paper's start.
+
+The displacement is a sum of Gaussian bumps in time, one per relevant via-point j, centred at the peak
+t_j of its mask column and as wide as that column's activation (its half-maximum width), plus two nodes
+that hold the motion's start and end where they were; the bumps' weights are solved so that at t_j the
+displaced demonstration is exactly on the moved via-point v_j.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, initial_policy, motion_floor
+from stiffflop_mj.transfer.task import Task
+
+Array = NDArray[np.float64]
+
+__all__ = ["INITS", "adapt_prepared", "mask_phases", "start_displacement"]
+
+INITS = ("adapt", "demo")  # the adapted start (default) and the paper's: the retargeted demonstration as it is
+
+
+def _half_max_width(t: Array, col: Array, k: int) -> float:
+    """Width of the run of samples around index k where col >= col[k] / 2, its ends interpolated linearly."""
+    half = 0.5 * col[k]
+    lo, hi = k, k
+    while lo > 0 and col[lo - 1] >= half:
+        lo -= 1
+    while hi < len(col) - 1 and col[hi + 1] >= half:
+        hi += 1
+    left = t[lo] if lo == 0 else np.interp(half, [col[lo - 1], col[lo]], [t[lo - 1], t[lo]])
+    right = t[hi] if hi == len(col) - 1 else np.interp(half, [col[hi + 1], col[hi]], [t[hi + 1], t[hi]])
+    return float(right - left)
+
+
+def mask_phases(mask: Array, t_norm: Array, n_via: int) -> tuple[Array, Array]:
+    """When each relevant via-point's mask is active: the peak time and the std of a Gaussian as wide as
+    the column's half-maximum width above its baseline (in t / duration). mask (T, J), t_norm (T,) ->
+    ((n_via,), (n_via,))."""
+    peaks, widths = np.empty(n_via), np.empty(n_via)
+    dt = float(np.mean(np.diff(t_norm)))
+    for j in range(n_via):
+        col = mask[:, j] - mask[:, j].min()
+        k = int(np.argmax(col))
+        peaks[j] = t_norm[k]
+        fwhm = max(_half_max_width(t_norm, col, k), dt) if col[k] > 0 else 0.1
+        widths[j] = fwhm / (2.0 * np.sqrt(2.0 * np.log(2.0)))
+    return peaks, widths
+
+
+def start_displacement(t_norm: Array, peaks: Array, widths: Array, moves_m: Array) -> Array:
+    """The displacement (T, 3) [m] that is ``moves_m[j]`` at ``peaks[j]``, 0 at the start and the end, and
+    a sum of Gaussian bumps of std ``widths`` (the ends' bumps take their nearest via-point's width)."""
+    nodes = np.concatenate([[t_norm[0]], peaks, [t_norm[-1]]])
+    sig = np.concatenate([[widths[np.argmin(peaks)]], widths, [widths[np.argmax(peaks)]]])
+    values = np.vstack([np.zeros(3), moves_m, np.zeros(3)])
+    phi = np.exp(-0.5 * ((nodes[:, None] - nodes[None, :]) / sig[None, :]) ** 2)
+    weights = np.linalg.lstsq(phi, values, rcond=None)[0]
+    basis = np.exp(-0.5 * ((t_norm[:, None] - nodes[None, :]) / sig[None, :]) ** 2)
+    return basis @ weights
+
+
+def adapt_prepared(
+    prepared: Prepared,
+    task: Task,
+    config: RefinementConfig,
+    *,
+    seed: int = 0,
+    backend: Backend | None = None,
+) -> Prepared:
+    """The preparation for a variant ``task`` of ``prepared.task``: the initial policy refitted to the
+    displaced demonstration (module docstring), or ``prepared`` itself when no relevant via-point moved."""
+    demo_task = prepared.task
+    if task.via_points_m.shape != demo_task.via_points_m.shape:
+        raise ValueError(f"adapt: the task has {len(task.via_points_m)} via-points, the demonstration's "
+                         f"{len(demo_task.via_points_m)}")  # fmt: skip
+    if np.array_equal(task.via_points_m, demo_task.via_points_m):
+        return prepared
+    t_norm = prepared.t_norm
+    peaks, widths = mask_phases(prepared.mask, t_norm, len(task.via_points_m))
+    at_peaks = np.array([np.interp(p, t_norm, prepared.demo_path_m[:, d]) for d in range(3) for p in peaks])
+    moves = task.via_points_m - at_peaks.reshape(3, -1).T  # from where the demonstration was then
+    path = prepared.demo_path_m + start_displacement(t_norm, peaks, widths, moves)
+    rng = np.random.default_rng([seed, 1])
+    q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend)
+    adapted = replace(prepared, task=task, q_retarget=q, retarget_error_m=err, policy0=policy0,
+                      coordinates=coords, floors={})  # fmt: skip
+    if config.floor_shape == "motion":
+        motion_floor(adapted, config)
+    return adapted

@@ -1,0 +1,75 @@
+"""The adapted start (transfer.adapt) and the paper's method by name (--method paper)."""
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.experiments.settings import PAPER_METHOD, build_settings
+from stiffflop_mj.kinematics.arm import ContinuumArm
+from stiffflop_mj.transfer.adapt import adapt_prepared, mask_phases, start_displacement
+from stiffflop_mj.transfer.backends import KinematicBackend
+from stiffflop_mj.transfer.demonstrator import record_demonstration
+from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, prepare
+from stiffflop_mj.transfer.task import default_task_path, load_task
+
+
+def test_mask_phases_recover_a_gaussian_activation():
+    t = np.linspace(0.0, 1.0, 401)
+    mask = np.column_stack([0.2 + 0.7 * np.exp(-0.5 * ((t - 0.3) / 0.05) ** 2),
+                            np.exp(-0.5 * ((t - 0.7) / 0.1) ** 2)])  # fmt: skip
+    peaks, widths = mask_phases(mask, t, 2)
+    np.testing.assert_allclose(peaks, [0.3, 0.7], atol=1e-12)
+    np.testing.assert_allclose(widths, [0.05, 0.1], rtol=0.02)  # the half-maximum width on a 1/400 grid
+
+
+def test_start_displacement_is_the_move_at_each_phase_and_zero_at_the_ends():
+    t = np.linspace(0.0, 1.0, 101)
+    moves = np.array([[0.01, -0.02, 0.0], [0.0, 0.015, 0.005]])
+    d = start_displacement(t, np.array([0.3, 0.6]), np.array([0.08, 0.1]), moves)
+    np.testing.assert_allclose(d[[30, 60]], moves, atol=1e-12)
+    np.testing.assert_allclose(d[[0, -1]], 0.0, atol=1e-12)
+    assert np.all(np.abs(np.diff(d, axis=0)) < 0.005)  # smooth: no jump between samples
+
+
+@pytest.fixture(scope="module")
+def tip_and_variant():
+    task = load_task(default_task_path("tip"))
+    variant = load_task(default_task_path("generalize_2"))
+    demo = record_demonstration(task, seed=0).demonstration
+    config = RefinementConfig(iterations=0)
+    prepared = prepare(ContinuumArm(), task, demo, config)
+    return task, variant, config, prepared
+
+
+def test_an_unmoved_task_keeps_the_papers_start(tip_and_variant):
+    task, _, config, prepared = tip_and_variant
+    assert adapt_prepared(prepared, task, config) is prepared
+
+
+def test_the_adapted_start_passes_the_moved_via_points(tip_and_variant):
+    """generalize_2's via-points moved 17-51 mm: the demonstration's start passes them 10+ mm away; the
+    adapted one, at the kinematic model, within a third of that at each via-point."""
+    _, variant, config, prepared = tip_and_variant
+    backend = KinematicBackend(prepared.arm, n_per_link=config.n_per_link)
+    plain = evaluate_policy(prepared, variant, prepared.policy0, backend, config)[0]
+    adapted = adapt_prepared(prepared, variant, config)
+    moved = evaluate_policy(adapted, variant, adapted.policy0, backend, config)[0]
+    assert np.all(plain.via_point_distance_m > 0.010)
+    assert np.all(moved.via_point_distance_m < plain.via_point_distance_m / 3)
+    np.testing.assert_array_equal(adapted.mask, prepared.mask)  # the mask is the demonstration's
+    assert adapted.task is variant and moved.ret > plain.ret
+
+
+def test_method_paper_is_eq3_as_written():
+    s = build_settings("tip", method="paper", backend="kinematic", runs=1, iterations=1)
+    for name, value in PAPER_METHOD.items():
+        assert getattr(s, name) == value
+    r = s.refinement()
+    assert (r.credit, r.floor, r.floor_shape, r.policy_space, r.exploration) == (
+        "episode", "fixed", "isotropic", "q", "isotropic")
+    assert r.explore_time and r.n_best == 5
+    default = build_settings("tip", backend="kinematic", runs=1, iterations=1)
+    assert (default.credit, default.init, default.refinement().explore_time) == ("phase", "adapt", False)
+    with pytest.raises(ValueError, match="--method paper sets --credit episode"):
+        build_settings("tip", method="paper", credit="phase", backend="kinematic")
+    with pytest.raises(ValueError, match="--init"):
+        build_settings("tip", init="warm", backend="kinematic")

@@ -359,10 +359,13 @@ class Simulation:
             return out
         P = frac.shape[-1]
         j = np.minimum((frac[..., None, :] <= gamma[:, None]).sum(axis=-1) - 1, P - 2)  # (..., K, m)
-        x0 = np.take_along_axis(frac, j, axis=-1)[..., None]
-        x1 = np.take_along_axis(frac, j + 1, axis=-1)[..., None]
-        y0 = np.take_along_axis(poly, j[..., None], axis=-2)
-        y1 = np.take_along_axis(poly, j[..., None] + 1, axis=-2)
+        # gathers on the flattened polylines (the same values as take_along_axis, fewer numpy calls)
+        flat = (j + P * np.arange(j.size // gamma.size).reshape(j.shape[:-1] + (1,))).ravel()
+        fr, pts = frac.reshape(-1), poly.reshape(-1, 3)
+        x0 = fr[flat].reshape(j.shape)[..., None]
+        x1 = fr[flat + 1].reshape(j.shape)[..., None]
+        y0 = pts[flat].reshape(j.shape + (3,))
+        y1 = pts[flat + 1].reshape(j.shape + (3,))
         with np.errstate(divide="ignore", invalid="ignore"):
             out = np.where(x1 > x0, (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0, y0)
         out[..., gamma >= 1.0, :] = poly[..., -1:, :]  # np.interp returns the last point exactly there

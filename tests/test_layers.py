@@ -20,6 +20,7 @@ LAYERS: dict[str, int] = {
     "viz": 4,
     "envs": 5,
     "experiments": 5,
+    "calibration": 5,
     "teleop": 6,
     "cli": 7,
 }

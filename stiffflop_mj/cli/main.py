@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "list": ("stiffflop_mj.cli.listing", "List the available experiments."),
     "sweep": ("stiffflop_mj.cli.sweep", "Grid of experiments (arm segments x tasks x seeds), local pool or Ray."),
     "teleop": ("stiffflop_mj.cli.teleop", "Drive the tip live (keyboard, scripted or replayed input); record to CSV."),
+    "calibrate": ("stiffflop_mj.cli.calibrate", "Identify a one-segment MuJoCo module from real recordings."),
+    "validate": ("stiffflop_mj.cli.validate", "Tip error of a calibrated module on a recording, beside the baseline."),
 }
 
 

@@ -1,0 +1,178 @@
+"""Identification of a one-segment module from recordings (``stiffflop calibrate``).
+
+Unknowns (vector ``x``, :data:`PARAMETERS`): bending and axial stiffness, the three chambers' effective
+areas, the quadratic coefficient of the pressure-to-force map, the angles of chambers 2 and 3 (chamber 1
+fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
+direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3) and,
+optionally, the pressure lag. Per recording, the tracker registration (a rigid transform, 6 parameters)
+is solved in closed form (Kabsch) for every candidate ``x``, so the residual is the registered tip error
+of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
+force and moment (tracker frame) are turned into the model frame with the current registration, updated
+in an outer loop. Standard errors come from the Jacobian at the optimum,
+``s^2 (J^T J)^-1``; they treat samples as independent and so are lower bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from stiffflop_mj.calibration.module_model import ModuleModel
+from stiffflop_mj.calibration.recordings import Recording
+from stiffflop_mj.calibration.registration import Registration, fit_registration
+from stiffflop_mj.physics.module import ModuleParams
+
+__all__ = ["PARAMETERS", "Fit", "identify", "loads_in_model", "module_from_vector", "registered", "simulate_tips"]
+
+Array = NDArray[np.float64]
+
+# name, how x maps to the value ("log": exp(x); "lin": x), typical scale of x (finite-difference step)
+PARAMETERS: tuple[tuple[str, str], ...] = (
+    ("bend_stiffness_nm_per_rad", "log"), ("axial_stiffness_n_per_m", "log"), ("chamber_area_1_m2", "log"),
+    ("chamber_area_2_m2", "log"), ("chamber_area_3_m2", "log"), ("pressure_quadratic_per_bar", "lin"),
+    ("chamber_angle_2_rad", "lin"), ("chamber_angle_3_rad", "lin"), ("mass_kg", "log"),
+    ("fixture_mass_kg", "log"), ("relaxation_time_s", "log"), ("gravity_polar_rad", "lin"),
+    ("gravity_azimuth_rad", "lin"), ("tip_point_x_m", "lin"), ("tip_point_y_m", "lin"),
+    ("tip_point_z_m", "lin"), ("pressure_timeconst_s", "log"),
+)
+BAR_PA = 1.0e5
+APPLY_MOMENT = True
+
+
+def _gravity(polar: float, azimuth: float) -> tuple[float, float, float]:
+    """Unit gravity direction in the base frame; polar angle measured from -z."""
+    s = math.sin(polar)
+    return (s * math.cos(azimuth), s * math.sin(azimuth), -math.cos(polar))
+
+
+def vector_from_module(module: ModuleParams) -> Array:
+    """The identification vector of a module (inverse of :func:`module_from_vector`)."""
+    g = np.asarray(module.gravity_dir)
+    polar = math.acos(float(np.clip(-g[2], -1.0, 1.0)))
+    azimuth = math.atan2(g[1], g[0]) if polar > 1e-12 else 0.0
+    tau_p = module.pressure_timeconst_s if module.pressure_timeconst_s is not None else 0.05
+    values = [module.bend_stiffness_nm_per_rad, module.axial_stiffness_n_per_m, *module.chamber_area_m2,
+              module.pressure_quadratic_per_pa * BAR_PA, module.chamber_angles_rad[1],
+              module.chamber_angles_rad[2], module.mass_kg, max(module.fixture_mass_kg, 1e-4),
+              module.relaxation_time_s, polar, azimuth, *module.tip_point_m, tau_p]
+    return np.array([math.log(v) if kind == "log" else v for v, (_, kind) in zip(values, PARAMETERS, strict=True)])
+
+
+def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> ModuleParams:
+    """A module with the identified values of x (:data:`PARAMETERS`); other fields from ``base``."""
+    v = [math.exp(xi) if kind == "log" else float(xi) for xi, (_, kind) in zip(x, PARAMETERS, strict=True)]
+    return replace(base, bend_stiffness_nm_per_rad=v[0], axial_stiffness_n_per_m=v[1],
+                   chamber_area_m2=(v[2], v[3], v[4]), pressure_quadratic_per_pa=v[5] / BAR_PA,
+                   chamber_angles_rad=(base.chamber_angles_rad[0], v[6], v[7]), mass_kg=v[8],
+                   fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
+                   tip_point_m=(v[13], v[14], v[15]), pressure_timeconst_s=v[16] if with_lag else None)
+
+
+def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
+    """The recording's tip force (T, 3) [N] and moment (T, 3) [N m] in the model base frame (tracker
+    frame turned by the registration), or None."""
+    if rec.force_n is None:
+        return None, None
+    force = rec.force_n @ reg.rotation
+    moment = None if rec.moment_nm is None or not APPLY_MOMENT else rec.moment_nm @ reg.rotation
+    return force, moment
+
+
+def simulate_tips(module: ModuleParams, rec: Recording, reg: Registration, **model_kw: Any) -> Array:
+    """Simulated tip points (T, 3) [m] in the module base frame for a recording (loads via ``reg``)."""
+    force, moment = loads_in_model(rec, reg)
+    return ModuleModel(module, **model_kw).replay(rec.time_s, rec.pressures_pa, force, moment)[0]
+
+
+def registered(module: ModuleParams, rec: Recording, *, outer: int = 3, **model_kw: Any) -> tuple[Array, Registration]:
+    """Simulated tips (T, 3) and the fitted registration, iterated ``outer`` times when the recording has
+    loads (their model-frame direction depends on the registration)."""
+    reg = Registration.identity()
+    tips = simulate_tips(module, replace(rec, force_n=None, moment_nm=None), reg, **model_kw)
+    reg = fit_registration(tips, rec.tip_m)
+    for _ in range(outer if rec.has_force else 0):
+        tips = simulate_tips(module, rec, reg, **model_kw)
+        reg = fit_registration(tips, rec.tip_m)
+    return tips, reg
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Result of :func:`identify`: the module, the standard errors of PARAMETERS (by name, in the
+    parameter's own units), the registrations, per-recording tip errors (T,) [m], cost evaluations."""
+
+    module: ModuleParams
+    std: dict[str, float]
+    registrations: tuple[Registration, ...]
+    errors_m: tuple[Array, ...]
+    evaluations: int
+
+
+def _std(result: Any, x: Array, n_free: Sequence[int]) -> dict[str, float]:
+    J = result.jac
+    dof = max(1, J.shape[0] - J.shape[1])
+    s2 = 2.0 * result.cost / dof
+    try:
+        cov = np.linalg.pinv(J.T @ J) * s2
+    except np.linalg.LinAlgError:
+        return {}
+    out = {}
+    for k, i in enumerate(n_free):
+        name, kind = PARAMETERS[i]
+        sd = math.sqrt(max(cov[k, k], 0.0))
+        out[name] = sd * math.exp(x[i]) if kind == "log" else sd  # delta method for exp
+    return out
+
+
+def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = None, with_lag: bool = False,
+             outer: int = 2, max_evals: int = 400, progress: Callable[[str], None] | None = None,
+             **model_kw: Any) -> Fit:
+    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag."""
+    base = ModuleParams() if start is None else start
+    x0 = vector_from_module(base)
+    free = [i for i in range(len(PARAMETERS)) if with_lag or PARAMETERS[i][0] != "pressure_timeconst_s"]
+    regs = [registered(base, rec, outer=1, **model_kw)[1] for rec in recordings]
+    evals = 0
+
+    def residual(xf: Array) -> Array:
+        nonlocal evals
+        evals += 1
+        x = x0.copy()
+        x[free] = xf
+        module = module_from_vector(x, base, with_lag=with_lag)
+        out = []
+        for rec, reg in zip(recordings, regs, strict=True):
+            try:
+                tips = simulate_tips(module, rec, reg, **model_kw)
+            except ValueError:
+                return np.full(sum(3 * r.samples for r in recordings), 1.0)
+            r = fit_registration(tips, rec.tip_m)
+            out.append((r.apply(tips) - rec.tip_m).ravel())
+        return np.concatenate(out)
+
+    xf = x0[free]
+    result = None
+    for k in range(outer):
+        result = least_squares(residual, xf, method="trf", x_scale="jac", diff_step=1e-3, max_nfev=max_evals)
+        xf = result.x
+        x = x0.copy()
+        x[free] = xf
+        module = module_from_vector(x, base, with_lag=with_lag)
+        regs = [registered(module, rec, outer=1, **model_kw)[1] for rec in recordings]
+        if progress is not None:
+            rms = math.sqrt(2.0 * result.cost / result.fun.size) * 1e3
+            progress(f"pass {k + 1}/{outer}: rms residual {rms:.2f} mm after {evals} evaluations")
+    assert result is not None
+    x = x0.copy()
+    x[free] = xf
+    module = module_from_vector(x, base, with_lag=with_lag)
+    fits = [registered(module, rec, **model_kw) for rec in recordings]
+    errors = tuple(np.linalg.norm(reg.apply(t) - rec.tip_m, axis=1)
+                   for (t, reg), rec in zip(fits, recordings, strict=True))
+    return Fit(module, _std(result, x, free), tuple(reg for _, reg in fits), errors, evals)

@@ -1,0 +1,213 @@
+"""Recordings of one real module: chamber pressures in, tracked tip position out (and, optionally, the
+force and moment measured on the tip).
+
+Readers:
+
+- the two MATLAB layouts of the STIFF-FLOP module recordings (``data/stiff-flop-module/README.md``):
+  ``NoLoad`` (18 columns) and ``Load1`` (30 columns); the tip point is the tip marker minus the base
+  marker minus the tip sensor offset (14.5 mm along the tip marker's local x), pressures are made gauge by
+  subtracting the first sample, forces and moments by subtracting the first sample too;
+- a CSV layout for any other module (:data:`CSV_COLUMNS`): a header line naming the columns with their
+  units, then one row per sample. Required: ``time_s, p1_pa, p2_pa, p3_pa, tip_x_m, tip_y_m, tip_z_m``
+  (gauge pressures, tip point in the tracker frame). Optional, all or none of a group:
+  ``tip_qw, tip_qx, tip_qy, tip_qz`` (tip orientation in the tracker frame), ``fx_n, fy_n, fz_n`` (force
+  on the tip, tracker frame), ``mx_nm, my_nm, mz_nm`` (moment on the tip, tracker frame).
+
+In the ``Load1`` layout the force/torque columns are in the tracker's axes (a linear fit of the tip
+deflection on them explains it far better than on the same vectors turned by the tip orientation), so
+forces and moments are kept in the tracker frame throughout.
+
+Everything is returned in SI units (s, Pa, m, N, N m) as a frozen :class:`Recording`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["CSV_COLUMNS", "Recording", "read_recording", "write_csv"]
+
+Array = NDArray[np.float64]
+
+CSV_REQUIRED = ("time_s", "p1_pa", "p2_pa", "p3_pa", "tip_x_m", "tip_y_m", "tip_z_m")
+CSV_GROUPS = {"quat": ("tip_qw", "tip_qx", "tip_qy", "tip_qz"), "force": ("fx_n", "fy_n", "fz_n"),
+              "moment": ("mx_nm", "my_nm", "mz_nm")}
+CSV_COLUMNS = CSV_REQUIRED + sum(CSV_GROUPS.values(), ())
+BAR_PA = 1.0e5
+SENSOR_OFFSET_M = 0.0145  # tip marker to tip point, along the tip marker's local x
+# column of: time, pressures, base marker, tip marker, tip quaternion, force, moment (None: absent)
+_MAT_LAYOUTS: dict[int, dict[str, int | None]] = {
+    18: {"time": 0, "p": 1, "base": 4, "tip": 11, "quat": 14, "force": None, "moment": None},
+    30: {"time": 6, "p": 7, "base": 10, "tip": 17, "quat": 20, "force": 24, "moment": 27},
+}
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One recording: T samples. time_s (T,) [s], pressures_pa (T, 3) gauge [Pa], tip_m (T, 3) tip point
+    in the tracker frame [m]; tip_quat (T, 4) (w, x, y, z) tip orientation in the tracker frame or None;
+    force_n (T, 3) [N] and moment_nm (T, 3) [N m] on the tip in the tracker frame, or None."""
+
+    name: str
+    time_s: Array
+    pressures_pa: Array
+    tip_m: Array
+    tip_quat: Array | None = None
+    force_n: Array | None = None
+    moment_nm: Array | None = None
+
+    def __post_init__(self) -> None:
+        T = self.time_s.shape[0] if self.time_s.ndim == 1 else -1
+        if T < 2:
+            raise ValueError(f"{self.name}: expected at least 2 samples, got time of shape {self.time_s.shape}")
+        shapes = {"pressures": (self.pressures_pa, 3), "tip position": (self.tip_m, 3),
+                  "tip orientation": (self.tip_quat, 4), "tip force": (self.force_n, 3),
+                  "tip moment": (self.moment_nm, 3)}
+        for what, (arr, width) in shapes.items():
+            if arr is None:
+                continue
+            if arr.shape != (T, width):
+                raise ValueError(f"{self.name}: {what} has shape {arr.shape}, expected ({T}, {width})")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{self.name}: {what} contains NaN or inf")
+        if not np.all(np.isfinite(self.time_s)) or np.any(np.diff(self.time_s) <= 0):
+            raise ValueError(f"{self.name}: time must be finite and strictly increasing")
+        if self.tip_quat is not None and np.any(np.abs(np.linalg.norm(self.tip_quat, axis=1) - 1.0) > 0.05):
+            raise ValueError(f"{self.name}: tip orientation quaternions are not unit quaternions")
+
+    @property
+    def samples(self) -> int:
+        """Number of samples T."""
+        return int(self.time_s.shape[0])
+
+    @property
+    def has_force(self) -> bool:
+        """Whether the recording measured a force on the tip."""
+        return self.force_n is not None
+
+    def tip_rotations(self) -> Array:
+        """Tip orientation as rotation matrices (T, 3, 3), tip frame -> tracker frame."""
+        if self.tip_quat is None:
+            raise ValueError(f"{self.name}: no tip orientation recorded")
+        return quat_to_matrix(self.tip_quat)
+
+
+def quat_to_matrix(quat: Array) -> Array:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) (w, x, y, z), normalized first."""
+    q = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
+
+
+def _read_mat(path: Path) -> Recording:
+    import scipy.io
+
+    try:
+        content = scipy.io.loadmat(str(path))
+    except Exception as err:  # scipy raises several types for a file that is not MATLAB
+        raise ValueError(f"{path}: not a readable MATLAB .mat file ({type(err).__name__}: {err})") from err
+    arrays = [v for k, v in content.items() if not k.startswith("__") and isinstance(v, np.ndarray)]
+    if len(arrays) != 1:
+        raise ValueError(f"{path}: expected one matrix in the .mat file, found {len(arrays)}")
+    M = np.asarray(arrays[0], dtype=np.float64) if arrays[0].dtype.kind in "fiu" else None
+    if M is None or M.ndim != 2 or M.shape[1] not in _MAT_LAYOUTS:
+        shape = arrays[0].shape
+        raise ValueError(f"{path}: expected a numeric matrix with 18 (NoLoad) or 30 (Load1) columns, "
+                         f"got shape {shape}")
+    if M.shape[0] < 2 or not np.all(np.isfinite(M)):
+        raise ValueError(f"{path}: the matrix needs at least 2 rows of finite numbers")
+    c = _MAT_LAYOUTS[M.shape[1]]
+    quat = M[:, c["quat"]: c["quat"] + 4]
+    R = quat_to_matrix(quat)
+    tip_mm = M[:, c["tip"]: c["tip"] + 3] - M[:, c["base"]: c["base"] + 3] - SENSOR_OFFSET_M * 1e3 * R[:, :, 0]
+    p_abs = M[:, c["p"]: c["p"] + 3] * BAR_PA
+    force = moment = None
+    if c["force"] is not None:
+        force = M[:, c["force"]: c["force"] + 3] - M[0, c["force"]: c["force"] + 3]
+        moment = (M[:, c["moment"]: c["moment"] + 3] - M[0, c["moment"]: c["moment"] + 3]) * 1e-3
+    return Recording(name=str(path), time_s=M[:, c["time"]] - M[0, c["time"]], pressures_pa=p_abs - p_abs[0],
+                     tip_m=tip_mm * 1e-3, tip_quat=quat, force_n=force, moment_nm=moment)
+
+
+def _read_csv(path: Path) -> Recording:
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(line for line in fh if not line.startswith("#")))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text CSV file") from err
+    if not rows:
+        raise ValueError(f"{path}: empty file (expected a header with {', '.join(CSV_REQUIRED)})")
+    header = [h.strip() for h in rows[0]]
+    missing = [h for h in CSV_REQUIRED if h not in header]
+    if missing:
+        raise ValueError(f"{path}: header lacks columns {missing} (see the CSV layout: {', '.join(CSV_COLUMNS)})")
+    unknown = [h for h in header if h not in CSV_COLUMNS]
+    if unknown:
+        raise ValueError(f"{path}: unknown columns {unknown} (known: {', '.join(CSV_COLUMNS)})")
+    data = []
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{path}: line {i} has {len(row)} fields, the header {len(header)}")
+        try:
+            data.append([float(v) for v in row])
+        except ValueError as err:
+            raise ValueError(f"{path}: line {i}: {err}") from err
+    M = np.asarray(data, dtype=np.float64).reshape(-1, len(header))
+    col = {h: M[:, header.index(h)] for h in header}
+    groups: dict[str, Array | None] = {}
+    for name, cols in CSV_GROUPS.items():
+        present = [h in header for h in cols]
+        if any(present) and not all(present):
+            raise ValueError(f"{path}: give all of {list(cols)} or none")
+        groups[name] = np.stack([col[h] for h in cols], axis=1) if all(present) else None
+    return Recording(name=str(path), time_s=col["time_s"],
+                     pressures_pa=np.stack([col[f"p{j}_pa"] for j in (1, 2, 3)], axis=1),
+                     tip_m=np.stack([col[f"tip_{a}_m"] for a in "xyz"], axis=1), tip_quat=groups["quat"],
+                     force_n=groups["force"], moment_nm=groups["moment"])
+
+
+def read_recording(path: str | Path) -> Recording:
+    """A recording from a .mat (the module's MATLAB layouts) or .csv (:data:`CSV_COLUMNS`) file."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a folder, expected a .mat or .csv recording")
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file")
+    suffix = p.suffix.lower()
+    if suffix == ".mat":
+        rec = _read_mat(p)
+    elif suffix == ".csv":
+        rec = _read_csv(p)
+    else:
+        raise ValueError(f"{p}: unknown recording format {p.suffix!r} (expected .mat or .csv)")
+    if not math.isfinite(float(rec.pressures_pa.max())) or rec.pressures_pa.max() <= 0:
+        raise ValueError(f"{p}: the chambers are never pressurized (no gauge pressure above zero)")
+    return rec
+
+
+def write_csv(rec: Recording, path: str | Path) -> Path:
+    """Write a recording in the CSV layout (:data:`CSV_COLUMNS`); returns the path."""
+    out = Path(path)
+    header = list(CSV_REQUIRED)
+    cols = [rec.time_s[:, None], rec.pressures_pa, rec.tip_m]
+    for name, arr in (("quat", rec.tip_quat), ("force", rec.force_n), ("moment", rec.moment_nm)):
+        if arr is not None:
+            header += CSV_GROUPS[name]
+            cols.append(arr)
+    M = np.concatenate(cols, axis=1)
+    with out.open("w", newline="") as fh:
+        fh.write("# tip recording: time [s], gauge pressures [Pa], tip point in the tracker frame [m], "
+                 "tip orientation (w, x, y, z), tip force [N] and moment [N m], all in the tracker frame\n")
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows([[f"{v:.9g}" for v in row] for row in M])
+    return out

@@ -1,4 +1,5 @@
-"""Physics layer: the arm and scene as MjSpec models, simulation, actuation, shape control, consistency."""
+"""Physics layer: the arm and scene as MjSpec models, simulation, actuation, shape control (per step from
+Python, or inside the model as chamber servos run by ``mujoco.rollout``), consistency."""
 
 from stiffflop_mj.physics.arm_model import (
     CHAMBER_ANGLES_RAD,
@@ -20,6 +21,7 @@ from stiffflop_mj.physics.control import (
     clip_to_actuation,
     execute,
     fast_execute_params,
+    motion_joint_loads,
     motion_loads,
     pressures_from_q,
     q_from_pressures,
@@ -44,6 +46,12 @@ from stiffflop_mj.physics.scene import (
     scene_xml,
     write_scene_xml,
 )
+from stiffflop_mj.physics.servo import (
+    ChainSag,
+    ServoRollouts,
+    execute_in_simulation,
+    servo_plan,
+)
 from stiffflop_mj.physics.sim import (
     Hook,
     Simulation,
@@ -56,12 +64,14 @@ from stiffflop_mj.physics.sim import (
 __all__ = [
     "ArmParams",
     "CHAMBER_ANGLES_RAD",
+    "ChainSag",
     "DriveResult",
     "GENERATED_HEADER",
     "Hook",
     "OrganParams",
     "PulsatingOrgan",
     "SceneParams",
+    "ServoRollouts",
     "ShapeController",
     "Simulation",
     "SimulationDiverged",
@@ -75,9 +85,11 @@ __all__ = [
     "default_scene_path",
     "evaluate",
     "execute",
+    "execute_in_simulation",
     "fast_execute_params",
     "fit_q",
     "load_scene_model",
+    "motion_joint_loads",
     "motion_loads",
     "organ_names",
     "place_chain",
@@ -89,6 +101,7 @@ __all__ = [
     "scene_for_task",
     "scene_hooks",
     "scene_xml",
+    "servo_plan",
     "shape_from_q",
     "write_arm_xml",
     "write_scene_xml",

@@ -113,3 +113,22 @@ def test_acceptance_targets_on_100_random_configurations(gravity: bool) -> None:
         assert report["open_loop_tip_error_pct"]["max"] <= 4.0
         assert report["closed_loop_tip_error_pct"]["max"] <= 0.2
         assert report["backbone_deviation_pct"]["max"] <= 2.0
+
+
+def test_gravity_reachable_only_when_held_and_the_saturating_chamber_is_named() -> None:
+    """With gravity the closed loop's outcome decides reachability; a chamber at its bound is named."""
+    from stiffflop_mj.physics.control import q_from_pressures
+
+    p = ArmParams(n_segments=1, n_bodies=5, gravity=True)
+    held = q_from_pressures(p, np.array([0.5, 0.3, 0.3]))
+    # one chamber only: gravity (along the hanging arm) elongates it, so the other two would need suction
+    suction = q_from_pressures(p, np.array([0.9, 0.0, 0.0]))
+    report = evaluate(np.stack([held, suction]), params=p, drive_max_s=3.0)
+    ok, bad = report["per_config"]
+    assert ok["reachable"] and ok["reason"] is None and ok["closed_loop_converged"]
+    assert ok["closed_loop_tip_error_pct"] <= 0.05
+    assert not bad["reachable"] and "chamber" in bad["reason"] and "at 0" in bad["reason"]
+    assert report["reachable"] == 1 and report["not_reachable"] == [{"index": 1, "reason": bad["reason"]}]
+    assert report["reachable_closed_loop_tip_error_pct"]["max"] == pytest.approx(ok["closed_loop_tip_error_pct"])
+    for row in report["per_config"]:  # a reachable configuration is one the closed loop held
+        assert row["reachable"] == (row["closed_loop_converged"] and row["reason"] is None)

@@ -1,9 +1,10 @@
 """`stiffflop consistency`: drive the MuJoCo arm to target internal variables and compare it with the
 analytic model (``physics.consistency.evaluate``), one line per configuration and a summary.
 
-``stiffflop consistency [--configs FILE.npy] [--n 50] [--seed S] [--gravity on|off] [--json OUT]``: the
-targets are ``--configs`` (an (M, 3K) array in units of the rest length L0, a straight link being
-[0, 0, 1]) or ``--n`` random configurations; ``--json`` writes the report.
+``stiffflop consistency [--configs FILE.npy] [--n 50] [--seed S] [--margin 0.05] [--gravity on|off]
+[--json OUT]``: the targets are ``--configs`` (an (M, 3K) array in units of the rest length L0, a straight
+link being [0, 0, 1]) or ``--n`` random configurations; ``--json`` writes the report. Each line says
+whether the closed loop held the configuration and, if not, why (which chamber saturates).
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=50,
                         help="number of random configurations without --configs (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random configurations (default 0)")
+    parser.add_argument("--margin", type=float, default=0.05,
+                        help="random configurations: spring pressures drawn in [margin, 1 - margin] p_max "
+                             "(default 0.05)")
     parser.add_argument("--gravity", choices=("on", "off"), default="off",
                         help="gravity in the simulation (default off)")
     parser.add_argument("--segments", type=int, default=3,
@@ -67,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.n < 1:
             raise ValueError(f"--n must be >= 1, got {args.n}")
+        if not 0.0 <= args.margin < 0.5:
+            raise ValueError(f"--margin must lie in [0, 0.5), got {args.margin}")
         K = args.segments
     step = {} if args.timestep is None else {"timestep_s": args.timestep}
     params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
@@ -75,18 +81,21 @@ def run(args: argparse.Namespace) -> int:
         source = str(args.configs)
     else:
         ctrl = ShapeController(Simulation(params=params)) if params.gravity else None
-        q = random_configurations(params, args.n, np.random.default_rng(args.seed), controller=ctrl)
-        source = f"{args.n} random (seed {args.seed})"
+        q = random_configurations(params, args.n, np.random.default_rng(args.seed), controller=ctrl,
+                                  margin=args.margin)
+        source = f"{args.n} random (seed {args.seed}, pressures in [{args.margin:g}, {1 - args.margin:g}] p_max)"
     print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m} m, gravity {args.gravity}, "
           f"{source}, MuJoCo {mujoco.__version__}")
-    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6}")
+    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6} "
+          f"{'held':>5}  why not")
     start = time.perf_counter()
 
     def show(row: dict[str, Any]) -> None:
         print(f"{row['index']:>4} {row['open_loop_tip_error_pct']:>10.3f} "
               f"{row['closed_loop_tip_error_pct']:>12.4f} "
               f"{row['backbone_deviation_pct']:>10.3f} {'yes' if row['closed_loop_converged'] else 'NO':>5} "
-              f"{row['closed_loop_time_s']:>6.2f}", flush=True)
+              f"{row['closed_loop_time_s']:>6.2f} {'yes' if row['reachable'] else 'NO':>5}  "
+              f"{row['reason'] or ''}", flush=True)
 
     report = evaluate(q, params=params, progress=show)
     report["seed"] = None if args.configs is not None else args.seed
@@ -97,6 +106,14 @@ def run(args: argparse.Namespace) -> int:
           f"open-loop tip mean {o['mean']:.3f} max {o['max']:.3f} | closed-loop tip mean {c['mean']:.4f} "
           f"max {c['max']:.4f} | backbone mean {b['mean']:.3f} max {b['max']:.3f} | "
           f"converged {report['closed_loop_converged']}/{report['configs']} | {report['wall_time_s']:.1f} s")
+    ro, rc = report["reachable_open_loop_tip_error_pct"], report["reachable_closed_loop_tip_error_pct"]
+    held = f"reachable (held by the closed loop) {report['reachable']}/{report['configs']}"
+    if rc is not None:
+        held += (f": open-loop tip mean {ro['mean']:.3f} max {ro['max']:.3f} | closed-loop tip mean "
+                 f"{rc['mean']:.4f} max {rc['max']:.4f}")
+    print(held + f" | feedforward within [0, p_max] for {report['feedforward_in_range']}")
+    for item in report["not_reachable"]:
+        print(f"  not reachable #{item['index']}: {item['reason']}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))

@@ -10,6 +10,13 @@ chamber, mapped to shapes by the analytic statics without gravity (so every one 
 L0 <= L <= 1.8 L0, bend <= 180 deg); with gravity on, configurations whose gravity-compensated
 feedforward pressures leave [0.1, 0.9] p_max are redrawn: the arm could not hold them (the projected
 gravity load of the feedforward underestimates the true one by up to ~15 %, hence the margin).
+
+Reachability is reported from what the closed loop did, not from the feedforward alone: a configuration is
+``reachable`` when the closed loop holds it (``ShapeController.drive`` converged to its tolerance, 0.05 %
+of K L0 on every segment end, with the arm at rest). Otherwise ``reason`` names why: the chambers whose
+final pressure sits at a bound (``seg2/chamber3 at p_max``), the chambers whose feedforward pressure is
+outside [0, p_max] (``feedforward needs -1.2 kPa``), or that the arm did not settle in time. The
+feedforward's own verdict is kept as ``feedforward_in_range``.
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from numpy.typing import NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.physics.arm_model import ArmParams
-from stiffflop_mj.physics.control import ShapeController, q_from_shape
+from stiffflop_mj.physics.control import ShapeController, q_from_shape, shape_from_q
 from stiffflop_mj.physics.sim import Simulation
 
 __all__ = ["evaluate", "random_configurations"]
@@ -59,6 +66,27 @@ def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *
     return out
 
 
+def _saturation(params: ArmParams, ff_raw: Array, final: Array, converged: bool, tip_pct: float,
+                drive_max_s: float) -> str | None:
+    """Why a configuration is not held (module docstring), or None when it is."""
+    if converged:
+        return None
+    p_max = params.p_max_pa
+    reasons = []
+    for (i, j), p in np.ndenumerate(final):
+        name = f"seg{i + 1}/chamber{j + 1}"
+        bound = "p_max" if p >= p_max * (1 - 1e-6) else "0" if p <= 1e-6 * p_max else None
+        need = ff_raw[i, j]
+        needs = f", feedforward needs {need / 1e3:.1f} kPa" if not 0.0 <= need <= p_max else ""
+        if bound is not None:
+            reasons.append(f"{name} at {bound}{needs}")
+        elif needs:
+            reasons.append(f"{name}{needs}")
+    if not reasons:
+        return f"not settled within {drive_max_s:g} s (tip {tip_pct:.2f} % of K L0 away, no chamber saturated)"
+    return "; ".join(reasons)
+
+
 def _tip_error(arm: ContinuumArm, q: Array, tip: Array) -> float:
     return float(np.linalg.norm(tip - arm.forward(q)[0]))
 
@@ -88,6 +116,7 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
     sim = Simulation(params=params)
     ctrl = ShapeController(sim)
     scale = 100.0 / params.arm_length_m
+    Cinv = np.linalg.inv(params.chamber_matrix())
     rows: list[dict[str, Any]] = []
     for m, q in enumerate(q_targets):
         sim.reset()
@@ -99,10 +128,14 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
         res = ctrl.drive(sim, q, max_time_s=drive_max_s)
         closed_tip = _tip_error(arm, q, sim.tip()) * scale
         closed_bb = _backbone_deviation(arm, q, sim.backbone(n_per_link), n_per_link) * scale
+        ff_raw = ctrl.load(shape_from_q(q, params.rest_length_m)) @ Cinv.T
+        reason = _saturation(params, ff_raw, res.pressures_pa, res.converged, closed_tip, drive_max_s)
         rows.append({
             "index": m,
             "q_over_L0": (q / params.rest_length_m).round(6).tolist(),
-            "reachable": ctrl.reachable(q),
+            "reachable": reason is None,
+            "reason": reason,
+            "feedforward_in_range": ctrl.reachable(q),
             "open_loop_settled": settled,
             "open_loop_tip_error_pct": open_tip,
             "open_loop_backbone_deviation_pct": open_bb,
@@ -115,9 +148,9 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
         if progress is not None:
             progress(rows[-1])
 
-    def stats(key: str) -> dict[str, float]:
-        v = np.array([r[key] for r in rows])
-        return {"mean": float(v.mean()), "max": float(v.max())}
+    def stats(key: str, only_reachable: bool = False) -> dict[str, float] | None:
+        v = np.array([r[key] for r in rows if r["reachable"] or not only_reachable])
+        return {"mean": float(v.mean()), "max": float(v.max())} if v.size else None
 
     return {
         "n_links": K,
@@ -133,5 +166,10 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
         "backbone_deviation_pct": stats("backbone_deviation_pct"),
         "open_loop_backbone_deviation_pct": stats("open_loop_backbone_deviation_pct"),
         "closed_loop_converged": int(sum(r["closed_loop_converged"] for r in rows)),
+        "reachable": int(sum(r["reachable"] for r in rows)),
+        "feedforward_in_range": int(sum(r["feedforward_in_range"] for r in rows)),
+        "reachable_open_loop_tip_error_pct": stats("open_loop_tip_error_pct", True),
+        "reachable_closed_loop_tip_error_pct": stats("closed_loop_tip_error_pct", True),
+        "not_reachable": [{"index": r["index"], "reason": r["reason"]} for r in rows if not r["reachable"]],
         "per_config": rows,
     }

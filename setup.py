@@ -1,7 +1,9 @@
-"""Build hook: ship the top-level ``models/*.xml`` and ``experiments/tasks/*.json`` inside the wheel.
+"""Build hook: ship the top-level ``models/*.xml``, ``experiments/tasks/*.json`` and the module recordings
+``data/stiff-flop-module/*`` (with their LICENCE and README) inside the wheel.
 
-The source tree keeps them at the top level; a built package holds them under ``stiffflop_mj/data/models``
-and ``stiffflop_mj/data/tasks``, where ``stiffflop_mj.data_path`` looks first. An editable install copies
+The source tree keeps them at the top level; a built package holds them under ``stiffflop_mj/data/models``,
+``stiffflop_mj/data/tasks`` and ``stiffflop_mj/data/stiff-flop-module``, where ``stiffflop_mj.data_path``
+looks first. An editable install copies
 nothing, so it reads the source tree. All metadata lives in pyproject.toml.
 """
 
@@ -15,7 +17,8 @@ from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
 # destination folder under stiffflop_mj/data -> (source folder relative to ROOT, file pattern)
-PACKAGE_DATA = {"models": ("models", "*.xml"), "tasks": ("experiments/tasks", "*.json")}
+PACKAGE_DATA = {"models": ("models", "*.xml"), "tasks": ("experiments/tasks", "*.json"),
+                "stiff-flop-module": ("data/stiff-flop-module", "*")}
 
 
 def data_files() -> list[tuple[Path, Path]]:

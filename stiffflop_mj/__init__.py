@@ -14,11 +14,13 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.1.0"
 
 # Package data: inside an installed wheel under stiffflop_mj/data/, in a source tree at the top level.
-_SOURCE_DATA = {"tasks": ("experiments", "tasks"), "models": ("models",)}
+_SOURCE_DATA = {"tasks": ("experiments", "tasks"), "models": ("models",),
+                "stiff-flop-module": ("data", "stiff-flop-module")}
 
 
 def data_path(kind: str) -> Path:
-    """Folder of the shipped package data ``kind`` ('tasks' or 'models'), installed or in a source tree."""
+    """Folder of the shipped package data ``kind`` ('tasks', 'models' or 'stiff-flop-module', the real module's
+    recordings with their LICENCE), installed or in a source tree."""
     if kind not in _SOURCE_DATA:
         raise ValueError(f"kind: expected one of {sorted(_SOURCE_DATA)}, got {kind!r}")
     here = Path(__file__).resolve().parent

@@ -22,8 +22,9 @@ from stiffflop_mj import data_path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "stiffflop_mj"
-DATA_SOURCES = {"models": ROOT / "models", "tasks": ROOT / "experiments" / "tasks"}
-DATA_PATTERNS = {"models": "*.xml", "tasks": "*.json"}
+DATA_SOURCES = {"models": ROOT / "models", "tasks": ROOT / "experiments" / "tasks",
+                "stiff-flop-module": ROOT / "data" / "stiff-flop-module"}
+DATA_PATTERNS = {"models": "*.xml", "tasks": "*.json", "stiff-flop-module": "*"}
 # Left out of the copy the sdist is made from: environments, caches and outputs.
 COPY_IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "build", "dist", "out", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache", "*.mp4"
@@ -77,7 +78,9 @@ def test_wheel_holds_every_subpackage_module_and_data_file(built: tuple[Path, Pa
         subpackages = sorted(p.parent.relative_to(ROOT).as_posix() for p in PACKAGE.rglob("__init__.py"))
         assert len(subpackages) >= 10, subpackages  # the package and its nine layer/edge packages
         data = _shipped_data()
-        assert {"stiffflop_mj/data/models/scene.xml", "stiffflop_mj/data/tasks/tip.json"} <= set(data)
+        assert {"stiffflop_mj/data/models/scene.xml", "stiffflop_mj/data/tasks/tip.json",
+                "stiffflop_mj/data/stiff-flop-module/LICENCE", "stiffflop_mj/data/stiff-flop-module/NoLoad.mat",
+                "stiffflop_mj/data/stiff-flop-module/Load1.mat"} <= set(data)
         for member, src in data.items():
             assert member in names, f"{wheel.name} lacks {member}"
             assert zf.read(member) == src.read_bytes(), f"{member} in {wheel.name} differs from {src}"
@@ -116,7 +119,7 @@ import stiffflop_mj
 from stiffflop_mj import data_path, envs
 site = Path(sys.argv[1]).resolve()
 assert Path(stiffflop_mj.__file__).resolve().is_relative_to(site), stiffflop_mj.__file__
-for kind in ("tasks", "models"):
+for kind in ("tasks", "models", "stiff-flop-module"):
     assert data_path(kind).resolve().is_relative_to(site), (kind, data_path(kind))
 env = envs.load("tip")
 env.reset()

@@ -1,7 +1,7 @@
 """Identification of a one-segment module from recordings (``stiffflop calibrate``).
 
 Unknowns (vector ``x``, :data:`PARAMETERS`): bending and axial stiffness, the three chambers' effective
-areas, the quadratic coefficient of the pressure-to-force map, the angles of chambers 2 and 3 (chamber 1
+areas and moment arms, the quadratic coefficient of the pressure-to-force map, the angles of chambers 2 and 3 (chamber 1
 fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
 direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3) and,
 optionally, the pressure lag. Per recording, the tracker registration (a rigid transform, 6 parameters)
@@ -39,7 +39,15 @@ PARAMETERS: tuple[tuple[str, str], ...] = (
     ("chamber_angle_2_rad", "lin"), ("chamber_angle_3_rad", "lin"), ("mass_kg", "log"),
     ("fixture_mass_kg", "log"), ("relaxation_time_s", "log"), ("gravity_polar_rad", "lin"),
     ("gravity_azimuth_rad", "lin"), ("tip_point_x_m", "lin"), ("tip_point_y_m", "lin"),
-    ("tip_point_z_m", "lin"), ("pressure_timeconst_s", "log"),
+    ("tip_point_z_m", "lin"), ("chamber_radius_1_m", "log"), ("chamber_radius_2_m", "log"),
+    ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"),
+)
+# bounds of each value (physical ranges: the tracked point within 40 mm of the fixture, angles near nominal)
+BOUNDS: tuple[tuple[float, float], ...] = (
+    (0.005, 1.0), (5.0, 5000.0), (2e-6, 3e-4), (2e-6, 3e-4), (2e-6, 3e-4), (-0.5, 2.0),
+    (2.0 * math.pi / 3.0 - 0.6, 2.0 * math.pi / 3.0 + 0.6), (4.0 * math.pi / 3.0 - 0.6, 4.0 * math.pi / 3.0 + 0.6),
+    (0.005, 0.06), (1e-4, 0.1), (0.005, 2.0), (0.0, math.pi), (-2.0 * math.pi, 2.0 * math.pi),
+    (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
@@ -60,7 +68,7 @@ def vector_from_module(module: ModuleParams) -> Array:
     values = [module.bend_stiffness_nm_per_rad, module.axial_stiffness_n_per_m, *module.chamber_area_m2,
               module.pressure_quadratic_per_pa * BAR_PA, module.chamber_angles_rad[1],
               module.chamber_angles_rad[2], module.mass_kg, max(module.fixture_mass_kg, 1e-4),
-              module.relaxation_time_s, polar, azimuth, *module.tip_point_m, tau_p]
+              module.relaxation_time_s, polar, azimuth, *module.tip_point_m, *module.chamber_radius_m, tau_p]
     return np.array([math.log(v) if kind == "log" else v for v, (_, kind) in zip(values, PARAMETERS, strict=True)])
 
 
@@ -71,7 +79,8 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    chamber_area_m2=(v[2], v[3], v[4]), pressure_quadratic_per_pa=v[5] / BAR_PA,
                    chamber_angles_rad=(base.chamber_angles_rad[0], v[6], v[7]), mass_kg=v[8],
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
-                   tip_point_m=(v[13], v[14], v[15]), pressure_timeconst_s=v[16] if with_lag else None)
+                   tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
+                   pressure_timeconst_s=v[19] if with_lag else None)
 
 
 def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
@@ -156,10 +165,13 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
             out.append((r.apply(tips) - rec.tip_m).ravel())
         return np.concatenate(out)
 
-    xf = x0[free]
+    lo = np.array([math.log(a) if kind == "log" else a for (a, _), (_, kind) in zip(BOUNDS, PARAMETERS, strict=True)])
+    hi = np.array([math.log(b) if kind == "log" else b for (_, b), (_, kind) in zip(BOUNDS, PARAMETERS, strict=True)])
+    xf = np.clip(x0[free], lo[free] + 1e-9, hi[free] - 1e-9)
     result = None
     for k in range(outer):
-        result = least_squares(residual, xf, method="trf", x_scale="jac", diff_step=1e-3, max_nfev=max_evals)
+        result = least_squares(residual, xf, bounds=(lo[free], hi[free]), method="trf", x_scale="jac",
+                               diff_step=1e-3, max_nfev=max_evals)
         xf = result.x
         x = x0.copy()
         x[free] = xf

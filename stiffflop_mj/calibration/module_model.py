@@ -5,12 +5,13 @@ The deformable section is the arm's chain (``physics.arm_model``): N disks, per 
 two bending hinges (order alternating), springs of N K_b per hinge and (N-1) K_a per slide, Kelvin-Voigt
 damping ``k relaxation_time_s`` and an armature ``k (4 ms)^2``. Body ``fixture`` is welded to the last disk
 (mass ``fixture_mass_kg`` at its middle) and carries site ``tip`` at ``tip_point_m`` in its frame (origin at
-the deformable end). Chamber j is a fixed tendon (coefficients r sin psi_j on hinge_x, -r cos psi_j on hinge_y,
+the deformable end). Chamber j is a fixed tendon (coefficients r_j sin psi_j on hinge_x, -r_j cos psi_j on hinge_y,
 1 on slides) pushed by an actuator of gain A_j; its control is the effective pressure p (1 + c p), filtered
 by ``pressure_timeconst_s`` if set. Gravity is ``9.81 gravity_dir`` in the base frame (the world here).
 
-``replay`` steps the model through the recording: pressures held between samples, the measured tip force
-and moment applied at the tip point (given in the model base frame), the tip point read at every sample.
+``replay`` steps the model through the recording: the pressures and tip loads of sample i act over the
+interval that ends at sample i (the module follows a pressure step within one 50 ms sample), the tip
+force and moment at the tip point (given in the model base frame), the tip point read at every sample.
 """
 
 from __future__ import annotations
@@ -73,8 +74,8 @@ def build_module_spec(module: ModuleParams, *, n_bodies: int = 5, timestep_s: fl
     fixture.explicitinertial = True
     fixture.add_site(name="end", pos=[0.0, 0.0, 0.0])
     fixture.add_site(name="tip", pos=[float(v) for v in module.tip_point_m])
-    r = module.chamber_radius_m
     for j, psi in enumerate(module.chamber_angles_rad, start=1):
+        r = module.chamber_radius_m[j - 1]
         tendon = spec.add_tendon(name=f"chamber{j}")
         for name, kind in names:
             coef = {"slide": 1.0, "x": r * math.sin(psi), "y": -r * math.cos(psi)}[kind]
@@ -108,8 +109,8 @@ class ModuleModel:
                moment_nm: Array | None = None, *, settle_s: float = 0.5) -> tuple[Array, Array]:
         """Tip points (T, 3) [m] and fixture orientations (T, 3, 3) in the base frame at the sample times.
 
-        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] on the tip point, base frame,
-        held from each sample to the next. The module first rests settle_s at the first sample's inputs.
+        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] on the tip point, base frame;
+        sample i's inputs act from sample i - 1 to i. The module first rests settle_s at the first sample's inputs.
         """
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
@@ -133,18 +134,19 @@ class ModuleModel:
         apply(0)
         mujoco.mj_step(m, d, nstep=max(1, round(settle_s / dt)))
         for i in range(T):
-            tips[i] = d.site_xpos[self._tip]
-            rots[i] = d.xmat[body].reshape(3, 3)
-            if i + 1 < T:
+            if i > 0:  # the inputs of sample i act over the interval that ends at sample i
                 apply(i)
                 if force_n is None:
-                    mujoco.mj_step(m, d, nstep=int(steps[i]))
+                    mujoco.mj_step(m, d, nstep=int(steps[i - 1]))
                 else:  # the lever of the tip force follows the fixture
-                    for _ in range(int(steps[i])):
+                    for _ in range(int(steps[i - 1])):
                         mujoco.mj_step(m, d)
                         lever = d.site_xpos[self._tip] - d.xipos[body]
                         d.xfrc_applied[body, 3:] = np.cross(lever, force_n[i]) + (
                             0.0 if moment_nm is None else moment_nm[i])
-        if not np.all(np.isfinite(tips)):
+            mujoco.mj_kinematics(m, d)
+            tips[i] = d.site_xpos[self._tip]
+            rots[i] = d.xmat[body].reshape(3, 3)
+        if not np.all(np.isfinite(tips)) or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
             raise ValueError("module replay diverged (non-finite state): parameters out of range")
         return tips, rots

@@ -18,19 +18,23 @@ deflection on them explains it far better than on the same vectors turned by the
 forces and moments are kept in the tracker frame throughout.
 
 Everything is returned in SI units (s, Pa, m, N, N m) as a frozen :class:`Recording`.
+
+The module follows a pressure step within one sample, so a recording whose tip moves k samples after its
+pressures change has its two streams k samples apart: :func:`align_inputs` finds k from the data (the
+``Load1`` recording: 3 samples, 0.15 s; ``NoLoad``: 0) and delays the inputs by it.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CSV_COLUMNS", "Recording", "read_recording", "write_csv"]
+__all__ = ["CSV_COLUMNS", "Recording", "align_inputs", "input_delay_samples", "read_recording", "write_csv"]
 
 Array = NDArray[np.float64]
 
@@ -192,6 +196,36 @@ def read_recording(path: str | Path) -> Recording:
     if not math.isfinite(float(rec.pressures_pa.max())) or rec.pressures_pa.max() <= 0:
         raise ValueError(f"{p}: the chambers are never pressurized (no gauge pressure above zero)")
     return rec
+
+
+def input_delay_samples(rec: Recording, *, max_lag: int = 10) -> int:
+    """How many samples the tracked tip lags the recorded inputs (pressures), 0..max_lag: the lag that best
+    correlates the largest pressure change per sample with the tip's displacement per sample."""
+    dp = np.abs(np.diff(rec.pressures_pa, axis=0)).max(axis=1)
+    dx = np.linalg.norm(np.diff(rec.tip_m, axis=0), axis=1)
+    best, best_lag = -np.inf, 0
+    for k in range(0, min(max_lag, dp.size - 3) + 1):
+        a, b = dp[: dp.size - k], dx[k:]
+        if a.std() == 0 or b.std() == 0:
+            continue
+        c = float(np.corrcoef(a, b)[0, 1])
+        if c > best + 1e-9:
+            best, best_lag = c, k
+    return best_lag
+
+
+def align_inputs(rec: Recording, *, max_lag: int = 10) -> tuple[Recording, int]:
+    """The recording with its inputs (pressures, tip force and moment) delayed to the tracker's clock by
+    :func:`input_delay_samples` (the first inputs repeated at the start), and that delay in samples."""
+    k = input_delay_samples(rec, max_lag=max_lag)
+    if k == 0:
+        return rec, 0
+
+    def shift(a: Array | None) -> Array | None:
+        return None if a is None else np.concatenate([np.repeat(a[:1], k, axis=0), a[:-k]])
+
+    return replace(rec, pressures_pa=shift(rec.pressures_pa), force_n=shift(rec.force_n),
+                   moment_nm=shift(rec.moment_nm)), k
 
 
 def write_csv(rec: Recording, path: str | Path) -> Path:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from stiffflop_mj.calibration.baseline import fit_baseline, registered_baseline
 from stiffflop_mj.calibration.identify import PARAMETERS, identify
-from stiffflop_mj.calibration.recordings import read_recording
+from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import error_stats
 from stiffflop_mj.physics.module import ModuleParams, write_module_json
 
@@ -47,7 +47,11 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out")
     if args.max_evals < 1:
         raise ValueError(f"--max-evals must be >= 1, got {args.max_evals}")
-    recordings = [read_recording(p) for p in args.data]
+    recordings, delays = [], []
+    for path in args.data:
+        rec, delay = align_inputs(read_recording(path))
+        recordings.append(rec)
+        delays.append(delay)
     start = time.perf_counter()
     base = ModuleParams()
     L = base.total_length_m
@@ -57,13 +61,15 @@ def run(args: argparse.Namespace) -> int:
                    progress=lambda msg: print(f"  {msg}", flush=True))
     baseline = fit_baseline(recordings, length_m=base.length_m, fixture_length_m=base.fixture_length_m)
     per_recording = []
-    for rec, err in zip(recordings, fit.errors_m, strict=True):
+    for rec, err, delay in zip(recordings, fit.errors_m, delays, strict=True):
         tips, reg = registered_baseline(baseline, rec)
         ours = error_stats(err, L)
         theirs = error_stats(((reg.apply(tips) - rec.tip_m) ** 2).sum(axis=1) ** 0.5, L)
-        per_recording.append({"recording": rec.name, "samples": rec.samples, "tip_error_mm": ours["mm"],
+        per_recording.append({"recording": rec.name, "samples": rec.samples, "input_delay_samples": delay,
+                              "tip_error_mm": ours["mm"],
                               "tip_error_pct": ours["pct"], "baseline_tip_error_pct": theirs["pct"]})
-        print(f"fitted {rec.name}: tip error mean {ours['mm']['mean']:.2f} mm = {ours['pct']['mean']:.2f} % "
+        print(f"fitted {rec.name} (inputs delayed {delay} samples to the tracker): tip error mean "
+              f"{ours['mm']['mean']:.2f} mm = {ours['pct']['mean']:.2f} % "
               f"(max {ours['pct']['max']:.2f} %) | baseline mean {theirs['pct']['mean']:.2f} % "
               f"(max {theirs['pct']['max']:.2f} %)")
     module = fit.module
@@ -76,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
               "mass_kg": module.mass_kg, "fixture_mass_kg": module.fixture_mass_kg,
               "relaxation_time_s": module.relaxation_time_s,
               **{f"tip_point_{a}_m": v for a, v in zip("xyz", module.tip_point_m, strict=True)},
+              **{f"chamber_radius_{j + 1}_m": r for j, r in enumerate(module.chamber_radius_m)},
               "pressure_timeconst_s": module.pressure_timeconst_s}
     for name, _ in PARAMETERS:
         if name in values and values[name] is not None:

@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from stiffflop_mj.calibration.recordings import read_recording
+from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import plot_validation, validate
 from stiffflop_mj.cli.calibrate import check_output
 from stiffflop_mj.physics.module import read_module_json
@@ -36,14 +36,16 @@ def run(args: argparse.Namespace) -> int:
         if path is not None:
             check_output(path, option)
     module = read_module_json(args.params)
-    rec = read_recording(args.data)
+    rec, delay = align_inputs(read_recording(args.data))
     start = time.perf_counter()
     report, arrays = validate(rec, module)
     report["params"] = str(args.params)
+    report["input_delay_samples"] = delay
     report["wall_time_s"] = time.perf_counter() - start
     e, b = report["tip_error_pct"], report["baseline_tip_error_pct"]
     mm = report["tip_error_mm"]
-    print(f"validate {rec.name} ({rec.samples} samples, loads {'applied' if rec.has_force else 'none'}) with "
+    print(f"validate {rec.name} ({rec.samples} samples, inputs delayed {delay} samples to the tracker, "
+          f"loads {'applied' if rec.has_force else 'none'}) with "
           f"{args.params}: tip error mean {mm['mean']:.2f} mm = {e['mean']:.2f} % (max {mm['max']:.2f} mm = "
           f"{e['max']:.2f} %) of {report['module_length_m'] * 1e3:.1f} mm | baseline mean {b['mean']:.2f} % "
           f"(max {b['max']:.2f} %) | {report['wall_time_s']:.1f} s")

@@ -2,7 +2,8 @@
 
 ``ModuleParams`` holds what ``stiffflop calibrate`` identifies from recordings of one real module: its
 deformable section (length, bending and axial stiffness, mass, Kelvin-Voigt relaxation time), its three
-chambers (angle, effective area and a quadratic pressure-to-force map ``F_j = A_j p (1 + c p)``), the rigid
+chambers (angle, moment arm ``chamber_radius_m``, effective area and a quadratic pressure-to-force map
+``F_j = A_j p (1 + c p)``), the rigid
 tip fixture beyond it, the direction of gravity in the module's base frame on its rig, and the pressure lag.
 ``read_module_json`` / ``write_module_json`` read and write it; ``arm_params_from_module`` builds the
 arm's ``ArmParams`` from it.
@@ -11,10 +12,11 @@ Scaling rule from one module to an arm segment (``arm_params_from_module``): a s
 deformable section made ``rest_length_m`` long (default: the module's own length) with the same
 cross-section and material, so the bending and axial rigidities per unit length are kept,
 ``K_b,seg = K_b l_s / L0`` and ``K_a,seg = K_a l_s / L0``, and the mass scales with L0; the segment's
-diameter, chamber radius and p_max are the module's; its (linear) chamber area is the mean secant area at
-p_max, ``mean_j A_j (1 + c p_max)``, so one chamber at p_max bends the segment as much as the module's
-average chamber. ``max_bend_rad`` and ``max_elongation`` follow from these (``ArmParams`` derives its
-stiffnesses from them); a bend beyond pi at p_max is refused.
+diameter and p_max are the module's, its chamber radius the mean of the module's moment arms, its
+(linear) chamber area the mean secant area at p_max, ``mean_j A_j (1 + c p_max)``, so one chamber at
+p_max bends the segment about as much as the module's average chamber. ``max_bend_rad`` and
+``max_elongation`` follow from these (``ArmParams`` derives its stiffnesses from them); a bend beyond
+pi at p_max is refused.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from stiffflop_mj.physics.arm_model import CHAMBER_ANGLES_RAD, ArmParams
 __all__ = ["MODULE_SCHEMA", "ModuleParams", "arm_params_from_module", "read_module_json", "write_module_json"]
 
 MODULE_SCHEMA = "stiffflop-module/1"
-_VECTORS = ("chamber_area_m2", "chamber_angles_rad", "gravity_dir", "tip_point_m")
+_VECTORS = ("chamber_radius_m", "chamber_area_m2", "chamber_angles_rad", "gravity_dir", "tip_point_m")
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,7 @@ class ModuleParams:
     length_m: float = 0.044
     fixture_length_m: float = 0.0145
     outer_radius_m: float = 0.0125
-    chamber_radius_m: float = 0.0085
+    chamber_radius_m: tuple[float, float, float] = (0.0085, 0.0085, 0.0085)
     bend_stiffness_nm_per_rad: float = 0.05
     axial_stiffness_n_per_m: float = 200.0
     chamber_area_m2: tuple[float, float, float] = (2.5e-5, 2.5e-5, 2.5e-5)
@@ -66,7 +68,7 @@ class ModuleParams:
     fit: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        positive = ("length_m", "fixture_length_m", "outer_radius_m", "chamber_radius_m",
+        positive = ("length_m", "fixture_length_m", "outer_radius_m",
                     "bend_stiffness_nm_per_rad", "axial_stiffness_n_per_m", "mass_kg", "relaxation_time_s",
                     "p_max_pa")
         for name in positive:
@@ -83,8 +85,8 @@ class ModuleParams:
             raise ValueError(f"chamber_area_m2 must be > 0, got {self.chamber_area_m2!r}")
         if abs(float(np.linalg.norm(self.gravity_dir)) - 1.0) > 1e-6:
             raise ValueError(f"gravity_dir must be a unit vector, got {self.gravity_dir!r}")
-        if self.chamber_radius_m >= self.outer_radius_m:
-            raise ValueError(f"chamber_radius_m must be below outer_radius_m, got {self.chamber_radius_m}")
+        if not all(0 < r < self.outer_radius_m for r in self.chamber_radius_m):
+            raise ValueError(f"chamber_radius_m must lie in (0, outer_radius_m), got {self.chamber_radius_m!r}")
         c = self.pressure_quadratic_per_pa
         if not (isinstance(c, int | float) and math.isfinite(c)) or 1.0 + c * self.p_max_pa <= 0:
             raise ValueError(f"pressure_quadratic_per_pa must keep the chamber force positive up to p_max, "
@@ -163,12 +165,13 @@ def arm_params_from_module(module: ModuleParams, *, n_segments: int = 3, rest_le
     k_a = module.axial_stiffness_n_per_m * scale
     area = float(np.mean(module.chamber_area_m2)) * (1.0 + module.pressure_quadratic_per_pa * module.p_max_pa)
     force = module.p_max_pa * area
-    max_bend = force * module.chamber_radius_m / k_b
+    radius = float(np.mean(module.chamber_radius_m))
+    max_bend = force * radius / k_b
     if max_bend > math.pi:
         raise ValueError(f"module: one chamber at p_max bends a {L0:g} m segment by {max_bend:.2f} rad > pi")
     kwargs: dict[str, Any] = {
         "n_segments": n_segments, "rest_length_m": L0, "diameter_m": 2.0 * module.outer_radius_m,
-        "mass_per_segment_kg": module.mass_kg / scale, "chamber_radius_m": module.chamber_radius_m,
+        "mass_per_segment_kg": module.mass_kg / scale, "chamber_radius_m": radius,
         "chamber_area_m2": area, "p_max_pa": module.p_max_pa, "max_bend_rad": max_bend,
         "max_elongation": 3.0 * force / (k_a * L0), "relaxation_time_s": module.relaxation_time_s,
         "pressure_timeconst_s": module.pressure_timeconst_s,

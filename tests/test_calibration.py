@@ -1,0 +1,292 @@
+"""Calibration against the real module: readers, registration, the MuJoCo module against analytic
+oracles, the baseline, module.json, arm scaling, and the calibrate/validate commands."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+from scipy.spatial.transform import Rotation
+
+from stiffflop_mj import data_path
+from stiffflop_mj.calibration import (
+    ModuleModel,
+    Recording,
+    baseline_tips,
+    fit_baseline,
+    fit_registration,
+    read_recording,
+    registered_baseline,
+    tip_errors,
+    write_csv,
+)
+from stiffflop_mj.calibration.recordings import align_inputs, input_delay_samples
+from stiffflop_mj.cli.main import main
+from stiffflop_mj.physics.arm_model import ArmParams
+from stiffflop_mj.physics.module import ModuleParams, arm_params_from_module, read_module_json, write_module_json
+
+DATA = data_path("stiff-flop-module")
+identify_module = importlib.import_module("stiffflop_mj.calibration.identify")  # the module, not the function
+
+
+@pytest.fixture(scope="module")
+def noload() -> Recording:
+    return read_recording(DATA / "NoLoad.mat")
+
+
+@pytest.fixture(scope="module")
+def load1() -> Recording:
+    return read_recording(DATA / "Load1.mat")
+
+
+def _module_json(tmp_path: Path, recording: Recording) -> Path:
+    """A module.json with a baseline fitted to the recording (parameters: the defaults)."""
+    module = ModuleParams()
+    base = fit_baseline([recording], length_m=module.length_m, fixture_length_m=module.fixture_length_m)
+    return write_module_json(replace(module, baseline=base), tmp_path / "module.json")
+
+
+# ---- recordings ---------------------------------------------------------------------------------------
+def test_shipped_recordings_read_in_both_layouts(noload: Recording, load1: Recording) -> None:
+    assert (DATA / "LICENCE").is_file() and "S.M.Hadi Sadati" in (DATA / "LICENCE").read_text()
+    assert noload.samples == 1094 and load1.samples == 1109
+    for rec in (noload, load1):
+        np.testing.assert_allclose(np.diff(rec.time_s), 0.05, atol=1e-6)
+        np.testing.assert_array_equal(rec.pressures_pa[0], 0.0)  # gauge: minus the first sample
+        assert 1.0e5 < rec.pressures_pa.max() < 1.2e5  # about 1.1 bar gauge at most
+        assert rec.tip_quat is not None and rec.tip_quat.shape == (rec.samples, 4)
+    assert not noload.has_force and load1.has_force and load1.moment_nm is not None
+    np.testing.assert_array_equal(load1.force_n[0], 0.0)
+    assert 0.3 < np.abs(load1.force_n).max() < 2.0  # N
+    # the tip point: tip marker minus base marker minus 14.5 mm along the tip marker's local x
+    raw = scipy.io.loadmat(str(DATA / "NoLoad.mat"))["NoLoad"]
+    x_axis = Rotation.from_quat(raw[0, [15, 16, 17, 14]]).apply([1.0, 0.0, 0.0])
+    expected = (raw[0, 11:14] - raw[0, 4:7] - 14.5 * x_axis) * 1e-3
+    np.testing.assert_allclose(noload.tip_m[0], expected, atol=1e-9)
+
+
+def test_input_delay_is_found_and_removed(noload: Recording, load1: Recording) -> None:
+    assert input_delay_samples(noload) == 0
+    assert input_delay_samples(load1) == 3
+    aligned, k = align_inputs(load1)
+    assert k == 3 and input_delay_samples(aligned) == 0
+    np.testing.assert_array_equal(aligned.pressures_pa[3:], load1.pressures_pa[:-3])
+    np.testing.assert_array_equal(aligned.tip_m, load1.tip_m)
+    # a synthetic delay of 5 samples is recovered
+    late = replace(noload, tip_m=np.concatenate([np.repeat(noload.tip_m[:1], 5, axis=0), noload.tip_m[:-5]]))
+    assert input_delay_samples(late) == 5
+
+
+def test_csv_round_trip(tmp_path: Path, load1: Recording) -> None:
+    path = write_csv(load1, tmp_path / "load1.csv")
+    header = [line for line in path.read_text().splitlines() if not line.startswith("#")][0]
+    assert header.startswith("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m") and "fx_n" in header
+    again = read_recording(path)
+    for a, b in ((again.time_s, load1.time_s), (again.pressures_pa, load1.pressures_pa),
+                 (again.tip_m, load1.tip_m), (again.force_n, load1.force_n), (again.moment_nm, load1.moment_nm)):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("content, problem", [
+    ("time_s,p1_pa,p2_pa,tip_x_m,tip_y_m,tip_z_m\n0,0,0,0,0,0\n", "lacks columns ['p3_pa']"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m,speed\n", "unknown columns ['speed']"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m\n0,0,0,0,0,0,0\n0.05,1,1,x,0,0,0\n", "line 3"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m\n0,0,0,0,0,0,0\n0.05,1,1,1,0,0\n", "line 3 has 6 fields"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m,fx_n\n0,0,0,0,0,0,0,0\n1,1,1,1,0,0,0,0\n", "all of"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m\n0,0,0,0,0,0,0\n0,1,1,1,0,0,0\n", "strictly increasing"),
+    ("time_s,p1_pa,p2_pa,p3_pa,tip_x_m,tip_y_m,tip_z_m\n0,0,0,0,0,0,0\n1,0,0,0,0,0,0\n", "never pressurized"),
+])
+def test_malformed_csv_is_refused_naming_the_file(tmp_path: Path, content: str, problem: str) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    with pytest.raises(ValueError) as err:
+        read_recording(path)
+    assert str(path) in str(err.value) and problem in str(err.value)
+
+
+def test_malformed_mat_and_paths_are_refused(tmp_path: Path) -> None:
+    wrong = tmp_path / "wrong.mat"
+    scipy.io.savemat(str(wrong), {"Wrong": np.zeros((10, 5))})
+    garbage = tmp_path / "garbage.mat"
+    garbage.write_bytes(b"not a mat file at all")
+    two = tmp_path / "two.mat"
+    scipy.io.savemat(str(two), {"A": np.zeros((3, 18)), "B": np.zeros((3, 18))})
+    cases = {wrong: "18 (NoLoad) or 30 (Load1) columns", garbage: "not a readable MATLAB", two: "one matrix",
+             tmp_path / "missing.mat": "no such file", tmp_path: "is a folder", tmp_path / "x.txt": "format"}
+    (tmp_path / "x.txt").write_text("1 2 3")
+    for path, problem in cases.items():
+        with pytest.raises(ValueError) as err:
+            read_recording(path)
+        assert str(path) in str(err.value) and problem in str(err.value), str(err.value)
+
+
+# ---- registration -----------------------------------------------------------------------------------
+def test_registration_recovers_a_rigid_transform() -> None:
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(50, 3))
+    R = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
+    t = np.array([0.1, -0.2, 0.3])
+    y = x @ R.T + t
+    reg = fit_registration(x, y)
+    np.testing.assert_allclose(reg.rotation, R, atol=1e-10)
+    np.testing.assert_allclose(reg.translation_m, t, atol=1e-10)
+    errors, _ = tip_errors(x, y + 1e-3 * rng.normal(size=y.shape))
+    assert errors.mean() < 2e-3
+    with pytest.raises(ValueError, match="registration"):
+        fit_registration(x[:2], y[:2])
+
+
+# ---- the MuJoCo module against analytic oracles ------------------------------------------------------
+def _cc_tip(module: ModuleParams, bend: np.ndarray, elongation_m: float) -> np.ndarray:
+    """Constant-curvature oracle: end of an arc of bend vector (Theta_x, Theta_y) plus the fixture."""
+    beta = float(np.hypot(*bend))
+    d = np.array([bend[1], -bend[0]]) / beta  # bending direction in the base x-y plane
+    L = module.length_m + elongation_m
+    lf = module.tip_point_m[2]
+    lateral = L * (1 - math.cos(beta)) / beta + lf * math.sin(beta)
+    return np.array([lateral * d[0], lateral * d[1], L * math.sin(beta) / beta + lf * math.cos(beta)])
+
+
+@pytest.mark.parametrize("chamber", [0, 1, 2])
+def test_module_statics_match_constant_curvature(chamber: int) -> None:
+    module = ModuleParams(gravity_dir=(0.0, 0.0, -1.0), mass_kg=1e-4, fixture_mass_kg=0.0,
+                          pressure_quadratic_per_pa=2e-6)
+    model = ModuleModel(module, n_bodies=8, timestep_s=0.002)
+    p = np.zeros((40, 3))
+    p[:, chamber] = 0.3e5
+    tips, _ = model.replay(np.arange(40) * 0.05, p)
+    force = module.chamber_area_m2[chamber] * float(module.effective_pressure(np.array(0.3e5)))
+    psi = module.chamber_angles_rad[chamber]
+    r = module.chamber_radius_m[chamber]
+    bend = force * r * np.array([math.sin(psi), -math.cos(psi)]) / module.bend_stiffness_nm_per_rad
+    expected = _cc_tip(module, bend, force / module.axial_stiffness_n_per_m)
+    # a uniform bending moment bends the chain into an arc; gravity on 0.1 g is negligible
+    np.testing.assert_allclose(tips[-1], expected, atol=2e-4 * module.total_length_m * 10)
+
+
+def test_module_tip_force_matches_the_discrete_cantilever() -> None:
+    module = ModuleParams(mass_kg=1e-5, fixture_mass_kg=0.0)
+    N = 6
+    model = ModuleModel(module, n_bodies=N, timestep_s=0.002)
+    F = np.tile([0.02, 0.0, 0.0], (40, 1))  # small lateral force [N]
+    tips, _ = model.replay(np.arange(40) * 0.05, np.zeros((40, 3)), F)
+    # hinges sit at the disks, (k - 1/2) L / N; each turns by M / k_h with M = F (z_tip - z_k)
+    ds = module.length_m / N
+    z_tip = module.length_m + module.tip_point_m[2]
+    zk = (np.arange(1, N + 1) - 0.5) * ds
+    k_h = module.bend_stiffness_nm_per_rad * N
+    deflection = float(np.sum(0.02 * (z_tip - zk) ** 2 / k_h))
+    assert tips[-1, 0] == pytest.approx(deflection, rel=0.03)
+    assert abs(tips[-1, 1]) < 1e-3 * deflection
+
+
+# ---- baseline, module.json, arm scaling ---------------------------------------------------------------
+def test_baseline_recovers_its_own_gains(noload: Recording) -> None:
+    rng = np.random.default_rng(0)
+    psi = np.array([0.0, 2.0, 4.0]) * np.pi / 3.0
+    G = np.stack([np.sin(psi), -np.cos(psi), 0.02 * np.ones(3)]) * 0.8e-5 + 1e-7 * rng.normal(size=(3, 3))
+    truth = {"length_m": 0.044, "fixture_length_m": 0.0145, "gain_per_pa": G, "compliance_m_per_n": 0.0}
+    tips = baseline_tips(truth, noload.pressures_pa, None)
+    R = Rotation.from_rotvec([0.2, 0.1, -0.4]).as_matrix()
+    synthetic = replace(noload, tip_m=tips @ R.T + np.array([0.01, 0.02, -0.03]))
+    fitted = fit_baseline([synthetic], length_m=0.044, fixture_length_m=0.0145)
+    t, reg = registered_baseline(fitted, synthetic)
+    assert np.linalg.norm(reg.apply(t) - synthetic.tip_m, axis=1).max() < 1e-6
+
+
+def test_module_json_round_trip_and_refusals(tmp_path: Path) -> None:
+    module = ModuleParams(bend_stiffness_nm_per_rad=0.07, uncertainty={"mass_kg": 0.002}, baseline={"a": 1})
+    path = write_module_json(module, tmp_path / "m.json")
+    assert read_module_json(path) == module
+    bad = {"not json": "{", "wrong schema": json.dumps({"schema": "other"}),
+           "unknown key": json.dumps({**module.to_json(), "colour": "red"}),
+           "bad value": json.dumps({**module.to_json(), "mass_kg": -1.0}),
+           "bad vector": json.dumps({**module.to_json(), "gravity_dir": [0, 0, 2]})}
+    for name, text in bad.items():
+        p = tmp_path / f"{name.replace(' ', '_')}.json"
+        p.write_text(text)
+        with pytest.raises(ValueError) as err:
+            read_module_json(p)
+        assert str(p) in str(err.value) and "\n" not in str(err.value), name
+    with pytest.raises(ValueError, match="no such file"):
+        read_module_json(tmp_path / "none.json")
+
+
+def test_arm_from_a_module_follows_the_scaling_rule() -> None:
+    module = ModuleParams(bend_stiffness_nm_per_rad=0.06, axial_stiffness_n_per_m=150.0,
+                          chamber_area_m2=(2e-5, 3e-5, 2.5e-5), pressure_quadratic_per_pa=1e-6, p_max_pa=1.1e5)
+    arm = arm_params_from_module(module, n_segments=3, rest_length_m=0.05, n_bodies=5)
+    scale = module.length_m / 0.05
+    assert arm.bend_stiffness_nm_per_rad == pytest.approx(0.06 * scale)
+    assert arm.axial_stiffness_n_per_m == pytest.approx(150.0 * scale)
+    area = 2.5e-5 * (1 + 1e-6 * 1.1e5)
+    assert arm.chamber_area_m2 == pytest.approx(area) and arm.p_max_pa == 1.1e5
+    assert arm.mass_per_segment_kg == pytest.approx(module.mass_kg / scale)
+    assert arm.n_segments == 3 and arm.n_bodies == 5
+    own = arm_params_from_module(module)
+    assert own.rest_length_m == module.length_m
+    assert ArmParams() == ArmParams(rest_length_m=0.05, p_max_pa=2.0e5)  # the defaults stay as they are
+    with pytest.raises(ValueError, match="pi"):
+        arm_params_from_module(replace(module, bend_stiffness_nm_per_rad=1e-4))
+
+
+# ---- the commands -----------------------------------------------------------------------------------
+def test_validate_fits_only_the_registration(tmp_path: Path, noload: Recording,
+                                             monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    params = _module_json(tmp_path, noload)
+    before = params.read_bytes()
+    module = read_module_json(params)
+    used: list[ModuleParams] = []
+    original = identify_module.ModuleModel
+
+    class Spy(original):  # type: ignore[misc, valid-type]
+        def __init__(self, m: ModuleParams, **kw: object) -> None:
+            used.append(m)
+            super().__init__(m, **kw)
+
+    monkeypatch.setattr(identify_module, "ModuleModel", Spy)
+    out = tmp_path / "report.json"
+    plot = tmp_path / "tips.png"
+    assert main(["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(params), "--json", str(out),
+                 "--plot", str(plot)]) == 0
+    assert used and all(m == module for m in used)  # every replay ran the module as read
+    assert params.read_bytes() == before
+    report = json.loads(out.read_text())
+    assert {"tip_error_mm", "tip_error_pct", "baseline_tip_error_pct", "samples"} <= set(report)
+    assert report["samples"] == 1094 and set(report["tip_error_mm"]) == {"mean", "max"}
+    # the error is the replay of that module under the fitted rigid registration
+    tips = original(module).replay(noload.time_s, noload.pressures_pa)[0]
+    R = np.array(report["registration"]["rotation"])
+    err = np.linalg.norm(tips @ R.T + np.array(report["registration"]["translation_m"]) - noload.tip_m, axis=1)
+    assert report["tip_error_mm"]["mean"] == pytest.approx(err.mean() * 1e3, rel=1e-4)
+    assert report["tip_error_pct"]["mean"] == pytest.approx(err.mean() / 0.0585 * 100, rel=1e-4)
+    assert report["wall_time_s"] < 60.0
+    assert plot.stat().st_size > 10_000
+    assert "baseline mean" in capsys.readouterr().out
+
+
+def test_commands_refuse_bad_inputs_in_one_line(tmp_path: Path, noload: Recording,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    params = _module_json(tmp_path, noload)
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{}")
+    bad_csv = tmp_path / "bad.csv"
+    bad_csv.write_text("time_s,p1_pa\n0,0\n")
+    cases = [(["validate", "--data", str(bad_csv), "--params", str(params)], str(bad_csv)),
+             (["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(bad_json)], str(bad_json)),
+             (["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(params), "--json", str(tmp_path)],
+              "--json"),
+             (["calibrate", "--data", str(bad_csv), "--out", str(tmp_path / "m.json")], str(bad_csv)),
+             (["calibrate", "--data", str(DATA / "NoLoad.mat"), "--out", str(tmp_path)], "--out")]
+    for argv, named in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and named in err, err
+    assert not (tmp_path / "m.json").exists()

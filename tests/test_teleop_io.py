@@ -7,7 +7,6 @@ import pytest
 
 from stiffflop_mj.cli.main import main
 from stiffflop_mj.teleop import (
-    BODIES_PER_LINK,
     MARKS_KEY,
     MAX_VIA_MARKERS,
     ReplayInput,
@@ -20,19 +19,22 @@ from stiffflop_mj.transfer import Demonstration, write_demo_csv
 
 
 @pytest.mark.parametrize("n_links", [1, 3])
-def test_view_model_names_and_classes(n_links: int) -> None:
+def test_view_model_is_the_surgical_scene_with_markers(n_links: int) -> None:
     params = TeleopParams(n_links=n_links, sphere_center_m=(0.03, 0.0, 0.07), sphere_radius_m=0.01)
     model = build_view_spec(params).compile()
     markers = [f"via{k}" for k in range(MAX_VIA_MARKERS)] + ["target"]
     assert all(model.body_mocapid[model.body(name).id] >= 0 for name in ["mount", *markers])
     assert model.nmocap == len(markers) + 1
-    assert model.nbody == 1 + 1 + n_links * BODIES_PER_LINK + len(markers)  # world, mount, disks, markers
+    # the experiments' surgical scene: cavity, trocar, organs on their sensor plates
+    names = {model.geom(i).name for i in range(model.ngeom)}
+    assert {"floor", "wall_px", "wall_ny", "trocar_stave0", "proscribed"} <= names
+    assert {model.body(i).name for i in range(model.nbody)} >= {"trocar", "organ_liver", "organ_balloon"}
+    assert model.nflex == 2
     assert model.body(middle_disk(n_links)).id > 0
-    assert {model.camera(i).name for i in range(model.ncam)} == {"overview", "side"}
-    added = ["floor", "wall", "port", "proscribed"]
-    ids = [model.geom(name).id for name in added]
+    assert {"overview", "side", "console"} <= {model.camera(i).name for i in range(model.ncam)}
+    ids = [model.geom("proscribed").id]
     ids += [i for i in range(model.ngeom) if model.body(int(model.geom_bodyid[i])).name in markers]
-    # the scene and the markers are visual only: group 2, no contacts
+    # the markers and the sphere are visual only: group 2, no contacts
     assert np.all(model.geom_group[ids] == 2)
     assert not np.any(model.geom_contype[ids]) and not np.any(model.geom_conaffinity[ids])
     assert model.geom_size[model.geom("proscribed").id][0] == pytest.approx(0.01)
@@ -40,9 +42,48 @@ def test_view_model_names_and_classes(n_links: int) -> None:
     assert "proscribed" not in {plain.geom(i).name for i in range(plain.ngeom)}
 
 
+def test_view_layout_is_the_experiments_scene_for_the_task() -> None:
+    """The task frame's origin is the cannula's inner mouth of the scene ``scene_for_task`` lays out, the
+    arm along the trocar axis into the cavity, the liver under the deepest point."""
+    from stiffflop_mj.physics import scene_for_task
+
+    params = TeleopParams()
+    points = np.array([[0.02, 0.01, 0.14], [-0.01, 0.03, 0.12]])
+    view = SessionView(params, points_m=points)
+    tip = np.array([0.0, 0.0, params.arm_length_m - params.standoff_m])
+    expected = scene_for_task(np.vstack([tip, points]), arm_radius_m=0.016)
+    assert view.scene == expected
+    inner_mouth = expected.port_center_m + 0.5 * expected.trocar_length_m * expected.port_axis
+    np.testing.assert_allclose(view.to_world([0.0, 0.0, 0.0]), inner_mouth, atol=1e-12)
+    np.testing.assert_allclose(view.to_world([0.0, 0.0, 1.0]) - inner_mouth, expected.port_axis, atol=1e-12)
+    np.testing.assert_allclose(view.to_task(view.to_world(points)), points, atol=1e-12)
+    deepest = view.to_world(points[0])
+    liver = view.data.body("organ_liver").xpos
+    assert np.linalg.norm(deepest[:2] - liver[:2]) < 1e-9 and deepest[2] > liver[2]
+
+
+def test_console_camera_sees_the_trocar_the_arm_and_the_task() -> None:
+    """Every point of interest projects inside the console camera's image."""
+    params = TeleopParams(sphere_center_m=(0.04, 0.07, 0.09), sphere_radius_m=0.025)
+    via = np.array([[0.05, 0.03, 0.13], [-0.02, 0.07, 0.14]])
+    view = SessionView(params, points_m=via)
+    view.show(params.start_q())
+    m, d = view.model, view.data
+    cam = m.camera("console").id
+    R = d.cam_xmat[cam].reshape(3, 3)
+    half = np.tan(np.radians(m.cam_fovy[cam] / 2))
+    pts = [d.body("trocar").xpos, d.site("base").xpos, d.site("tip").xpos, *view.to_world(via),
+           view.to_world(np.array(params.sphere_center_m))]  # fmt: skip
+    for p in pts:
+        local = R.T @ (p - d.cam_xpos[cam])
+        assert local[2] < 0  # in front of the camera (it looks along its -z)
+        assert abs(local[0] / -local[2]) < half * 4 / 3 and abs(local[1] / -local[2]) < half
+
+
 @pytest.mark.parametrize("n_links", [1, 3])
 def test_view_poses_the_arm_on_the_kinematic_backbone(n_links: int) -> None:
-    """The shown arm (mount at the base pose, chain on the link shapes) follows ContinuumArm(with_base)."""
+    """The shown arm (mount at the base pose, chain on the link shapes) follows ContinuumArm(with_base),
+    in the task frame; unused via-point markers are hidden (transparent), not moved away."""
     params = TeleopParams(n_links=n_links)
     arm = params.arm()
     view = SessionView(params)
@@ -56,13 +97,30 @@ def test_view_poses_the_arm_on_the_kinematic_backbone(n_links: int) -> None:
         target = np.array([0.01, -0.02, 0.1])
         view.show(q, target, [np.array([0.0, 0.0, 0.05])])
         frames, _ = arm.link_frames(q)
-        np.testing.assert_allclose(view.data.site("base").xpos, frames[0], atol=1e-12)
-        ends = [view.data.site(f"seg{i}_end").xpos for i in range(1, n_links + 1)]
+        np.testing.assert_allclose(view.to_task(view.data.site("base").xpos), frames[0], atol=1e-12)
+        ends = [view.to_task(view.data.site(f"seg{i}_end").xpos) for i in range(1, n_links + 1)]
         np.testing.assert_allclose(ends, frames[1:], atol=2e-4)  # the disk chain's discretization
-        np.testing.assert_allclose(view.data.site("tip").xpos, frames[-1], atol=2e-4)
-        np.testing.assert_allclose(view.data.body("target").xpos, target)
-        np.testing.assert_allclose(view.data.body("via0").xpos, [0.0, 0.0, 0.05])
-        assert view.data.body("via1").xpos[2] == pytest.approx(-1.0)  # unused markers parked
+        np.testing.assert_allclose(view.to_task(view.data.site("tip").xpos), frames[-1], atol=2e-4)
+        np.testing.assert_allclose(view.to_task(view.data.body("target").xpos), target, atol=1e-12)
+        np.testing.assert_allclose(view.to_task(view.data.body("via0").xpos), [0.0, 0.0, 0.05], atol=1e-12)
+        assert view.model.geom_rgba[view.model.geom("via0_geom").id, 3] > 0
+        assert view.model.geom_rgba[view.model.geom("via1_geom").id, 3] == 0.0  # hidden
+        assert abs(view.data.body("via1").xpos[2]) < 1.0  # not parked far away
+
+
+def test_view_organ_contact_forces_when_the_arm_presses_on_the_liver() -> None:
+    """An arm posed through the liver's top feels a contact force from it; one above it, none."""
+    params = TeleopParams()
+    q = params.start_q()
+    view = SessionView(params)
+    view.show(q)
+    assert view.step_organs(0.05) == {"organ_balloon": 0.0, "organ_liver": 0.0}
+    gap = view.data.site("tip").xpos[2] - view.data.body("organ_liver").xpos[2]
+    assert gap > 0.0
+    q[5] += 0.02  # 20 mm deeper: well past the 10 mm the scene leaves between the arm and the liver
+    view.show(q)
+    force = view.step_organs(0.05)
+    assert force["organ_liver"] > 0.05 and force["organ_balloon"] == 0.0
 
 
 def _demo_file(tmp_path, name, *, marks=None, scale=1.0, arm_length_m=None):

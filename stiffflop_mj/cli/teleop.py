@@ -2,6 +2,7 @@
 trocar, through the marked via-points and out of the proscribed sphere (``stiffflop_mj.teleop``).
 
     stiffflop teleop --input keyboard --record session.csv     # MuJoCo viewer (needs a display)
+    stiffflop teleop --input web --record session.csv          # the console page: open the printed URL
     stiffflop teleop --input studio --http-port 8080            # headless: open http://localhost:8080/
     stiffflop teleop --input replay --replay session.csv        # play a recorded session back
 
@@ -15,7 +16,9 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -38,14 +41,17 @@ from stiffflop_mj.teleop import (
     run_keyboard,
     run_session,
     run_studio,
+    run_web,
     session_demonstration,
+    write_session_json,
 )
 from stiffflop_mj.transfer import Task, default_task_path, load_task, write_demo_csv
 from stiffflop_mj.viz.frames import iter_frames, write_png, write_video
 
 __all__ = ["INPUTS", "add_arguments", "run"]
 
-INPUTS = ("scripted", "replay", "keyboard", "studio")
+INPUTS = ("scripted", "replay", "web", "keyboard", "studio")
+INTERACTIVE = ("web", "keyboard", "studio")
 SCRIPT_DURATION_S = 5.0
 VIDEO_FPS = 30.0
 
@@ -56,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "Drive the soft arm's tip live while the nullspace controller keeps the body in the trocar,\n"
         "through the marked via-points and out of the proscribed sphere; optionally record the session\n"
         "as a demonstration CSV (for `stiffflop experiment --demo`).\n\n"
+        "  stiffflop teleop --input web --record session.csv        # the console page in a browser\n"
         "  stiffflop teleop --input keyboard --record session.csv   # MuJoCo viewer (needs a display)\n"
         "  stiffflop teleop --input studio --http-port 8080          # headless: http://localhost:8080/\n"
         "  stiffflop teleop --input replay --replay session.csv      # play a recorded session back"
@@ -63,8 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = HelpFormatter
     add = parser.add_argument
     add("--input", choices=INPUTS, default="scripted",
-        help="tip input: scripted surgeon (headless), replay of a recorded CSV, keyboard in the MuJoCo "
-        "viewer (needs a display), MuJoCo Studio web viewer")  # fmt: skip
+        help="tip input: scripted surgeon (headless), replay of a recorded CSV, the console page in a browser "
+        "(keys and buttons), keyboard in the MuJoCo viewer (needs a display), MuJoCo Studio web viewer")  # fmt: skip
     add("--replay", type=Path, metavar="CSV", default=None, help="session CSV to replay (--input replay)")
     add("--task", type=Path, default=default_task_path("tip"),
         help="task JSON giving the proscribed sphere (and a 'cut' for the script)")  # fmt: skip
@@ -80,14 +87,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "replay, until quit for the interactive inputs")  # fmt: skip
     add("--rate", type=float, default=100.0, help="control rate [Hz]")
     add("--speed", type=float, default=0.05, help="max tip speed [m/s]")
-    add("--step-mm", type=float, default=3.0, help="tip step per key press [mm] (keyboard, studio)")
+    add("--step-mm", type=float, default=3.0, help="tip step per key press [mm] (web, keyboard, studio)")
     add("--links", type=int, default=3, help="number of links K")
     add("--record", type=Path, metavar="CSV", default=None, help="write the session as a demonstration CSV")
     add("--record-every", type=int, default=1, metavar="N", help="record every N-th control step")
     add("--video", type=Path, metavar="MP4", default=None, help="render the session to a video (headless)")
     add("--snapshot", type=Path, metavar="PNG", default=None, help="render the final state to a PNG")
     add("--http-port", type=int, default=0,
-        help="Studio web viewer port (--input studio; 0 = first free port >= 8080)")  # fmt: skip
+        help="port of the console page (--input web, on 127.0.0.1) or of the Studio web viewer (--input "
+        "studio); 0 = first free port >= 8080")  # fmt: skip
     add("--physics", action="store_true",
         help="after the session, execute its link motion on the MuJoCo arm (shape controller, gravity) "
         "and report the same errors on the physics")  # fmt: skip
@@ -116,8 +124,10 @@ def _check_output(path: Path | None, option: str) -> None:
 
 def _check_args(args: argparse.Namespace) -> None:
     """Every option's value, before anything runs."""
-    if args.input in ("keyboard", "studio"):
+    if args.input in INTERACTIVE:
         _positive(args.step_mm, "--step-mm")
+    if not 0 <= args.http_port <= 65535:
+        raise ValueError(f"--http-port: expected 0..65535, got {args.http_port}")
     if args.input == "replay" and args.replay is None:
         raise ValueError("--input replay needs --replay CSV (a session recorded with --record)")
     if args.duration is not None:
@@ -167,18 +177,49 @@ def _source(args: argparse.Namespace, controller: TeleopController, task: Task |
     return KeyboardInput(step_m=1e-3 * args.step_mm), args.duration
 
 
+def _task_points(task: Task | None) -> np.ndarray | None:
+    """The task points the surgical scene is laid out around (task frame, m): via-points and cut."""
+    if task is None:
+        return None
+    pts = [np.asarray(task.via_points_m, dtype=float).reshape(-1, 3)]
+    if task.cut_m is not None:
+        pts.append(np.asarray(task.cut_m, dtype=float).reshape(-1, 3))
+    return np.vstack(pts)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:  # noqa: ARG001 - the signal handler signature
+    """SIGTERM: end the session like Ctrl-C, once (a second one while it is being written is ignored)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def _session(args: argparse.Namespace, controller: TeleopController, task: Task | None) -> SessionLog:
     source, duration = _source(args, controller, task)
+    if args.input not in INTERACTIVE:
+        return run_session(controller, source, duration_s=duration, input_name=args.input)
+    view = SessionView(controller.params, points_m=_task_points(task))
+    if args.input == "web":
+        return run_web(controller, source, duration, args.http_port, view,  # type: ignore[arg-type]
+                       announce=lambda line: print(line, flush=True))  # fmt: skip
     if args.input == "keyboard":
-        return run_keyboard(controller, source, duration)  # type: ignore[arg-type]
-    if args.input == "studio":
-        return run_studio(controller, source, duration, args.http_port)  # type: ignore[arg-type]
-    return run_session(controller, source, duration_s=duration, input_name=args.input)
+        return run_keyboard(controller, source, duration, view)  # type: ignore[arg-type]
+    return run_studio(controller, source, duration, args.http_port, view)  # type: ignore[arg-type]
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run one session, print its summary, write the requested files."""
+    """Run one session, print its summary, write the requested files. An interactive session ends on
+    SIGTERM like on Ctrl-C: the steps so far are kept and written."""
     _check_args(args)
+    interactive = args.input in INTERACTIVE and threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if interactive else None
+    try:
+        return _run(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     task = load_task(args.task) if args.task is not None else None
     controller = TeleopController(_params(args, task))
     if args.task_via_points and task is not None:
@@ -191,18 +232,20 @@ def run(args: argparse.Namespace) -> int:
         summary["physics"] = check
     if args.json:
         print(json.dumps(summary, indent=2))
-    print(f"teleop ({args.input}): {log.summary_line()}")
+    print(f"teleop ({args.input}): {log.summary_line()}; ended by {log.ended_by}")
     if check is not None:
         print(f"physics (MuJoCo arm, shape controller): {physics_line(check)}")
     if args.record is not None:
         args.record.parent.mkdir(parents=True, exist_ok=True)
         extra = {"task": str(args.task)} if task is not None else {}
         write_demo_csv(session_demonstration(log, every=args.record_every, extra=extra), args.record)
-        print(f"recorded -> {args.record} (a demonstration: stiffflop experiment NAME --demo {args.record})")
+        side = write_session_json(log, args.record, every=args.record_every)
+        print(f"recorded -> {args.record} (a demonstration: stiffflop experiment NAME --demo {args.record}), "
+              f"the session's commands, sphere distances and organ forces -> {side}")
     if args.snapshot is not None:
-        _write_snapshot(log, args.snapshot)
+        _write_snapshot(log, args.snapshot, task)
     if args.video is not None:
-        _write_video(log, args.video)
+        _write_video(log, args.video, task)
     return 0
 
 
@@ -211,16 +254,16 @@ def _vias_at(log: SessionLog, t: float) -> list[np.ndarray]:
     return [v for v, tm in zip(log.via_points_m, log.marks_t_s, strict=True) if not (math.isfinite(tm) and tm > t)]
 
 
-def _write_snapshot(log: SessionLog, path: Path) -> None:
-    view = SessionView(log.params)
+def _write_snapshot(log: SessionLog, path: Path, task: Task | None) -> None:
+    view = SessionView(log.params, points_m=_task_points(task))
     view.show(log.q[-1], log.target_m[-1], _vias_at(log, math.inf))
     path.parent.mkdir(parents=True, exist_ok=True)
     write_png(np.concatenate([view.render(), view.render(camera="side")], axis=1), path)
     print(f"snapshot -> {path}")
 
 
-def _write_video(log: SessionLog, path: Path) -> None:
-    view = SessionView(log.params)
+def _write_video(log: SessionLog, path: Path, task: Task | None) -> None:
+    view = SessionView(log.params, points_m=_task_points(task))
     idx = np.unique(np.round(np.arange(0.0, log.t_s[-1] + 1e-9, 1.0 / VIDEO_FPS) / log.params.dt_s).astype(int))
     idx = idx[idx < log.n_steps]
 
@@ -230,5 +273,5 @@ def _write_video(log: SessionLog, path: Path) -> None:
             yield view.data
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    n = write_video(iter_frames(view.model, states(), camera="overview,side"), path, VIDEO_FPS)
+    n = write_video(iter_frames(view.model, states(), camera="console,side"), path, VIDEO_FPS)
     print(f"video -> {path} ({n} frames)")

@@ -2,8 +2,9 @@
 
 params (``TeleopParams``) -> pose (``ArmPose``, the kinematics of one configuration) -> controller (the
 prioritized nullspace step) -> session (the loop and its log) -> recording (a session as a demonstration,
-and its replay); inputs (scripted, keyboard, Studio buttons), scene (the viewer's MjSpec model), viewers
-(the live front ends) and physics_check (a session executed on the MuJoCo arm) around them.
+and its replay); inputs (scripted, keyboard, Studio buttons), scene (the surgical scene the viewers show,
+with the soft organs' contact forces), viewers (the MuJoCo viewer and Studio), web (the surgeon's console
+page, with page) and physics_check (a session executed on the MuJoCo arm) around them.
 """
 
 from stiffflop_mj.teleop.controller import (
@@ -22,6 +23,9 @@ from stiffflop_mj.teleop.inputs import (
     TipInput,
     studio_panel,
 )
+from stiffflop_mj.teleop.page import (
+    KEY_ACTIONS,
+)
 from stiffflop_mj.teleop.params import (
     TeleopParams,
 )
@@ -37,6 +41,9 @@ from stiffflop_mj.teleop.recording import (
     MARKS_KEY,
     ReplayInput,
     session_demonstration,
+    session_json_path,
+    session_record,
+    write_session_json,
 )
 from stiffflop_mj.teleop.scene import (
     BODIES_PER_LINK,
@@ -44,6 +51,7 @@ from stiffflop_mj.teleop.scene import (
     SessionView,
     build_view_spec,
     middle_disk,
+    view_layout,
 )
 from stiffflop_mj.teleop.session import (
     SessionLog,
@@ -55,11 +63,20 @@ from stiffflop_mj.teleop.viewers import (
     run_studio,
     viewer_status,
 )
+from stiffflop_mj.teleop.web import (
+    ConsoleServer,
+    FrameStream,
+    console_status,
+    run_web,
+)
 
 __all__ = [
     "ACTIONS",
     "ArmPose",
     "BODIES_PER_LINK",
+    "ConsoleServer",
+    "FrameStream",
+    "KEY_ACTIONS",
     "KEYMAP",
     "KEY_HELP",
     "KeyboardInput",
@@ -77,6 +94,7 @@ __all__ = [
     "TipInput",
     "arm_params",
     "build_view_spec",
+    "console_status",
     "cross_basis",
     "default_script",
     "middle_disk",
@@ -85,7 +103,12 @@ __all__ = [
     "run_keyboard",
     "run_session",
     "run_studio",
+    "run_web",
     "session_demonstration",
+    "session_json_path",
+    "session_record",
     "studio_panel",
+    "view_layout",
     "viewer_status",
+    "write_session_json",
 ]

@@ -51,6 +51,7 @@ from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.control import actuation_limits, pressures_from_q, shape_from_q
 from stiffflop_mj.teleop.params import TeleopParams
 from stiffflop_mj.teleop.pose import ArmPose, cross_basis
+from stiffflop_mj.transfer import sphere_clearance_m
 
 Array = NDArray[np.float64]
 
@@ -68,7 +69,9 @@ def arm_params(params: TeleopParams, **overrides: Any) -> ArmParams:
 class StepInfo:
     """Outcome of one control step. q (3K + 6,); tip_m, target_m (3,) [m]; via_distances_m (V,) [m] from
     the body to each via-point; sphere_clearance_m: signed distance [m] of the body (whole backbone, tip
-    included) to the sphere's surface (inf without a sphere; < 0 inside); solve_time_s: controller time."""
+    included) to the sphere's surface (inf without a sphere; < 0 inside); body_sphere_distance_m: the same
+    from the body's surface (a capsule of the arm's radius around the backbone, ``transfer.sphere_clearance_m``);
+    solve_time_s: controller time."""
 
     q: Array
     tip_m: Array
@@ -78,6 +81,7 @@ class StepInfo:
     sphere_clearance_m: float
     via_distances_m: Array
     solve_time_s: float
+    body_sphere_distance_m: float = math.inf
 
 
 def _clamp_norm(e: Array, cap: float) -> Array:
@@ -309,14 +313,14 @@ class TeleopController:
         tip = pose.tip()
         pts = pose.points(self._dense)
         trocar, *vias = self._distances(pose, [self._port, *self.via_points], pts)
-        if self._center is None:
-            clearance = math.inf
-        else:
+        clearance = body = math.inf
+        if self._center is not None:
             radius = float(self.params.sphere_radius_m)  # type: ignore[arg-type]
             clearance = float(np.min(np.linalg.norm(pts - self._center, axis=-1))) - radius
+            body = float(sphere_clearance_m(pts[None], self._center, radius, body_radius_m=self.arm.radius_m)[0])
         tgt = np.asarray(target_m, dtype=float)
         return StepInfo(
             q=self.q.copy(), tip_m=tip, target_m=tgt.copy(), tip_error_m=float(np.linalg.norm(tip - tgt)),
             trocar_error_m=trocar, sphere_clearance_m=clearance, via_distances_m=np.array(vias, dtype=float),
-            solve_time_s=solve_time_s,
+            solve_time_s=solve_time_s, body_sphere_distance_m=body,
         )  # fmt: skip

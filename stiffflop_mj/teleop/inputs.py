@@ -179,8 +179,12 @@ KEY_HELP = (
 class KeyboardInput:
     """Discrete key presses -> an absolute tip target: each motion press moves it by ``step_m`` [m].
 
-    Thread-safe: ``key_callback`` / ``press`` may be called from a viewer thread while the control loop
-    polls. The target is ``start``-ed at the arm's tip; the controller's speed limit smooths the steps.
+    A queue of commands, not a sampled state: every ``press`` / ``key_callback`` is applied exactly once,
+    in order, at the next ``poll`` (the moves queued since the last poll together, up to and including
+    the first mark / unmark / quit; the rest at the next polls).
+    Thread-safe: presses may come from a viewer or web-server thread while the control loop polls. The
+    target is ``start``-ed at the arm's tip; the controller's speed limit smooths the steps. ``applied``
+    lists every command applied: (session time [s], action, sequence number or None).
     """
 
     def __init__(self, *, step_m: float = 0.003, keymap: dict[int, str] | None = None) -> None:
@@ -191,33 +195,35 @@ class KeyboardInput:
         bad = sorted(set(self.keymap.values()) - set(ACTIONS))
         if bad:
             raise ValueError(f"keymap: unknown action(s) {bad} (known: {', '.join(ACTIONS)})")
-        self._events: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._events: queue.SimpleQueue[tuple[str, int | None]] = queue.SimpleQueue()
         self._home = np.zeros(3)
         self._target = np.zeros(3)
+        self.applied: list[tuple[float, str, int | None]] = []
 
     def start(self, tip_m: Array) -> None:
         self._home = np.asarray(tip_m, dtype=float).copy()
         self._target = self._home.copy()
 
-    def press(self, action: str) -> None:
-        """Queue an action (one of ACTIONS)."""
+    def press(self, action: str, seq: int | None = None) -> None:
+        """Queue an action (one of ACTIONS), optionally tagged with the front end's sequence number."""
         if action not in ACTIONS:
             raise ValueError(f"action: expected one of {', '.join(ACTIONS)}, got {action!r}")
-        self._events.put(action)
+        self._events.put((action, seq))
 
     def key_callback(self, keycode: int) -> None:
         """For ``mujoco.viewer.launch_passive(key_callback=...)``: GLFW key code -> action (others ignored)."""
         action = self.keymap.get(int(keycode))
         if action is not None:
-            self._events.put(action)
+            self._events.put((action, None))
 
     def poll(self, t_s: float) -> TipCommand:
         mark = unmark = quit_ = False
-        while True:
+        while not (mark or unmark or quit_):  # at most one discrete action per poll: order kept
             try:
-                action = self._events.get_nowait()
+                action, seq = self._events.get_nowait()
             except queue.Empty:
                 break
+            self.applied.append((float(t_s), action, seq))
             if action in _DIRECTIONS:
                 self._target = self._target + self.step_m * np.asarray(_DIRECTIONS[action], dtype=float)
             elif action == "home":

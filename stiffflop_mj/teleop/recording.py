@@ -3,6 +3,9 @@
 ``session_demonstration`` turns a ``SessionLog`` into a ``Demonstration`` (t, x, y, z of the tip in the
 task frame, in meters, plus metadata), which ``transfer.write_demo_csv`` writes and
 ``stiffflop experiment --demo`` reads. ``ReplayInput`` plays such a file back, marks included.
+``session_record`` is the rest of the session beside it, per recorded row (``write_session_json``, the
+file ``session_json_path`` names next to the CSV): the applied commands, how the session ended, the
+body's distance to the sphere and the arm-organ contact forces.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from stiffflop_mj.teleop.inputs import ScriptedInput
 from stiffflop_mj.teleop.session import SessionLog
 from stiffflop_mj.transfer.demonstration import Demonstration, read_demo_csv
 
-__all__ = ["MARKS_KEY", "ReplayInput", "session_demonstration"]
+__all__ = ["MARKS_KEY", "ReplayInput", "session_demonstration", "session_json_path", "session_record",
+           "write_session_json"]
 
 MARKS_KEY = "teleop_marks_t"  # metadata key of a recorded session: the times [s] of the marks (JSON list)
 
@@ -28,11 +32,7 @@ def session_demonstration(log: SessionLog, *, every: int = 1, extra: dict[str, s
     the soft arm's scale (no demonstrator length: the positions are already in the task frame), with
     metadata: source, input, the arm length, the port, the sphere, the marked via-points and their times
     (``teleop_marks_t``, which ``ReplayInput`` replays; null for via-points preset before the session)."""
-    if not isinstance(every, int) or every < 1:
-        raise ValueError(f"every: must be an integer >= 1, got {every!r}")
-    idx = np.arange(0, log.n_steps, every)
-    if idx[-1] != log.n_steps - 1:
-        idx = np.append(idx, log.n_steps - 1)
+    idx = _rows(log, every)
     p = log.params
     meta = {
         "source": "stiffflop teleop",
@@ -47,6 +47,57 @@ def session_demonstration(log: SessionLog, *, every: int = 1, extra: dict[str, s
         meta["sphere"] = json.dumps({"center": list(p.sphere_center_m), "radius": p.sphere_radius_m})  # type: ignore[arg-type]
     meta.update(extra or {})
     return Demonstration(t=log.t_s[idx], positions=log.tip_m[idx], metadata=meta)
+
+
+def _rows(log: SessionLog, every: int) -> np.ndarray:
+    """The recorded steps: every ``every``-th, the last one always."""
+    if not isinstance(every, int) or every < 1:
+        raise ValueError(f"every: must be an integer >= 1, got {every!r}")
+    idx = np.arange(0, log.n_steps, every)
+    return idx if idx[-1] == log.n_steps - 1 else np.append(idx, log.n_steps - 1)
+
+
+def _json_ready(value: Any) -> Any:
+    """``value`` with non-finite floats as None (JSON has no inf / nan)."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def session_record(log: SessionLog, *, every: int = 1) -> dict[str, Any]:
+    """The session beside its demonstration CSV (JSON-ready), per recorded row (the CSV's rows): t_s,
+    body_sphere_distance_m (null without a sphere; 1 um), organ_force_n {organ: [N]} (0.1 mN); and
+    commands [[t_s, action, sequence number]], ended_by, via_points_m, summary."""
+    idx = _rows(log, every)
+    dist = log.body_sphere_distance_m[idx]
+    return {
+        "source": "stiffflop teleop",
+        "input": log.input_name or "unknown",
+        "ended_by": log.ended_by,
+        "t_s": np.round(log.t_s[idx], 9).tolist(),
+        "body_sphere_distance_m": np.round(dist, 6).tolist() if np.all(np.isfinite(dist)) else None,
+        "organ_force_n": {n: np.round(log.organ_force_n[idx, k], 4).tolist() for k, n in enumerate(log.organ_names)},
+        "commands": [[round(t, 9), a, seq] for t, a, seq in log.commands],
+        "via_points_m": np.round(log.via_points_m, 9).tolist(),
+        "summary": _json_ready(log.summary()),
+    }
+
+
+def session_json_path(csv_path: str | Path) -> Path:
+    """Where ``write_session_json`` puts the session beside the CSV ``csv_path``: NAME.session.json."""
+    path = Path(csv_path)
+    return path.with_name(path.stem + ".session.json")
+
+
+def write_session_json(log: SessionLog, csv_path: str | Path, *, every: int = 1) -> Path:
+    """Write ``session_record`` next to the session's CSV (``session_json_path``); returns its path."""
+    out = session_json_path(csv_path)
+    out.write_text(json.dumps(session_record(log, every=every), indent=1) + "\n")
+    return out
 
 
 def _mark_times(demo: Demonstration) -> list[float]:

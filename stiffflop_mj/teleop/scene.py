@@ -1,37 +1,49 @@
-"""The model the teleoperation viewers show, built with ``mujoco.MjSpec``, and its per-step update.
+"""The model the teleoperation viewers show: the experiments' surgical scene around the session's arm.
 
-``build_view_spec`` starts from the soft arm's own spec (``physics.build_arm_spec``, no insertion slide,
-no gravity) whose world-level ``mount`` body is made a mocap body: the arm's 6-DOF base pose. Around it:
-via-point markers ``via{k}`` (mocap, parked below the floor while unused), the tip target ``target``
-(mocap), the port ring, the abdominal wall plane (z = port height, translucent), the floor and the
-proscribed sphere; cameras ``overview`` and ``side``. The added geoms are in the arm's ``visual`` default
-class (group 2, no contacts). Nothing is simulated: ``SessionView.show(q, target, via_points)`` sets the
-mount to the base pose (eta0, Q0) and places the chain on the links' shapes (``physics.place_chain``).
+``build_view_spec`` starts from the soft arm's own spec (``physics.build_arm_spec``, no insertion slide)
+whose world-level ``mount`` body is made a mocap body (the arm's 6-DOF base pose), and puts it into the
+surgical scene of the experiments (``physics.build_scene_spec``: cavity, trocar, soft organs on their
+sensor plates) laid out around the task by ``physics.scene_for_task`` (``view_layout``): a vertical
+trocar whose cannula's inner mouth is the task frame's origin (the entry into the cavity), the liver
+under the deepest point of the task. Added to it, visual only (group 2, no contacts): via-point markers
+``via{k}`` and the tip target ``target`` (mocap), the proscribed sphere ``proscribed`` and the camera
+``console``, which frames the trocar, the arm at the start and the task (via-points, sphere).
+
+The task frame (``TeleopParams``: arm along +z) maps to the world by ``SessionView.to_world``. Nothing of
+the arm is simulated: ``SessionView.show(q, target, via_points)`` sets the mount to the base pose and
+places the chain on the links' shapes (``physics.place_chain``); unused via-point markers are hidden
+(transparent). ``SessionView.step_organs(dt)`` advances the soft organs' physics with the arm held in
+that pose and returns the arm-organ contact forces [N] (``physics.Simulation.contact_forces``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import mujoco
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.link import euler_to_matrix
+from stiffflop_mj.physics import SceneParams, Simulation, build_scene_spec, quiet_flex_warning, scene_for_task
 from stiffflop_mj.physics.arm_model import build_arm_spec
 from stiffflop_mj.physics.control import shape_from_q
-from stiffflop_mj.physics.sim import place_chain
+from stiffflop_mj.physics.mjspec import camera_quat, floats
+from stiffflop_mj.physics.sim import chain_addresses, place_chain
 from stiffflop_mj.teleop.controller import arm_params
 from stiffflop_mj.teleop.params import TeleopParams
 from stiffflop_mj.viz.frames import render_frames
 
 Array = NDArray[np.float64]
 
-__all__ = ["BODIES_PER_LINK", "MAX_VIA_MARKERS", "SessionView", "build_view_spec", "middle_disk"]
+__all__ = ["BODIES_PER_LINK", "MAX_VIA_MARKERS", "SessionView", "build_view_spec", "middle_disk", "view_layout"]
 
 MAX_VIA_MARKERS = 16
 BODIES_PER_LINK = 10  # disks per link of the arm the viewer shows
+CONSOLE_FOVY_DEG = 40.0
 _SPHERE = mujoco.mjtGeom.mjGEOM_SPHERE
+_VIA_RGBA = (0.1, 0.9, 0.2, 0.6)
 
 
 def middle_disk(n_links: int, n_bodies: int = BODIES_PER_LINK) -> str:
@@ -42,88 +54,155 @@ def middle_disk(n_links: int, n_bodies: int = BODIES_PER_LINK) -> str:
     return f"seg{link + 1}/disk{disk}"
 
 
-def _add_marker(spec: mujoco.MjSpec, name: str, radius_m: float, rgba: list[float], pos: list[float]) -> None:
-    """A mocap body with one sphere."""
-    body = spec.worldbody.add_body(name=name, mocap=True, pos=pos)
-    body.add_geom(default=spec.find_default("visual"), type=_SPHERE, size=[radius_m, 0.0, 0.0], rgba=rgba)
+def _task_points(params: TeleopParams, points_m: ArrayLike | None) -> Array:
+    """The task's points of interest (N, 3) [m]: the given ones, the start tip and the sphere's centre."""
+    q = params.start_q()
+    tip = np.asarray(q[3:6]) + euler_to_matrix(q[:3]) @ np.array([0.0, 0.0, params.arm_length_m])
+    pts = [tip[None, :]]
+    if points_m is not None:
+        pts.append(np.asarray(points_m, dtype=float).reshape(-1, 3))
+    return np.vstack(pts)
 
 
-def _add_static_scene(spec: mujoco.MjSpec, params: TeleopParams, arm_radius_m: float) -> None:
-    """Light, floor, abdominal wall, port ring and the proscribed sphere."""
-    visual = spec.find_default("visual")
-    port = [float(x) for x in params.port_m]
-    world = spec.worldbody
-    world.add_light(pos=[port[0], port[1] - 0.3, port[2] + 0.6], dir=[0.0, 0.4, -1.0], diffuse=[0.8, 0.8, 0.8])
-    spec.add_texture(
-        name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-        rgb1=[0.25, 0.27, 0.3], rgb2=[0.3, 0.32, 0.36], width=256, height=256,
-    )  # fmt: skip
-    spec.add_material(name="grid", textures=["", "grid"], texrepeat=[8, 8])
-    world.add_geom(name="floor", default=visual, type=mujoco.mjtGeom.mjGEOM_PLANE, material="grid",
-                   pos=[0.0, 0.0, port[2] - 0.05], size=[0.3, 0.3, 0.01])  # fmt: skip
-    world.add_geom(name="wall", default=visual, type=mujoco.mjtGeom.mjGEOM_BOX, pos=port,
-                   size=[0.12, 0.12, 0.0005], rgba=[0.9, 0.6, 0.6, 0.15])  # fmt: skip
-    world.add_geom(name="port", default=visual, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=port,
-                   size=[1.3 * arm_radius_m, 0.004, 0.0], rgba=[0.3, 0.3, 0.35, 0.6])  # fmt: skip
-    if params.sphere_center_m is not None:
-        world.add_geom(name="proscribed", default=visual, type=_SPHERE, pos=list(params.sphere_center_m),
-                       size=[float(params.sphere_radius_m), 0.0, 0.0], rgba=[0.85, 0.15, 0.15, 0.35])  # type: ignore[arg-type]
+def view_layout(params: TeleopParams, points_m: ArrayLike | None = None) -> SceneParams:
+    """The surgical scene laid out around the task, as the experiments do it (``scene_for_task``): the
+    points (N, 3) [m] of the task frame (e.g. its via-points and cut) and the arm's straight start tip."""
+    radius = 0.5 * arm_params(params).diameter_m
+    return scene_for_task(_task_points(params, points_m), arm_radius_m=radius)
 
 
-def build_view_spec(params: TeleopParams) -> mujoco.MjSpec:
-    """The viewer's model for a session's arm and scene (see the module docstring); sizes in m."""
-    arm = arm_params(params, n_bodies=BODIES_PER_LINK, base="none", gravity=False)
+def _add_marker(spec: mujoco.MjSpec, name: str, radius_m: float, rgba: Sequence[float]) -> None:
+    """A mocap body with one visual sphere, at the world origin until shown."""
+    body = spec.worldbody.add_body(name=name, mocap=True, pos=[0.0, 0.0, 0.0])
+    body.add_geom(name=f"{name}_geom", type=_SPHERE, size=[radius_m, 0.0, 0.0], rgba=list(rgba),
+                  contype=0, conaffinity=0, group=2)  # fmt: skip
+
+
+def _world_transform(spec: mujoco.MjSpec, scene: SceneParams) -> tuple[Array, Array]:
+    """(R (3, 3), o (3,)): world = o + R task, the task origin at the cannula's inner mouth."""
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(spec.body("mount").quat, dtype=float))
+    o = scene.port_center_m + 0.5 * scene.trocar_length_m * scene.port_axis
+    return R.reshape(3, 3), o
+
+
+def _add_console_camera(spec: mujoco.MjSpec, points_world: Array) -> None:
+    """A camera from the front (-y) and above that fits the points (N, 3) [m] in its view."""
+    lo, hi = points_world.min(axis=0), points_world.max(axis=0)
+    center = 0.5 * (lo + hi)
+    radius = max(float(np.max(np.linalg.norm(points_world - center, axis=1))), 0.02)
+    distance = 1.15 * radius / math.sin(math.radians(0.5 * CONSOLE_FOVY_DEG))
+    az, el = math.radians(-70.0), math.radians(25.0)
+    direction = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    pos = center + distance * direction
+    spec.worldbody.add_camera(name="console", pos=floats(pos), quat=camera_quat(pos, center), fovy=CONSOLE_FOVY_DEG)
+
+
+def build_view_spec(params: TeleopParams, scene: SceneParams | None = None, *,
+                    points_m: ArrayLike | None = None) -> mujoco.MjSpec:  # fmt: skip
+    """The viewer's model (see the module docstring): ``scene`` (default ``view_layout(params, points_m)``)
+    around the session's arm; sizes in m."""
+    scene = view_layout(params, points_m) if scene is None else scene
+    arm = arm_params(params, n_bodies=BODIES_PER_LINK, base="none", gravity=True)
     spec = build_arm_spec(arm)
+    spec.body("mount").mocap = True
+    spec = build_scene_spec(scene_params=scene, arm_spec=spec)
     spec.modelname = "stiffflop_teleop"
     spec.comment = ""
-    spec.body("mount").mocap = True
-    spec.visual.global_.offwidth = 1280
-    spec.visual.global_.offheight = 960
-    spec.visual.quality.shadowsize = 2048
     arm_radius_m = 0.5 * arm.diameter_m
-    _add_static_scene(spec, params, arm_radius_m)
     for k in range(MAX_VIA_MARKERS):
-        _add_marker(spec, f"via{k}", 0.7 * arm_radius_m, [0.1, 0.9, 0.2, 0.45], [0.0, 0.0, -1.0])
-    _add_marker(spec, "target", 0.6 * arm_radius_m, [0.2, 0.4, 1.0, 0.4], [0.0, 0.0, 0.0])
-    look = np.asarray(params.port_m) + np.array([0.03, 0.0, 0.6 * params.arm_length_m])
-    spec.worldbody.add_camera(
-        name="overview", mode=mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY, targetbody=middle_disk(params.n_links),
-        pos=[float(x) for x in look + [0.25, -0.35, 0.15]],
-    )  # fmt: skip
-    side = spec.worldbody.add_camera(name="side", pos=[float(x) for x in look + [0.0, -0.45, 0.0]])
-    side.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
-    side.alt.xyaxes = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+        _add_marker(spec, f"via{k}", 0.7 * arm_radius_m, _VIA_RGBA)
+    _add_marker(spec, "target", 0.6 * arm_radius_m, (0.2, 0.4, 1.0, 0.5))
+    R, o = _world_transform(spec, scene)
+    interest = [_task_points(params, points_m), np.asarray(params.port_m)[None, :]]
+    if params.sphere_center_m is not None:
+        c, r = np.asarray(params.sphere_center_m), float(params.sphere_radius_m)  # type: ignore[arg-type]
+        spec.worldbody.add_geom(name="proscribed", type=_SPHERE, pos=floats(o + R @ c), size=[r, 0.0, 0.0],
+                                rgba=[0.9, 0.15, 0.1, 0.3], contype=0, conaffinity=0, group=2)  # fmt: skip
+        interest.append(c + r * np.vstack([np.eye(3), -np.eye(3)]))
+    world = o + np.vstack(interest) @ R.T
+    trocar_out = scene.port_center_m - 0.5 * scene.trocar_length_m * scene.port_axis
+    _add_console_camera(spec, np.vstack([world, trocar_out[None, :]]))
     return spec
 
 
 class SessionView:
-    """The viewer's model and data; ``show(q, target, via_points)`` poses the arm and the markers."""
+    """The viewer's model and data in the surgical scene; ``show(q, target, via_points)`` poses the arm
+    and the markers (task frame), ``step_organs(dt_s)`` advances the organs and returns contact forces."""
 
-    def __init__(self, params: TeleopParams) -> None:
+    def __init__(self, params: TeleopParams, scene: SceneParams | None = None, *,
+                 points_m: ArrayLike | None = None) -> None:  # fmt: skip
         self.params = params
-        self.model = build_view_spec(params).compile()
-        self.data = mujoco.MjData(self.model)
+        self.scene = view_layout(params, points_m) if scene is None else scene
+        spec = build_view_spec(params, self.scene, points_m=points_m)
+        self.rotation, self.origin_m = _world_transform(spec, self.scene)
+        with quiet_flex_warning():
+            self.model = spec.compile()
+        arm = arm_params(params, n_bodies=BODIES_PER_LINK, base="none", gravity=True)
+        self.sim = Simulation(self.model, params=arm)
+        self.data = self.sim.data
+        self.organs = tuple(self.sim.organ_names())
         self._mount = self._mocap("mount")
         self._via = [self._mocap(f"via{k}") for k in range(MAX_VIA_MARKERS)]
+        self._via_geom = [self.model.geom(f"via{k}_geom").id for k in range(MAX_VIA_MARKERS)]
         self._target = self._mocap("target")
+        self._shape: Array | None = None
+        self._chain = chain_addresses(self.model)
+        self.last_forces: dict[str, float] = {name: 0.0 for name in self.organs}
 
     def _mocap(self, name: str) -> int:
         return int(self.model.body_mocapid[self.model.body(name).id])
 
+    def to_world(self, points_m: ArrayLike) -> Array:
+        """Task-frame points (..., 3) [m] in the world frame of the scene."""
+        return self.origin_m + np.asarray(points_m, dtype=float) @ self.rotation.T
+
+    def to_task(self, points_m: ArrayLike) -> Array:
+        """World points (..., 3) [m] in the task frame."""
+        return (np.asarray(points_m, dtype=float) - self.origin_m) @ self.rotation
+
     def show(self, q: Array, target_m: Array | None = None, via_points: Sequence[Array] = ()) -> None:
         """Pose the arm at q (3K + 6,) [rad, m] and place the target (3,) [m] and up to MAX_VIA_MARKERS
-        via-points."""
+        via-points (task frame); markers of no via-point are hidden."""
         qa = np.asarray(q, dtype=np.float64)
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, euler_to_matrix(qa[:3]).reshape(-1))
-        self.data.mocap_pos[self._mount] = qa[3:6]
+        mujoco.mju_mat2Quat(quat, (self.rotation @ euler_to_matrix(qa[:3])).reshape(-1))
+        self.data.mocap_pos[self._mount] = self.to_world(qa[3:6])
         self.data.mocap_quat[self._mount] = quat
         for k, slot in enumerate(self._via):
-            self.data.mocap_pos[slot] = via_points[k] if k < len(via_points) else (0.0, 0.0, -1.0)
+            shown = k < len(via_points)
+            if shown:
+                self.data.mocap_pos[slot] = self.to_world(via_points[k])
+            self.model.geom_rgba[self._via_geom[k], 3] = _VIA_RGBA[3] if shown else 0.0
         if target_m is not None:
-            self.data.mocap_pos[self._target] = target_m
-        place_chain(self.model, self.data, shape_from_q(qa[6:], self.params.rest_length_m))  # runs mj_forward
+            self.data.mocap_pos[self._target] = self.to_world(target_m)
+        self._shape = shape_from_q(qa[6:], self.params.rest_length_m)
+        place_chain(self.model, self.data, self._shape)  # runs mj_forward
 
-    def render(self, *, camera: str = "overview", width: int = 640, height: int = 480) -> NDArray[np.uint8]:
+    def _hold_chain(self) -> None:
+        """The chain back on the shown shape, at rest (no mj_forward)."""
+        hinge_q, slide_q, hinge_v, slide_v = self._chain
+        s = self._shape
+        N = hinge_q.shape[1]
+        self.data.qpos[hinge_q] = np.broadcast_to(s[:, None, :2] / N, hinge_q.shape)  # type: ignore[index]
+        self.data.qpos[slide_q] = np.broadcast_to(s[:, 2:3] / (N - 1), slide_q.shape)  # type: ignore[index]
+        self.data.qvel[hinge_v] = 0.0
+        self.data.qvel[slide_v] = 0.0
+
+    def step_organs(self, dt_s: float) -> dict[str, float]:
+        """Advance the organs by dt_s [s] (whole physics steps, at least one) with the arm held in its
+        shown pose; returns (and keeps in ``last_forces``) the arm-organ normal contact force [N] per organ
+        (``organ_<name>``) of the last step. The data's derived fields are those of that step."""
+        if self._shape is None:
+            raise ValueError("step_organs: show() a configuration first")
+        for _ in range(max(1, round(dt_s / self.model.opt.timestep))):
+            self._hold_chain()
+            mujoco.mj_step(self.model, self.data)
+        forces = self.sim.contact_forces()
+        self._hold_chain()
+        self.last_forces = {name: forces[name] for name in self.organs}
+        return dict(self.last_forces)
+
+    def render(self, *, camera: str = "console", width: int = 640, height: int = 480) -> NDArray[np.uint8]:
         """An RGB frame (H, W, 3) of the current state (needs an offscreen GL context, e.g. MUJOCO_GL=egl)."""
         return render_frames(self.model, [self.data], camera=camera, width=width, height=height)[0]

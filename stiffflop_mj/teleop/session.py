@@ -1,7 +1,10 @@
 """The teleoperation loop: poll the input, limit the tip command, step the controller, log every step.
 
 ``run_session`` is headless (input -> controller -> ``SessionLog``); the live viewers
-(``stiffflop_mj.teleop.viewers``) run the same loop paced to the wall clock. The tip command is
+(``stiffflop_mj.teleop.viewers``, ``stiffflop_mj.teleop.web``) run the same loop paced to the wall clock.
+With a ``SessionView`` (the surgical scene) every step also poses the arm in the scene and advances the
+soft organs, and the log keeps the arm-organ contact forces. A session stopped by Ctrl-C (or a SIGTERM
+turned into ``KeyboardInterrupt``) returns the log of the steps it ran. The tip command is
 rate-limited to ``max_tip_speed_m_per_s`` and kept within 0.2 L0 of the actual tip (no wind-up when the
 arm cannot follow). ``default_script`` is the scripted surgeon of ``stiffflop teleop --input scripted``.
 """
@@ -11,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -23,6 +26,7 @@ from stiffflop_mj.teleop.inputs import ScriptedInput, TipCommand, TipInput
 from stiffflop_mj.teleop.params import TeleopParams
 
 if TYPE_CHECKING:
+    from stiffflop_mj.teleop.scene import SessionView
     from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
@@ -39,7 +43,11 @@ class SessionLog:
     t_s (T,); command_m (T, 3) the input's target; target_m (T, 3) after the speed limit and fixture;
     tip_m (T, 3); q (T, 3K + 6); tip_error_m, trocar_error_m, sphere_clearance_m (T,); via_distances_m
     (T, V) (nan before a via-point exists); via_points_m (V, 3); marks_t_s (V,) the times the
-    via-points were marked (nan for preset ones); solve_time_s (T,) controller time per step. Lengths in m.
+    via-points were marked (nan for preset ones); solve_time_s (T,) controller time per step;
+    body_sphere_distance_m (T,) from the body's surface to the sphere's; organ_names (n,) and
+    organ_force_n (T, n) the arm-organ contact forces [N] (n = 0 without a scene); commands: the input's
+    applied commands (time [s], action, sequence number); ended_by: "duration", "quit", "viewer" (the
+    front end closed), "page closed" (the console page) or "interrupt" (Ctrl-C, SIGTERM). Lengths in m.
     """
 
     params: TeleopParams
@@ -55,6 +63,11 @@ class SessionLog:
     via_points_m: Array
     marks_t_s: Array
     solve_time_s: Array
+    body_sphere_distance_m: Array
+    organ_names: tuple[str, ...] = ()
+    organ_force_n: Array = field(default_factory=lambda: np.zeros((0, 0)))
+    commands: tuple[tuple[float, str, int | None], ...] = ()
+    ended_by: str = "duration"
     input_name: str = ""
 
     @property
@@ -79,6 +92,10 @@ class SessionLog:
             "tip_error_m": {"mean": float(np.mean(self.tip_error_m)), "max": float(np.max(self.tip_error_m))},
             "trocar_error_m_max": float(np.max(self.trocar_error_m)),
             "sphere_clearance_m_min": float(np.min(self.sphere_clearance_m)),
+            "body_sphere_distance_m_min": float(np.min(self.body_sphere_distance_m)),
+            "organ_force_n_max": {n: float(np.max(self.organ_force_n[:, k])) for k, n in enumerate(self.organ_names)},
+            "commands": len(self.commands),
+            "ended_by": self.ended_by,
             "via_points": len(self.via_points_m),
             "via_distance_m_max": via_max,
             "solve_time_ms": {
@@ -94,7 +111,9 @@ class SessionLog:
         s = self.summary()
         via = ", ".join("-" if d is None else f"{1e3 * d:.2f}" for d in s["via_distance_m_max"]) or "none"
         clear = s["sphere_clearance_m_min"]
-        clear_txt = "no sphere" if not math.isfinite(clear) else f"{1e3 * clear:.1f} mm"
+        body = s["body_sphere_distance_m_min"]
+        clear_txt = "no sphere" if not math.isfinite(clear) else f"{1e3 * clear:.1f} mm (surface {1e3 * body:.1f} mm)"
+        forces = ", ".join(f"{n.removeprefix('organ_')} {f:.2f} N" for n, f in s["organ_force_n_max"].items())
         return (
             f"{s['steps']} steps over {s['duration_s']:.2f} s; tip error mean {1e3 * s['tip_error_m']['mean']:.3f} "
             f"max {1e3 * s['tip_error_m']['max']:.3f} mm; trocar error max {1e3 * s['trocar_error_m_max']:.4f} mm; "
@@ -102,6 +121,7 @@ class SessionLog:
             f"chamber pressures [{s['chamber_pressure_fraction']['min']:.2f}, "
             f"{s['chamber_pressure_fraction']['max']:.2f}] p_max; "
             f"controller {s['solve_time_ms']['mean']:.2f} ms/step ({s['rate_hz']:.0f} Hz)"
+            + (f"; organ contact max {forces}" if forces else "")
         )
 
 
@@ -129,36 +149,39 @@ def _limited(wanted: Array, target: Array, tip_now: Array, params: TeleopParams)
 
 
 class _Rows:
-    """The per-step columns of a session log while it runs."""
+    """The per-step rows of a session log while it runs (one append per step: a Ctrl-C between steps
+    leaves them whole)."""
 
     def __init__(self) -> None:
-        self.t: list[float] = []
-        self.command: list[Array] = []
-        self.steps: list[StepInfo] = []
+        self.rows: list[tuple[float, Array, StepInfo, list[float]]] = []
 
-    def add(self, t: float, command: Array, info: StepInfo) -> None:
-        self.t.append(t)
-        self.command.append(command)
-        self.steps.append(info)
+    def add(self, t: float, command: Array, info: StepInfo, forces: dict[str, float]) -> None:
+        self.rows.append((t, command, info, list(forces.values())))
 
-    def log(self, controller: TeleopController, marks_t: list[float], input_name: str) -> SessionLog:
-        n = len(self.t)
+    def log(self, controller: TeleopController, marks_t: list[float], input_name: str, *,
+            organs: tuple[str, ...], commands: tuple[tuple[float, str, int | None], ...],
+            ended_by: str) -> SessionLog:  # fmt: skip
+        n = len(self.rows)
+        steps = [r[2] for r in self.rows]
         V = len(controller.via_points)
         vd = np.full((n, V), np.nan)
-        for i, info in enumerate(self.steps):  # columns of via-points dropped later (unmark) are left out
+        for i, info in enumerate(steps):  # columns of via-points dropped later (unmark) are left out
             row = info.via_distances_m
             vd[i, : min(row.size, V)] = row[:V]
 
         def column(name: str) -> Array:
-            return np.asarray([getattr(info, name) for info in self.steps])
+            return np.asarray([getattr(info, name) for info in steps])
 
         return SessionLog(
-            params=controller.params, t_s=np.asarray(self.t), command_m=np.asarray(self.command),
+            params=controller.params, t_s=np.asarray([r[0] for r in self.rows]),
+            command_m=np.asarray([r[1] for r in self.rows]),
             target_m=column("target_m"), tip_m=column("tip_m"), q=column("q"), tip_error_m=column("tip_error_m"),
             trocar_error_m=column("trocar_error_m"), sphere_clearance_m=column("sphere_clearance_m"),
             via_distances_m=vd, via_points_m=np.asarray(controller.via_points).reshape(-1, 3),
             marks_t_s=np.asarray(marks_t, dtype=float), solve_time_s=column("solve_time_s"),
-            input_name=input_name,
+            body_sphere_distance_m=column("body_sphere_distance_m"), organ_names=organs,
+            organ_force_n=np.asarray([r[3] for r in self.rows], dtype=float).reshape(n, len(organs)), commands=commands,
+            ended_by=ended_by, input_name=input_name,
         )  # fmt: skip
 
 
@@ -170,46 +193,76 @@ def run_session(
     on_step: Callable[[float, StepInfo], bool] | None = None,
     realtime: bool = False,
     input_name: str = "",
+    view: SessionView | None = None,
 ) -> SessionLog:
     """Poll ``source`` and step ``controller`` at the control rate for ``duration_s`` [s] (None: until
-    the source quits or ``on_step`` returns False). ``realtime`` paces the loop to the wall clock (the
-    interactive modes); headless runs go as fast as they can. Returns the log."""
+    the source quits, ``on_step`` returns False or Ctrl-C). ``realtime`` paces the loop to the wall clock
+    (the interactive modes); headless runs go as fast as they can. ``view``: the surgical scene, posed
+    and its organs advanced every step (before ``on_step``). Returns the log."""
     p = controller.params
-    dt = p.dt_s
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s: must be > 0 or None, got {duration_s!r}")
-    n_max = None if duration_s is None else int(round(duration_s / dt)) + 1
+    n_max = None if duration_s is None else int(round(duration_s / p.dt_s)) + 1
     marks_t: list[float] = [math.nan] * len(controller.via_points)
     rows = _Rows()
     source.start(controller.tip_m)
-    target = controller.tip_m
+    loop = _Loop(controller, source, rows, marks_t, view)
+    ended_by = "duration"
     wall0 = time.perf_counter()
-    n = 0
-    while n_max is None or n < n_max:
-        t = n * dt
-        cmd: TipCommand = source.poll(t)
-        if cmd.quit:
-            break
-        wanted = _wanted(cmd, target, dt)
-        target = _limited(wanted, target, controller.tip_m, p)
-        if cmd.unmark and controller.unmark() is not None:
-            marks_t.pop()
-        if cmd.mark:
-            controller.mark()
-            marks_t.append(t)
-        info = controller.step(target)
-        target = info.target_m  # the fixture may have moved it
-        rows.add(t, wanted, info)
-        n += 1
-        if on_step is not None and on_step(t, info) is False:
-            break
-        if realtime:
-            lag = wall0 + n * dt - time.perf_counter()
-            if lag > 0:
-                time.sleep(lag)
-    if n == 0:
+    try:
+        while n_max is None or loop.n < n_max:
+            info = loop.step()
+            if info is None:
+                ended_by = "quit"
+                break
+            if on_step is not None and on_step(loop.n * p.dt_s - p.dt_s, info) is False:
+                ended_by = "viewer"
+                break
+            if realtime:
+                lag = wall0 + loop.n * p.dt_s - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+    except KeyboardInterrupt:
+        ended_by = "interrupt"
+    if loop.n == 0:
         raise ValueError("the session ended before its first step (the input quit at once)")
-    return rows.log(controller, marks_t, input_name)
+    commands = tuple(getattr(source, "applied", ()))
+    organs = () if view is None else view.organs
+    return rows.log(controller, marks_t, input_name, organs=organs, commands=commands, ended_by=ended_by)
+
+
+class _Loop:
+    """One control step of a session: poll, limit, mark, solve, pose the scene, log."""
+
+    def __init__(self, controller: TeleopController, source: TipInput, rows: _Rows, marks_t: list[float],
+                 view: SessionView | None) -> None:  # fmt: skip
+        self.controller, self.source, self.rows, self.marks_t, self.view = controller, source, rows, marks_t, view
+        self.target = controller.tip_m
+        self.n = 0
+
+    def step(self) -> StepInfo | None:
+        """The next step (None: the input quit)."""
+        c, p = self.controller, self.controller.params
+        t = self.n * p.dt_s
+        cmd: TipCommand = self.source.poll(t)
+        if cmd.quit:
+            return None
+        wanted = _wanted(cmd, self.target, p.dt_s)
+        self.target = _limited(wanted, self.target, c.tip_m, p)
+        if cmd.unmark and c.unmark() is not None:
+            self.marks_t.pop()
+        if cmd.mark:
+            c.mark()
+            self.marks_t.append(t)
+        info = c.step(self.target)
+        self.target = info.target_m  # the fixture may have moved it
+        forces: dict[str, float] = {}
+        if self.view is not None:
+            self.view.show(info.q, info.target_m, c.via_points)
+            forces = self.view.step_organs(p.dt_s)
+        self.rows.add(t, wanted, info, forces)
+        self.n += 1
+        return info
 
 
 def default_script(tip0_m: ArrayLike, *, duration_s: float = 5.0, task: Task | None = None) -> ScriptedInput:

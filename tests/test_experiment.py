@@ -241,7 +241,14 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     far["sphere"] = {"center": [0.01, 0.0, 0.12], "radius": 0.02}  # around the straight rest shape
     (tmp_path / "blocked.json").write_text(json.dumps(far))
     assert main([*quick, "--task", str(tmp_path / "blocked.json"), "--out", str(tmp_path / "o7")]) == 2
-    assert "holds part of the arm's straight rest shape" in capsys.readouterr().err
+    assert "touches the body of the arm's straight rest shape" in capsys.readouterr().err
+    close = json.loads(default_task_path("tip").read_text())
+    close["via_points"][0] = [0.04, 0.07 - 0.025 - 0.018, 0.09]  # 18 mm from the sphere's surface: < 16 + 3 mm
+    (tmp_path / "close.json").write_text(json.dumps(close))
+    assert main([*quick, "--task", str(tmp_path / "close.json"), "--out", str(tmp_path / "o8")]) == 2
+    err = capsys.readouterr().err
+    assert "via_points[0]" in err and "18.0 mm from the sphere's surface" in err and "from 19 mm on" in err
+    assert not (tmp_path / "o8").exists()
     assert not (tmp_path / "o7").exists()
     variant = json.loads(default_task_path("generalize_1").read_text())
     variant["via_points"].append([0.0, -0.05, 0.13])  # a third via-point: the mask learned on tip.json has two
@@ -410,6 +417,6 @@ def test_quick_shows_the_method_working(tmp_path, capsys, no_figures):
     assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress",
                  "--out", str(tmp_path / "q")]) == 0  # fmt: skip
     line = capsys.readouterr().out.strip().splitlines()[-1]
-    assert line.startswith("tip (kinematic, 2 x 90): return ")
+    assert line.startswith("tip (kinematic, 2 x 150): return ")
     gain = int(line.split("(")[2].split(" %")[0])
     assert gain > 0 and "success 1.00 (2/2" in line

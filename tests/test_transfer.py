@@ -197,19 +197,23 @@ def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int =
     ]
 
 
+@pytest.mark.slow  # about a minute
 def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepared):
     """Kinematic tip task, 8 seeds x 200 trials, both with the fixed floor shaped by the policy (the credit
-    alone): the worse via-point distance of the search mean."""
+    alone): the worse via-point distance of the search mean. With the body's surface kept off the sphere
+    (16 mm around the backbone), the via-point beside it is harder for both credits: the medians are
+    2.1 mm (phase) and 3.2 mm (episode)."""
     task, arm, p = tip_prepared
     worse = {
         credit: _worse_distances(p, task, arm, RefinementConfig(iterations=200, credit=credit, floor="fixed",
                                                                 floor_shape="policy", snapshots=0))
         for credit in ("phase", "episode")
     }  # fmt: skip
-    assert np.median(worse["phase"]) < 0.6 * np.median(worse["episode"])
+    assert np.median(worse["phase"]) < 0.75 * np.median(worse["episode"])
     assert np.median(worse["phase"]) < 0.02 * arm.length_m
 
 
+@pytest.mark.slow  # about a minute
 def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_prepared):
     """generalize_3 (both via-points moved from the demonstration's), kinematic, 8 seeds x 200 trials, the
     mask and initial policy of the tip demonstration, the floor shaped by the policy (the rule alone): the
@@ -227,6 +231,7 @@ def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_
     assert np.median(success) < 0.6 * np.median(fixed)
 
 
+@pytest.mark.slow  # about a minute
 def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_floor():
     """generalize_2 (the second via-point moved 59 mm from the demonstration's path) within the chambers'
     range (pneumatic backend, the pressure policy, as the experiments run it), 6 seeds x 120 trials, both

@@ -60,12 +60,12 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
 
 @dataclass(frozen=True)
 class QuickSetting:
-    """The small setting of ``--quick``: enough trials on the analytic model for the tip experiment at seed
-    0 to improve on its demonstration and succeed in both runs (about 10 s on one core)."""
+    """The small setting of ``--quick``: two runs of half the tip protocol's trials on the analytic model,
+    enough for the tip experiment at seed 0 to improve on its demonstration and succeed in both runs."""
 
     backend: str = "kinematic"
     runs: int = 2
-    iterations: int = 90
+    iterations: int = 150
 
 
 QUICK = QuickSetting()

@@ -157,13 +157,13 @@ class ExperimentSettings:
             except ValueError as err:
                 raise ValueError(f"{path}: {err}; --n-links {self.n_links} (segments of {self.rest_length_m} m) "
                                  "cannot reach it") from None  # fmt: skip
-            self._check_room(path, task, arm)
             if sphere_avoidance(rest_body, task.sphere_center_m, task.sphere_radius_m,
                                 body_radius_m=arm.radius_m)[0] == 0.0:
                 raise ValueError(f"{path}: the sphere (center {task.sphere_center_m.tolist()}, radius "
                                  f"{task.sphere_radius_m} m) touches the body of the arm's straight rest shape "
                                  f"(the base to [0, 0, {arm.length_m:.3g}] m, {arm.radius_m * 1e3:.0f} mm in "
                                  "radius), where every motion starts and ends: none can avoid it")  # fmt: skip
+            self._check_room(path, task, arm)
         self._set(tasks=tasks, demo_task=demo_task)
 
     def _check_room(self, path: str, task: Task, arm: ContinuumArm) -> None:

@@ -31,6 +31,12 @@ from stiffflop_mj.physics.control import (
 from stiffflop_mj.physics.mjspec import (
     quiet_flex_warning,
 )
+from stiffflop_mj.physics.module import (
+    ModuleParams,
+    arm_params_from_module,
+    read_module_json,
+    write_module_json,
+)
 from stiffflop_mj.physics.organs import (
     OrganParams,
     PulsatingOrgan,
@@ -68,6 +74,7 @@ __all__ = [
     "DriveResult",
     "GENERATED_HEADER",
     "Hook",
+    "ModuleParams",
     "OrganParams",
     "PulsatingOrgan",
     "SceneParams",
@@ -76,6 +83,7 @@ __all__ = [
     "Simulation",
     "SimulationDiverged",
     "actuation_limits",
+    "arm_params_from_module",
     "arm_xml",
     "build_arm_spec",
     "build_scene_spec",
@@ -98,11 +106,13 @@ __all__ = [
     "q_from_shape",
     "quiet_flex_warning",
     "random_configurations",
+    "read_module_json",
     "scene_for_task",
     "scene_hooks",
     "scene_xml",
     "servo_plan",
     "shape_from_q",
     "write_arm_xml",
+    "write_module_json",
     "write_scene_xml",
 ]

@@ -161,9 +161,11 @@ class SessionView:
         """World points (..., 3) [m] in the task frame."""
         return (np.asarray(points_m, dtype=float) - self.origin_m) @ self.rotation
 
-    def show(self, q: Array, target_m: Array | None = None, via_points: Sequence[Array] = ()) -> None:
+    def show(self, q: Array, target_m: Array | None = None, via_points: Sequence[Array] = (), *,
+             forward: bool = True) -> None:  # fmt: skip
         """Pose the arm at q (3K + 6,) [rad, m] and place the target (3,) [m] and up to MAX_VIA_MARKERS
-        via-points (task frame); markers of no via-point are hidden."""
+        via-points (task frame); markers of no via-point are hidden. ``forward=False`` skips
+        ``mj_forward`` (for a ``step_organs`` right after, which computes it)."""
         qa = np.asarray(q, dtype=np.float64)
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, (self.rotation @ euler_to_matrix(qa[:3])).reshape(-1))
@@ -177,7 +179,10 @@ class SessionView:
         if target_m is not None:
             self.data.mocap_pos[self._target] = self.to_world(target_m)
         self._shape = shape_from_q(qa[6:], self.params.rest_length_m)
-        place_chain(self.model, self.data, self._shape)  # runs mj_forward
+        if forward:
+            place_chain(self.model, self.data, self._shape)  # runs mj_forward
+        else:
+            self._hold_chain()
 
     def _hold_chain(self) -> None:
         """The chain back on the shown shape, at rest (no mj_forward)."""

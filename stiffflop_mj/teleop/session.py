@@ -11,6 +11,7 @@ arm cannot follow). ``default_script`` is the scripted surgeon of ``stiffflop te
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -47,7 +48,8 @@ class SessionLog:
     body_sphere_distance_m (T,) from the body's surface to the sphere's; organ_names (n,) and
     organ_force_n (T, n) the arm-organ contact forces [N] (n = 0 without a scene); commands: the input's
     applied commands (time [s], action, sequence number); ended_by: "duration", "quit", "viewer" (the
-    front end closed), "page closed" (the console page) or "interrupt" (Ctrl-C, SIGTERM). Lengths in m.
+    front end closed), "page closed" (the console page) or "interrupt" (Ctrl-C, SIGTERM); wall_s: the
+    wall-clock time of a session paced to it (None: headless). Lengths in m.
     """
 
     params: TeleopParams
@@ -69,6 +71,7 @@ class SessionLog:
     commands: tuple[tuple[float, str, int | None], ...] = ()
     ended_by: str = "duration"
     input_name: str = ""
+    wall_s: float | None = None
 
     @property
     def n_steps(self) -> int:
@@ -104,6 +107,8 @@ class SessionLog:
             },
             "rate_hz": float(1.0 / max(np.mean(self.solve_time_s), 1e-9)),
             "chamber_pressure_fraction": {"min": float(u.min()), "max": float(u.max())},
+            "wall_s": self.wall_s,
+            "wall_rate_hz": None if not self.wall_s else self.n_steps / self.wall_s,
         }
 
     def summary_line(self) -> str:
@@ -122,6 +127,8 @@ class SessionLog:
             f"{s['chamber_pressure_fraction']['max']:.2f}] p_max; "
             f"controller {s['solve_time_ms']['mean']:.2f} ms/step ({s['rate_hz']:.0f} Hz)"
             + (f"; organ contact max {forces}" if forces else "")
+            + ("" if s["wall_rate_hz"] is None
+               else f"; paced to the wall clock: {s['wall_rate_hz']:.0f} of {self.params.control_rate_hz:.0f} Hz")
         )
 
 
@@ -228,7 +235,8 @@ def run_session(
         raise ValueError("the session ended before its first step (the input quit at once)")
     commands = tuple(getattr(source, "applied", ()))
     organs = () if view is None else view.organs
-    return rows.log(controller, marks_t, input_name, organs=organs, commands=commands, ended_by=ended_by)
+    log = rows.log(controller, marks_t, input_name, organs=organs, commands=commands, ended_by=ended_by)
+    return dataclasses.replace(log, wall_s=time.perf_counter() - wall0) if realtime else log
 
 
 class _Loop:
@@ -258,7 +266,7 @@ class _Loop:
         self.target = info.target_m  # the fixture may have moved it
         forces: dict[str, float] = {}
         if self.view is not None:
-            self.view.show(info.q, info.target_m, c.via_points)
+            self.view.show(info.q, info.target_m, c.via_points, forward=False)
             forces = self.view.step_organs(p.dt_s)
         self.rows.add(t, wanted, info, forces)
         self.n += 1

@@ -39,7 +39,7 @@ from stiffflop_mj.teleop.session import SessionLog, run_session
 __all__ = ["ConsoleServer", "FrameStream", "console_status", "run_web"]
 
 FRAME_SIZE_PX = (640, 480)
-FRAME_PERIOD_S = 0.2  # the render thread's target period (software GL: a frame costs ~0.1 s on this scene)
+FRAME_PERIOD_S = 0.25  # pause after each frame (software GL: a frame of this scene costs ~0.1 s of a core)
 FIRST_PORT = 8080
 
 
@@ -86,9 +86,10 @@ def _render_worker(model: mujoco.MjModel, conn: Any, size_px: tuple[int, int], c
 
 
 class FrameStream:
-    """The latest published state of ``view`` as a JPEG (``frame()``), about every ``FRAME_PERIOD_S``,
-    rendered by a separate process (software GL would hold this one's interpreter lock for the ~0.1 s of
-    a frame and stall the control loop). ``publish()`` (control thread) copies the state."""
+    """The latest published state of ``view`` as a JPEG (``frame()``), at most about every
+    ``FRAME_PERIOD_S`` and only when something moved, rendered by a separate, niced process (software GL
+    would hold this one's interpreter lock for the ~0.1 s of a frame and stall the control loop).
+    ``publish()`` (control thread) copies the state."""
 
     def __init__(self, view: SessionView, *, size_px: tuple[int, int] = FRAME_SIZE_PX, camera: str = "console") -> None:
         import multiprocessing
@@ -96,6 +97,7 @@ class FrameStream:
         self.view = view
         self._lock = threading.Lock()
         self._state: tuple[np.ndarray, ...] | None = None
+        self._published: tuple[np.ndarray, ...] | None = None
         self._jpeg = b""
         self._stop = threading.Event()
         self._fresh = threading.Event()
@@ -110,10 +112,15 @@ class FrameStream:
         self._thread.start()
 
     def publish(self) -> None:
-        """Copy the view's current state for the next frame."""
+        """Copy the view's current state for the next frame (unless nothing moved since the last one)."""
         d, m = self.view.data, self.view.model
+        state = (d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy(), m.geom_rgba.copy())
+        last = self._published
+        if last is not None and all(np.allclose(a, b, rtol=0.0, atol=1e-6) for a, b in zip(state, last, strict=True)):
+            return
+        self._published = state
         with self._lock:
-            self._state = (d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy(), m.geom_rgba.copy())
+            self._state = state
         self._fresh.set()
 
     def frame(self) -> bytes:
@@ -126,7 +133,9 @@ class FrameStream:
                 self._fresh.wait(FRAME_PERIOD_S)
                 self._fresh.clear()
                 with self._lock:
-                    state = self._state
+                    state, self._state = self._state, None
+                if state is None:  # nothing new since the last frame: no work
+                    continue
                 self._conn.send(state)
                 self._jpeg = self._conn.recv()
                 self._stop.wait(FRAME_PERIOD_S)

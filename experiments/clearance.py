@@ -5,7 +5,8 @@ Run: .venv/bin/python experiments/clearance.py OUT_DIR [--task FILE]
 OUT_DIR is one experiment's (or one variant's) output folder: its ``arrays.npz`` (the final bodies of every
 run) and the task in its ``config.json`` (or ``--task``). Per run, prints each relevant via-point's closest
 tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the body's
-surface, 16 mm around the backbone, to the sphere's surface; negative in contact) at the first via-point's closest step and
+surface, 16 mm around the backbone, to the sphere's surface; negative in contact) at the first via-point's
+closest step and
 over the whole motion, where along the backbone the sphere is nearest at that step (s/K, the paper's
 backbone parameter over the number of segments: 0 the base, 1 the tip), and whether the run succeeds
 (every via-point within 2 % of the arm length, no step in contact with the sphere). Then the clearance at the first

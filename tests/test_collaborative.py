@@ -126,3 +126,34 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert '"scene": true' in config
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
     assert "organ_contact_n_max" not in alone and alone["trocar_error_m_max"] == 0.0
+
+
+def test_a_midpoint_via_point_out_of_reach_is_refused_before_anything_runs(tmp_path, capsys):
+    """With the tip on the cut, the mid-point of the shipped task reaches both via-points on the analytic
+    arm and on the physics arm's chambers (the shipped task is derived from that reach); a via-point moved
+    6 cm sideways is within the mid-point's reach from the base but not with the tip on the cut: refused
+    with the closest distance, nothing written."""
+    import json
+
+    from stiffflop_mj.cli import main
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+    from stiffflop_mj.transfer.midpoint import midpoint_reach
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5, floor_shape="policy"))
+    for backend in (KinematicBackend(arm), PhysicsBackend(arm, duration_s=task.duration_s)):
+        reach = midpoint_reach(prep, tip, q_ref, backend, 1.5)
+        assert np.all(reach.distance_m <= 0.02 * arm.length_m), (backend.name, reach.distance_m)
+    far = json.loads(default_task_path("midpoint").read_text())
+    far["via_points"][0] = [-0.06, -0.02, 0.05]
+    (tmp_path / "far.json").write_text(json.dumps(far))
+    out = tmp_path / "o"
+    args = ["experiment", "midpoint", "--backend", "kinematic", "--runs", "1", "--iterations", "1", "--no-video",
+            "--no-progress", "--task", str(tmp_path / "far.json"), "--out", str(out)]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "far: via_points[0] [-0.06, -0.02, 0.05]" in err[0]
+    assert "mid-point comes no closer than" in err[0] and "success tolerance is 3 mm" in err[0]
+    assert not out.exists()

@@ -80,7 +80,8 @@ def test_sphere_clearance_of_a_polyline_is_its_nearest_segment():
     s = np.linspace(0.0, np.pi / 2, 40)
     body = 0.1 * np.column_stack([1 - np.cos(s), np.zeros_like(s), np.sin(s)])
     center, r_sphere, r_body = np.array([0.05, 0.03, 0.05]), 0.01, 0.016
-    expected = min(_capsule_sphere_gap(p, q, r_body, center, r_sphere) for p, q in zip(body[:-1], body[1:]))
+    segments = zip(body[:-1], body[1:], strict=True)
+    expected = min(_capsule_sphere_gap(p, q, r_body, center, r_sphere) for p, q in segments)
     got = sphere_clearance_m(body[None], center, r_sphere, body_radius_m=r_body)[0]
     assert got == pytest.approx(expected, abs=1e-12)
     u = np.linspace(0.0, 1.0, 20000)[:, None, None]

@@ -19,7 +19,14 @@ from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.adapt import adapt_prepared
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.midpoint import MidpointPlanner, check_midpoint_config, cut_path, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import (
+    MidpointPlanner,
+    check_midpoint_config,
+    check_midpoint_reach,
+    cut_path,
+    midpoint_reach,
+    prepare_midpoint,
+)
 from stiffflop_mj.transfer.refinement import Planner, Prepared, RefinementConfig, prepare
 from stiffflop_mj.transfer.task import Task
 
@@ -187,10 +194,17 @@ class MidpointPoint:
                 config: RefinementConfig, seed: int, backend: Backend,
                 init: str) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
         """Per task, the policy learned on its own cut (``init`` plays no part: each task is prepared on
-        its own via-points)."""
+        its own via-points); a task with a via-point the mid-point cannot come within the success tolerance
+        of while its mask is active, with the tip on the cut and within what ``backend`` holds, is refused
+        (``midpoint.check_midpoint_reach``)."""
         out: dict[str, tuple[Prepared, PointControl]] = {}
         for name, task in tasks.items():
             prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed)
+            try:
+                reach = midpoint_reach(prepared, tip, q_ref, backend, float(config.point_s or 0.0))
+                check_midpoint_reach(reach, task, arm, backend.name)
+            except ValueError as err:
+                raise ValueError(f"{name}: {err}") from None
             out[name] = (prepared, MidpointControl(tip, q_ref))
         return out
 

@@ -1,5 +1,6 @@
 """Transfer layer: tasks, demonstrations, candidate objectives, backends, refinement and the mid-point planner."""
 
+from stiffflop_mj.transfer.adapt import INITS, adapt_prepared, mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import (
     BACKENDS,
     Backend,
@@ -41,8 +42,11 @@ from stiffflop_mj.transfer.demonstrator_arm import (
 )
 from stiffflop_mj.transfer.midpoint import (
     MidpointPlanner,
+    MidpointReach,
     check_midpoint_config,
+    check_midpoint_reach,
     cut_path,
+    midpoint_reach,
     prepare_midpoint,
 )
 from stiffflop_mj.transfer.objectives import (
@@ -122,7 +126,9 @@ __all__ = [
     "MAX_COORDINATE_M",
     "MAX_REACH_RATIO",
     "MIN_ROWS",
+    "INITS",
     "MidpointPlanner",
+    "MidpointReach",
     "NOMINAL_Q_RAD",
     "POLICY_SPACES",
     "PathStyle",
@@ -143,7 +149,9 @@ __all__ = [
     "candidate_names",
     "candidate_rewards",
     "check_midpoint_config",
+    "check_midpoint_reach",
     "closest_approaches",
+    "adapt_prepared",
     "cut_path",
     "default_task_path",
     "demo_path",
@@ -164,6 +172,8 @@ __all__ = [
     "point_jacobian",
     "policy_trajectory",
     "prepare",
+    "mask_phases",
+    "midpoint_reach",
     "prepare_midpoint",
     "read_demo_csv",
     "record_demonstration",
@@ -173,6 +183,7 @@ __all__ = [
     "save_task",
     "sphere_avoidance",
     "sphere_clearance_m",
+    "start_displacement",
     "sphere_incursion",
     "succeeded",
     "summarize",

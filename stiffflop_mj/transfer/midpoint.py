@@ -26,15 +26,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
+from stiffflop_mj.transfer.adapt import mask_phases
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.objectives import candidate_names
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names
 from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["MidpointPlanner", "check_midpoint_config", "cut_path", "prepare_midpoint"]
+__all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
+           "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -135,3 +137,44 @@ def prepare_midpoint(
         policy0=policy0,
     )
     return prepared, tip, ref.q
+
+
+@dataclass(frozen=True, eq=False)
+class MidpointReach:
+    """Where the controlled point can be, per relevant via-point, while its mask is active: ``closest_m``
+    (J, 3) the held point nearest it, ``distance_m`` (J,) [m] and ``time_s`` (J,) when."""
+
+    closest_m: Array
+    distance_m: Array
+    time_s: Array
+
+
+def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Backend, s: float) -> MidpointReach:
+    """How close the backbone point at ``s`` comes to each via-point of ``prepared.task`` with the tip on the
+    surgeon's cut ``tip_m`` (T, 3), within what ``backend`` can hold (``solve_within_limits`` asked to put
+    the point on the via-point throughout), over the samples where the via-point's mask is active (the
+    half-maximum phase of its column, ``adapt.mask_phases``)."""
+    task, arm = prepared.task, prepared.arm
+    peaks, widths = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
+    half = widths * np.sqrt(2.0 * np.log(2.0))  # the half-maximum half-width
+    closest, dist, when = np.empty((len(peaks), 3)), np.empty(len(peaks)), np.empty(len(peaks))
+    for j, v in enumerate(task.via_points_m):
+        target = np.tile(v, (len(prepared.t_norm), 1))
+        q = solve_within_limits(arm, q_ref, tip_m, backend.limits, points=[(s, target)], iters=10, rounds=1)
+        active = np.flatnonzero(np.abs(prepared.t_norm - peaks[j]) <= max(half[j], 1e-9))
+        pts = arm.point(q[active], s)
+        k = int(np.argmin(np.linalg.norm(pts - v, axis=1)))
+        closest[j], dist[j], when[j] = pts[k], np.linalg.norm(pts[k] - v), prepared.times_s[active[k]]
+    return MidpointReach(closest, dist, when)
+
+
+def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, backend_name: str) -> None:
+    """Refuse a task with a via-point the controlled point cannot come within the success tolerance of
+    while its mask is active (ValueError naming the point and the closest distance it can reach)."""
+    tol = SUCCESS_TOLERANCE * arm.length_m
+    for j in np.flatnonzero(reach.distance_m > tol):
+        raise ValueError(f"via_points[{j}] {task.via_points_m[j].tolist()}: with the tip on the cut, the "
+                         f"{backend_name} arm's mid-point comes no closer than {reach.distance_m[j] * 1e3:.1f} mm to it while its "
+                         f"mask is active (nearest at t = {reach.time_s[j]:.2f} s: "
+                         f"{np.round(reach.closest_m[j], 4).tolist()}); the success tolerance is "
+                         f"{tol * 1e3:.0f} mm")  # fmt: skip

@@ -316,7 +316,8 @@ def learn_mask(
     task: Task, path_m: Array, config: RefinementConfig, rng: np.random.Generator
 ) -> tuple[Array, GMM, Array]:
     """Candidate rewards of a demonstrated path (T, 3) (the path is also the body: the demonstrator's tool
-    tip, a point at the soft arm's scale, ``DEMO_TOOL_RADIUS_M``), the GMM Omega^r on [t / duration, r] with K^r by BIC, and the mask: the GMR mean of r given t,
+    tip, a point at the soft arm's scale, ``DEMO_TOOL_RADIUS_M``), the GMM Omega^r on [t / duration, r]
+    with K^r by BIC, and the mask: the GMR mean of r given t,
     clipped at 0 so that returns stay non-negative. Returns (rewards (T, J), gmm, mask (T, J))."""
     rewards = candidate_rewards(task, path_m, path_m[:, None, :], body_radius_m=DEMO_TOOL_RADIUS_M)
     t_norm = task.times_s / task.duration_s

@@ -215,3 +215,77 @@ def test_help_shows_every_default(capsys) -> None:
     for shown in ("(default: scripted)", "(default: 100.0)", "(default: 0.05)", "(default: 3.0)", "(default: 3)",
                   "tip.json)"):
         assert shown in text, shown
+
+
+def test_keyboard_queue_applies_every_press_once_in_order() -> None:
+    """Presses that come faster than the control rate are all applied, in order: the moves queued since
+    the last poll together, at most one mark / unmark / quit per poll."""
+    from stiffflop_mj.teleop import KeyboardInput
+
+    src = KeyboardInput(step_m=0.002)
+    src.start(np.zeros(3))
+    for seq, action in enumerate(["+x", "+x", "mark", "unmark", "+z", "mark", "home", "-y"], start=1):
+        src.press(action, seq)
+    first, second, third, fourth = (src.poll(0.01 * k) for k in range(4))
+    np.testing.assert_allclose(first.position_m, [0.004, 0.0, 0.0])
+    assert first.mark and not first.unmark
+    assert second.unmark and not second.mark
+    np.testing.assert_allclose(third.position_m, [0.004, 0.0, 0.002])
+    assert third.mark
+    np.testing.assert_allclose(fourth.position_m, [0.0, -0.002, 0.0])  # home, then -y
+    assert [a for _, a, _ in src.applied] == ["+x", "+x", "mark", "unmark", "+z", "mark", "home", "-y"]
+    assert [s for _, _, s in src.applied] == list(range(1, 9))
+    assert [t for t, _, _ in src.applied] == [0.0, 0.0, 0.0, 0.01, 0.02, 0.02, 0.03, 0.03]
+
+
+def test_console_server_routes_and_deduplicates_by_sequence_number() -> None:
+    import json as _json
+    import urllib.error
+    import urllib.request
+
+    from stiffflop_mj.teleop import KEY_ACTIONS, ConsoleServer, KeyboardInput
+
+    src = KeyboardInput()
+    src.start(np.zeros(3))
+    server = ConsoleServer(src, lambda: {"line": "ok", "applied": len(src.applied)}, lambda: b"jpeg", port=0)
+    try:
+        def post(path: str, body: bytes) -> tuple[int, dict]:
+            req = urllib.request.Request(server.url.rstrip("/") + path, data=body, method="POST")
+            try:
+                with urllib.request.urlopen(req, timeout=10) as r:
+                    return r.status, _json.loads(r.read())
+            except urllib.error.HTTPError as err:
+                return err.code, _json.loads(err.read())
+
+        page = urllib.request.urlopen(server.url, timeout=10).read().decode()
+        assert all(f'"{k}": "{a}"' in page for k, a in KEY_ACTIONS.items())
+        assert urllib.request.urlopen(server.url + "frame.jpg", timeout=10).read() == b"jpeg"
+        assert post("/command", b'{"seq": 1, "action": "+x"}') == (200, {"ok": True, "seq": 1, "queued": True})
+        assert post("/command", b'{"seq": 1, "action": "+x"}')[1]["queued"] is False  # a resend: once only
+        assert post("/command", b'{"seq": 2, "action": "mark"}')[1]["queued"] is True
+        assert post("/command", b'{"seq": 3, "action": "jump"}')[0] == 400
+        assert post("/command", b"not json")[0] == 400
+        src.poll(0.0)
+        status = _json.loads(urllib.request.urlopen(server.url + "status", timeout=10).read())
+        assert status == {"line": "ok", "applied": 2, "last_seq": 2}
+        assert post("/closed", b"")[0] == 200 and server.closed.is_set()
+        assert src.poll(0.01).quit
+    finally:
+        server.close()
+
+
+def test_console_status_line_is_made_of_its_figures() -> None:
+    from stiffflop_mj.teleop import TeleopController, console_status
+
+    params = TeleopParams(sphere_center_m=(0.04, 0.07, 0.09), sphere_radius_m=0.025)
+    c = TeleopController(params)
+    info = c.step(c.tip_m + [0.001, 0.0, 0.0])
+    s = console_status(1.23, info, {"organ_liver": 0.123456, "organ_balloon": 0.0}, 2, 7)
+    assert s["tip_mm"] == [round(1e3 * x, 1) for x in info.tip_m]
+    assert s["sphere_mm"] == round(1e3 * info.body_sphere_distance_m, 1)
+    # an independent distance: the sphere to the nearest backbone sample, less both radii
+    pts = np.asarray(c.arm.backbone(c.q, 200))
+    expected = np.min(np.linalg.norm(pts - params.sphere_center_m, axis=1)) - 0.025 - c.arm.radius_m
+    assert s["sphere_mm"] == pytest.approx(1e3 * expected, abs=0.1)
+    assert s["line"] == (f"t 1.23 s | tip {s['tip_mm'][0]:.1f}, {s['tip_mm'][1]:.1f}, {s['tip_mm'][2]:.1f} mm | "
+                         f"sphere {s['sphere_mm']:.1f} mm | liver 0.12 N | balloon 0.00 N | via-points 2 | commands 7")

@@ -237,14 +237,25 @@ class KeyboardInput:
         return TipCommand(position_m=self._target.copy(), mark=mark, unmark=unmark, quit=quit_)
 
 
+_STUDIO_KEYS = (("RightArrow", "+x"), ("LeftArrow", "-x"), ("UpArrow", "+y"), ("DownArrow", "-y"),
+                ("PageUp", "+z"), ("PageDown", "-z"), ("Insert", "mark"), ("Delete", "unmark"), ("Home", "home"),
+                ("End", "quit"))  # fmt: skip
+
+
 def studio_panel(source: KeyboardInput, *, status: Any = None) -> Any:
     """A MuJoCo Studio viewer plugin (``mujoco.studio.plugin.ViewerPlugin``) with one button per action
-    of ``source`` and the arrow keys bound as in ``KEYMAP``; ``status()`` (optional) returns a line of
-    text shown in the panel. Pass it in ``plugins=[...]`` to ``mujoco.studio.launch_web.launch``."""
+    of ``source`` and the keys of ``KEYMAP`` (arrows, Page Up/Down, Insert, Delete, Home, End: each press
+    queued once, from Dear ImGui's input queue); ``status()`` (optional) returns a line of text shown in
+    the panel. Pass it in ``plugins=[...]`` to ``mujoco.studio.launch_web.launch``."""
     from mujoco.studio import messages, plugin
     from mujoco.studio.dear_imgui import dear_imgui as imgui
 
+    keys = [(getattr(imgui.Key, name), action) for name, action in _STUDIO_KEYS]
+
     def on_build_gui(self: Any, event: Any) -> None:
+        for key, action in keys:
+            if imgui.IsKeyPressed(key, False):
+                source.press(action)
         if imgui.Begin("STIFF-FLOP teleop"):
             for row in (("-x", "+x"), ("-y", "+y"), ("-z", "+z"), ("mark", "unmark"), ("home", "quit")):
                 for k, action in enumerate(row):

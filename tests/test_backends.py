@@ -85,3 +85,26 @@ def test_the_scene_backend_records_organ_contacts_and_the_trocar_error():
     assert set(backend.last_contact_n) == {"organ_liver", "organ_balloon"}
     assert max(backend.last_contact_n.values()) == 0.0
     assert 0.0 <= backend.last_trocar_error_m < 1e-3
+
+
+@pytest.mark.slow
+def test_physics_returns_do_not_depend_on_the_worker_count(tmp_path, no_figures):
+    """Runs on the physics backend (rollouts in C) give the same returns on one or two worker processes."""
+    import csv
+
+    from stiffflop_mj.experiments.runner import execute_experiment
+    from stiffflop_mj.experiments.settings import ExperimentSettings
+    from stiffflop_mj.transfer.demonstration import write_demo_csv
+
+    task_path = default_task_path("tip")
+    demo = tmp_path / "demo.csv"
+    write_demo_csv(record_demonstration(load_task(task_path), seed=3).demonstration, demo)
+    returns = {}
+    for workers in (1, 2):
+        s = ExperimentSettings(experiment="tip", backend="physics", runs=2, iterations=3, seed=5, workers=workers,
+                               task_paths=(str(task_path),), demo_path=str(demo), video=False, progress=False)
+        execute_experiment(s, tmp_path / f"w{workers}")
+        with open(tmp_path / f"w{workers}" / "returns.csv") as f:
+            returns[workers] = [(r["run"], r["iteration"], float(r["return"])) for r in csv.DictReader(f)]
+    assert len(returns[1]) == 2 * 4
+    assert returns[1] == returns[2]

@@ -320,7 +320,8 @@ def main() -> int:
     figures.update(bt)
     print(
         f"execute_many of {len(strajs)}: 1 thread {bt['batch_1_thread_s_per_trial'] * 1e3:.1f} ms/trial, 2 threads "
-        f"{bt['batch_2_thread_s_per_trial'] * 1e3:.1f} ms/trial, identical bodies: {bool(bt['batch_threads_identical'])}"
+        f"{bt['batch_2_thread_s_per_trial'] * 1e3:.1f} ms/trial, identical bodies: "
+        f"{bool(bt['batch_threads_identical'])}"
     )
 
     print("\n== targets")

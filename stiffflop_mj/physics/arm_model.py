@@ -81,10 +81,11 @@ class ArmParams:
     ``gravity=False`` switches gravity off in the compiled model (the documented way to turn it off).
     ``pressure_timeconst_s=None`` applies pressures instantly; a value adds a first-order pressure lag
     (MuJoCo's cylinder dynamics). ``servo_stiffness_ratio`` > 0 makes each chamber a servo on its own
-    length (the control is then a set-point, see :attr:`servo_gain_pa_per_m`) and adds the body-point
-    sensors the batched rollouts read; 0 keeps the control a pressure. ``timestep_s`` defaults to 5 ms: implicitfast is stable to 8 ms, static
-    shapes are unchanged and a moving arm stays within ~0.4 % of the arm length of a 0.5 ms reference
-    (0.15 % at 2 ms), for 2.5x the speed of 2 ms (experiments/bench_physics.py).
+    length (the control is then a set-point, see :attr:`servo_gain_pa_per_m`; a pressure lag then filters
+    the set-point, the length feedback acts at once) and adds the body-point sensors the batched
+    rollouts read; 0 keeps the control a pressure. ``timestep_s`` defaults to 5 ms: implicitfast is
+    stable to 8 ms, static shapes are unchanged and a moving arm stays within ~0.4 % of the arm length
+    of a 0.5 ms reference (0.15 % at 2 ms), for 2.5x the speed of 2 ms (experiments/bench_physics.py).
     """
 
     n_segments: int = 3

@@ -11,7 +11,7 @@ from pathlib import Path
 try:
     __version__ = version("stiffflop-mj")
 except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.1.0"
+    __version__ = "0.2.0"
 
 # Package data: inside an installed wheel under stiffflop_mj/data/, in a source tree at the top level.
 _SOURCE_DATA = {"tasks": ("experiments", "tasks"), "models": ("models",),

@@ -178,6 +178,20 @@ def _sphere(ax: Any, center: np.ndarray, radius: float) -> None:
     )
 
 
+def _tube(ax: Any, backbone: np.ndarray, radius_m: float, color: str) -> None:
+    """The body's surface: a tube of ``radius_m`` around a backbone polyline (P, 3) [m]."""
+    tangent = np.gradient(backbone, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    helper = np.where(np.abs(tangent[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    n1 = np.cross(tangent, helper)
+    n1 /= np.linalg.norm(n1, axis=1, keepdims=True)
+    n2 = np.cross(tangent, n1)
+    phi = np.linspace(0.0, 2.0 * np.pi, 13)
+    ring = np.cos(phi)[None, :, None] * n1[:, None] + np.sin(phi)[None, :, None] * n2[:, None]
+    surface = backbone[:, None, :] + radius_m * ring  # (P, 13, 3)
+    ax.plot_surface(*np.moveaxis(surface, -1, 0), color=color, alpha=0.18, linewidth=0, shade=False)
+
+
 def plot_paths(
     task: Task,
     prepared: Prepared,
@@ -190,7 +204,8 @@ def plot_paths(
     tip_command: np.ndarray | None = None,
 ) -> None:
     """Figs. 5 and 8: demonstration, initial and refined paths of the controlled point, via-points and
-    the proscribed sphere; the best final body at a few instants."""
+    the proscribed sphere; the best final body at a few instants, its backbone and its surface (the
+    arm's radius around it: what the sphere is judged against)."""
     plt = _plt()
     from matplotlib.ticker import MaxNLocator
 
@@ -207,6 +222,7 @@ def plot_paths(
         if best_body is not None:
             for n in np.linspace(0, len(best_body) - 1, 6).astype(int):
                 ax.plot(*best_body[n].T, color="tab:orange", lw=1.0, alpha=0.7)
+                _tube(ax, best_body[n], prepared.arm.radius_m, "tab:orange")
         if tip_command is not None:
             ax.plot(*tip_command.T, color="magenta", lw=1.4, label="surgeon's tip command")
         ax.scatter(*task.via_points_m.T, color="darkred", marker="x", s=60, label="via-points")

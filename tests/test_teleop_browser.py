@@ -125,9 +125,8 @@ def test_console_keys_and_buttons_are_applied_in_order_and_recorded(tmp_path: Pa
             for action in BUTTONS:
                 page.click(f'button[data-action="{action}"]')
                 time.sleep(PRESS_INTERVAL_S)
-            _wait_applied(page, len(KEYS) + len(BUTTONS))
-            time.sleep(1.5)  # the tip reaches the last target (3 mm at 5 cm/s), the status catches up
-            status = _status(page)
+            status = _wait_applied(page, len(KEYS) + len(BUTTONS))
+            time.sleep(1.5)  # the tip reaches the last target (3 mm at 5 cm/s), the page's status catches up
             shown = page.inner_text("#status")
             page.screenshot(path=str(tmp_path / "console.png"))
             page.keyboard.press("End")
@@ -150,14 +149,38 @@ def test_console_keys_and_buttons_are_applied_in_order_and_recorded(tmp_path: Pa
     np.testing.assert_allclose(moved, _expected_offset(actions), atol=2e-4)
     # marks: keys mark, mark, unmark, mark; buttons mark, unmark -> 2 via-points
     assert len(session["via_points_m"]) == 2
-    # the status line's figures are the recorded session's at the status's step
-    row = int(np.argmin(np.abs(np.asarray(session["t_s"]) - status["t_s"])))
-    assert session["t_s"][row] == pytest.approx(status["t_s"], abs=1e-9)
-    np.testing.assert_allclose(status["tip_mm"], np.round(1e3 * demo.positions[row], 1), atol=0.051)
-    assert status["sphere_mm"] == pytest.approx(round(1e3 * session["body_sphere_distance_m"][row], 1), abs=0.051)
-    for organ, force in status["forces_n"].items():
-        assert force == pytest.approx(round(session["organ_force_n"][organ][row], 2), abs=0.0051)
-    assert status["line"] in shown or shown.startswith("t ")
+    # the status line the page shows: its figures are the recorded session's at its time
+    fig = _parse_status(shown)
+    row = int(np.argmin(np.abs(np.asarray(session["t_s"]) - fig["t_s"])))
+    assert session["t_s"][row] == pytest.approx(fig["t_s"], abs=0.0051)
+    np.testing.assert_allclose(fig["tip_mm"], 1e3 * demo.positions[row], atol=0.051)
+    assert fig["sphere_mm"] == pytest.approx(1e3 * session["body_sphere_distance_m"][row], abs=0.051)
+    assert set(fig["forces_n"]) == {"liver", "balloon"}
+    for organ, force in fig["forces_n"].items():
+        assert force == pytest.approx(session["organ_force_n"][f"organ_{organ}"][row], abs=0.0051)
+    assert fig["via_points"] == 2 and fig["commands"] == len(actions) - 1
+    assert status["applied"] == len(actions) - 1
+
+
+def _parse_status(line: str) -> dict:
+    """The figures of the page's status line 't T s | tip X, Y, Z mm | sphere D mm | ORGAN F N | ...'."""
+    parts = [p.strip() for p in line.split("|")]
+    out: dict = {"forces_n": {}}
+    for part in parts:
+        words = part.split()
+        if words[0] == "t":
+            out["t_s"] = float(words[1])
+        elif words[0] == "tip":
+            out["tip_mm"] = [float(w.rstrip(",")) for w in words[1:4]]
+        elif words[0] == "sphere":
+            out["sphere_mm"] = float(words[1])
+        elif words[0] == "via-points":
+            out["via_points"] = int(words[1])
+        elif words[0] == "commands":
+            out["commands"] = int(words[1])
+        elif words[-1] == "N":
+            out["forces_n"][words[0]] = float(words[1])
+    return out
 
 
 def test_console_closing_the_page_or_sigterm_ends_and_writes_the_session(tmp_path: Path) -> None:

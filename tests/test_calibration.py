@@ -290,3 +290,30 @@ def test_commands_refuse_bad_inputs_in_one_line(tmp_path: Path, noload: Recordin
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and named in err, err
     assert not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.slow
+def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording) -> None:
+    """Oracle: data simulated by a known module under a known registration; the identified module's
+    tip error on them is far below the start's, and the identifiable ratios come back."""
+    from stiffflop_mj.calibration import identify
+
+    truth = ModuleParams(bend_stiffness_nm_per_rad=0.04, axial_stiffness_n_per_m=300.0,
+                         chamber_area_m2=(3.0e-5, 3.5e-5, 2.8e-5), chamber_angles_rad=(0.0, 4.2, 2.1),
+                         pressure_quadratic_per_pa=3e-6, tip_point_m=(0.0, -0.02, 0.01))
+    rec = replace(noload, time_s=noload.time_s[:500], pressures_pa=noload.pressures_pa[:500],
+                  tip_m=noload.tip_m[:500], tip_quat=None)
+    tips = ModuleModel(truth).replay(rec.time_s, rec.pressures_pa)[0]
+    R = Rotation.from_rotvec([0.4, -0.3, 1.0]).as_matrix()
+    rec = replace(rec, tip_m=tips @ R.T + np.array([0.01, 0.0, -0.02]))
+    start = replace(truth, chamber_area_m2=(2.5e-5, 4.0e-5, 2.5e-5), pressure_quadratic_per_pa=0.0,
+                    tip_point_m=(0.0, 0.0, 0.0145), chamber_angles_rad=(0.0, 4.0, 2.3))
+    fit = identify([rec], start=start, max_evals=20)
+    start_err = tip_errors(ModuleModel(start).replay(rec.time_s, rec.pressures_pa)[0], rec.tip_m)[0].mean()
+    assert fit.errors_m[0].mean() < 0.1 * start_err and fit.errors_m[0].mean() < 2e-4
+    m = fit.module
+    for j in range(3):  # bend per pascal, A_j r_j / K_b, is identified even where A, r, K_b are not
+        ratio = m.chamber_area_m2[j] * m.chamber_radius_m[j] / m.bend_stiffness_nm_per_rad
+        true = truth.chamber_area_m2[j] * truth.chamber_radius_m[j] / truth.bend_stiffness_nm_per_rad
+        assert ratio == pytest.approx(true, rel=0.05)
+    np.testing.assert_allclose(m.chamber_angles_rad[1:], truth.chamber_angles_rad[1:], atol=0.02)

@@ -28,7 +28,8 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "identify", "loads_in_model", "module_from_vector", "registered", "simulate_tips"]
+__all__ = ["PARAMETERS", "Fit", "identify", "loads_in_model", "module_from_baseline", "module_from_vector",
+           "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
 
@@ -42,10 +43,11 @@ PARAMETERS: tuple[tuple[str, str], ...] = (
     ("tip_point_z_m", "lin"), ("chamber_radius_1_m", "log"), ("chamber_radius_2_m", "log"),
     ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"),
 )
-# bounds of each value (physical ranges: the tracked point within 40 mm of the fixture, angles near nominal)
+# bounds of each value (physical ranges: the tracked point within 40 mm of the fixture; chambers 2 and 3 at
+# least 0.3 rad from chamber 1, either way round)
 BOUNDS: tuple[tuple[float, float], ...] = (
     (0.005, 1.0), (5.0, 5000.0), (2e-6, 3e-4), (2e-6, 3e-4), (2e-6, 3e-4), (-0.5, 2.0),
-    (2.0 * math.pi / 3.0 - 0.6, 2.0 * math.pi / 3.0 + 0.6), (4.0 * math.pi / 3.0 - 0.6, 4.0 * math.pi / 3.0 + 0.6),
+    (0.3, 2.0 * math.pi - 0.3), (0.3, 2.0 * math.pi - 0.3),
     (0.005, 0.06), (1e-4, 0.1), (0.005, 2.0), (0.0, math.pi), (-2.0 * math.pi, 2.0 * math.pi),
     (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
 )
@@ -81,6 +83,20 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
                    tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
                    pressure_timeconst_s=v[19] if with_lag else None)
+
+
+def module_from_baseline(baseline: dict[str, Any], base: ModuleParams) -> ModuleParams:
+    """A starting module with the baseline's linear gains: chamber j's bend per pascal |G[:2, j]| gives
+    its area (at ``base``'s bending stiffness and moment arms), its bend direction its angle relative to
+    chamber 1's (the registration absorbs chamber 1's direction; the order may run either way round)."""
+    G = np.asarray(baseline["gain_per_pa"], dtype=np.float64)
+    psi = np.arctan2(G[0], -G[1])
+    psi = np.mod(psi - psi[0], 2.0 * math.pi)
+    lo_a, hi_a = BOUNDS[2]
+    area = np.clip(np.hypot(G[0], G[1]) * base.bend_stiffness_nm_per_rad / np.asarray(base.chamber_radius_m),
+                   lo_a * 1.01, hi_a * 0.99)
+    angles = [float(np.clip(psi[j], BOUNDS[5 + j][0] + 1e-3, BOUNDS[5 + j][1] - 1e-3)) for j in (1, 2)]
+    return replace(base, chamber_area_m2=tuple(float(a) for a in area), chamber_angles_rad=(0.0, *angles))
 
 
 def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
@@ -142,7 +158,8 @@ def _std(result: Any, x: Array, n_free: Sequence[int]) -> dict[str, float]:
 def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = None, with_lag: bool = False,
              outer: int = 2, max_evals: int = 400, progress: Callable[[str], None] | None = None,
              **model_kw: Any) -> Fit:
-    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag."""
+    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag.
+    ``outer`` optimizer passes (registrations updated in between) with loads, one without."""
     base = ModuleParams() if start is None else start
     x0 = vector_from_module(base)
     free = [i for i in range(len(PARAMETERS)) if with_lag or PARAMETERS[i][0] != "pressure_timeconst_s"]
@@ -169,7 +186,8 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
     hi = np.array([math.log(b) if kind == "log" else b for (_, b), (_, kind) in zip(BOUNDS, PARAMETERS, strict=True)])
     xf = np.clip(x0[free], lo[free] + 1e-9, hi[free] - 1e-9)
     result = None
-    for k in range(outer):
+    passes = outer if any(rec.has_force for rec in recordings) else 1
+    for k in range(passes):
         result = least_squares(residual, xf, bounds=(lo[free], hi[free]), method="trf", x_scale="jac",
                                diff_step=1e-3, max_nfev=max_evals)
         xf = result.x
@@ -179,7 +197,7 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
         regs = [registered(module, rec, outer=1, **model_kw)[1] for rec in recordings]
         if progress is not None:
             rms = math.sqrt(2.0 * result.cost / result.fun.size) * 1e3
-            progress(f"pass {k + 1}/{outer}: rms residual {rms:.2f} mm after {evals} evaluations")
+            progress(f"pass {k + 1}/{passes}: rms residual {rms:.2f} mm after {evals} evaluations")
     assert result is not None
     x = x0.copy()
     x[free] = xf

@@ -135,15 +135,8 @@ class ModuleModel:
         mujoco.mj_step(m, d, nstep=max(1, round(settle_s / dt)))
         for i in range(T):
             if i > 0:  # the inputs of sample i act over the interval that ends at sample i
-                apply(i)
-                if force_n is None:
-                    mujoco.mj_step(m, d, nstep=int(steps[i - 1]))
-                else:  # the lever of the tip force follows the fixture
-                    for _ in range(int(steps[i - 1])):
-                        mujoco.mj_step(m, d)
-                        lever = d.site_xpos[self._tip] - d.xipos[body]
-                        d.xfrc_applied[body, 3:] = np.cross(lever, force_n[i]) + (
-                            0.0 if moment_nm is None else moment_nm[i])
+                apply(i)  # (the force's lever is taken at the start of the interval)
+                mujoco.mj_step(m, d, nstep=int(steps[i - 1]))
             mujoco.mj_kinematics(m, d)
             tips[i] = d.site_xpos[self._tip]
             rots[i] = d.xmat[body].reshape(3, 3)

@@ -1,10 +1,10 @@
 """`stiffflop calibrate`: identify a one-segment MuJoCo module from recordings of a real one.
 
 ``stiffflop calibrate --data FILE [FILE ...] --out module.json [--lag] [--max-evals N]``: reads the
-recordings (.mat in the STIFF-FLOP module layouts, or .csv, see ``calibration.recordings``), identifies
-the module (``calibration.identify``) and the baseline (``calibration.baseline``) on all of them, prints
-the identified values with their standard errors and the tip errors of both on every recording, and
-writes module.json (``physics.module``).
+recordings (.mat in the STIFF-FLOP module layouts, or .csv, see ``calibration.recordings``), fits the
+baseline (``calibration.baseline``) and, starting from its gains, the module (``calibration.identify``)
+on all of them, prints the identified values with their standard errors and the tip errors of both on
+every recording, and writes module.json (``physics.module``).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from stiffflop_mj.calibration.baseline import fit_baseline, registered_baseline
-from stiffflop_mj.calibration.identify import PARAMETERS, identify
+from stiffflop_mj.calibration.identify import PARAMETERS, identify, module_from_baseline
 from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import error_stats
 from stiffflop_mj.physics.module import ModuleParams, write_module_json
@@ -28,8 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="module.json to write; required")
     parser.add_argument("--lag", action="store_true",
                         help="also identify a first-order pressure lag (default: pressures act at once)")
-    parser.add_argument("--max-evals", type=int, default=60,
-                        help="cost evaluations per optimizer pass, two passes (default 60)")
+    parser.add_argument("--max-evals", type=int, default=30,
+                        help="cost evaluations per optimizer pass; two passes when a recording has tip loads "
+                             "(default 30)")
 
 
 def check_output(path: Path, option: str) -> None:
@@ -53,13 +54,14 @@ def run(args: argparse.Namespace) -> int:
         recordings.append(rec)
         delays.append(delay)
     start = time.perf_counter()
-    base = ModuleParams()
+    p_max = max(float(r.pressures_pa.max()) for r in recordings)
+    base = ModuleParams(p_max_pa=p_max)
     L = base.total_length_m
     print(f"calibrate: {len(recordings)} recording(s), "
           f"{sum(r.samples for r in recordings)} samples; module l_s + l_f = {L * 1e3:.1f} mm", flush=True)
-    fit = identify(recordings, start=base, with_lag=args.lag, max_evals=args.max_evals,
-                   progress=lambda msg: print(f"  {msg}", flush=True))
     baseline = fit_baseline(recordings, length_m=base.length_m, fixture_length_m=base.fixture_length_m)
+    fit = identify(recordings, start=module_from_baseline(baseline, base), with_lag=args.lag,
+                   max_evals=args.max_evals, progress=lambda msg: print(f"  {msg}", flush=True))
     per_recording = []
     for rec, err, delay in zip(recordings, fit.errors_m, delays, strict=True):
         tips, reg = registered_baseline(baseline, rec)

@@ -132,3 +132,20 @@ def test_gravity_reachable_only_when_held_and_the_saturating_chamber_is_named() 
     assert report["reachable_closed_loop_tip_error_pct"]["max"] == pytest.approx(ok["closed_loop_tip_error_pct"])
     for row in report["per_config"]:  # a reachable configuration is one the closed loop held
         assert row["reachable"] == (row["closed_loop_converged"] and row["reason"] is None)
+
+
+def test_cli_builds_the_arm_from_a_calibrated_module(tmp_path: Path) -> None:
+    from stiffflop_mj.physics.module import ModuleParams, arm_params_from_module, write_module_json
+
+    module = ModuleParams(bend_stiffness_nm_per_rad=0.04, axial_stiffness_n_per_m=400.0)
+    params = write_module_json(module, tmp_path / "module.json")
+    out = tmp_path / "r.json"
+    assert main(["consistency", "--params", str(params), "--n", "2", "--segments", "1", "--bodies", "5",
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    arm = arm_params_from_module(module, n_segments=1)
+    assert report["rest_length_m"] == pytest.approx(module.length_m) == pytest.approx(arm.rest_length_m)
+    assert report["closed_loop_tip_error_pct"]["max"] <= 0.2
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    assert main(["consistency", "--params", str(bad), "--n", "1"]) == 2

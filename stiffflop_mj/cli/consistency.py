@@ -2,9 +2,10 @@
 analytic model (``physics.consistency.evaluate``), one line per configuration and a summary.
 
 ``stiffflop consistency [--configs FILE.npy] [--n 50] [--seed S] [--margin 0.05] [--gravity on|off]
-[--json OUT]``: the targets are ``--configs`` (an (M, 3K) array in units of the rest length L0, a straight
-link being [0, 0, 1]) or ``--n`` random configurations; ``--json`` writes the report. Each line says
-whether the closed loop held the configuration and, if not, why (which chamber saturates).
+[--params module.json] [--json OUT]``: the targets are ``--configs`` (an (M, 3K) array in units of the rest
+length L0, a straight link being [0, 0, 1]) or ``--n`` random configurations; ``--params`` builds the arm
+from a calibrated module; ``--json`` writes the report. Each line says whether the closed loop held the
+configuration and, if not, why (which chamber saturates).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from stiffflop_mj.cli.render import load_npy
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.consistency import evaluate, random_configurations
 from stiffflop_mj.physics.control import ShapeController
+from stiffflop_mj.physics.module import arm_params_from_module, read_module_json
 from stiffflop_mj.physics.sim import Simulation
 
 __all__ = ["add_arguments", "run"]
@@ -44,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bodies", type=int, default=10, help="N, rigid bodies per segment (default 10)")
     parser.add_argument("--timestep", type=float, default=None,
                         help="physics step [s] (default: the arm's, 0.005)")
+    parser.add_argument("--params", type=Path, default=None,
+                        help="module.json from stiffflop calibrate: segments built from the calibrated module "
+                             "(physics.module scaling rule, segment length = the module's); default: the "
+                             "default ArmParams")
     parser.add_argument("--json", type=Path, default=None,
                         help="write the report as JSON to this file (default: none)")
 
@@ -75,7 +81,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--margin must lie in [0, 0.5), got {args.margin}")
         K = args.segments
     step = {} if args.timestep is None else {"timestep_s": args.timestep}
-    params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
+    if args.params is not None:
+        params = arm_params_from_module(read_module_json(args.params), n_segments=K, n_bodies=args.bodies,
+                                        gravity=args.gravity == "on", **step)
+    else:
+        params = ArmParams(n_segments=K, n_bodies=args.bodies, gravity=args.gravity == "on", **step)
     if args.configs is not None:
         q = configs * params.rest_length_m
         source = str(args.configs)
@@ -84,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         q = random_configurations(params, args.n, np.random.default_rng(args.seed), controller=ctrl,
                                   margin=args.margin)
         source = f"{args.n} random (seed {args.seed}, pressures in [{args.margin:g}, {1 - args.margin:g}] p_max)"
-    print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m} m, gravity {args.gravity}, "
+    arm = "default arm" if args.params is None else f"arm from {args.params}"
+    print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m:g} m, {arm}, gravity {args.gravity}, "
           f"{source}, MuJoCo {mujoco.__version__}")
     print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6} "
           f"{'held':>5}  why not")

@@ -53,6 +53,9 @@ BOUNDS: tuple[tuple[float, float], ...] = (
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
+# the force/torque sensor reads what the tip exerts on it: the load on the tip is minus the reading (the
+# module calibrated without loads deflects against the reading: Load1 error at |F| > 0.2 N 26 % vs 47 %)
+LOAD_SIGN = -1.0
 
 
 def _gravity(polar: float, azimuth: float) -> tuple[float, float, float]:
@@ -100,12 +103,12 @@ def module_from_baseline(baseline: dict[str, Any], base: ModuleParams) -> Module
 
 
 def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
-    """The recording's tip force (T, 3) [N] and moment (T, 3) [N m] in the model base frame (tracker
-    frame turned by the registration), or None."""
+    """The load on the tip, force (T, 3) [N] and moment (T, 3) [N m], in the model base frame: minus the
+    recorded reading (:data:`LOAD_SIGN`), tracker frame turned by the registration; or None."""
     if rec.force_n is None:
         return None, None
-    force = rec.force_n @ reg.rotation
-    moment = None if rec.moment_nm is None or not APPLY_MOMENT else rec.moment_nm @ reg.rotation
+    force = LOAD_SIGN * rec.force_n @ reg.rotation
+    moment = None if rec.moment_nm is None or not APPLY_MOMENT else LOAD_SIGN * rec.moment_nm @ reg.rotation
     return force, moment
 
 

@@ -5,13 +5,15 @@ The deformable section is the arm's chain (``physics.arm_model``): N disks, per 
 two bending hinges (order alternating), springs of N K_b per hinge and (N-1) K_a per slide, Kelvin-Voigt
 damping ``k relaxation_time_s`` and an armature ``k (4 ms)^2``. Body ``fixture`` is welded to the last disk
 (mass ``fixture_mass_kg`` at its middle) and carries site ``tip`` at ``tip_point_m`` in its frame (origin at
-the deformable end). Chamber j is a fixed tendon (coefficients r_j sin psi_j on hinge_x, -r_j cos psi_j on hinge_y,
-1 on slides) pushed by an actuator of gain A_j; its control is the effective pressure p (1 + c p), filtered
-by ``pressure_timeconst_s`` if set. Gravity is ``9.81 gravity_dir`` in the base frame (the world here).
+the deformable end; the tracked point) and site ``load`` on its axis at ``fixture_length_m`` (where the
+measured tip force and moment act: the sensor mount's end). Chamber j is a fixed tendon (coefficients
+r_j sin psi_j on hinge_x, -r_j cos psi_j on hinge_y, 1 on slides) pushed by an actuator of gain A_j;
+its control is the effective pressure p (1 + c p), filtered by ``pressure_timeconst_s`` if set. Gravity
+is ``9.81 gravity_dir`` in the base frame (the world here).
 
 ``replay`` steps the model through the recording: the pressures and tip loads of sample i act over the
 interval that ends at sample i (the module follows a pressure step within one 50 ms sample), the tip
-force and moment at the tip point (given in the model base frame), the tip point read at every sample.
+force and moment at site ``load`` (given in the model base frame), the tip point read at every sample.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ def build_module_spec(module: ModuleParams, *, n_bodies: int = 5, timestep_s: fl
     fixture.ipos = [0.0, 0.0, 0.5 * lf]
     fixture.explicitinertial = True
     fixture.add_site(name="end", pos=[0.0, 0.0, 0.0])
+    fixture.add_site(name="load", pos=[0.0, 0.0, lf])
     fixture.add_site(name="tip", pos=[float(v) for v in module.tip_point_m])
     for j, psi in enumerate(module.chamber_angles_rad, start=1):
         r = module.chamber_radius_m[j - 1]
@@ -103,13 +106,14 @@ class ModuleModel:
         self.model = build_module_spec(module, n_bodies=n_bodies, timestep_s=timestep_s).compile()
         self.data = mujoco.MjData(self.model)
         self._tip = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tip")
+        self._load = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "load")
         self._fixture = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "fixture")
 
     def replay(self, time_s: Array, pressures_pa: Array, force_n: Array | None = None,
                moment_nm: Array | None = None, *, settle_s: float = 0.5) -> tuple[Array, Array]:
         """Tip points (T, 3) [m] and fixture orientations (T, 3, 3) in the base frame at the sample times.
 
-        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] on the tip point, base frame;
+        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] at site ``load``, base frame;
         sample i's inputs act from sample i - 1 to i. The module first rests settle_s at the first sample's inputs.
         """
         m, d = self.model, self.data
@@ -126,7 +130,7 @@ class ModuleModel:
             d.ctrl[:] = u[i]
             if force_n is not None:
                 f = force_n[i]
-                lever = d.site_xpos[self._tip] - d.xipos[body]
+                lever = d.site_xpos[self._load] - d.xipos[body]
                 d.xfrc_applied[body, :3] = f
                 d.xfrc_applied[body, 3:] = np.cross(lever, f) + (0.0 if moment_nm is None else moment_nm[i])
 

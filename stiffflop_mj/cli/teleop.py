@@ -226,6 +226,11 @@ def _run(args: argparse.Namespace) -> int:
         for v in task.via_points_m:
             controller.mark(v)
     log = _session(args, controller, task)
+    if args.record is not None:  # first: the session is kept even if printing fails (a closed terminal)
+        args.record.parent.mkdir(parents=True, exist_ok=True)
+        extra = {"task": str(args.task)} if task is not None else {}
+        write_demo_csv(session_demonstration(log, every=args.record_every, extra=extra), args.record)
+        side = write_session_json(log, args.record, every=args.record_every)
     summary = log.summary()
     check = physics_check(log) if args.physics else None
     if check is not None:
@@ -236,10 +241,6 @@ def _run(args: argparse.Namespace) -> int:
     if check is not None:
         print(f"physics (MuJoCo arm, shape controller): {physics_line(check)}")
     if args.record is not None:
-        args.record.parent.mkdir(parents=True, exist_ok=True)
-        extra = {"task": str(args.task)} if task is not None else {}
-        write_demo_csv(session_demonstration(log, every=args.record_every, extra=extra), args.record)
-        side = write_session_json(log, args.record, every=args.record_every)
         print(f"recorded -> {args.record} (a demonstration: stiffflop experiment NAME --demo {args.record}), "
               f"the session's commands, sphere distances and organ forces -> {side}")
     if args.snapshot is not None:

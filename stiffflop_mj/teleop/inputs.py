@@ -242,17 +242,23 @@ _STUDIO_KEYS = (("RightArrow", "+x"), ("LeftArrow", "-x"), ("UpArrow", "+y"), ("
                 ("End", "quit"))  # fmt: skip
 
 
-def studio_panel(source: KeyboardInput, *, status: Any = None) -> Any:
+def studio_panel(source: KeyboardInput, *, status: Any = None, camera: Any = None) -> Any:
     """A MuJoCo Studio viewer plugin (``mujoco.studio.plugin.ViewerPlugin``) with one button per action
     of ``source`` and the keys of ``KEYMAP`` (arrows, Page Up/Down, Insert, Delete, Home, End: each press
     queued once, from Dear ImGui's input queue); ``status()`` (optional) returns a line of text shown in
-    the panel. Pass it in ``plugins=[...]`` to ``mujoco.studio.launch_web.launch``."""
+    the panel; ``camera`` (optional: lookat (3,) [m], distance [m], azimuth, elevation [deg]) is the free
+    camera set whenever a model is loaded. Pass it in ``plugins=[...]`` to ``mujoco.studio.launch_web.launch``."""
     from mujoco.studio import messages, plugin
     from mujoco.studio.dear_imgui import dear_imgui as imgui
 
     keys = [(getattr(imgui.Key, name), action) for name, action in _STUDIO_KEYS]
 
     def on_build_gui(self: Any, event: Any) -> None:
+        model = getattr(self.viewer, "model", None)
+        if camera is not None and model is not None and model is not getattr(self, "_framed", None):
+            self._framed = model
+            cam = self.viewer.camera
+            cam.lookat[:], cam.distance, cam.azimuth, cam.elevation = camera
         for key, action in keys:
             if imgui.IsKeyPressed(key, False):
                 source.press(action)

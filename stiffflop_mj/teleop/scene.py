@@ -7,7 +7,8 @@ sensor plates) laid out around the task by ``physics.scene_for_task`` (``view_la
 trocar whose cannula's inner mouth is the task frame's origin (the entry into the cavity), the liver
 under the deepest point of the task. Added to it, visual only (group 2, no contacts): via-point markers
 ``via{k}`` and the tip target ``target`` (mocap), the proscribed sphere ``proscribed`` and the camera
-``console``, which frames the trocar, the arm at the start and the task (via-points, sphere).
+``console``, which frames the trocar, the arm at the start and the task (via-points, sphere), as does
+the viewers' default free camera (the model's ``stat``).
 
 The task frame (``TeleopParams``: arm along +z) maps to the world by ``SessionView.to_world``. Nothing of
 the arm is simulated: ``SessionView.show(q, target, via_points)`` sets the mount to the base pose and
@@ -42,6 +43,8 @@ __all__ = ["BODIES_PER_LINK", "MAX_VIA_MARKERS", "SessionView", "build_view_spec
 MAX_VIA_MARKERS = 16
 BODIES_PER_LINK = 10  # disks per link of the arm the viewer shows
 CONSOLE_FOVY_DEG = 40.0
+CONSOLE_AZIMUTH_DEG = -70.0  # the console camera sits at this azimuth from the centre of interest ...
+CONSOLE_ELEVATION_DEG = 25.0  # ... and this far above it, looking at it
 _SPHERE = mujoco.mjtGeom.mjGEOM_SPHERE
 _VIA_RGBA = (0.1, 0.9, 0.2, 0.6)
 
@@ -87,12 +90,16 @@ def _world_transform(spec: mujoco.MjSpec, scene: SceneParams) -> tuple[Array, Ar
 
 
 def _add_console_camera(spec: mujoco.MjSpec, points_world: Array) -> None:
-    """A camera from the front (-y) and above that fits the points (N, 3) [m] in its view."""
+    """A camera from the front (-y) and above that fits the points (N, 3) [m] in its view; the model's
+    statistics (``stat.center``, ``stat.extent``) put the viewers' default free camera (at 1.5 extent
+    from the centre, MuJoCo's rule) on the same points."""
     lo, hi = points_world.min(axis=0), points_world.max(axis=0)
     center = 0.5 * (lo + hi)
     radius = max(float(np.max(np.linalg.norm(points_world - center, axis=1))), 0.02)
     distance = 1.15 * radius / math.sin(math.radians(0.5 * CONSOLE_FOVY_DEG))
-    az, el = math.radians(-70.0), math.radians(25.0)
+    spec.stat.center = floats(center)
+    spec.stat.extent = distance / 1.5
+    az, el = math.radians(CONSOLE_AZIMUTH_DEG), math.radians(CONSOLE_ELEVATION_DEG)
     direction = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     pos = center + distance * direction
     spec.worldbody.add_camera(name="console", pos=floats(pos), quat=camera_quat(pos, center), fovy=CONSOLE_FOVY_DEG)
@@ -152,6 +159,12 @@ class SessionView:
 
     def _mocap(self, name: str) -> int:
         return int(self.model.body_mocapid[self.model.body(name).id])
+
+    def free_camera(self) -> tuple[Array, float, float, float]:
+        """The console camera's view as a MuJoCo free camera: (lookat (3,) [m], distance [m], azimuth,
+        elevation [deg]), for viewers that orbit (``MjvCamera``)."""
+        lookat = np.asarray(self.model.stat.center, dtype=float).copy()
+        return lookat, 1.5 * float(self.model.stat.extent), CONSOLE_AZIMUTH_DEG + 180.0, -CONSOLE_ELEVATION_DEG
 
     def to_world(self, points_m: ArrayLike) -> Array:
         """Task-frame points (..., 3) [m] in the world frame of the scene."""

@@ -47,9 +47,8 @@ def run_keyboard(controller: TeleopController, source: KeyboardInput, duration_s
     with mujoco.viewer.launch_passive(
         view.model, view.data, key_callback=source.key_callback, show_left_ui=False, show_right_ui=False
     ) as viewer:
-        with viewer.lock():  # the console camera: the trocar, the arm and the task in view
-            viewer.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-            viewer.cam.fixedcamid = view.model.camera("console").id
+        with viewer.lock():  # the console camera's view: the trocar, the arm and the task
+            viewer.cam.lookat[:], viewer.cam.distance, viewer.cam.azimuth, viewer.cam.elevation = view.free_camera()
 
         def on_step(t: float, info: StepInfo) -> bool:
             if not viewer.is_running():
@@ -83,7 +82,8 @@ def run_studio(
     last: list[StepInfo | None] = [None]
     config = viewer_protocol.ViewerConfig(gfx="web", http_port=int(http_port), title="STIFF-FLOP teleop")
     handle = launch_web.launch(
-        config, plugins=[studio_panel(source, status=lambda: viewer_status(controller, last[0], view.last_forces))]
+        config, plugins=[studio_panel(source, status=lambda: viewer_status(controller, last[0], view.last_forces),
+                              camera=view.free_camera())]
     )
     print("open the URL above in a browser; use the 'STIFF-FLOP teleop' panel buttons (" + KEY_HELP + ")")
     rate = controller.params.control_rate_hz

@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -42,10 +43,17 @@ def _playwright():
     return sync_playwright
 
 
+def _free_port() -> int:
+    """A port the system has free now (other tests scan upwards from 8080)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def _start(record: Path, *extra: str) -> tuple[subprocess.Popen[str], str]:
     """``stiffflop teleop --input web`` in a subprocess; returns it and the console URL it printed."""
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [sys.executable, "-m", "stiffflop_mj.cli", "teleop", "--input", "web", "--http-port", "0",
+    cmd = [sys.executable, "-m", "stiffflop_mj.cli", "teleop", "--input", "web", "--http-port", str(_free_port()),
            "--record", str(record), *extra]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     deadline = time.monotonic() + 60.0

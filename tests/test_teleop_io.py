@@ -289,3 +289,26 @@ def test_console_status_line_is_made_of_its_figures() -> None:
     assert s["sphere_mm"] == pytest.approx(1e3 * expected, abs=0.1)
     assert s["line"] == (f"t 1.23 s | tip {s['tip_mm'][0]:.1f}, {s['tip_mm'][1]:.1f}, {s['tip_mm'][2]:.1f} mm | "
                          f"sphere {s['sphere_mm']:.1f} mm | liver 0.12 N | balloon 0.00 N | via-points 2 | commands 7")
+
+
+def test_session_in_the_scene_logs_the_liver_contact_and_records_it(tmp_path) -> None:
+    """A scripted tip pushed 25 mm deeper, onto the liver laid out 10 mm below the arm: the log's contact
+    force rises from 0 (and the balloon's stays 0); the session file holds the same figures."""
+    from stiffflop_mj.teleop import ScriptedInput, TeleopController, run_session, write_session_json
+
+    params = TeleopParams()
+    controller = TeleopController(params)
+    view = SessionView(params)
+    script = ScriptedInput([0.0, 1.0, 1.3], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.025], [0.0, 0.0, 0.025]], relative=True)
+    log = run_session(controller, script, duration_s=1.3, view=view)
+    assert log.organ_names == ("organ_balloon", "organ_liver")
+    liver = log.organ_force_n[:, 1]
+    assert liver[0] == 0.0 and liver[-1] > 0.1
+    assert np.all(log.organ_force_n[:, 0] == 0.0)
+    path = write_session_json(log, tmp_path / "s.csv", every=10)
+    saved = json.loads(path.read_text())
+    rows = list(range(0, log.n_steps, 10)) + ([log.n_steps - 1] if (log.n_steps - 1) % 10 else [])
+    np.testing.assert_allclose(saved["t_s"], log.t_s[rows], atol=1e-9)
+    np.testing.assert_allclose(saved["organ_force_n"]["organ_liver"], liver[rows], atol=6e-5)
+    assert saved["body_sphere_distance_m"] is None  # no sphere
+    assert saved["ended_by"] == "duration" and saved["commands"] == []

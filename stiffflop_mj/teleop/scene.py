@@ -14,7 +14,8 @@ The task frame (``TeleopParams``: arm along +z) maps to the world by ``SessionVi
 the arm is simulated: ``SessionView.show(q, target, via_points)`` sets the mount to the base pose and
 places the chain on the links' shapes (``physics.place_chain``); unused via-point markers are hidden
 (transparent). ``SessionView.step_organs(dt)`` advances the soft organs' physics with the arm held in
-that pose and returns the arm-organ contact forces [N] (``physics.Simulation.contact_forces``).
+that pose (its chain's dofs made too heavy to move within a step) and returns the arm-organ contact
+forces [N] (``physics.Simulation.contact_forces``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ BODIES_PER_LINK = 10  # disks per link of the arm the viewer shows
 CONSOLE_FOVY_DEG = 40.0
 CONSOLE_AZIMUTH_DEG = -70.0  # the console camera sits at this azimuth from the centre of interest ...
 CONSOLE_ELEVATION_DEG = 25.0  # ... and this far above it, looking at it
+HELD_ARMATURE = 1e3  # [kg m^2 | kg] on the arm's chain dofs in the viewer's model
 _SPHERE = mujoco.mjtGeom.mjGEOM_SPHERE
 _VIA_RGBA = (0.1, 0.9, 0.2, 0.6)
 
@@ -155,6 +157,11 @@ class SessionView:
         self._target = self._mocap("target")
         self._shape: Array | None = None
         self._chain = chain_addresses(self.model)
+        # the arm is posed, not simulated: an inertia so large that its springs, actuators and gravity do
+        # not move it within a step, so the organs meet a body that holds its shape (the contact forces
+        # are those of the posed arm pressing on them, not of an arm springing back)
+        dofs = np.concatenate([self._chain[2].ravel(), self._chain[3].ravel()])
+        self.model.dof_armature[dofs] = HELD_ARMATURE
         self.last_forces: dict[str, float] = {name: 0.0 for name in self.organs}
 
     def _mocap(self, name: str) -> int:

@@ -12,9 +12,9 @@ Scaling rule from one module to an arm segment (``arm_params_from_module``): a s
 deformable section made ``rest_length_m`` long (default: the module's own length) with the same
 cross-section and material, so the bending and axial rigidities per unit length are kept,
 ``K_b,seg = K_b l_s / L0`` and ``K_a,seg = K_a l_s / L0``, and the mass scales with L0; the segment's
-diameter and p_max are the module's, its chamber radius the mean of the module's moment arms, its
-(linear) chamber area the mean secant area at p_max, ``mean_j A_j (1 + c p_max)``, so one chamber at
-p_max bends the segment about as much as the module's average chamber. ``max_bend_rad`` and
+diameter and p_max are the module's, its (linear) chamber area the mean secant area at p_max,
+``A = mean_j A_j (1 + c p_max)``, and its chamber radius ``mean_j (A_j r_j) (1 + c p_max) / A``, so one
+chamber at p_max bends and elongates the segment as much as the module's average chamber. ``max_bend_rad`` and
 ``max_elongation`` follow from these (``ArmParams`` derives its stiffnesses from them); a bend beyond
 pi at p_max is refused.
 """
@@ -163,9 +163,11 @@ def arm_params_from_module(module: ModuleParams, *, n_segments: int = 3, rest_le
     scale = module.length_m / L0
     k_b = module.bend_stiffness_nm_per_rad * scale
     k_a = module.axial_stiffness_n_per_m * scale
-    area = float(np.mean(module.chamber_area_m2)) * (1.0 + module.pressure_quadratic_per_pa * module.p_max_pa)
+    secant = 1.0 + module.pressure_quadratic_per_pa * module.p_max_pa
+    area = float(np.mean(module.chamber_area_m2)) * secant
     force = module.p_max_pa * area
-    radius = float(np.mean(module.chamber_radius_m))
+    moment_arm_area = float(np.mean(np.multiply(module.chamber_area_m2, module.chamber_radius_m))) * secant
+    radius = moment_arm_area / area
     max_bend = force * radius / k_b
     if max_bend > math.pi:
         raise ValueError(f"module: one chamber at p_max bends a {L0:g} m segment by {max_bend:.2f} rad > pi")

@@ -312,3 +312,30 @@ def test_session_in_the_scene_logs_the_liver_contact_and_records_it(tmp_path) ->
     np.testing.assert_allclose(saved["organ_force_n"]["organ_liver"], liver[rows], atol=6e-5)
     assert saved["body_sphere_distance_m"] is None  # no sphere
     assert saved["ended_by"] == "duration" and saved["commands"] == []
+
+
+def test_zyx_matrix_is_the_kinematics_euler_matrix() -> None:
+    from stiffflop_mj.kinematics.link import euler_to_matrix
+    from stiffflop_mj.teleop.scene import zyx_matrix
+
+    for eta in np.random.default_rng(3).normal(0.0, 1.5, (20, 3)):
+        np.testing.assert_allclose(zyx_matrix(eta), euler_to_matrix(eta), atol=1e-14)
+
+
+def test_organs_are_not_stepped_while_the_arm_is_far_and_settled() -> None:
+    """Far from the organs (after the start's settling) the physics is skipped: the organs' state is
+    unchanged and the forces are 0; near one, it runs."""
+    params = TeleopParams()
+    view = SessionView(params)
+    q = params.start_q()
+    body = params.arm().backbone(q, 5)
+    view.show(q, forward=False)
+    for _ in range(round(1.2 / params.dt_s)):
+        view.step_organs(params.dt_s, body)
+    before = view.data.qpos.copy()
+    assert view.step_organs(params.dt_s, body) == {"organ_balloon": 0.0, "organ_liver": 0.0}
+    np.testing.assert_array_equal(view.data.qpos, before)
+    q[5] += 0.02  # the arm onto the liver: simulated again, with a contact force
+    view.show(q, forward=False)
+    assert view.step_organs(params.dt_s, params.arm().backbone(q, 5))["organ_liver"] > 0.0
+    assert not np.array_equal(view.data.qpos, before)

@@ -27,7 +27,6 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from stiffflop_mj.kinematics.link import euler_to_matrix
 from stiffflop_mj.physics import SceneParams, Simulation, build_scene_spec, quiet_flex_warning, scene_for_task
 from stiffflop_mj.physics.arm_model import build_arm_spec
 from stiffflop_mj.physics.control import shape_from_q
@@ -39,7 +38,8 @@ from stiffflop_mj.viz.frames import render_frames
 
 Array = NDArray[np.float64]
 
-__all__ = ["BODIES_PER_LINK", "MAX_VIA_MARKERS", "SessionView", "build_view_spec", "middle_disk", "view_layout"]
+__all__ = ["BODIES_PER_LINK", "MAX_VIA_MARKERS", "SessionView", "build_view_spec", "middle_disk", "view_layout",
+           "zyx_matrix"]
 
 MAX_VIA_MARKERS = 16
 BODIES_PER_LINK = 10  # disks per link of the arm the viewer shows
@@ -47,6 +47,8 @@ CONSOLE_FOVY_DEG = 40.0
 CONSOLE_AZIMUTH_DEG = -70.0  # the console camera sits at this azimuth from the centre of interest ...
 CONSOLE_ELEVATION_DEG = 25.0  # ... and this far above it, looking at it
 HELD_ARMATURE = 1e3  # [kg m^2 | kg] on the arm's chain dofs in the viewer's model
+NEAR_M = 0.005  # the organs are simulated while the arm's surface is this close to one's bounding box ...
+SETTLE_S = 1.0  # ... and this long after (the organs relax); farther, no contact can arise: not stepped
 _SPHERE = mujoco.mjtGeom.mjGEOM_SPHERE
 _VIA_RGBA = (0.1, 0.9, 0.2, 0.6)
 
@@ -62,7 +64,7 @@ def middle_disk(n_links: int, n_bodies: int = BODIES_PER_LINK) -> str:
 def _task_points(params: TeleopParams, points_m: ArrayLike | None) -> Array:
     """The task's points of interest (N, 3) [m]: the given ones, the start tip and the sphere's centre."""
     q = params.start_q()
-    tip = np.asarray(q[3:6]) + euler_to_matrix(q[:3]) @ np.array([0.0, 0.0, params.arm_length_m])
+    tip = np.asarray(q[3:6]) + zyx_matrix(q[:3]) @ np.array([0.0, 0.0, params.arm_length_m])
     pts = [tip[None, :]]
     if points_m is not None:
         pts.append(np.asarray(points_m, dtype=float).reshape(-1, 3))
@@ -74,6 +76,19 @@ def view_layout(params: TeleopParams, points_m: ArrayLike | None = None) -> Scen
     points (N, 3) [m] of the task frame (e.g. its via-points and cut) and the arm's straight start tip."""
     radius = 0.5 * arm_params(params).diameter_m
     return scene_for_task(_task_points(params, points_m), arm_radius_m=radius)
+
+
+def zyx_matrix(eta: ArrayLike) -> Array:
+    """``kinematics.euler_to_matrix`` of one triple eta = [psi, theta, phi] [rad], Rz Ry Rx (3, 3), in
+    scalar arithmetic (the viewers pose the base every control step)."""
+    psi, theta, phi = (float(x) for x in np.asarray(eta, dtype=float).reshape(3))
+    cz, sz, cy, sy, cx, sx = (math.cos(psi), math.sin(psi), math.cos(theta), math.sin(theta), math.cos(phi),
+                              math.sin(phi))  # fmt: skip
+    return np.array([
+        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+        [-sy, cy * sx, cy * cx],
+    ])  # fmt: skip
 
 
 def _add_marker(spec: mujoco.MjSpec, name: str, radius_m: float, rgba: Sequence[float]) -> None:
@@ -152,8 +167,8 @@ class SessionView:
         self.data = self.sim.data
         self.organs = tuple(self.sim.organ_names())
         self._mount = self._mocap("mount")
-        self._via = [self._mocap(f"via{k}") for k in range(MAX_VIA_MARKERS)]
-        self._via_geom = [self.model.geom(f"via{k}_geom").id for k in range(MAX_VIA_MARKERS)]
+        self._via = np.array([self._mocap(f"via{k}") for k in range(MAX_VIA_MARKERS)])
+        self._via_geom = np.array([self.model.geom(f"via{k}_geom").id for k in range(MAX_VIA_MARKERS)])
         self._target = self._mocap("target")
         self._shape: Array | None = None
         self._chain = chain_addresses(self.model)
@@ -163,6 +178,11 @@ class SessionView:
         dofs = np.concatenate([self._chain[2].ravel(), self._chain[3].ravel()])
         self.model.dof_armature[dofs] = HELD_ARMATURE
         self.last_forces: dict[str, float] = {name: 0.0 for name in self.organs}
+        self._arm_radius_m = 0.5 * arm.diameter_m
+        self._settle_until_s = SETTLE_S  # [model time]: the organs settle at the start
+        m = self.model
+        self._flex_verts = [slice(int(m.flex_vertadr[f]), int(m.flex_vertadr[f] + m.flex_vertnum[f]))
+                            for f in range(m.nflex)]  # fmt: skip
 
     def _mocap(self, name: str) -> int:
         return int(self.model.body_mocapid[self.model.body(name).id])
@@ -188,14 +208,13 @@ class SessionView:
         ``mj_forward`` (for a ``step_organs`` right after, which computes it)."""
         qa = np.asarray(q, dtype=np.float64)
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, (self.rotation @ euler_to_matrix(qa[:3])).reshape(-1))
+        mujoco.mju_mat2Quat(quat, (self.rotation @ zyx_matrix(qa[:3])).reshape(-1))
         self.data.mocap_pos[self._mount] = self.to_world(qa[3:6])
         self.data.mocap_quat[self._mount] = quat
-        for k, slot in enumerate(self._via):
-            shown = k < len(via_points)
-            if shown:
-                self.data.mocap_pos[slot] = self.to_world(via_points[k])
-            self.model.geom_rgba[self._via_geom[k], 3] = _VIA_RGBA[3] if shown else 0.0
+        n = min(len(via_points), MAX_VIA_MARKERS)
+        if n:
+            self.data.mocap_pos[self._via[:n]] = self.to_world(np.asarray(via_points[:n], dtype=float))
+        self.model.geom_rgba[self._via_geom, 3] = np.where(np.arange(MAX_VIA_MARKERS) < n, _VIA_RGBA[3], 0.0)
         if target_m is not None:
             self.data.mocap_pos[self._target] = self.to_world(target_m)
         self._shape = shape_from_q(qa[6:], self.params.rest_length_m)
@@ -214,18 +233,40 @@ class SessionView:
         self.data.qvel[hinge_v] = 0.0
         self.data.qvel[slide_v] = 0.0
 
-    def step_organs(self, dt_s: float) -> dict[str, float]:
+    def _near_organ(self, body_m: Array, spacing_m: float) -> bool:
+        """Whether the body, sampled (P, 3) [m, task frame] at most ``spacing_m`` apart, comes within
+        NEAR_M (beyond the arm's radius) of an organ's bounding box (its vertices, with their radius)."""
+        pts = self.to_world(body_m)
+        reach = self._arm_radius_m + NEAR_M + 0.5 * spacing_m + float(np.max(self.model.flex_radius, initial=0.0))
+        for verts in self._flex_verts:
+            xyz = self.data.flexvert_xpos[verts]
+            lo, hi = xyz.min(axis=0) - reach, xyz.max(axis=0) + reach
+            if np.any(np.all((pts >= lo) & (pts <= hi), axis=1)):
+                return True
+        return False
+
+    def step_organs(self, dt_s: float, body_m: ArrayLike | None = None, spacing_m: float = 0.01) -> dict[str, float]:
         """Advance the organs by dt_s [s] (whole physics steps, at least one) with the arm held in its
         shown pose; returns (and keeps in ``last_forces``) the arm-organ normal contact force [N] per organ
-        (``organ_<name>``) of the last step. The data's derived fields are those of that step."""
+        (``organ_<name>``) of the last step. The data's derived fields are those of that step.
+        With ``body_m`` (the arm's backbone (P, 3) [m], task frame, samples at most ``spacing_m`` apart)
+        the physics is skipped while the body is far from every organ and the organs have settled: no
+        contact can arise there, the forces are 0 and the organs stay at rest."""
         if self._shape is None:
             raise ValueError("step_organs: show() a configuration first")
+        settled = self.data.time >= self._settle_until_s
+        if body_m is not None and settled and not self._near_organ(np.asarray(body_m), spacing_m):
+            self.data.time += dt_s
+            self.last_forces = {name: 0.0 for name in self.organs}
+            return dict(self.last_forces)
         for _ in range(max(1, round(dt_s / self.model.opt.timestep))):
             self._hold_chain()
             mujoco.mj_step(self.model, self.data)
         forces = self.sim.contact_forces()
         self._hold_chain()
         self.last_forces = {name: forces[name] for name in self.organs}
+        if body_m is not None and self._near_organ(np.asarray(body_m), spacing_m):
+            self._settle_until_s = self.data.time + SETTLE_S
         return dict(self.last_forces)
 
     def render(self, *, camera: str = "console", width: int = 640, height: int = 480) -> NDArray[np.uint8]:

@@ -247,6 +247,12 @@ class _Loop:
         self.controller, self.source, self.rows, self.marks_t, self.view = controller, source, rows, marks_t, view
         self.target = controller.tip_m
         self.n = 0
+        # backbone samples about 1 cm apart at the rest length, for the scene's organ proximity test (with
+        # the spacing at the links' longest)
+        K, L0 = controller.arm.n_links, controller.params.rest_length_m
+        per_link = max(2, math.ceil(L0 / 0.01))
+        self._body_s = np.linspace(0.0, K, K * per_link + 1)
+        self._spacing_m = (1.0 + controller.params.max_elongation) * L0 / per_link
 
     def step(self) -> StepInfo | None:
         """The next step (None: the input quit)."""
@@ -267,7 +273,7 @@ class _Loop:
         forces: dict[str, float] = {}
         if self.view is not None:
             self.view.show(info.q, info.target_m, c.via_points, forward=False)
-            forces = self.view.step_organs(p.dt_s)
+            forces = self.view.step_organs(p.dt_s, c.pose().points(self._body_s), self._spacing_m)
         self.rows.add(t, wanted, info, forces)
         self.n += 1
         return info

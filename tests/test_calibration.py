@@ -317,3 +317,19 @@ def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording)
         true = truth.chamber_area_m2[j] * truth.chamber_radius_m[j] / truth.bend_stiffness_nm_per_rad
         assert ratio == pytest.approx(true, rel=0.05)
     np.testing.assert_allclose(m.chamber_angles_rad[1:], truth.chamber_angles_rad[1:], atol=0.02)
+
+
+@pytest.mark.slow
+def test_calibrated_noload_meets_the_fitted_target_and_beats_the_baseline(tmp_path: Path) -> None:
+    """stiffflop calibrate on NoLoad, then validate on it: mean tip error <= 3 % of l_s + l_f, below the
+    baseline's of the same run (about 4 minutes)."""
+    out = tmp_path / "noload.json"
+    assert main(["calibrate", "--data", str(DATA / "NoLoad.mat"), "--out", str(out)]) == 0
+    report_path = tmp_path / "v.json"
+    assert main(["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(out), "--json",
+                 str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["tip_error_pct"]["mean"] <= 3.0
+    assert report["tip_error_pct"]["mean"] < report["baseline_tip_error_pct"]["mean"]
+    module = read_module_json(out)
+    assert module.uncertainty and module.baseline and module.fit["recordings"][0]["samples"] == 1094

@@ -267,7 +267,7 @@ def test_console_server_routes_and_deduplicates_by_sequence_number() -> None:
         assert post("/command", b"not json")[0] == 400
         src.poll(0.0)
         status = _json.loads(urllib.request.urlopen(server.url + "status", timeout=10).read())
-        assert status == {"line": "ok", "applied": 2, "last_seq": 2}
+        assert status == {"line": "ok", "applied": 2, "last_seq": 2, "frame": 0}
         assert post("/closed", b"")[0] == 200 and server.closed.is_set()
         assert src.poll(0.01).quit
     finally:

@@ -1,7 +1,7 @@
 """The console page of ``stiffflop teleop --input web`` (served by ``stiffflop_mj.teleop.web``).
 
 Keys and buttons become commands with sequence numbers, sent one at a time in order and resent until
-acknowledged; the scene is a JPEG reloaded as soon as the last one arrived; the status line is polled.
+acknowledged; the status line is polled, and the scene's JPEG loaded when the status names a new frame.
 """
 
 __all__ = ["CONSOLE_PAGE", "KEY_ACTIONS"]
@@ -47,7 +47,7 @@ CONSOLE_PAGE = """<!doctype html>
 </main>
 <script>
 const KEYS = __KEYS__;
-const pending = []; let seq = 0, acked = 0, sending = false, alive = true;
+const pending = []; let seq = 0, acked = 0, sending = false;
 const sleep = ms => new Promise(r => setTimeout(r, ms));
 function showQueue() {
   document.getElementById("queue").innerHTML = `<small>commands sent ${seq}, acknowledged ${acked}</small>`;
@@ -78,14 +78,13 @@ async function poll() {
       const s = await (await fetch("/status")).json();
       document.getElementById("status").textContent = s.line;
       document.getElementById("status").dataset.applied = s.applied;
-    } catch (e) { alive = false; document.getElementById("status").textContent = "session ended"; return; }
+      if (s.frame !== frame) { frame = s.frame; img.src = "/frame.jpg?n=" + frame; }
+    } catch (e) { document.getElementById("status").textContent = "session ended"; return; }
     await sleep(250);
   }
 }
 const img = document.getElementById("scene");
-let frame = 0;
-img.onload = img.onerror = () => { if (alive) setTimeout(() => { img.src = "/frame.jpg?n=" + (++frame); }, 100); };
-img.src = "/frame.jpg?n=0";
+let frame = -1;
 window.addEventListener("pagehide", () => navigator.sendBeacon("/closed", ""));
 poll();
 </script>

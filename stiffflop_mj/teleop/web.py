@@ -11,7 +11,8 @@ order, and resends one that was not acknowledged; the server queues each sequenc
 (``KeyboardInput.press``), so each press is applied exactly once however loaded the machine. Closing the
 page (its ``pagehide`` beacon) ends the session like End or the quit button.
 
-Routes: ``GET /`` the page, ``GET /frame.jpg`` the latest frame, ``GET /status`` the status (JSON),
+Routes: ``GET /`` the page, ``GET /frame.jpg`` the latest frame, ``GET /status`` the status (JSON, with
+the number of the latest frame: the page loads a frame only when it changed),
 ``POST /command`` ``{"seq": n, "action": a}``, ``POST /closed``. The server binds 127.0.0.1 only.
 """
 
@@ -99,6 +100,7 @@ class FrameStream:
         self._state: tuple[np.ndarray, ...] | None = None
         self._published: tuple[np.ndarray, ...] | None = None
         self._jpeg = b""
+        self.count = 0  # frames rendered so far (the page loads a frame when this changes)
         self._stop = threading.Event()
         self._fresh = threading.Event()
         ctx = multiprocessing.get_context("spawn")
@@ -138,6 +140,7 @@ class FrameStream:
                     continue
                 self._conn.send(state)
                 self._jpeg = self._conn.recv()
+                self.count += 1
                 self._stop.wait(FRAME_PERIOD_S)
         except (EOFError, OSError):  # the render process is gone: no more frames
             pass
@@ -161,10 +164,11 @@ class ConsoleServer:
     Commands go to ``source.press(action, seq)``, each sequence number once; ``status()`` -> JSON dict."""
 
     def __init__(self, source: KeyboardInput, status: Callable[[], dict[str, Any]],
-                 frame: Callable[[], bytes], *, port: int = 0) -> None:  # fmt: skip
+                 frame: Callable[[], bytes], *, port: int = 0,
+                 frame_count: Callable[[], int] = lambda: 0) -> None:  # fmt: skip
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise ValueError(f"--http-port: expected 0..65535, got {port!r}")
-        self.source, self.status, self.frame = source, status, frame
+        self.source, self.status, self.frame, self.frame_count = source, status, frame, frame_count
         self.last_seq = 0
         self.closed = threading.Event()
         self._lock = threading.Lock()
@@ -236,7 +240,7 @@ def _handler(server: ConsoleServer) -> type[BaseHTTPRequestHandler]:
             elif path == "/frame.jpg":
                 self._send(server.frame(), "image/jpeg")
             elif path == "/status":
-                self._json({**server.status(), "last_seq": server.last_seq})
+                self._json({**server.status(), "last_seq": server.last_seq, "frame": server.frame_count()})
             else:
                 self._json({"error": f"no such page {path}"}, HTTPStatus.NOT_FOUND)
 
@@ -269,7 +273,7 @@ def run_web(
     latest: dict[str, Any] = {"line": "starting", "applied": 0, "t_s": 0.0}
     frames = FrameStream(view)
     try:
-        server = ConsoleServer(source, lambda: latest, frames.frame, port=http_port)
+        server = ConsoleServer(source, lambda: latest, frames.frame, port=http_port, frame_count=lambda: frames.count)
     except BaseException:
         frames.close()
         raise

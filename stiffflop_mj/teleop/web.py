@@ -22,6 +22,7 @@ import dataclasses
 import io
 import json
 import math
+import os
 import threading
 from collections.abc import Callable
 from http import HTTPStatus
@@ -61,8 +62,6 @@ def console_status(t_s: float, info: StepInfo, forces: dict[str, float], n_via: 
 
 def _render_worker(model: mujoco.MjModel, conn: Any, size_px: tuple[int, int], camera: str) -> None:
     """The render process: (qpos, mocap_pos, mocap_quat, geom_rgba) in, JPEG bytes out, until None."""
-    import os
-
     from PIL import Image
 
     os.nice(5)  # the control loop comes first
@@ -103,6 +102,8 @@ class FrameStream:
         self.count = 0  # frames rendered so far (the page loads a frame when this changes)
         self._stop = threading.Event()
         self._fresh = threading.Event()
+        if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+            os.environ["MUJOCO_GL"] = "egl"  # the render process (which inherits it) has no display to use
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(target=_render_worker, args=(view.model, child, size_px, camera),

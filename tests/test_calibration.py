@@ -277,12 +277,14 @@ def test_commands_refuse_bad_inputs_in_one_line(tmp_path: Path, noload: Recordin
     params = _module_json(tmp_path, noload)
     bad_json = tmp_path / "bad.json"
     bad_json.write_text("{}")
+    no_baseline = write_module_json(ModuleParams(), tmp_path / "no_baseline.json")
     bad_csv = tmp_path / "bad.csv"
     bad_csv.write_text("time_s,p1_pa\n0,0\n")
     cases = [(["validate", "--data", str(bad_csv), "--params", str(params)], str(bad_csv)),
              (["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(bad_json)], str(bad_json)),
              (["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(params), "--json", str(tmp_path)],
               "--json"),
+             (["validate", "--data", str(DATA / "NoLoad.mat"), "--params", str(no_baseline)], "no baseline"),
              (["calibrate", "--data", str(bad_csv), "--out", str(tmp_path / "m.json")], str(bad_csv)),
              (["calibrate", "--data", str(DATA / "NoLoad.mat"), "--out", str(tmp_path)], "--out")]
     for argv, named in cases:

@@ -36,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
         if path is not None:
             check_output(path, option)
     module = read_module_json(args.params)
+    if not module.baseline:
+        raise ValueError(f"{args.params}: no baseline parameters (write it with stiffflop calibrate)")
     rec, delay = align_inputs(read_recording(args.data))
     start = time.perf_counter()
     report, arrays = validate(rec, module)

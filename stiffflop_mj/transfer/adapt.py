@@ -53,7 +53,7 @@ def mask_phases(mask: Array, t_norm: Array, n_via: int) -> tuple[Array, Array]:
         col = mask[:, j] - mask[:, j].min()
         k = int(np.argmax(col))
         peaks[j] = t_norm[k]
-        fwhm = max(_half_max_width(t_norm, col, k), dt) if col[k] > 0 else 0.1
+        fwhm = max(_half_max_width(t_norm, col, k), dt) if col[k] > 0 else 0.1  # flat: a tenth of the motion
         widths[j] = fwhm / (2.0 * np.sqrt(2.0 * np.log(2.0)))
     return peaks, widths
 

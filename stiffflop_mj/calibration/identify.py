@@ -53,8 +53,8 @@ BOUNDS: tuple[tuple[float, float], ...] = (
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
-# the force/torque sensor reads what the tip exerts on it: the load on the tip is minus the reading (the
-# module calibrated without loads deflects against the reading: Load1 error at |F| > 0.2 N 26 % vs 47 %)
+# the force/torque sensor reads what the tip exerts on it: the load on the tip is minus the reading (a
+# module calibrated without loads fits Load1's force pulses better with this sign)
 LOAD_SIGN = -1.0
 
 

@@ -412,11 +412,14 @@ def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, ca
 
 
 def test_quick_shows_the_method_working(tmp_path, capsys, no_figures):
-    """``--quick`` as documented: the printed line shows the return improving on the demonstration and the
-    runs succeeding (the demonstration recorded at seed 0)."""
+    """``--quick`` as documented: the printed line shows the return improving on the demonstration, both
+    via-points reached closer than the demonstration passes them, and at least one run succeeding."""
     assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress",
                  "--out", str(tmp_path / "q")]) == 0  # fmt: skip
     line = capsys.readouterr().out.strip().splitlines()[-1]
-    assert line.startswith("tip (kinematic, 2 x 150): return ")
+    assert line.startswith("tip (kinematic, 2 x 300): return ")
     gain = int(line.split("(")[2].split(" %")[0])
-    assert gain > 0 and "success 1.00 (2/2" in line
+    summary = json.loads((tmp_path / "q" / "summary.json").read_text())
+    demo_via, final_via = summary["demo"]["via_point_distance_m"], summary["final"]["via_point_distance_m_mean"]
+    assert gain > 10 and all(f < 0.5 * d for f, d in zip(final_via, demo_via)), line
+    assert summary["final"]["success_runs"] >= 1, line

@@ -57,7 +57,7 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                          f"{QUICK.backend} with --quick)"}, "backend"),  # fmt: skip
     Option("--workers", {"type": int, "help": "parallel runs (default: every core)"}, "workers"),
     Option("--quick", {"action": "store_true", "help": f"a small setting that shows the method working: "
-                       f"{QUICK.backend}, {QUICK.runs} runs x {QUICK.iterations} trials, about half a "
+                       f"{QUICK.backend}, {QUICK.runs} runs x {QUICK.iterations} trials, about a quarter of a "
                        "minute"}),  # fmt: skip
     Option("--demo", {"type": Path, "help": "demonstration CSV (default: record one on the demonstrator arm)"},
            "demo_path"),

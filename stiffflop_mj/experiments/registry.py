@@ -60,12 +60,12 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
 
 @dataclass(frozen=True)
 class QuickSetting:
-    """The small setting of ``--quick``: two runs of half the tip protocol's trials on the analytic model,
-    enough for the tip experiment at seed 0 to improve on its demonstration and succeed in both runs."""
+    """The small setting of ``--quick``: two runs of the tip protocol's 300 trials on the analytic model,
+    a few seconds of refinement per run."""
 
     backend: str = "kinematic"
     runs: int = 2
-    iterations: int = 150
+    iterations: int = 300
 
 
 QUICK = QuickSetting()

@@ -142,7 +142,7 @@ def _point_line(summary: dict[str, Any]) -> str:
 
 
 def one_line_summary(summary: dict[str, Any]) -> str:
-    """"tip (kinematic, 2 x 150): return 82.40 -> 106.26 (+29 %), via distance [...] -> [...] mm, ..."."""
+    """"tip (kinematic, 2 x 300): return 82.21 -> 106.33 (+29 %), via distance [...] -> [...] mm, ..."."""
     if "variants" in summary:
         parts = [f"{k}: {_return_text(v['demo']['return'], v['final']['return_mean'])}, success {_success_text(v)}"
                  for k, v in summary["variants"].items()]  # fmt: skip

@@ -14,7 +14,7 @@ from stiffflop_mj.transfer.task import default_task_path, load_task
 def _clearance_by_sampling(points: np.ndarray, center: np.ndarray, radius: float, body_radius: float) -> float:
     """Oracle: the body's surface to the sphere's [m], the polyline (P, 3) sampled densely."""
     s = np.linspace(0.0, 1.0, 4001)[:, None]
-    dense = np.concatenate([a + s * (b - a) for a, b in zip(points[:-1], points[1:])])
+    dense = np.concatenate([a + s * (b - a) for a, b in zip(points[:-1], points[1:], strict=True)])
     return float(np.linalg.norm(dense - center, axis=1).min() - radius - body_radius)
 
 

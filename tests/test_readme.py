@@ -15,8 +15,6 @@ import importlib
 import re
 from pathlib import Path
 
-import pytest
-
 from stiffflop_mj.cli.main import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -174,7 +174,8 @@ def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, ba
     tol = SUCCESS_TOLERANCE * arm.length_m
     for j in np.flatnonzero(reach.distance_m > tol):
         raise ValueError(f"via_points[{j}] {task.via_points_m[j].tolist()}: with the tip on the cut, the "
-                         f"{backend_name} arm's mid-point comes no closer than {reach.distance_m[j] * 1e3:.1f} mm to it while its "
+                         f"{backend_name} arm's mid-point comes no closer than "
+                         f"{reach.distance_m[j] * 1e3:.1f} mm to it while its "
                          f"mask is active (nearest at t = {reach.time_s[j]:.2f} s: "
                          f"{np.round(reach.closest_m[j], 4).tolist()}); the success tolerance is "
                          f"{tol * 1e3:.0f} mm")  # fmt: skip

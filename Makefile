@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml setup.py
 	touch $(STAMP)
 
 demo: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/stiffflop experiment tip --backend kinematic --overwrite
+	MUJOCO_GL=egl $(BIN)/stiffflop experiment tip --overwrite
 
 test: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest -n 2 --durations=15

@@ -423,3 +423,42 @@ def test_quick_shows_the_method_working(tmp_path, capsys, no_figures):
     demo_via, final_via = summary["demo"]["via_point_distance_m"], summary["final"]["via_point_distance_m_mean"]
     assert gain > 10 and all(f < 0.5 * d for f, d in zip(final_via, demo_via, strict=True)), line
     assert summary["final"]["success_runs"] >= 1, line
+
+
+def test_ctrl_c_stops_the_pool_at_once_and_the_run_resumes(tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) ends a pooled experiment within
+    seconds with status 130 and no worker left running; --resume then completes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "q"
+    cmd = [sys.executable, "-c", "import sys; from stiffflop_mj.cli.main import main; sys.exit(main())",
+           "experiment", "tip", "--quick", "--workers", "2",
+           "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(out.glob("runs/run_*/checkpoint.npz")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert proc.poll() is None, proc.communicate()
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err and time.monotonic() - t0 < 10.0
+    def group_alive() -> bool:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    while group_alive() and time.monotonic() - t0 < 10.0:
+        time.sleep(0.1)
+    assert not group_alive()  # the whole group is gone: no worker runs on
+    assert not (out / "summary.json").exists()
+    assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress", "--out", str(out),
+                 "--resume"]) == 0  # fmt: skip
+    assert (out / "summary.json").exists()

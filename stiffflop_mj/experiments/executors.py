@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -33,8 +34,23 @@ def watch_parent(parent_pid: int, *, poll_s: float = 0.5, exit_fn: Callable[[int
 
 
 def _worker_init(queue: Any, parent_pid: int) -> None:
+    # Ctrl-C reaches the whole process group: the parent alone handles it and stops the workers, so that
+    # a worker never turns it into one failed job and goes on with the next
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     report_to(queue)
     threading.Thread(target=watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the workers now (their runs resume from their checkpoints,
+    which are replaced atomically)."""
+    processes = list(getattr(pool, "_processes", None) or {})
+    workers = [pool._processes[pid] for pid in processes]  # type: ignore[attr-defined]
+    pool.shutdown(wait=False, cancel_futures=True)
+    for w in workers:
+        w.terminate()
+    for w in workers:
+        w.join(timeout=5.0)
 
 
 def _in_process(jobs: list[RunJob], progress: RunProgress) -> list[RunOutcome]:
@@ -53,8 +69,9 @@ def _pool(jobs: list[RunJob], workers: int, progress: RunProgress) -> list[RunOu
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()  # handed to the workers as they start (no manager process to outlive a kill)
     outcomes = []
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
-                             initargs=(queue, os.getpid())) as pool:  # fmt: skip
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
+                               initargs=(queue, os.getpid()))  # fmt: skip
+    try:
         pending: set[Future[RunOutcome]] = {pool.submit(run_job, j) for j in jobs}
         while pending:
             done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -62,6 +79,10 @@ def _pool(jobs: list[RunJob], workers: int, progress: RunProgress) -> list[RunOu
             for f in done:
                 outcomes.append(f.result())
                 progress.run_done(outcomes[-1])
+    except BaseException:  # Ctrl-C, SIGTERM (as SystemExit) or a failed job: no worker runs on
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
     progress.drain(queue)
     queue.close()
     return outcomes

@@ -2,17 +2,19 @@
 
 Run: .venv/bin/python experiments/clearance.py OUT_DIR [--task FILE]
 
+The via-points are judged at the experiment's controlled point: the tip, or in the mid-point experiment
+the backbone point at s = K/2 (``refinement.point_s`` of its ``config.json``).
+
 OUT_DIR is one experiment's (or one variant's) output folder: its ``arrays.npz`` (the final bodies of every
 run) and the task in its ``config.json`` (or ``--task``). Per run, prints each relevant via-point's closest
-tip distance [mm] and the time step where it occurs, the body's clearance from the sphere [mm] (the body's
-surface, 16 mm around the backbone, to the sphere's surface; negative in contact) at the first via-point's
-closest step and
-over the whole motion, where along the backbone the sphere is nearest at that step (s/K, the paper's
-backbone parameter over the number of segments: 0 the base, 1 the tip), and whether the run succeeds
-(every via-point within 2 % of the arm length, no step in contact with the sphere). Then the clearance at the first
-via-point, and where along the body it is, for the runs that succeed and for those that miss it by more
-than 10 mm: the question is whether the runs that stop short of a via-point next to the sphere are held
-off by the body against the sphere, and with which part of it.
+distance [mm] from the controlled point and the time step where it occurs, the body's clearance from the
+sphere [mm] (the body's surface, 16 mm around the backbone, to the sphere's surface; negative in contact)
+at the first via-point's closest step and over the whole motion, where along the backbone the sphere is
+nearest at that step (s/K, the paper's backbone parameter over the number of segments: 0 the base, 1 the
+tip), and whether the run succeeds (every via-point within 2 % of the arm length, no step in contact with
+the sphere). Then the clearance at the first via-point, and where along the body it is, for the runs that
+succeed and for those that miss it by more than 10 mm: the question is whether the runs that stop short of
+a via-point next to the sphere are held off by the body against the sphere, and with which part of it.
 """
 
 from __future__ import annotations
@@ -57,8 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     else:  # the straight rest shape at t = 0
         arm_length_m = float(np.linalg.norm(body[0, 0, -1] - body[0, 0, 0]))
     tolerance_m = SUCCESS_TOLERANCE * arm_length_m
-    tip = body[:, :, -1]
-    via = np.linalg.norm(tip[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
+    # the controlled point: the tip, or the backbone point at s = point_s (the body points are evenly
+    # spaced in s over the K segments) for the mid-point experiment
+    point_s = (config or {}).get("refinement", {}).get("point_s")
+    n_links = (config or {}).get("n_links")
+    index = -1 if point_s is None or not n_links else round(point_s / n_links * (body.shape[2] - 1))
+    point = body[:, :, index]
+    via = np.linalg.norm(point[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
     radius_m = ContinuumArm().radius_m  # the experiments' arm
     clearance = np.stack([sphere_clearance_m(b, task.sphere_center_m, task.sphere_radius_m, body_radius_m=radius_m)
                           for b in body])  # (runs, T): the body's surface to the sphere's [m]
@@ -69,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     # where along the backbone (s / K: the body points are evenly spaced in s) the sphere is nearest then
     gap = np.linalg.norm(body[np.arange(len(runs)), step1] - task.sphere_center_m, axis=-1)  # (runs, points)
     nearest_s = gap.argmin(axis=1) / (body.shape[2] - 1)
-    print(f"{label}: {len(runs)} runs, tolerance {1e3 * tolerance_m:.1f} mm")
+    which = "tip" if index == -1 else f"backbone point s = {point_s}"
+    print(f"{label}: {len(runs)} runs, tolerance {1e3 * tolerance_m:.1f} mm, via-points judged at the {which}")
     print("run  via-points [mm] (step)            clearance at via-point 1 / min [mm]  nearest at s/K  success")
     for i, r in enumerate(runs):
         vias = ", ".join(f"{1e3 * closest[i, v]:5.1f} ({int(via[i, :, v].argmin()):3d})" for v in range(via.shape[2]))

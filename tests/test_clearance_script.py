@@ -52,6 +52,31 @@ def test_clearance_at_the_first_via_point_and_success(
     assert f"runs that miss via-point 1 by > 10 mm: 1, clearance at via-point 1 median {clear1:.1f} mm" in out
 
 
+def test_the_mid_point_experiment_is_judged_at_its_mid_point(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], experiment_script
+) -> None:
+    task = load_task(default_task_path("tip"))
+    v1, v2 = task.via_points_m
+    T, P = 6, 7  # P = 7 body points: s = 0, 0.5, ..., 3; the mid-point s = 1.5 is point 3
+    body = np.tile(np.linspace([0.0, 0.0, 0.0], [0.0, 0.0, 0.15], P), (1, T, 1, 1))
+    body[0, 1, 3], body[0, 4, 3] = v1, v2  # the mid-point passes both via-points; the tip stays far
+    np.savez(tmp_path / "arrays.npz", final_body=body, runs=np.arange(1))
+    config = {"tasks": {"midpoint": task.to_dict()}, "n_links": 3, "rest_length_m": 0.05,
+              "refinement": {"point_s": 1.5}}
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    assert experiment_script("clearance").main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "via-points judged at the backbone point s = 1.5" in out
+    row = next(line.split() for line in out.splitlines() if line[:4].strip() == "0")
+    assert row[:3] == ["0", "0.0", "("] and row[-1] == "yes"
+    # the same folder read as a tip experiment: the tip passes neither via-point
+    config.pop("refinement")
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    experiment_script("clearance").main([str(tmp_path)])
+    row = next(line.split() for line in capsys.readouterr().out.splitlines() if line[:4].strip() == "0")
+    assert float(row[1]) > 10.0 and row[-1] == "no"
+
+
 def test_a_folder_without_arrays_is_refused(tmp_path: Path, experiment_script) -> None:
     with pytest.raises(SystemExit) as err:
         experiment_script("clearance").main([str(tmp_path)])

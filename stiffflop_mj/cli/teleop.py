@@ -74,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(keys and buttons), keyboard in the MuJoCo viewer (needs a display), MuJoCo Studio web viewer")  # fmt: skip
     add("--replay", type=Path, metavar="CSV", default=None, help="session CSV to replay (--input replay)")
     add("--task", type=Path, default=default_task_path("tip"),
-        help="task JSON giving the proscribed sphere (and a 'cut' for the script)")  # fmt: skip
+        help="task JSON giving the proscribed sphere (and a 'cut' for the script) (default: the shipped "
+             "tasks/tip.json)")  # fmt: skip
     add("--no-sphere", action="store_true", help="ignore the task's proscribed sphere")
     add("--sphere", type=float, nargs=4, metavar=("X", "Y", "Z", "R"), default=None,
         help="proscribed sphere centre and radius [m] (instead of the task's)")  # fmt: skip

@@ -3,15 +3,20 @@ threads, the cost and accuracy of ``control.execute`` (the per-step Python contr
 backend's rollouts (``physics.servo``: the controller inside the model, trials run by ``mujoco.rollout``)
 against the bare stepping of their model.
 
-    MUJOCO_GL=egl .venv/bin/python experiments/bench_physics.py [--quick] [--json OUT]
+    MUJOCO_GL=egl .venv/bin/python experiments/bench_physics.py [--quick] [--json OUT] [--against REV]
 
 Single-thread figures are CPU time of this process (robust to other jobs sharing the machine); the rollout
 thread comparison and the servo rollouts against bare stepping are wall time, measured interleaved
 trial by trial in the same run. ``--json OUT`` writes the figures (``rollout_to_stepping_ratio``: a
 physics learning rollout, ``PhysicsBackend.execute`` from request to body points, over the bare
 ``mj_step`` time of the same number of steps of its model).
+``--against REV`` also runs the physics tip protocol (``stiffflop experiment tip``, 30 x 300 unless
+``--protocol-runs``) on git revision REV, checked out as a temporary worktree and put first on
+``PYTHONPATH``, and on this checkout, one after the other in the same shell (``tip_protocol_s``,
+``tip_protocol_against_s``, ``tip_protocol_speedup``).
 Targets (issue 3): arm K=3, N=10 >= 20x real time; full scene >= 5x; 2-thread batch >= 1.7x 1-thread.
-Target (issue 25): rollout_to_stepping_ratio <= 1.3.
+Targets (issue 25): rollout_to_stepping_ratio <= 1.3; the tip protocol >= 3x faster than on the commit
+before the controller moved into the model (``--against 7b4cf7b``).
 """
 
 from __future__ import annotations
@@ -19,6 +24,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -199,13 +207,56 @@ def servo_batch_threads(trajs: list[np.ndarray], duration_s: float) -> dict[str,
     return out
 
 
+_RUN_CLI = "import sys; from stiffflop_mj.cli.main import main; sys.exit(main(sys.argv[1:]))"
+
+
+def tip_protocol_against(rev: str, runs: int | None) -> dict[str, float | str]:
+    """Wall s of ``stiffflop experiment tip`` (physics) on git revision ``rev`` (a temporary worktree first
+    on ``PYTHONPATH``) and on this checkout, one after the other; prints each run's summary line."""
+    root = Path(__file__).resolve().parent.parent
+    extra = ["--runs", str(runs)] if runs else []
+    with tempfile.TemporaryDirectory(prefix="bench_against_") as tmp:
+        tree = Path(tmp) / "tree"
+        made = subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(tree), rev],
+                              capture_output=True, text=True)  # fmt: skip
+        if made.returncode:
+            raise SystemExit(f"--against {rev}: git worktree failed: {made.stderr.strip()}")
+        try:
+            walls = {}
+            for label, path in ((rev, tree), ("this checkout", root)):
+                cmd = [sys.executable, "-c", _RUN_CLI, "experiment", "tip", "--out", str(Path(tmp) / "out"),
+                       "--overwrite", "--no-video", "--no-progress", *extra]  # fmt: skip
+                env = {**os.environ, "PYTHONPATH": str(path)}
+                t0 = time.perf_counter()
+                done = subprocess.run(cmd, env=env, cwd=tmp, capture_output=True, text=True)
+                walls[label] = time.perf_counter() - t0
+                lines = (done.stdout.strip() or done.stderr.strip() or "(no output)").splitlines()
+                if done.returncode:
+                    raise SystemExit(f"tip protocol on {label} failed: {lines[-1]}")
+                print(f"{label}: {lines[-1]} (wall {walls[label]:.0f} s)")
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(tree)], capture_output=True)
+    before, now = walls[rev], walls["this checkout"]
+    print(f"tip protocol: {now:.0f} s against {before:.0f} s on {rev}: {before / now:.2f}x faster (target >= 3x)")
+    return {"tip_protocol_s": now, "tip_protocol_against_s": before, "tip_protocol_speedup": before / now,
+            "tip_protocol_against_rev": rev}  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter measurements")
     parser.add_argument("--accuracy", action="store_true", help="also compare timesteps (slow, ~1 min)")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the figures to OUT")
+    parser.add_argument("--against", default=None, metavar="REV",
+                        help="also time the physics tip protocol on git revision REV and on this checkout")
+    parser.add_argument("--protocol-runs", type=int, default=None, metavar="N",
+                        help="with --against: runs of the protocol (default: its 30)")
     args = parser.parse_args()
-    figures: dict[str, float] = {}
+    if args.protocol_runs is not None and args.protocol_runs < 1:
+        parser.error(f"--protocol-runs: must be >= 1, got {args.protocol_runs}")
+    if args.json is not None and args.json.is_dir():
+        parser.error(f"--json {args.json}: is a folder; give a file")
+    figures: dict[str, float | str] = {}
     rng = np.random.default_rng(0)
     seconds = 1.0 if args.quick else 3.0
     print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} cores (load average {os.getloadavg()[0]:.2f})")
@@ -335,6 +386,9 @@ def main() -> int:
     print(f"physics learning rollout: {sv['rollout_to_stepping_ratio']:.2f}x the bare stepping (target <= 1.3x)")
     figures.update({"arm_n10_default_dt_real_time_factor": arm_rates[(10, dflt)], "scene_real_time_factor": scene_rtf,
                     "rollout_2_thread_speedup": two / one, "load_average": os.getloadavg()[0]})  # fmt: skip
+    if args.against is not None:
+        print(f"\n== the physics tip protocol on {args.against} and on this checkout (wall time, one after the other)")
+        figures.update(tip_protocol_against(args.against, args.protocol_runs))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")

@@ -59,11 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     else:  # the straight rest shape at t = 0
         arm_length_m = float(np.linalg.norm(body[0, 0, -1] - body[0, 0, 0]))
     tolerance_m = SUCCESS_TOLERANCE * arm_length_m
-    # the controlled point: the tip, or the backbone point at s = point_s (the body points are evenly
-    # spaced in s over the K segments) for the mid-point experiment
-    point_s = (config or {}).get("refinement", {}).get("point_s")
-    n_links = (config or {}).get("n_links")
-    index = -1 if point_s is None or not n_links else round(point_s / n_links * (body.shape[2] - 1))
+    # the controlled point: the tip, or the backbone point at s = point_s for the mid-point experiment, the
+    # body sampled at n_per_link points per segment (the experiment's own rule, refinement.point_s)
+    refinement = (config or {}).get("refinement", {})
+    point_s, n_per_link = refinement.get("point_s"), refinement.get("n_per_link")
+    index = -1
+    if point_s is not None:
+        index = round(point_s * n_per_link) if n_per_link else -1
+        if not n_per_link or abs(index - point_s * n_per_link) > 1e-9 or index >= body.shape[2]:
+            parser.error(f"config.json: refinement.point_s {point_s} is not a point of the {body.shape[2]} body "
+                         f"points sampled {n_per_link} per segment")  # fmt: skip
     point = body[:, :, index]
     via = np.linalg.norm(point[:, :, None, :] - task.via_points_m[None, None], axis=-1)  # (runs, T, V)
     radius_m = ContinuumArm().radius_m  # the experiments' arm

@@ -62,13 +62,19 @@ def test_the_mid_point_experiment_is_judged_at_its_mid_point(
     body[0, 1, 3], body[0, 4, 3] = v1, v2  # the mid-point passes both via-points; the tip stays far
     np.savez(tmp_path / "arrays.npz", final_body=body, runs=np.arange(1))
     config = {"tasks": {"midpoint": task.to_dict()}, "n_links": 3, "rest_length_m": 0.05,
-              "refinement": {"point_s": 1.5}}
+              "refinement": {"point_s": 1.5, "n_per_link": 2}}
     (tmp_path / "config.json").write_text(json.dumps(config))
     assert experiment_script("clearance").main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "via-points judged at the backbone point s = 1.5" in out
     row = next(line.split() for line in out.splitlines() if line[:4].strip() == "0")
     assert row[:3] == ["0", "0.0", "("] and row[-1] == "yes"
+    # a controlled point off the body's sampling grid is refused in one line
+    config["refinement"] = {"point_s": 1.25, "n_per_link": 2}
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(SystemExit) as err:
+        experiment_script("clearance").main([str(tmp_path)])
+    assert err.value.code == 2 and "point_s 1.25 is not a point" in capsys.readouterr().err
     # the same folder read as a tip experiment: the tip passes neither via-point
     config.pop("refinement")
     (tmp_path / "config.json").write_text(json.dumps(config))

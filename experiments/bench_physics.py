@@ -28,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import mujoco
@@ -207,6 +208,33 @@ def servo_batch_threads(trajs: list[np.ndarray], duration_s: float) -> dict[str,
     return out
 
 
+def servo_overhead_profile(trajs: list[np.ndarray], duration_s: float) -> dict[str, float]:
+    """cProfile of ``PhysicsBackend.execute`` over ``trajs``: s per trial in all, inside ``mujoco.rollout``,
+    in the set-points (``servo.servo_plan``: the motion's loads and the sag correction) and in the body
+    points (``sim._sample``)."""
+    import cProfile
+    import pstats
+
+    from stiffflop_mj.kinematics.arm import ContinuumArm
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+
+    backend = PhysicsBackend(ContinuumArm(), duration_s=duration_s)
+    backend.execute(trajs[0])  # warm-up: builds the model
+    prof = cProfile.Profile()
+    prof.enable()
+    for q in trajs:
+        backend.execute(q)
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # {(file, line, name): (calls, primitive calls, own s, cumulative s, ...)}
+
+    def per_trial(match: Callable[[str, str], bool]) -> float:
+        return sum(v[3] for (file, _, name), v in stats.items() if match(file, name)) / len(trajs)
+
+    return {"profile_total_s": sum(v[2] for v in stats.values()) / len(trajs),
+            "profile_rollout_s": per_trial(lambda f, n: f == "~" and "_rollout.rollout" in n),
+            "profile_servo_plan_s": per_trial(lambda f, n: n == "servo_plan" and f.endswith("servo.py")),
+            "profile_sample_s": per_trial(lambda f, n: n == "_sample" and f.endswith("sim.py"))}  # fmt: skip
+
 _RUN_CLI = "import sys; from stiffflop_mj.cli.main import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -252,6 +280,8 @@ def main() -> int:
     parser.add_argument("--protocol-runs", type=int, default=None, metavar="N",
                         help="with --against: runs of the protocol (default: its 30)")
     args = parser.parse_args()
+    if args.protocol_runs is not None and args.against is None:
+        parser.error("--protocol-runs: only with --against REV")
     if args.protocol_runs is not None and args.protocol_runs < 1:
         parser.error(f"--protocol-runs: must be >= 1, got {args.protocol_runs}")
     if args.json is not None and args.json.is_dir():
@@ -366,6 +396,13 @@ def main() -> int:
         f"(PhysicsBackend.execute) {sv['rollout_s'] * 1e3:.1f} ms: ratio {sv['rollout_to_stepping_ratio']:.2f}x "
         f"bare stepping | per-step Python controller {sv['python_controller_s'] * 1e3:.1f} ms "
         f"({sv['python_controller_to_rollout_ratio']:.2f}x the rollout)"
+    )
+    pf = servo_overhead_profile(strajs, 4.0)
+    figures.update(pf)
+    print(
+        f"cProfile per trial: {pf['profile_total_s'] * 1e3:.1f} ms in all, mujoco.rollout "
+        f"{pf['profile_rollout_s'] * 1e3:.1f} ms, set-points (servo_plan: motion loads, sag) "
+        f"{pf['profile_servo_plan_s'] * 1e3:.1f} ms, body points {pf['profile_sample_s'] * 1e3:.1f} ms"
     )
     bt = servo_batch_threads(strajs, 4.0)
     figures.update(bt)

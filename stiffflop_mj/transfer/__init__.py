@@ -46,6 +46,7 @@ from stiffflop_mj.transfer.midpoint import (
     check_midpoint_config,
     check_midpoint_reach,
     cut_path,
+    graze_sphere,
     midpoint_reach,
     prepare_midpoint,
 )
@@ -173,6 +174,7 @@ __all__ = [
     "policy_trajectory",
     "prepare",
     "mask_phases",
+    "graze_sphere",
     "midpoint_reach",
     "prepare_midpoint",
     "read_demo_csv",

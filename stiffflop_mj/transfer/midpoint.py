@@ -29,14 +29,14 @@ from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve
 from stiffflop_mj.transfer.adapt import mask_phases
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
 from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
-           "midpoint_reach", "prepare_midpoint"]
+           "graze_sphere", "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -141,41 +141,83 @@ def prepare_midpoint(
 
 @dataclass(frozen=True, eq=False)
 class MidpointReach:
-    """Where the controlled point can be, per relevant via-point, while its mask is active: ``closest_m``
-    (J, 3) the held point nearest it, ``distance_m`` (J,) [m] and ``time_s`` (J,) when."""
+    """Where the controlled point can be, per relevant via-point, while its mask is active and the body's
+    surface is clear of the sphere: ``closest_m`` (J, 3) the held point nearest it (NaN where no held
+    shape is clear), ``distance_m`` (J,) [m] (inf there), ``time_s`` (J,) when, and ``touching`` (J,) how
+    many of the active samples put the point within the success tolerance only with the body on the sphere."""
 
     closest_m: Array
     distance_m: Array
     time_s: Array
+    touching: NDArray[np.int_]
 
 
 def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Backend, s: float) -> MidpointReach:
     """How close the backbone point at ``s`` comes to each via-point of ``prepared.task`` with the tip on the
     surgeon's cut ``tip_m`` (T, 3), within what ``backend`` can hold (``solve_within_limits`` asked to put
-    the point on the via-point throughout), over the samples where the via-point's mask is active (the
-    half-maximum phase of its column, ``adapt.mask_phases``)."""
+    the point on the via-point throughout) and with the body's surface clear of the sphere, over the samples
+    where the via-point's mask is active (the half-maximum phase of its column, ``adapt.mask_phases``)."""
     task, arm = prepared.task, prepared.arm
     peaks, widths = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
     half = widths * np.sqrt(2.0 * np.log(2.0))  # the half-maximum half-width
-    closest, dist, when = np.empty((len(peaks), 3)), np.empty(len(peaks)), np.empty(len(peaks))
+    tol = SUCCESS_TOLERANCE * arm.length_m
+    J = len(peaks)
+    closest, dist, when = np.full((J, 3), np.nan), np.full(J, np.inf), np.full(J, np.nan)
+    touching = np.zeros(J, dtype=int)
     for j, v in enumerate(task.via_points_m):
         target = np.tile(v, (len(prepared.t_norm), 1))
         q = solve_within_limits(arm, q_ref, tip_m, backend.limits, points=[(s, target)], iters=10, rounds=1)
         active = np.flatnonzero(np.abs(prepared.t_norm - peaks[j]) <= max(half[j], 1e-9))
         pts = arm.point(q[active], s)
-        k = int(np.argmin(np.linalg.norm(pts - v, axis=1)))
-        closest[j], dist[j], when[j] = pts[k], np.linalg.norm(pts[k] - v), prepared.times_s[active[k]]
-    return MidpointReach(closest, dist, when)
+        d = np.linalg.norm(pts - v, axis=1)
+        clear = sphere_clearance_m(arm.backbone(q[active]), task.sphere_center_m, task.sphere_radius_m,
+                                   body_radius_m=arm.radius_m) >= 0.0  # fmt: skip
+        touching[j] = int(np.sum((d <= tol) & ~clear))
+        if np.any(clear):
+            k = int(np.flatnonzero(clear)[np.argmin(d[clear])])
+            closest[j], dist[j], when[j] = pts[k], d[k], prepared.times_s[active[k]]
+    return MidpointReach(closest, dist, when, touching)
 
 
 def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, backend_name: str) -> None:
     """Refuse a task with a via-point the controlled point cannot come within the success tolerance of
-    while its mask is active (ValueError naming the point and the closest distance it can reach)."""
+    while its mask is active with the body clear of the sphere (ValueError naming the point, the closest
+    distance it can reach, and whether the body's contact with the sphere is what holds it off)."""
     tol = SUCCESS_TOLERANCE * arm.length_m
     for j in np.flatnonzero(reach.distance_m > tol):
-        raise ValueError(f"via_points[{j}] {task.via_points_m[j].tolist()}: with the tip on the cut, the "
-                         f"{backend_name} arm's mid-point comes no closer than "
-                         f"{reach.distance_m[j] * 1e3:.1f} mm to it while its "
+        head = f"via_points[{j}] {task.via_points_m[j].tolist()}: with the tip on the cut"
+        why = (f"; {reach.touching[j]} held shapes come within it but with the body's surface on the sphere"
+               if reach.touching[j] else "")
+        if not np.isfinite(reach.distance_m[j]):
+            raise ValueError(f"{head}, every shape the {backend_name} arm holds while its mask is active puts "
+                             f"the body on the sphere{why}")  # fmt: skip
+        raise ValueError(f"{head} and the body clear of the sphere, the {backend_name} arm's mid-point comes no "
+                         f"closer than {reach.distance_m[j] * 1e3:.1f} mm to it while its "
                          f"mask is active (nearest at t = {reach.time_s[j]:.2f} s: "
                          f"{np.round(reach.closest_m[j], 4).tolist()}); the success tolerance is "
-                         f"{tol * 1e3:.0f} mm")  # fmt: skip
+                         f"{tol * 1e3:.0f} mm{why}")  # fmt: skip
+
+
+def graze_sphere(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float,
+                 max_iter: int = 100) -> Array:
+    """The sphere's centre (3,) [m] pushed straight away from the body, its radius kept, until the body's
+    surface only grazes it: the task rule that the demonstration, mapped onto the soft arm, passes the
+    sphere from outside (docs/tasks.md). ``body`` (T, P, 3) [m] is the motion's backbone; a sphere already
+    clear of it is returned as it is. Each step moves the centre away from the body's nearest backbone
+    point by the overlap, until the overlap is below 1 nm."""
+    b = np.asarray(body, dtype=float)
+    c = np.asarray(center_m, dtype=float).reshape(3).copy()
+    for _ in range(max_iter):
+        gap = float(sphere_clearance_m(b, c, radius_m, body_radius_m=body_radius_m).min())
+        if gap >= -1e-9:
+            return c
+        a, ab = b[:, :-1], np.diff(b, axis=1)
+        u = np.clip(np.sum((c - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+        near = a + u[..., None] * ab
+        d = np.linalg.norm(near - c, axis=-1)
+        p = near[np.unravel_index(int(np.argmin(d)), d.shape)]
+        away = c - p
+        if np.linalg.norm(away) < 1e-12:
+            raise ValueError("graze_sphere: the sphere's centre lies on the backbone; no direction to push it")
+        c = c + away / np.linalg.norm(away) * -gap
+    raise ValueError(f"graze_sphere: no grazing position within {max_iter} steps")

@@ -157,3 +157,62 @@ def test_a_midpoint_via_point_out_of_reach_is_refused_before_anything_runs(tmp_p
     assert len(err) == 1 and "far: via_points[0] [-0.06, -0.02, 0.05]" in err[0]
     assert "mid-point comes no closer than" in err[0] and "success tolerance is 3 mm" in err[0]
     assert not out.exists()
+
+
+def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
+    """Against the capsule's closed form: a straight backbone on the z axis from 0 to 0.1 m and a body of
+    radius R. A centre beside the shaft at (x, 0, z) grazes at x = r + R; a centre beyond the end cap moves
+    along the ray from the end point to the distance r + R; a clear sphere is left where it is."""
+    from stiffflop_mj.transfer.midpoint import graze_sphere
+    from stiffflop_mj.transfer.objectives import sphere_clearance_m
+
+    z = np.linspace(0.0, 0.1, 11)
+    body = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)[None].repeat(3, axis=0)
+    r, R = 0.01, 0.016
+    np.testing.assert_allclose(graze_sphere(body, [0.01, 0.0, 0.053], r, body_radius_m=R), [r + R, 0.0, 0.053],
+                               atol=1e-9)  # fmt: skip
+    c = graze_sphere(body, [0.005, 0.0, 0.11], r, body_radius_m=R)
+    ray = np.array([0.005, 0.0, 0.01]) / np.linalg.norm([0.005, 0.0, 0.01])
+    np.testing.assert_allclose(c, [0.0, 0.0, 0.1] + (r + R) * ray, atol=1e-9)
+    assert abs(sphere_clearance_m(body, c, r, body_radius_m=R).min()) < 1e-9
+    clear = np.array([0.05, 0.02, 0.05])
+    np.testing.assert_array_equal(graze_sphere(body, clear, r, body_radius_m=R), clear)
+    with pytest.raises(ValueError, match="lies on the backbone"):
+        graze_sphere(body, [0.0, 0.0, 0.05], r, body_radius_m=R)
+
+
+def test_the_shipped_midpoint_sphere_is_grazed_by_the_mapped_demonstration():
+    """The task rule of docs/tasks.md, checked on the shipped task: the demonstration mapped onto the
+    mid-point (tip on the cut) passes the sphere with its body's surface clear by less than 0.1 mm."""
+    from stiffflop_mj.transfer.objectives import sphere_clearance_m
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    _, _, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5, floor_shape="policy"))
+    gap = sphere_clearance_m(arm.backbone(q_ref), task.sphere_center_m, task.sphere_radius_m,
+                             body_radius_m=arm.radius_m)  # fmt: skip
+    assert 0.0 <= gap.min() < 1e-4
+
+
+def test_a_midpoint_via_point_held_only_with_the_body_on_the_sphere_is_refused():
+    """The sphere put on the lower body of the shape that holds via-point 0: the mid-point still sits on
+    the via-point, but only with the body's surface on the sphere, and the refusal says so."""
+    from stiffflop_mj.kinematics.ik import solve_within_limits
+    from stiffflop_mj.transfer.midpoint import check_midpoint_reach, midpoint_reach
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    config = RefinementConfig(point_s=1.5, floor_shape="policy")
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
+    backend = KinematicBackend(arm)
+    target = np.tile(task.via_points_m[0], (len(prep.t_norm), 1))
+    q = solve_within_limits(arm, q_ref, tip, backend.limits, points=[(1.5, target)], iters=10, rounds=1)
+    t = int(np.argmin(np.linalg.norm(arm.point(q, 1.5) - task.via_points_m[0], axis=1)))
+    centre = arm.point(q[t], 1.0)  # on the backbone, a third of the way up: every held shape is near it
+    moved = dataclasses.replace(task, sphere_center_m=centre, sphere_radius_m=0.01)
+    reach = midpoint_reach(dataclasses.replace(prep, task=moved), tip, q_ref, backend, 1.5)
+    assert reach.distance_m[0] > 0.02 * arm.length_m and reach.touching[0] > 0
+    with pytest.raises(ValueError, match=r"via_points\[0\].*body's surface on the sphere"):
+        check_midpoint_reach(reach, moved, arm, backend.name)

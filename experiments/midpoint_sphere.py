@@ -28,10 +28,10 @@ from stiffflop_mj.transfer.refinement import RefinementConfig
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", type=Path, default=default_task_path("midpoint"), help="task JSON with a cut")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     try:
         task = load_task(args.task)
     except (OSError, ValueError) as exc:
@@ -57,7 +57,8 @@ def main() -> None:
         surface = (np.linalg.norm(v - task.sphere_center_m) - r) * 1e3
         print(f"via_points[{j}] {v.tolist()}: {surface:.1f} mm from the sphere's surface; physics mid-point "
               f"reaches it to {reach.distance_m[j] * 1e3:.1f} mm with the body clear")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -216,3 +216,21 @@ def test_a_midpoint_via_point_held_only_with_the_body_on_the_sphere_is_refused()
     assert reach.distance_m[0] > 0.02 * arm.length_m and reach.touching[0] > 0
     with pytest.raises(ValueError, match=r"via_points\[0\].*body's surface on the sphere"):
         check_midpoint_reach(reach, moved, arm, backend.name)
+
+
+def test_midpoint_sphere_script_reproduces_the_shipped_sphere(tmp_path, capsys, experiment_script):
+    """experiments/midpoint_sphere.py on the task with the sphere as the map left it prints the shipped
+    centre (docs/tasks.md), and a task without a cut is refused in one line."""
+    import json
+
+    task = json.loads(default_task_path("midpoint").read_text())
+    task["sphere"]["center"] = [0.0227, 0.0397, 0.051]
+    (tmp_path / "mapped.json").write_text(json.dumps(task))
+    assert experiment_script("midpoint_sphere").main(["--task", str(tmp_path / "mapped.json")]) == 0
+    out = capsys.readouterr().out
+    assert "clearance min -19.56 mm (step 46)" in out
+    shipped = load_task(default_task_path("midpoint")).sphere_center_m.tolist()
+    assert f"grazing centre {shipped} (moved 19.6 mm)" in out
+    with pytest.raises(SystemExit):
+        experiment_script("midpoint_sphere").main(["--task", str(default_task_path("tip"))])
+    assert "not a mid-point task" in capsys.readouterr().err

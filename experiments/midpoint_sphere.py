@@ -22,8 +22,8 @@ import numpy as np
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import graze_sphere, midpoint_reach, prepare_midpoint
-from stiffflop_mj.transfer.objectives import sphere_clearance_m
+from stiffflop_mj.transfer.midpoint import midpoint_reach, prepare_midpoint
+from stiffflop_mj.transfer.objectives import graze_sphere, sphere_clearance_m
 from stiffflop_mj.transfer.refinement import RefinementConfig
 from stiffflop_mj.transfer.task import default_task_path, load_task
 

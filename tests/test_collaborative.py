@@ -163,8 +163,7 @@ def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
     """Against the capsule's closed form: a straight backbone on the z axis from 0 to 0.1 m and a body of
     radius R. A centre beside the shaft at (x, 0, z) grazes at x = r + R; a centre beyond the end cap moves
     along the ray from the end point to the distance r + R; a clear sphere is left where it is."""
-    from stiffflop_mj.transfer.midpoint import graze_sphere
-    from stiffflop_mj.transfer.objectives import sphere_clearance_m
+    from stiffflop_mj.transfer.objectives import graze_sphere, sphere_clearance_m
 
     z = np.linspace(0.0, 0.1, 11)
     body = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)[None].repeat(3, axis=0)
@@ -179,6 +178,12 @@ def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
     np.testing.assert_array_equal(graze_sphere(body, clear, r, body_radius_m=R), clear)
     with pytest.raises(ValueError, match="lies on the backbone"):
         graze_sphere(body, [0.0, 0.0, 0.05], r, body_radius_m=R)
+    # a tool point (P = 1): the centre moves along the ray from the point to r + R
+    tool = np.array([[[0.0, 0.0, 0.1]]])
+    np.testing.assert_allclose(graze_sphere(tool, [0.0, 0.003, 0.104], r, body_radius_m=R),
+                               [0.0, 0.6 * (r + R), 0.1 + 0.8 * (r + R)], atol=1e-9)  # fmt: skip
+    with pytest.raises(ValueError, match="body: expected shape"):
+        graze_sphere(np.zeros((3, 3)), [0.0, 0.0, 0.05], r, body_radius_m=R)
 
 
 def test_the_shipped_midpoint_sphere_is_grazed_by_the_mapped_demonstration():

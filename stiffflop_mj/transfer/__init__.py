@@ -46,7 +46,6 @@ from stiffflop_mj.transfer.midpoint import (
     check_midpoint_config,
     check_midpoint_reach,
     cut_path,
-    graze_sphere,
     midpoint_reach,
     prepare_midpoint,
 )
@@ -56,6 +55,7 @@ from stiffflop_mj.transfer.objectives import (
     candidate_names,
     candidate_rewards,
     evaluate_motion,
+    graze_sphere,
     inside_sphere,
     masked_return,
     sphere_avoidance,

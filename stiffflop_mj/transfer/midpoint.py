@@ -36,7 +36,7 @@ from stiffflop_mj.transfer.task import Task
 Array = NDArray[np.float64]
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
-           "graze_sphere", "midpoint_reach", "prepare_midpoint"]
+           "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -197,27 +197,3 @@ def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, ba
                          f"{np.round(reach.closest_m[j], 4).tolist()}); the success tolerance is "
                          f"{tol * 1e3:.0f} mm{why}")  # fmt: skip
 
-
-def graze_sphere(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float,
-                 max_iter: int = 100) -> Array:
-    """The sphere's centre (3,) [m] pushed straight away from the body, its radius kept, until the body's
-    surface only grazes it: the task rule that the demonstration, mapped onto the soft arm, passes the
-    sphere from outside (docs/tasks.md). ``body`` (T, P, 3) [m] is the motion's backbone; a sphere already
-    clear of it is returned as it is. Each step moves the centre away from the body's nearest backbone
-    point by the overlap, until the overlap is below 1 nm."""
-    b = np.asarray(body, dtype=float)
-    c = np.asarray(center_m, dtype=float).reshape(3).copy()
-    for _ in range(max_iter):
-        gap = float(sphere_clearance_m(b, c, radius_m, body_radius_m=body_radius_m).min())
-        if gap >= -1e-9:
-            return c
-        a, ab = b[:, :-1], np.diff(b, axis=1)
-        u = np.clip(np.sum((c - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
-        near = a + u[..., None] * ab
-        d = np.linalg.norm(near - c, axis=-1)
-        p = near[np.unravel_index(int(np.argmin(d)), d.shape)]
-        away = c - p
-        if np.linalg.norm(away) < 1e-12:
-            raise ValueError("graze_sphere: the sphere's centre lies on the backbone; no direction to push it")
-        c = c + away / np.linalg.norm(away) * -gap
-    raise ValueError(f"graze_sphere: no grazing position within {max_iter} steps")

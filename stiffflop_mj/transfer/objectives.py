@@ -36,6 +36,7 @@ __all__ = [
     "candidate_names",
     "candidate_rewards",
     "evaluate_motion",
+    "graze_sphere",
     "inside_sphere",
     "masked_return",
     "sphere_avoidance",
@@ -66,13 +67,9 @@ def inside_sphere(points: ArrayLike, center_m: ArrayLike, radius_m: float) -> ND
     return np.linalg.norm(p - np.asarray(center_m, dtype=float), axis=-1) < radius_m
 
 
-def sphere_clearance_m(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float) -> Array:
-    """Signed distance between the body's surface and the sphere's surface at each time step [m].
-
-    The body is the capsule of radius ``body_radius_m`` around the polyline of its P points (P = 1: a
-    ball around a tool point), so the distance is judged on the continuous backbone, between samples
-    too. body (T, P, 3) [m], center_m (3,), radius_m, body_radius_m [m] -> (T,); negative: they overlap.
-    """
+def _nearest_on_body(body: ArrayLike, center_m: ArrayLike, body_radius_m: float) -> tuple[Array, Array]:
+    """Per time step, the point of the body's polyline (T, P, 3) [m] nearest ``center_m`` (3,): (T, 3) [m],
+    and its distance (T,) [m] (P = 1: the tool point itself). Validates the body and its radius."""
     b = np.asarray(body, dtype=float)
     if b.ndim != 3 or b.shape[-1] != 3 or b.shape[1] < 1:
         raise ValueError(f"body: expected shape (T, P, 3) with P >= 1, got {b.shape}")
@@ -80,14 +77,45 @@ def sphere_clearance_m(body: ArrayLike, center_m: ArrayLike, radius_m: float, *,
         raise ValueError(f"body_radius_m: must be >= 0, got {body_radius_m!r}")
     c = np.asarray(center_m, dtype=float).reshape(3)
     if b.shape[1] == 1:
-        dist = np.linalg.norm(b[:, 0] - c, axis=-1)
+        near = b[:, 0]
     else:
         a, ab = b[:, :-1], np.diff(b, axis=1)  # (T, P-1, 3) segment starts and directions
         ab2 = np.sum(ab * ab, axis=-1)
         s = np.sum((c - a) * ab, axis=-1) / np.where(ab2 > 0, ab2, 1.0)
         closest = a + np.clip(s, 0.0, 1.0)[..., None] * ab
-        dist = np.linalg.norm(closest - c, axis=-1).min(axis=-1)
-    return dist - radius_m - body_radius_m
+        k = np.linalg.norm(closest - c, axis=-1).argmin(axis=-1)
+        near = closest[np.arange(len(b)), k]
+    return near, np.linalg.norm(near - c, axis=-1)
+
+
+def sphere_clearance_m(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float) -> Array:
+    """Signed distance between the body's surface and the sphere's surface at each time step [m].
+
+    The body is the capsule of radius ``body_radius_m`` around the polyline of its P points (P = 1: a
+    ball around a tool point), so the distance is judged on the continuous backbone, between samples
+    too. body (T, P, 3) [m], center_m (3,), radius_m, body_radius_m [m] -> (T,); negative: they overlap.
+    """
+    return _nearest_on_body(body, center_m, body_radius_m)[1] - radius_m - body_radius_m
+
+
+def graze_sphere(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float,
+                 max_iter: int = 100) -> Array:
+    """The sphere's centre (3,) [m] pushed straight away from the body, its radius kept, until the body's
+    surface only grazes it: the mid-point task's rule that the demonstration, mapped onto the soft arm,
+    passes the sphere from outside (docs/tasks.md). ``body`` (T, P, 3) [m] is the motion's backbone; a
+    sphere already clear of it is returned as it is. Each step moves the centre away from the body's
+    nearest point by the overlap, until the overlap is below 1 nm."""
+    c = np.asarray(center_m, dtype=float).reshape(3).copy()
+    for _ in range(max_iter):
+        near, dist = _nearest_on_body(body, c, body_radius_m)
+        t = int(np.argmin(dist))
+        gap = float(dist[t]) - radius_m - body_radius_m
+        if gap >= -1e-9:
+            return c
+        if dist[t] < 1e-12:
+            raise ValueError("graze_sphere: the sphere's centre lies on the backbone; no direction to push it")
+        c = c + (c - near[t]) / dist[t] * -gap
+    raise ValueError(f"graze_sphere: no grazing position within {max_iter} steps")
 
 
 def sphere_avoidance(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float) -> Array:

@@ -64,11 +64,23 @@ def test_shipped_recordings_read_in_both_layouts(noload: Recording, load1: Recor
     assert not noload.has_force and load1.has_force and load1.moment_nm is not None
     np.testing.assert_array_equal(load1.force_n[0], 0.0)
     assert 0.3 < np.abs(load1.force_n).max() < 2.0  # N
-    # the tip point: tip marker minus base marker minus 14.5 mm along the tip marker's local x
+    # the tip point: tip marker minus base marker
     raw = scipy.io.loadmat(str(DATA / "NoLoad.mat"))["NoLoad"]
-    x_axis = Rotation.from_quat(raw[0, [15, 16, 17, 14]]).apply([1.0, 0.0, 0.0])
-    expected = (raw[0, 11:14] - raw[0, 4:7] - 14.5 * x_axis) * 1e-3
-    np.testing.assert_allclose(noload.tip_m[0], expected, atol=1e-9)
+    np.testing.assert_allclose(noload.tip_m, (raw[:, 11:14] - raw[:, 4:7]) * 1e-3, atol=1e-12)
+
+
+def test_tip_marker_sits_on_the_module_axis_at_rest(noload: Recording, load1: Recording) -> None:
+    """Why the reader keeps the marker itself (recordings docstring): at rest it lies on the axis through
+    the base marker, and its local x, along which TMTDyn removes 14.5 mm, is perpendicular to that axis,
+    turned differently about it in the two recordings."""
+    x_axes = []
+    for rec in (noload, load1):
+        tip = rec.tip_m[0] * 1e3
+        assert np.hypot(tip[0], tip[1]) < 2.0 and 60.0 < tip[2] < 70.0  # mm: on the axis, l_s + l_f beyond
+        x_axis = Rotation.from_quat(rec.tip_quat[0, [1, 2, 3, 0]]).apply([1.0, 0.0, 0.0])
+        assert abs(x_axis[2]) < 0.03
+        x_axes.append(x_axis)
+    assert np.degrees(np.arccos(np.clip(x_axes[0] @ x_axes[1], -1.0, 1.0))) > 30.0
 
 
 def test_input_delay_is_found_and_removed(noload: Recording, load1: Recording) -> None:
@@ -335,3 +347,34 @@ def test_calibrated_noload_meets_the_fitted_target_and_beats_the_baseline(tmp_pa
     assert report["tip_error_pct"]["mean"] < report["baseline_tip_error_pct"]["mean"]
     module = read_module_json(out)
     assert module.uncertainty and module.baseline and module.fit["recordings"][0]["samples"] == 1094
+
+
+def test_geometric_start_matches_the_cross_section_integrated_on_a_grid() -> None:
+    """Oracle: the section's second moment and area summed over a fine grid of the annulus less its
+    three chamber bores (data README geometry), bent about an axis at 30 degrees to chamber 1."""
+    from stiffflop_mj.calibration.identify import (
+        CHAMBER_BORE_RADIUS_M,
+        INNER_RADIUS_M,
+        YOUNG_MODULUS_PA,
+        module_from_geometry,
+    )
+
+    base = ModuleParams()
+    start = module_from_geometry(base, clockwise=True)
+    h = 2e-5
+    x, y = np.meshgrid(np.arange(-0.0125, 0.0125, h) + h / 2, np.arange(-0.0125, 0.0125, h) + h / 2)
+    rho = np.hypot(x, y)
+    inside = (rho <= base.outer_radius_m) & (rho >= INNER_RADIUS_M)
+    for psi, arm in zip((0.0, 2.0 * np.pi / 3, 4.0 * np.pi / 3), base.chamber_radius_m, strict=True):
+        inside &= np.hypot(x - arm * np.cos(psi), y - arm * np.sin(psi)) > CHAMBER_BORE_RADIUS_M
+    axis = np.radians(30.0)
+    lever = -x * np.sin(axis) + y * np.cos(axis)
+    inertia, area = (lever[inside] ** 2).sum() * h * h, inside.sum() * h * h
+    L = base.length_m
+    assert start.bend_stiffness_nm_per_rad == pytest.approx(YOUNG_MODULUS_PA * inertia / L, rel=0.01)
+    assert start.axial_stiffness_n_per_m == pytest.approx(YOUNG_MODULUS_PA * area / L, rel=0.01)
+    np.testing.assert_allclose(start.chamber_area_m2, np.pi * CHAMBER_BORE_RADIUS_M**2)
+    np.testing.assert_allclose(start.chamber_angles_rad, np.radians([0.0, 240.0, 120.0]))
+    other = module_from_geometry(base, clockwise=False)
+    np.testing.assert_allclose(other.chamber_angles_rad, np.radians([0.0, 120.0, 240.0]))
+    assert start.tip_point_m == (0.0, 0.0, base.fixture_length_m)

@@ -28,8 +28,8 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "identify", "loads_in_model", "module_from_baseline", "module_from_vector",
-           "registered", "simulate_tips"]
+__all__ = ["PARAMETERS", "Fit", "best_start", "identify", "loads_in_model", "module_from_baseline",
+           "module_from_geometry", "module_from_vector", "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
 
@@ -100,6 +100,47 @@ def module_from_baseline(baseline: dict[str, Any], base: ModuleParams) -> Module
                    lo_a * 1.01, hi_a * 0.99)
     angles = [float(np.clip(psi[j], BOUNDS[5 + j][0] + 1e-3, BOUNDS[5 + j][1] - 1e-3)) for j in (1, 2)]
     return replace(base, chamber_area_m2=tuple(float(a) for a in area), chamber_angles_rad=(0.0, *angles))
+
+
+# the module's cross-section and material as the data README gives them (TMTDyn's model of it, exp1_SRL.m)
+YOUNG_MODULUS_PA = 1.0e5
+INNER_RADIUS_M = 0.0045
+CHAMBER_BORE_RADIUS_M = 0.00275
+
+
+def module_from_geometry(base: ModuleParams, *, clockwise: bool) -> ModuleParams:
+    """A starting module from the section's geometry and an order-of-magnitude modulus (constants above):
+    ``K_b = E I / l_s`` and ``K_a = E A / l_s`` of the annulus less its three chambers, each chamber's area
+    its bore ``pi a^2`` at its moment arm ``base.chamber_radius_m``, the chambers 120 degrees apart in the
+    order given (the registration absorbs chamber 1's direction), the tracked point on the fixture's axis
+    at its end. Without a measured force the data fix only ratios of these values; a fit started from a
+    physically sized module lands near physically sized values."""
+    R, r, a = base.outer_radius_m, INNER_RADIUS_M, CHAMBER_BORE_RADIUS_M
+    bore = math.pi * a**2
+    arms = np.asarray(base.chamber_radius_m, dtype=np.float64)
+    # second moment of area about a bending axis: the annulus less each chamber (own + parallel axis,
+    # averaged over the bending direction: sin^2 -> 1/2)
+    inertia = math.pi / 4.0 * (R**4 - r**4) - float(np.sum(math.pi * a**4 / 4.0 + bore * arms**2 / 2.0))
+    area = math.pi * (R**2 - r**2) - 3.0 * bore
+    E, L = YOUNG_MODULUS_PA, base.length_m
+    third = 2.0 * math.pi / 3.0
+    angles = (0.0, 2.0 * third, third) if clockwise else (0.0, third, 2.0 * third)
+    return replace(base, bend_stiffness_nm_per_rad=E * inertia / L, axial_stiffness_n_per_m=E * area / L,
+                   chamber_area_m2=(bore, bore, bore), chamber_angles_rad=angles,
+                   tip_point_m=(0.0, 0.0, base.fixture_length_m))
+
+
+def best_start(recordings: Sequence[Recording], starts: Sequence[ModuleParams], *, max_evals: int = 5,
+               **model_kw: Any) -> tuple[int, list[float]]:
+    """Index of the start whose short fit (one optimizer pass of ``max_evals``) leaves the least squared
+    tip error over all recordings, and each start's rms error [m] after it (e.g. the two orders in which
+    the chambers may be numbered: a fit started in the wrong one stays in a poor local minimum)."""
+    rms = []
+    for start in starts:
+        fit = identify(recordings, start=start, outer=1, max_evals=max_evals, **model_kw)
+        e = np.concatenate(fit.errors_m)
+        rms.append(float(np.sqrt(np.mean(e**2))))
+    return int(np.argmin(rms)), rms
 
 
 def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:

@@ -5,8 +5,8 @@ Readers:
 
 - the two MATLAB layouts of the STIFF-FLOP module recordings (``data/stiff-flop-module/README.md``):
   ``NoLoad`` (18 columns) and ``Load1`` (30 columns); the tip point is the tip marker minus the base
-  marker minus the tip sensor offset (14.5 mm along the tip marker's local x), pressures are made gauge by
-  subtracting the first sample, forces and moments by subtracting the first sample too;
+  marker (see below), pressures are made gauge by subtracting the first sample, forces and moments by
+  subtracting the first sample too;
 - a CSV layout for any other module (:data:`CSV_COLUMNS`): a header line naming the columns with their
   units, then one row per sample. Required: ``time_s, p1_pa, p2_pa, p3_pa, tip_x_m, tip_y_m, tip_z_m``
   (gauge pressures, tip point in the tracker frame). Optional, all or none of a group:
@@ -16,6 +16,13 @@ Readers:
 In the ``Load1`` layout the force/torque columns are in the tracker's axes (a linear fit of the tip
 deflection on them explains it far better than on the same vectors turned by the tip orientation), so
 forces and moments are kept in the tracker frame throughout.
+
+The tracked point is the tip marker itself. TMTDyn further removes 14.5 mm along the tip marker's local
+x (the data README), but in both recordings that axis is perpendicular to the module's axis at rest
+(its component along the rest axis below 0.03) while the marker itself sits on the axis through the
+base marker (1.3-1.4 mm off it, 65.8 mm above it, in both): the removal would move the point 14.5 mm off the
+axis, in a different direction in each recording (the marker is turned differently about the axis in
+the two). Calibration identifies where the marker sits in the fixture frame (``tip_point_m``).
 
 Everything is returned in SI units (s, Pa, m, N, N m) as a frozen :class:`Recording`.
 
@@ -43,7 +50,6 @@ CSV_GROUPS = {"quat": ("tip_qw", "tip_qx", "tip_qy", "tip_qz"), "force": ("fx_n"
               "moment": ("mx_nm", "my_nm", "mz_nm")}
 CSV_COLUMNS = CSV_REQUIRED + sum(CSV_GROUPS.values(), ())
 BAR_PA = 1.0e5
-SENSOR_OFFSET_M = 0.0145  # tip marker to tip point, along the tip marker's local x
 # column of: time, pressures, base marker, tip marker, tip quaternion, force, moment (None: absent)
 _MAT_LAYOUTS: dict[int, dict[str, int | None]] = {
     18: {"time": 0, "p": 1, "base": 4, "tip": 11, "quat": 14, "force": None, "moment": None},
@@ -131,8 +137,7 @@ def _read_mat(path: Path) -> Recording:
         raise ValueError(f"{path}: the matrix needs at least 2 rows of finite numbers")
     c = _MAT_LAYOUTS[M.shape[1]]
     quat = M[:, c["quat"]: c["quat"] + 4]
-    R = quat_to_matrix(quat)
-    tip_mm = M[:, c["tip"]: c["tip"] + 3] - M[:, c["base"]: c["base"] + 3] - SENSOR_OFFSET_M * 1e3 * R[:, :, 0]
+    tip_mm = M[:, c["tip"]: c["tip"] + 3] - M[:, c["base"]: c["base"] + 3]
     p_abs = M[:, c["p"]: c["p"] + 3] * BAR_PA
     force = moment = None
     if c["force"] is not None:

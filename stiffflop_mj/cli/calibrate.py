@@ -2,9 +2,10 @@
 
 ``stiffflop calibrate --data FILE [FILE ...] --out module.json [--lag] [--max-evals N]``: reads the
 recordings (.mat in the STIFF-FLOP module layouts, or .csv, see ``calibration.recordings``), fits the
-baseline (``calibration.baseline``) and, starting from its gains, the module (``calibration.identify``)
-on all of them, prints the identified values with their standard errors and the tip errors of both on
-every recording, and writes module.json (``physics.module``).
+baseline (``calibration.baseline``) and, starting from the section's geometry with the chambers in
+the order a short fit prefers (``identify.module_from_geometry``, ``identify.best_start``), the module
+(``calibration.identify``) on all of them, prints the identified values with their standard errors and
+the tip errors of both on every recording, and writes module.json (``physics.module``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import time
 from pathlib import Path
 
 from stiffflop_mj.calibration.baseline import fit_baseline, registered_baseline
-from stiffflop_mj.calibration.identify import PARAMETERS, identify, module_from_baseline
+from stiffflop_mj.calibration.identify import PARAMETERS, best_start, identify, module_from_geometry
 from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import error_stats
 from stiffflop_mj.physics.module import ModuleParams, write_module_json
@@ -60,7 +61,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"calibrate: {len(recordings)} recording(s), "
           f"{sum(r.samples for r in recordings)} samples; module l_s + l_f = {L * 1e3:.1f} mm", flush=True)
     baseline = fit_baseline(recordings, length_m=base.length_m, fixture_length_m=base.fixture_length_m)
-    fit = identify(recordings, start=module_from_baseline(baseline, base), with_lag=args.lag,
+    starts = [module_from_geometry(base, clockwise=cw) for cw in (True, False)]
+    k, rms = best_start(recordings, starts)
+    print(f"  start: chambers numbered clockwise / counterclockwise, rms {rms[0] * 1e3:.2f} / "
+          f"{rms[1] * 1e3:.2f} mm after a short fit: {('clockwise', 'counterclockwise')[k]}", flush=True)
+    fit = identify(recordings, start=starts[k], with_lag=args.lag,
                    max_evals=args.max_evals, progress=lambda msg: print(f"  {msg}", flush=True))
     per_recording = []
     for rec, err, delay in zip(recordings, fit.errors_m, delays, strict=True):

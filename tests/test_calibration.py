@@ -306,6 +306,51 @@ def test_commands_refuse_bad_inputs_in_one_line(tmp_path: Path, noload: Recordin
     assert not (tmp_path / "m.json").exists()
 
 
+def test_follower_load_turns_with_the_fixture() -> None:
+    """A load given in the fixture's frame turns with it: on the straight module it equals the same load
+    in the base frame; on a module bent by chamber 1, a compression along the fixture's axis unbends it
+    (the moment f (1 - cos theta) / kappa of a tip-tangent load on an arc) and a tension bends it further,
+    where the same vectors fixed in the base frame act along the rest axis instead."""
+    module = ModuleParams(mass_kg=1e-5, fixture_mass_kg=0.0)
+    model = ModuleModel(module)
+    t = np.arange(30) * 0.05
+    axial = np.tile([0.0, 0.0, -0.3], (30, 1))
+    straight = [model.replay(t, np.zeros((30, 3)), axial, loads_frame=f)[0][-1] for f in ("base", "fixture")]
+    np.testing.assert_allclose(straight[0], straight[1], atol=1e-9)
+    p = np.tile([1.2e5, 0.0, 0.0], (30, 1))
+
+    def tilt(force: np.ndarray | None, frame: str = "fixture") -> float:
+        rots = model.replay(t, p, force, loads_frame=frame)[1]
+        return float(np.degrees(np.arccos(rots[-1, 2, 2])))
+
+    free = tilt(None)
+    assert 20.0 < free < 120.0
+    assert tilt(axial) < free - 1.0 < free + 1.0 < tilt(-axial)
+    assert abs(tilt(axial) - tilt(axial, "base")) > 1.0
+    with pytest.raises(ValueError, match="loads_frame"):
+        model.replay(t, p, axial, loads_frame="tracker")
+
+
+def test_load1_force_pulses_push_along_the_tip_axis(load1: Recording) -> None:
+    """The evidence for the follower load (identify.LOAD_SIGN): at the peak of each of Load1's force pulses
+    the reading lies along the tip marker's axis, and the tip moves with the reading's lateral part."""
+    F = np.linalg.norm(load1.force_n, axis=1)
+    on = F > 0.2
+    starts = np.flatnonzero(on[1:] & ~on[:-1]) + 1
+    ends = np.flatnonzero(~on[1:] & on[:-1]) + 1
+    pulses = [(s, e) for s, e in zip(starts, ends, strict=True) if e - s >= 5]
+    assert len(pulses) == 4
+    R = load1.tip_rotations()
+    for s, e in pulses:
+        k = s + int(np.argmax(F[s:e]))
+        local = R[k].T @ load1.force_n[k]
+        assert local[2] / np.linalg.norm(local) > 0.85  # along the marker's z: the tip's axis, to the base
+        moved = load1.tip_m[k] - load1.tip_m[s - 25:s - 10].mean(axis=0)
+        lateral = load1.force_n[k, :2]
+        assert moved[:2] @ lateral / (np.linalg.norm(moved[:2]) * np.linalg.norm(lateral)) > 0.95
+        assert np.linalg.norm(moved) > 0.015  # m
+
+
 @pytest.mark.slow
 def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording) -> None:
     """Oracle: data simulated by a known module under a known registration; the identified module's

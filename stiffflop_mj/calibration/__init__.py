@@ -5,6 +5,7 @@ from stiffflop_mj.calibration.baseline import baseline_tips, fit_baseline, regis
 from stiffflop_mj.calibration.identify import (
     PARAMETERS,
     Fit,
+    follower_loads,
     identify,
     loads_in_model,
     module_from_vector,
@@ -29,6 +30,7 @@ __all__ = [
     "fit_baseline",
     "fit_registration",
     "identify",
+    "follower_loads",
     "loads_in_model",
     "module_from_vector",
     "plot_validation",

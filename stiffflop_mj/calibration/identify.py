@@ -7,8 +7,9 @@ direction of gravity in the base frame (two angles), the tracked tip point in th
 optionally, the pressure lag. Per recording, the tracker registration (a rigid transform, 6 parameters)
 is solved in closed form (Kabsch) for every candidate ``x``, so the residual is the registered tip error
 of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
-force and moment (tracker frame) are turned into the model frame with the current registration, updated
-in an outer loop. Standard errors come from the Jacobian at the optimum,
+force and moment (tracker frame) act as a follower load in the fixture's frame (turned by the recorded
+tip orientation and the current registration, :func:`follower_loads`), the registration updated in an
+outer loop. Standard errors come from the Jacobian at the optimum,
 ``s^2 (J^T J)^-1``; they treat samples as independent and so are lower bounds.
 """
 
@@ -28,7 +29,7 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "best_start", "identify", "loads_in_model", "module_from_baseline",
+__all__ = ["PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model", "module_from_baseline",
            "module_from_geometry", "module_from_vector", "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
@@ -53,9 +54,11 @@ BOUNDS: tuple[tuple[float, float], ...] = (
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
-# the force/torque sensor reads what the tip exerts on it: the load on the tip is minus the reading (a
-# module calibrated without loads fits Load1's force pulses better with this sign)
-LOAD_SIGN = -1.0
+# the load on the tip is the reading itself, a follower load fixed in the tip's frame
+# (:func:`follower_loads`): in Load1's four force pulses the reading lies along the tip's axis, pointing to
+# the base, and the tip moves with the reading's lateral part and straightens, as a compressive load along
+# the tip's axis makes a bent arc do (``tests/test_calibration.py``, the pulse test)
+LOAD_SIGN = 1.0
 
 
 def _gravity(polar: float, azimuth: float) -> tuple[float, float, float]:
@@ -144,7 +147,7 @@ def best_start(recordings: Sequence[Recording], starts: Sequence[ModuleParams], 
 
 
 def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
-    """The load on the tip, force (T, 3) [N] and moment (T, 3) [N m], in the model base frame: minus the
+    """The load on the tip, force (T, 3) [N] and moment (T, 3) [N m], in the model base frame: the
     recorded reading (:data:`LOAD_SIGN`), tracker frame turned by the registration; or None."""
     if rec.force_n is None:
         return None, None
@@ -153,10 +156,33 @@ def loads_in_model(rec: Recording, reg: Registration) -> tuple[Array | None, Arr
     return force, moment
 
 
+def follower_loads(rec: Recording, reg: Registration) -> tuple[Array | None, Array | None]:
+    """The load on the tip in the fixture's own frame, force (T, 3) [N] and moment (T, 3) [N m]: the
+    reading (tracker frame, :data:`LOAD_SIGN`) turned into the tip marker's frame by the recorded tip
+    orientation R_m(t), then into the fixture's by the marker's fixed place on it, taken at the first
+    sample, where the module rests unloaded with its fixture along the base frame:
+    ``f_fix(t) = R_reg^T R_m(0) R_m(t)^T f(t)``. None without a force or without a tip orientation."""
+    if rec.force_n is None or rec.tip_quat is None:
+        return None, None
+    Rm = rec.tip_rotations()
+    C = reg.rotation.T @ Rm[0]
+    force = LOAD_SIGN * np.einsum("ij,tkj,tk->ti", C, Rm, rec.force_n)
+    moment = None
+    if rec.moment_nm is not None and APPLY_MOMENT:
+        moment = LOAD_SIGN * np.einsum("ij,tkj,tk->ti", C, Rm, rec.moment_nm)
+    return force, moment
+
+
 def simulate_tips(module: ModuleParams, rec: Recording, reg: Registration, **model_kw: Any) -> Array:
-    """Simulated tip points (T, 3) [m] in the module base frame for a recording (loads via ``reg``)."""
+    """Simulated tip points (T, 3) [m] in the module base frame for a recording (loads via ``reg``): a
+    follower load in the fixture's frame where the tip orientation was recorded
+    (:func:`follower_loads`), else the reading fixed in the base frame (:func:`loads_in_model`)."""
+    model = ModuleModel(module, **model_kw)
+    force, moment = follower_loads(rec, reg)
+    if force is not None:
+        return model.replay(rec.time_s, rec.pressures_pa, force, moment, loads_frame="fixture")[0]
     force, moment = loads_in_model(rec, reg)
-    return ModuleModel(module, **model_kw).replay(rec.time_s, rec.pressures_pa, force, moment)[0]
+    return model.replay(rec.time_s, rec.pressures_pa, force, moment)[0]
 
 
 def registered(module: ModuleParams, rec: Recording, *, outer: int = 3, **model_kw: Any) -> tuple[Array, Registration]:

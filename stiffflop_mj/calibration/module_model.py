@@ -110,12 +110,18 @@ class ModuleModel:
         self._fixture = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "fixture")
 
     def replay(self, time_s: Array, pressures_pa: Array, force_n: Array | None = None,
-               moment_nm: Array | None = None, *, settle_s: float = 0.5) -> tuple[Array, Array]:
+               moment_nm: Array | None = None, *, settle_s: float = 0.5,
+               loads_frame: str = "base") -> tuple[Array, Array]:
         """Tip points (T, 3) [m] and fixture orientations (T, 3, 3) in the base frame at the sample times.
 
-        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] at site ``load``, base frame;
-        sample i's inputs act from sample i - 1 to i. The module first rests settle_s at the first sample's inputs.
+        pressures_pa (T, 3) gauge [Pa]; force_n, moment_nm (T, 3) [N, N m] at site ``load``, in the base
+        frame (``loads_frame="base"``) or in the fixture's own frame, turning with it (``"fixture"``: a
+        follower load); sample i's inputs act from sample i - 1 to i. The module first rests settle_s at
+        the first sample's inputs.
         """
+        if loads_frame not in ("base", "fixture"):
+            raise ValueError(f"loads_frame must be 'base' or 'fixture', got {loads_frame!r}")
+        follower = loads_frame == "fixture"
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         u = self.module.effective_pressure(pressures_pa)
@@ -129,10 +135,11 @@ class ModuleModel:
         def apply(i: int) -> None:
             d.ctrl[:] = u[i]
             if force_n is not None:
-                f = force_n[i]
+                turn = d.xmat[body].reshape(3, 3) if follower else np.eye(3)
+                f = turn @ force_n[i]
                 lever = d.site_xpos[self._load] - d.xipos[body]
                 d.xfrc_applied[body, :3] = f
-                d.xfrc_applied[body, 3:] = np.cross(lever, f) + (0.0 if moment_nm is None else moment_nm[i])
+                d.xfrc_applied[body, 3:] = np.cross(lever, f) + (0.0 if moment_nm is None else turn @ moment_nm[i])
 
         mujoco.mj_forward(m, d)
         apply(0)

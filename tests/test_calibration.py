@@ -273,6 +273,7 @@ def test_validate_fits_only_the_registration(tmp_path: Path, noload: Recording,
     report = json.loads(out.read_text())
     assert {"tip_error_mm", "tip_error_pct", "baseline_tip_error_pct", "samples"} <= set(report)
     assert report["samples"] == 1094 and set(report["tip_error_mm"]) == {"mean", "max"}
+    assert report["loads_applied"] is False and report["loads_frame"] is None
     # the error is the replay of that module under the fitted rigid registration
     tips = original(module).replay(noload.time_s, noload.pressures_pa)[0]
     R = np.array(report["registration"]["rotation"])

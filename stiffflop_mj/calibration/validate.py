@@ -51,6 +51,9 @@ def validate(rec: Recording, module: ModuleParams) -> tuple[dict[str, Any], dict
         "registration": reg.to_json(),
         "baseline_registration": breg.to_json(),
         "loads_applied": rec.has_force,
+        # how the tip loads act (identify.simulate_tips): turning with the fixture where the recording has
+        # the tip's orientation, fixed in the base frame where it has not
+        "loads_frame": None if not rec.has_force else ("fixture" if rec.tip_quat is not None else "base"),
     }
     return report, {"time_s": rec.time_s, "measured": rec.tip_m, "simulated": sim, "baseline": base}
 

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     e, b = report["tip_error_pct"], report["baseline_tip_error_pct"]
     mm = report["tip_error_mm"]
     print(f"validate {rec.name} ({rec.samples} samples, inputs delayed {delay} samples to the tracker, "
-          f"loads {'applied' if rec.has_force else 'none'}) with "
+          f"loads {'none' if report['loads_frame'] is None else 'in the ' + report['loads_frame'] + ' frame'}) with "
           f"{args.params}: tip error mean {mm['mean']:.2f} mm = {e['mean']:.2f} % (max {mm['max']:.2f} mm = "
           f"{e['max']:.2f} %) of {report['module_length_m'] * 1e3:.1f} mm | baseline mean {b['mean']:.2f} % "
           f"(max {b['max']:.2f} %) | {report['wall_time_s']:.1f} s")

@@ -9,8 +9,9 @@ for a mid-point task the mid-point in the nullspace of the tip following the cut
 kinematic limits only and once within what the physics arm's chambers hold under the motion's loads
 (``PhysicsBackend.limits``, the limits the experiments plan with). Prints, per via-point, the closest
 distance reachable and for how long the point can stay within 1.5x of it (at least 1 mm); for the physics
-arm also the closest distance measured in simulation when the experiment's own planner (smoothed over the
-backend's 0.15 s, or each ``--smoothing``) asks the point to sit on the via-point throughout: bounds for what
+arm also the closest distance of the experiment's own planner's motion (smoothed over the backend's
+0.15 s, or each ``--smoothing``) when it asks the point to sit on the via-point throughout, and the closest
+distance measured in simulation with how far the simulated point strays from the plan: bounds for what
 the refinement can reach on that arm (it also has to get there smoothly, in time with the mask).
 """
 
@@ -76,14 +77,19 @@ def main() -> None:
             for smoothing in args.smoothing:  # the experiment's own planner and the simulated arm
                 physics.smoothing_s = smoothing
                 if midpoint:
-                    measured = physics.execute(MidpointPlanner(physics, tip, q_ref, s, task.duration_s).plan(target))
+                    q = MidpointPlanner(physics, tip, q_ref, s, task.duration_s).plan(target)
                 else:
                     q = solve_within_limits(arm, q_ref, target, physics.limits, iters=10,
                                             smoothing_samples=smoothing / dt)
-                    measured = physics.execute(q)
+                measured = physics.execute(q)
+                planned = arm.backbone(q, n_per_link)[:, index]
+                dp = np.linalg.norm(planned - v, axis=1)
+                print(f"    planned (smoothing {smoothing:.2f} s): closest {dp.min() * 1e3:5.1f} mm "
+                      f"at t = {task.times_s[dp.argmin()]:.2f} s")
                 dm = np.linalg.norm(measured[:, index] - v, axis=1)
+                off = np.linalg.norm(measured[:, index] - planned, axis=1).max()
                 line = (f"    simulated as planned (smoothing {smoothing:.2f} s): closest {dm.min() * 1e3:5.1f} mm "
-                        f"at t = {task.times_s[dm.argmin()]:.2f} s")
+                        f"at t = {task.times_s[dm.argmin()]:.2f} s; {off * 1e3:.2f} mm at most from the plan")
                 if midpoint:
                     line += f"; tip error max {np.linalg.norm(measured[:, -1] - tip, axis=1).max() * 1e3:.2f} mm"
                 print(line)

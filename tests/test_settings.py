@@ -94,3 +94,26 @@ def test_sweep_offers_every_experiment_option_with_the_same_defaults() -> None:
                                           "--workers", "1"])  # fmt: skip
     values = cli_experiment.setting_values(args)
     assert (values["credit"], values["floor"], values["policy_space"]) == ("episode", "fixed", "q")
+
+
+def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_hash() -> None:
+    """--plan-smoothing: refused off the physics backend and out of [0, 1] s; given, it is in config.json,
+    changes the hash and sets the physics backend's smoothing; not given, the hash is a default run's."""
+    from stiffflop_mj.experiments.jobs import shared_backend
+    from stiffflop_mj.experiments.plan import config_dict
+
+    for kw, message in (({"backend": "kinematic", "plan_smoothing_s": 0.05}, "applies to the physics backend"),
+                        ({"plan_smoothing_s": -0.1}, "--plan-smoothing: seconds in [0, 1]"),
+                        ({"plan_smoothing_s": float("inf")}, "--plan-smoothing: seconds in [0, 1]")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            ExperimentSettings("midpoint", workers=1, **kw)
+    default = config_dict(ExperimentSettings("midpoint", workers=1))
+    same = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=None))
+    given = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05))
+    assert "plan_smoothing_s" not in default and default["config_hash"] == same["config_hash"]
+    assert given["plan_smoothing_s"] == 0.05 and given["config_hash"] != default["config_hash"]
+    s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)
+    arm = s.arm()
+    backend = shared_backend("physics", arm, 4.0, 10, smoothing_s=0.05)
+    assert backend.smoothing_s == 0.05
+    assert shared_backend("physics", arm, 4.0, 10).smoothing_s == 0.15

@@ -18,7 +18,7 @@ from stiffflop_mj.experiments.runner import execute_experiment
 from stiffflop_mj.experiments.settings import METHODS, ExperimentSettings, build_settings
 from stiffflop_mj.experiments.summary import one_line_summary
 from stiffflop_mj.transfer.adapt import INITS
-from stiffflop_mj.transfer.backends import BACKENDS
+from stiffflop_mj.transfer.backends import BACKENDS, PhysicsBackend
 from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
 
 __all__ = ["RUN_OPTIONS", "SETTING_OPTIONS", "HelpFormatter", "Option", "add_options", "add_arguments",
@@ -90,6 +90,10 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                      "point's motion on the analytic model; isotropic in the search parameters; "
                                      "policy, by the initial policy's own variances (default: motion for tip and "
                                      "generalize with --credit phase, else policy)"}, "floor_shape"),  # fmt: skip
+    Option("--plan-smoothing", {"type": float, "metavar": "S",
+                                "help": "physics backend: over what time [s] the planner smooths the motions it "
+                                        f"sends to the arm (default: {PhysicsBackend.smoothing_s:g})"},
+           "plan_smoothing_s"),  # fmt: skip
     Option("--no-video", {"action": "store_true", "help": "skip the MP4 of the best final policy"}),
     Option("--no-progress", {"action": "store_true", "help": "no progress bar: one line per finished run"}),
     Option("--no-scene", {"action": "store_true",

@@ -36,11 +36,14 @@ def report_to(sink: Any) -> None:
     _REPORT[0] = sink
 
 
-def shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int, scene: Any = None) -> Backend:
-    """One backend per kind, arm and scene in a process (the physics one holds a compiled model)."""
-    key = (name, arm.n_links, arm.rest_length_m, duration_s, n_per_link, scene)
+def shared_backend(name: str, arm: ContinuumArm, duration_s: float, n_per_link: int, scene: Any = None,
+                   smoothing_s: float | None = None) -> Backend:
+    """One backend per kind, arm, scene and plan smoothing in a process (the physics one holds a compiled
+    model)."""
+    key = (name, arm.n_links, arm.rest_length_m, duration_s, n_per_link, scene, smoothing_s)
     if key not in _BACKENDS:
-        _BACKENDS[key] = make_backend(name, arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene)
+        _BACKENDS[key] = make_backend(name, arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene,
+                                      smoothing_s=smoothing_s)
     return _BACKENDS[key]
 
 
@@ -60,6 +63,7 @@ class RunJob:
     control: PointControl = field(default_factory=TipControl)
     scene: Any = None  # physics.scene.SceneParams: the physics arm runs in the surgical scene
     key: int = 0
+    smoothing_s: float | None = None  # the physics planner's smoothing (None: the backend's)
 
     @property
     def identity(self) -> RunIdentity:
@@ -68,7 +72,7 @@ class RunJob:
     def backend(self) -> Backend:
         """The run's backend (shared within the process)."""
         return shared_backend(self.backend_name, self.prepared.arm, self.task.duration_s, self.config.n_per_link,
-                              self.scene)  # fmt: skip
+                              self.scene, self.smoothing_s)  # fmt: skip
 
     def planner(self, backend: Backend) -> Planner | None:
         """The planner from the policy's motion to q(t) on ``backend`` (None: the motion is q(t))."""

@@ -32,7 +32,7 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 
 # what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
-              "scene", "tasks", "demo_path", "method", "init", "refinement")  # fmt: skip
+              "scene", "tasks", "demo_path", "method", "init", "refinement", "plan_smoothing_s")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -58,13 +58,17 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         "refinement": settings.refinement().to_dict(),
         "version": {"stiffflop_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__},
     }
+    if settings.plan_smoothing_s is not None:  # absent when not given: the hash of a default run is kept
+        config["plan_smoothing_s"] = float(settings.plan_smoothing_s)
     config["config_hash"] = config_hash(config)
     return config
 
 
 def config_hash(config: dict[str, Any]) -> str:
-    """SHA-256 of the entries that define an experiment (``RERUN_KEYS``), as canonical JSON."""
-    canonical = json.dumps({k: config.get(k) for k in RERUN_KEYS}, sort_keys=True, separators=(",", ":"))
+    """SHA-256 of the entries that define an experiment (``RERUN_KEYS``; ``plan_smoothing_s`` only where
+    given), as canonical JSON."""
+    keys = [k for k in RERUN_KEYS if k != "plan_smoothing_s" or k in config]
+    canonical = json.dumps({k: config.get(k) for k in keys}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
@@ -117,7 +121,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
     action = check_out(out, config, RERUN_KEYS, resume=resume, overwrite=overwrite)
     demo = demo if demo is not None else load_demonstration(settings, settings.demo_task)
     rconf, arm, tasks = settings.refinement(), settings.arm(), settings.tasks
-    backend = shared_backend(settings.backend, arm, settings.demo_task.duration_s, rconf.n_per_link)
+    backend = shared_backend(settings.backend, arm, settings.demo_task.duration_s, rconf.n_per_link,
+                             smoothing_s=settings.plan_smoothing_s)
     prepared = settings.point.prepare(arm, settings.demo_task, tasks, demo, rconf, settings.seed, backend,
                                       str(settings.init))
     seeds = run_seeds(settings.seed, int(settings.runs or 0))
@@ -128,7 +133,8 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
         scene = settings.scene_params(task)
         jobs = [RunJob(index=i, seed=sd, task=task, prepared=prep, config=rconf, backend_name=settings.backend,
                        run_dir=str(sub_out / "runs" / f"run_{i:03d}"), config_hash=config["config_hash"],
-                       control=control, scene=scene) for i, sd in enumerate(seeds)]  # fmt: skip
+                       control=control, scene=scene, smoothing_s=settings.plan_smoothing_s)
+                for i, sd in enumerate(seeds)]  # fmt: skip
         run_backend = jobs[0].backend()
         initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, run_backend, rconf,
                                                      planner=jobs[0].planner(run_backend))  # fmt: skip

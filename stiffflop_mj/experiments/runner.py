@@ -28,7 +28,8 @@ def finish_sub_experiment(settings: ExperimentSettings, sub: SubPlan, runs: RunS
     job = sub.jobs[0]
     run_backend = job.backend()
     # the video shows what the arm is commanded: the plan projected by the arm alone's backend
-    plain = shared_backend(settings.backend, sub.prepared.arm, sub.task.duration_s, job.config.n_per_link)
+    plain = shared_backend(settings.backend, sub.prepared.arm, sub.task.duration_s, job.config.n_per_link,
+                           smoothing_s=settings.plan_smoothing_s)
     figures = write_outputs(settings, sub.task, sub.prepared, sub.initial, sub.q_init, sub.body_init, runs,
                             sub.out, backend=plain, planner=job.planner(run_backend),
                             tip_command=sub.control.tip_command)  # fmt: skip

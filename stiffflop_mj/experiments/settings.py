@@ -63,7 +63,8 @@ class ExperimentSettings:
     experiment on the physics backend runs in the surgical scene (False: the arm alone); method: "default"
     (the extensions of ``RefinementConfig``) or "paper" (``PAPER_METHOD``); init: the initial policy,
     "adapt" (``transfer.adapt``: moved with the task's via-points; the default method's) or "demo" (the
-    retargeted demonstration, the paper's).
+    retargeted demonstration, the paper's); plan_smoothing_s: over what time [s] the planner smooths the
+    motions it sends to the physics arm (None: the backend's ``PhysicsBackend.smoothing_s``).
     """
 
     experiment: str
@@ -86,6 +87,7 @@ class ExperimentSettings:
     scene: bool = True
     method: str = "default"
     init: str | None = None
+    plan_smoothing_s: float | None = None
     tasks: dict[str, Task] = field(init=False, repr=False, compare=False)
     demo_task: Task = field(init=False, repr=False, compare=False)
 
@@ -111,6 +113,13 @@ class ExperimentSettings:
                              "what the model is built for)")  # fmt: skip
         if not (np.isfinite(self.rest_length_m) and 0 < self.rest_length_m <= 1):
             raise ValueError(f"rest_length_m: must be in (0, 1] m, got {self.rest_length_m!r}")
+        if self.plan_smoothing_s is not None:
+            if not (isinstance(self.plan_smoothing_s, int | float) and np.isfinite(self.plan_smoothing_s)
+                    and 0 <= self.plan_smoothing_s <= 1):
+                raise ValueError(f"--plan-smoothing: seconds in [0, 1], got {self.plan_smoothing_s!r}")
+            if self.backend != "physics":
+                raise ValueError(f"--plan-smoothing applies to the physics backend (the {self.backend} backend "
+                                 "plans without smoothing or with its own)")
         _choice("--method", self.method, METHODS)
         _choice("--init", self.init, INITS, optional=True)
         self._resolve_method()

@@ -316,16 +316,21 @@ def _scene_simulation(params: Any, scene: Any) -> tuple[Any, _SceneRecorder]:
 
 
 def make_backend(
-    name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10, scene: Any = None
+    name: str, arm: ContinuumArm, *, duration_s: float, n_per_link: int = 10, scene: Any = None,
+    smoothing_s: float | None = None,
 ) -> Backend:
     """Backend by name ('physics', 'pneumatic' or 'kinematic'); ``scene`` (a ``SceneParams``) puts the
-    physics arm in the surgical scene."""
+    physics arm in the surgical scene; ``smoothing_s`` sets the physics arm's plan smoothing [s] (None:
+    its default)."""
     if name in ("kinematic", "pneumatic") and scene is not None:
         raise ValueError("scene: only the physics backend simulates the surgical scene")
+    if name in ("kinematic", "pneumatic") and smoothing_s is not None:
+        raise ValueError("smoothing_s: only the physics backend takes a plan smoothing")
     if name == "kinematic":
         return KinematicBackend(arm, n_per_link=n_per_link)
     if name == "pneumatic":
         return PneumaticBackend(arm, duration_s=duration_s, n_per_link=n_per_link)
     if name == "physics":
-        return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene)
+        extra = {} if smoothing_s is None else {"smoothing_s": float(smoothing_s)}
+        return PhysicsBackend(arm, duration_s=duration_s, n_per_link=n_per_link, scene=scene, **extra)
     raise ValueError(f"backend: unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")

@@ -111,6 +111,14 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     same = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=None))
     given = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05))
     assert "plan_smoothing_s" not in default and default["config_hash"] == same["config_hash"]
+    # a default run's hash is the one it had before the option existed (its outputs still resume)
+    import hashlib
+    import json
+
+    from stiffflop_mj.experiments.plan import RERUN_KEYS
+    before = {k: default.get(k) for k in RERUN_KEYS if k != "plan_smoothing_s"}
+    expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    assert default["config_hash"] == expected
     assert given["plan_smoothing_s"] == 0.05 and given["config_hash"] != default["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)
     arm = s.arm()

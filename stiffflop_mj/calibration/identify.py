@@ -29,8 +29,8 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model", "module_from_baseline",
-           "module_from_geometry", "module_from_vector", "registered", "simulate_tips"]
+__all__ = ["PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model", "module_from_geometry",
+           "module_from_vector", "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
 
@@ -89,20 +89,6 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
                    tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
                    pressure_timeconst_s=v[19] if with_lag else None)
-
-
-def module_from_baseline(baseline: dict[str, Any], base: ModuleParams) -> ModuleParams:
-    """A starting module with the baseline's linear gains: chamber j's bend per pascal |G[:2, j]| gives
-    its area (at ``base``'s bending stiffness and moment arms), its bend direction its angle relative to
-    chamber 1's (the registration absorbs chamber 1's direction; the order may run either way round)."""
-    G = np.asarray(baseline["gain_per_pa"], dtype=np.float64)
-    psi = np.arctan2(G[0], -G[1])
-    psi = np.mod(psi - psi[0], 2.0 * math.pi)
-    lo_a, hi_a = BOUNDS[2]
-    area = np.clip(np.hypot(G[0], G[1]) * base.bend_stiffness_nm_per_rad / np.asarray(base.chamber_radius_m),
-                   lo_a * 1.01, hi_a * 0.99)
-    angles = [float(np.clip(psi[j], BOUNDS[5 + j][0] + 1e-3, BOUNDS[5 + j][1] - 1e-3)) for j in (1, 2)]
-    return replace(base, chamber_area_m2=tuple(float(a) for a in area), chamber_angles_rad=(0.0, *angles))
 
 
 # the module's cross-section and material as the data README gives them (TMTDyn's model of it, exp1_SRL.m)

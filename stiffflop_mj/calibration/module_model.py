@@ -135,11 +135,16 @@ class ModuleModel:
         def apply(i: int) -> None:
             d.ctrl[:] = u[i]
             if force_n is not None:
-                turn = d.xmat[body].reshape(3, 3) if follower else np.eye(3)
-                f = turn @ force_n[i]
+                f = force_n[i]
+                moment = 0.0 if moment_nm is None else moment_nm[i]
+                if follower:  # fixture frame -> base frame, with the fixture's current orientation
+                    turn = d.xmat[body].reshape(3, 3)
+                    f = turn @ f
+                    if moment_nm is not None:
+                        moment = turn @ moment_nm[i]
                 lever = d.site_xpos[self._load] - d.xipos[body]
                 d.xfrc_applied[body, :3] = f
-                d.xfrc_applied[body, 3:] = np.cross(lever, f) + (0.0 if moment_nm is None else turn @ moment_nm[i])
+                d.xfrc_applied[body, 3:] = np.cross(lever, f) + moment
 
         mujoco.mj_forward(m, d)
         apply(0)

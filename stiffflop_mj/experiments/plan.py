@@ -65,10 +65,11 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
 
 
 def config_hash(config: dict[str, Any]) -> str:
-    """SHA-256 of the entries that define an experiment (``RERUN_KEYS``; ``plan_smoothing_s`` only where
-    given), as canonical JSON."""
-    keys = [k for k in RERUN_KEYS if k != "plan_smoothing_s" or k in config]
-    canonical = json.dumps({k: config.get(k) for k in keys}, sort_keys=True, separators=(",", ":"))
+    """SHA-256 of the entries that define an experiment (those of ``RERUN_KEYS`` that ``config`` has: an
+    option written only where given, ``plan_smoothing_s``, leaves a default run's hash as it was), as
+    canonical JSON."""
+    canonical = json.dumps({k: config[k] for k in RERUN_KEYS if k in config}, sort_keys=True,
+                           separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 

@@ -114,7 +114,8 @@ class ExperimentSettings:
         if not (np.isfinite(self.rest_length_m) and 0 < self.rest_length_m <= 1):
             raise ValueError(f"rest_length_m: must be in (0, 1] m, got {self.rest_length_m!r}")
         if self.plan_smoothing_s is not None:
-            if not (isinstance(self.plan_smoothing_s, int | float) and np.isfinite(self.plan_smoothing_s)
+            if not (isinstance(self.plan_smoothing_s, int | float) and not isinstance(self.plan_smoothing_s, bool)
+                    and np.isfinite(self.plan_smoothing_s)
                     and 0 <= self.plan_smoothing_s <= 1):
                 raise ValueError(f"--plan-smoothing: seconds in [0, 1], got {self.plan_smoothing_s!r}")
             if self.backend != "physics":

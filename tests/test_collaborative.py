@@ -122,6 +122,7 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert set(summary["organ_contact_n_max"]) == {"organ_liver", "organ_balloon"}
     assert 0.0 < summary["trocar_error_m_max"] < 2e-3
     assert "organ contact max" in one_line_summary(summary)
+    assert summary["criteria"]["runs"] == 1 and "§5.2 criteria met by" in one_line_summary(summary)
     config = (tmp_path / "scene" / "config.json").read_text()
     assert '"scene": true' in config
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
@@ -239,3 +240,19 @@ def test_midpoint_sphere_script_reproduces_the_shipped_sphere(tmp_path, capsys, 
     with pytest.raises(SystemExit):
         experiment_script("midpoint_sphere").main(["--task", str(default_task_path("tip"))])
     assert "not a mid-point task" in capsys.readouterr().err
+
+
+def test_midpoint_criteria_count_each_rule_and_all_of_them():
+    """Four runs against hand-set limits: via-points within max(half the demonstration's distance, 1 % of
+    the 0.15 m arm), the body clear of the sphere, the tip within 1.5 mm of the cut, the trocar within 2 mm."""
+    from stiffflop_mj.experiments.points import midpoint_criteria
+
+    demo = [9.0e-3, 2.0e-3]  # limits: 4.5 mm (half of 9) and 1.5 mm (1 % of 0.15 m beats half of 2)
+    via = [[4.4e-3, 1.4e-3], [4.6e-3, 1.0e-3], [1.0e-3, 1.6e-3], [1.0e-3, 1.0e-3]]
+    crit = midpoint_criteria(via, [0, 0, 0, 3], [1.0e-3, 1.0e-3, 1.0e-3, 1.6e-3], [1e-3, 1e-3, 2.1e-3, 1e-3],
+                             demo, 0.15)  # fmt: skip
+    assert crit["met"] == {"sphere": 3, "via": 2, "tip": 3, "trocar": 3}
+    assert crit["all"] == 1 and crit["runs"] == 4
+    assert crit["limits_m"]["via"] == pytest.approx([4.5e-3, 1.5e-3])
+    with pytest.raises(ValueError, match="one value per run"):
+        midpoint_criteria(via, [0, 0], [0.0] * 4, [0.0] * 4, demo, 0.15)

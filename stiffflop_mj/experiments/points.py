@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from stiffflop_mj.experiments.results import RunRecord
+from stiffflop_mj.experiments.results import RunRecord, success_interval
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.adapt import adapt_prepared
 from stiffflop_mj.transfer.backends import Backend
@@ -27,12 +27,14 @@ from stiffflop_mj.transfer.midpoint import (
     midpoint_reach,
     prepare_midpoint,
 )
+from stiffflop_mj.transfer.objectives import Evaluation
 from stiffflop_mj.transfer.refinement import Planner, Prepared, RefinementConfig, prepare
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["POINTS", "ControlledPoint", "MidpointControl", "MidpointPoint", "PointControl", "TipControl", "TipPoint"]
+__all__ = ["POINTS", "ControlledPoint", "MidpointControl", "MidpointPoint", "PointControl", "TipControl", "TipPoint",
+           "midpoint_criteria"]
 
 
 class PointControl(Protocol):
@@ -43,7 +45,7 @@ class PointControl(Protocol):
 
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None: ...
 
-    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]: ...
+    def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,7 @@ class TipControl:
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
         return None
 
-    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]:
+    def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
         return {}
 
 
@@ -72,10 +74,11 @@ class MidpointControl:
             raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
         return MidpointPlanner(backend, self.tip_command, self.q_ref, config.point_s, task.duration_s)
 
-    def figures(self, records: dict[int, RunRecord]) -> dict[str, Any]:
+    def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
         """How far the measured tip strayed from the surgeon's command, and the distance of the measured
         backbone from the trocar port (the base point, held during the cut); in the scene, the largest
-        arm-organ contact force per organ [N]."""
+        arm-organ contact force per organ [N]; and how many runs meet the §5.2 criteria
+        (:func:`midpoint_criteria`) against the initial policy's evaluation ``demo``."""
         if not records:
             return {"tip_tracking_error_m": {"mean": None, "max": None}, "trocar_error_m_max": None}
         tip_err = np.stack([np.linalg.norm(r.final_body[:, -1, :] - self.tip_command, axis=-1)
@@ -83,14 +86,54 @@ class MidpointControl:
         out: dict[str, Any] = {"tip_tracking_error_m": {"mean": float(tip_err.mean()), "max": float(tip_err.max())}}
         scenes = [r.scene for r in records.values()]
         if all(s is not None for s in scenes):
-            out["trocar_error_m_max"] = max(s.trocar_error_m for s in scenes if s is not None)
+            trocar = np.array([s.trocar_error_m for s in scenes if s is not None])
             names = scenes[0].organs if scenes[0] is not None else ()
             forces = np.stack([s.contact_n for s in scenes if s is not None])
             out["organ_contact_n_max"] = {k: float(v) for k, v in zip(names, forces.max(axis=0), strict=True)}
         else:  # the arm alone: the backbone's base point, the base frame's origin
-            out["trocar_error_m_max"] = max(float(np.linalg.norm(r.final_body[:, 0, :], axis=-1).max())
-                                            for r in records.values())  # fmt: skip
+            trocar = np.array([np.linalg.norm(r.final_body[:, 0, :], axis=-1).max() for r in records.values()])
+        out["trocar_error_m_max"] = float(trocar.max())
+        finals = list(records.values())
+        out["criteria"] = midpoint_criteria(np.array([r.final.via_point_distance_m for r in finals]),
+                                            np.array([r.final.violation_steps for r in finals]),
+                                            tip_err.max(axis=1), trocar, demo.via_point_distance_m,
+                                            arm_length_m)  # fmt: skip
         return out
+
+
+TIP_TRACKING_LIMIT = 0.01  # the tip's largest distance from the surgeon's cut, as a fraction of the arm length
+TROCAR_LIMIT_M = 0.002  # the backbone's largest distance from the trocar port [m]
+
+
+def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: ArrayLike, trocar_max_m: ArrayLike,
+                      demo_via_m: ArrayLike, arm_length_m: float) -> dict[str, Any]:  # fmt: skip
+    """How many of R runs meet each criterion of the mid-point experiment (paper §5.2: the refined mid-point
+    "passes closer to the via-points than the initial demonstration" without interfering with the
+    teleoperation) and all of them: ``sphere`` the body's surface clear of the sphere at every step
+    (``violation_steps`` (R,) 0), ``via`` every via-point within max(half the initial policy's distance
+    ``demo_via_m`` (J,), 1 % of the arm length) (``via_m`` (R, J) [m]), ``tip`` the tip within 1 % of the arm
+    length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the backbone within 2 mm of the port
+    (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
+    via, demo = np.atleast_2d(np.asarray(via_m, dtype=float)), np.asarray(demo_via_m, dtype=float)
+    via_limit = np.maximum(demo / 2, TIP_TRACKING_LIMIT * arm_length_m)
+    tip_limit = TIP_TRACKING_LIMIT * arm_length_m
+    met = {
+        "sphere": np.asarray(violation_steps) == 0,
+        "via": np.all(via <= via_limit, axis=1),
+        "tip": np.asarray(tip_max_m, dtype=float) <= tip_limit,
+        "trocar": np.asarray(trocar_max_m, dtype=float) <= TROCAR_LIMIT_M,
+    }
+    shapes = {k: v.shape for k, v in met.items()}
+    if len(set(shapes.values())) != 1:
+        raise ValueError(f"midpoint_criteria: one value per run for every criterion, got shapes {shapes}")
+    every = np.logical_and.reduce(list(met.values()))
+    return {
+        "runs": int(every.size),
+        "met": {k: int(v.sum()) for k, v in met.items()},
+        "all": int(every.sum()),
+        "all_rate_ci95": success_interval(int(every.sum()), int(every.size)),
+        "limits_m": {"via": via_limit.tolist(), "tip": tip_limit, "trocar": TROCAR_LIMIT_M},
+    }
 
 
 class ControlledPoint(Protocol):

@@ -13,7 +13,7 @@ from stiffflop_mj.transfer.refinement import RunResult
 
 Array = NDArray[np.float64]
 
-__all__ = ["RunOutcome", "RunRecord", "RunSet", "SceneMeasures"]
+__all__ = ["RunOutcome", "RunRecord", "RunSet", "SceneMeasures", "success_interval"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,3 +130,14 @@ class RunSet:
         records = {runs[o.key]: o.record for o in outcomes if o.record is not None}
         failures = {runs[o.key]: str(o.error) for o in outcomes if o.record is None}
         return cls(dict(sorted(records.items())), dict(sorted(failures.items())))
+
+
+def success_interval(successes: int, runs: int, confidence: float = 0.95) -> list[float] | None:
+    """Wilson score interval [low, high] of a success rate of ``successes`` out of ``runs`` (None without
+    runs): with 30 runs a rate of 0.9 is known to about +-0.1, which is what a change must beat."""
+    if runs == 0:
+        return None
+    from scipy.stats import binomtest
+
+    ci = binomtest(successes, runs).proportion_ci(confidence_level=confidence, method="wilson")
+    return [float(ci.low), float(ci.high)]

@@ -7,24 +7,13 @@ from typing import Any
 
 import numpy as np
 
-from stiffflop_mj.experiments.results import RunSet
+from stiffflop_mj.experiments.results import RunSet, success_interval
 from stiffflop_mj.experiments.settings import ExperimentSettings
 from stiffflop_mj.transfer.objectives import Evaluation
 from stiffflop_mj.transfer.refinement import Prepared
 from stiffflop_mj.transfer.task import Task
 
 __all__ = ["one_line_summary", "success_interval", "summarize", "variants_summary"]
-
-
-def success_interval(successes: int, runs: int, confidence: float = 0.95) -> list[float] | None:
-    """Wilson score interval [low, high] of a success rate of ``successes`` out of ``runs`` (None without
-    runs): with 30 runs a rate of 0.9 is known to about +-0.1, which is what a change must beat."""
-    if runs == 0:
-        return None
-    from scipy.stats import binomtest
-
-    ci = binomtest(successes, runs).proportion_ci(confidence_level=confidence, method="wilson")
-    return [float(ci.low), float(ci.high)]
 
 
 def _mean(a: np.ndarray, axis: int | None = 0) -> Any:
@@ -138,6 +127,10 @@ def _point_line(summary: dict[str, Any]) -> str:
     if summary.get("organ_contact_n_max"):
         line += ", organ contact max " + ", ".join(
             f"{k.removeprefix('organ_')} {v:.2f} N" for k, v in summary["organ_contact_n_max"].items())
+    crit = summary.get("criteria")
+    if crit:
+        met = ", ".join(f"{k} {v}" for k, v in crit["met"].items())
+        line += f"; §5.2 criteria met by {crit['all']}/{crit['runs']} runs ({met})"
     return line
 
 

@@ -353,21 +353,59 @@ def test_load1_force_pulses_push_along_the_tip_axis(load1: Recording) -> None:
 
 
 @pytest.mark.slow
+def test_creep_builds_up_the_share_of_the_load_it_is_given() -> None:
+    """A pressure step on a module with creep_fraction f and creep_time_s tau: the bend right after the
+    fast response is (1 - f) of the module's without creep, it then approaches the same steady state as
+    1 - f exp(-t / tau) does (small bends: the tip's lateral offset is linear in the load)."""
+    plain = ModuleParams(mass_kg=1e-4, fixture_mass_kg=0.0, gravity_dir=(0.0, 0.0, -1.0))
+    f, tau = 0.3, 0.5
+    creep = replace(plain, creep_fraction=f, creep_time_s=tau)
+    assert ModuleModel(plain).model.nu == 3 and ModuleModel(creep).model.nu == 6
+    t = np.arange(80) * 0.05
+    p = np.zeros((80, 3))
+    p[1:, 0] = 0.05e5  # a step of 5 kPa on chamber 1 after the first sample
+    lateral = [np.hypot(*ModuleModel(m).replay(t, p)[0][:, :2].T) for m in (plain, creep)]
+    rest = lateral[0][0]
+    ratio = (lateral[1] - rest) / (lateral[0][-1] - rest)
+    expected = 1.0 - f * np.exp(-(t - t[1]) / tau)
+    for k in (4, 10, 20, 79):  # 0.15 s after the step (the fast part settled) up to 3.9 s
+        assert ratio[k] == pytest.approx(expected[k], abs=0.02)
+    with pytest.raises(ValueError, match="creep_fraction"):
+        ModuleParams(creep_fraction=1.0)
+
+
+def test_identify_holds_the_fixed_parameters_and_refuses_unknown_names(noload: Recording) -> None:
+    from stiffflop_mj.calibration import identify
+
+    start = ModuleParams(mass_kg=0.0168, creep_fraction=0.05)
+    rec = replace(noload, time_s=noload.time_s[:200], pressures_pa=noload.pressures_pa[:200],
+                  tip_m=noload.tip_m[:200], tip_quat=None)
+    fit = identify([rec], start=start, fixed=("mass_kg", "creep_fraction"), max_evals=3)
+    assert fit.module.mass_kg == pytest.approx(0.0168, rel=1e-12)
+    assert fit.module.creep_fraction == pytest.approx(0.05, rel=1e-12)
+    assert "mass_kg" not in fit.std and "bend_stiffness_nm_per_rad" in fit.std
+    with pytest.raises(ValueError, match=r"unknown parameters \['mass'\]"):
+        identify([rec], start=start, fixed=("mass",), max_evals=1)
+
+
 def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording) -> None:
-    """Oracle: data simulated by a known module under a known registration; the identified module's
-    tip error on them is far below the start's, and the identifiable ratios come back."""
+    """Oracle: data simulated by a known module (with creep) under a known registration; the identified
+    module's tip error on them is far below the start's (without creep), and the identifiable ratios and
+    the creep come back."""
     from stiffflop_mj.calibration import identify
 
     truth = ModuleParams(bend_stiffness_nm_per_rad=0.04, axial_stiffness_n_per_m=300.0,
                          chamber_area_m2=(3.0e-5, 3.5e-5, 2.8e-5), chamber_angles_rad=(0.0, 4.2, 2.1),
-                         pressure_quadratic_per_pa=3e-6, tip_point_m=(0.0, -0.02, 0.01))
+                         pressure_quadratic_per_pa=3e-6, tip_point_m=(0.0, -0.02, 0.01), creep_fraction=0.15,
+                         creep_time_s=1.0)
     rec = replace(noload, time_s=noload.time_s[:500], pressures_pa=noload.pressures_pa[:500],
                   tip_m=noload.tip_m[:500], tip_quat=None)
     tips = ModuleModel(truth).replay(rec.time_s, rec.pressures_pa)[0]
     R = Rotation.from_rotvec([0.4, -0.3, 1.0]).as_matrix()
     rec = replace(rec, tip_m=tips @ R.T + np.array([0.01, 0.0, -0.02]))
     start = replace(truth, chamber_area_m2=(2.5e-5, 4.0e-5, 2.5e-5), pressure_quadratic_per_pa=0.0,
-                    tip_point_m=(0.0, 0.0, 0.0145), chamber_angles_rad=(0.0, 4.0, 2.3))
+                    tip_point_m=(0.0, 0.0, 0.0145), chamber_angles_rad=(0.0, 4.0, 2.3), creep_fraction=0.0,
+                    creep_time_s=2.0)
     fit = identify([rec], start=start, max_evals=20)
     start_err = tip_errors(ModuleModel(start).replay(rec.time_s, rec.pressures_pa)[0], rec.tip_m)[0].mean()
     assert fit.errors_m[0].mean() < 0.1 * start_err and fit.errors_m[0].mean() < 2e-4
@@ -377,6 +415,8 @@ def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording)
         true = truth.chamber_area_m2[j] * truth.chamber_radius_m[j] / truth.bend_stiffness_nm_per_rad
         assert ratio == pytest.approx(true, rel=0.05)
     np.testing.assert_allclose(m.chamber_angles_rad[1:], truth.chamber_angles_rad[1:], atol=0.02)
+    assert m.creep_fraction == pytest.approx(truth.creep_fraction, abs=0.02)  # started from none
+    assert m.creep_time_s == pytest.approx(truth.creep_time_s, rel=0.1)  # started from 2 s
 
 
 @pytest.mark.slow

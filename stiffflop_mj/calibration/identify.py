@@ -1,16 +1,18 @@
 """Identification of a one-segment module from recordings (``stiffflop calibrate``).
 
-Unknowns (vector ``x``, :data:`PARAMETERS`): bending and axial stiffness, the three chambers' effective
-areas and moment arms, the quadratic coefficient of the pressure-to-force map, the angles of chambers 2 and 3 (chamber 1
-fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
-direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3) and,
-optionally, the pressure lag. Per recording, the tracker registration (a rigid transform, 6 parameters)
-is solved in closed form (Kabsch) for every candidate ``x``, so the residual is the registered tip error
-of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
-force and moment (tracker frame) act as a follower load in the fixture's frame (turned by the recorded
-tip orientation and the current registration, :func:`follower_loads`), the registration updated in an
-outer loop. Standard errors come from the Jacobian at the optimum,
-``s^2 (J^T J)^-1``; they treat samples as independent and so are lower bounds.
+Unknowns (vector ``x``, :data:`PARAMETERS`): bending and axial stiffness, the three chambers' effective areas
+and moment arms, the quadratic coefficient of the pressure-to-force map, the angles of chambers 2 and 3
+(chamber 1 fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
+direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3), the share
+of the chambers' load that builds up slowly and its time constant (creep: after every pressure step the
+residual of a module without it decays over seconds, in both recordings) and, optionally, the pressure lag;
+``identify(fixed=...)`` holds named ones at the start's values. Per recording, the tracker registration (a
+rigid transform, 6 parameters) is solved in closed form (Kabsch) for every candidate ``x``, so the residual is
+the registered tip error of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
+force and moment (tracker frame) act as a follower load in the fixture's frame (turned by the recorded tip
+orientation and the current registration, :func:`follower_loads`), the registration updated in an outer loop.
+Standard errors come from the Jacobian at the optimum, ``s^2 (J^T J)^-1``; they treat samples as independent
+and so are lower bounds.
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ PARAMETERS: tuple[tuple[str, str], ...] = (
     ("fixture_mass_kg", "log"), ("relaxation_time_s", "log"), ("gravity_polar_rad", "lin"),
     ("gravity_azimuth_rad", "lin"), ("tip_point_x_m", "lin"), ("tip_point_y_m", "lin"),
     ("tip_point_z_m", "lin"), ("chamber_radius_1_m", "log"), ("chamber_radius_2_m", "log"),
-    ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"),
+    ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"), ("creep_fraction", "lin"),
+    ("creep_time_s", "log"),
 )
 # bounds of each value (physical ranges: the tracked point within 40 mm of the fixture; chambers 2 and 3 at
 # least 0.3 rad from chamber 1, either way round)
@@ -51,6 +54,7 @@ BOUNDS: tuple[tuple[float, float], ...] = (
     (0.3, 2.0 * math.pi - 0.3), (0.3, 2.0 * math.pi - 0.3),
     (0.005, 0.06), (1e-4, 0.1), (0.005, 2.0), (0.0, math.pi), (-2.0 * math.pi, 2.0 * math.pi),
     (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
+    (-0.5, 0.9), (0.1, 20.0),
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
@@ -76,7 +80,8 @@ def vector_from_module(module: ModuleParams) -> Array:
     values = [module.bend_stiffness_nm_per_rad, module.axial_stiffness_n_per_m, *module.chamber_area_m2,
               module.pressure_quadratic_per_pa * BAR_PA, module.chamber_angles_rad[1],
               module.chamber_angles_rad[2], module.mass_kg, max(module.fixture_mass_kg, 1e-4),
-              module.relaxation_time_s, polar, azimuth, *module.tip_point_m, *module.chamber_radius_m, tau_p]
+              module.relaxation_time_s, polar, azimuth, *module.tip_point_m, *module.chamber_radius_m, tau_p,
+              module.creep_fraction, module.creep_time_s]
     return np.array([math.log(v) if kind == "log" else v for v, (_, kind) in zip(values, PARAMETERS, strict=True)])
 
 
@@ -88,7 +93,7 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    chamber_angles_rad=(base.chamber_angles_rad[0], v[6], v[7]), mass_kg=v[8],
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
                    tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
-                   pressure_timeconst_s=v[19] if with_lag else None)
+                   pressure_timeconst_s=v[19] if with_lag else None, creep_fraction=v[20], creep_time_s=v[21])
 
 
 # the module's cross-section and material as the data README gives them (TMTDyn's model of it, exp1_SRL.m)
@@ -212,13 +217,19 @@ def _std(result: Any, x: Array, n_free: Sequence[int]) -> dict[str, float]:
 
 
 def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = None, with_lag: bool = False,
-             outer: int = 2, max_evals: int = 400, progress: Callable[[str], None] | None = None,
-             **model_kw: Any) -> Fit:
-    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag.
+             fixed: Sequence[str] = (), outer: int = 2, max_evals: int = 400,
+             progress: Callable[[str], None] | None = None, **model_kw: Any) -> Fit:
+    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag;
+    the parameters named in ``fixed`` (:data:`PARAMETERS`) keep the start's values.
     ``outer`` optimizer passes (registrations updated in between) with loads, one without."""
     base = ModuleParams() if start is None else start
     x0 = vector_from_module(base)
-    free = [i for i in range(len(PARAMETERS)) if with_lag or PARAMETERS[i][0] != "pressure_timeconst_s"]
+    names = [name for name, _ in PARAMETERS]
+    unknown = sorted(set(fixed) - set(names))
+    if unknown:
+        raise ValueError(f"fixed: unknown parameters {unknown}; known: {', '.join(names)}")
+    free = [i for i, name in enumerate(names)
+            if (with_lag or name != "pressure_timeconst_s") and name not in fixed]  # fmt: skip
     regs = [registered(base, rec, outer=1, **model_kw)[1] for rec in recordings]
     evals = 0
 

@@ -8,7 +8,9 @@ damping ``k relaxation_time_s`` and an armature ``k (4 ms)^2``. Body ``fixture``
 the deformable end; the tracked point) and site ``load`` on its axis at ``fixture_length_m`` (where the
 measured tip force and moment act: the sensor mount's end). Chamber j is a fixed tendon (coefficients
 r_j sin psi_j on hinge_x, -r_j cos psi_j on hinge_y, 1 on slides) pushed by an actuator of gain A_j;
-its control is the effective pressure p (1 + c p), filtered by ``pressure_timeconst_s`` if set. Gravity
+its control is the effective pressure p (1 + c p), filtered by ``pressure_timeconst_s`` if set; with
+``creep_fraction`` f != 0 the chamber's force is split into (1 - f) A_j acting so and f A_j filtered by
+``creep_time_s`` (a second actuator on the same tendon). Gravity
 is ``9.81 gravity_dir`` in the base frame (the world here).
 
 ``replay`` steps the model through the recording: the pressures and tip loads of sample i act over the
@@ -84,18 +86,30 @@ def build_module_spec(module: ModuleParams, *, n_bodies: int = 5, timestep_s: fl
             coef = {"slide": 1.0, "x": r * math.sin(psi), "y": -r * math.cos(psi)}[kind]
             if abs(coef) > 1e-15:
                 tendon.wrap_joint(name, coef)
-        act = spec.add_actuator(name=f"chamber{j}", target=f"chamber{j}", trntype=mujoco.mjtTrn.mjTRN_TENDON)
-        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        act.biastype = mujoco.mjtBias.mjBIAS_NONE
-        gain = np.zeros(10)
-        gain[0] = module.chamber_area_m2[j - 1]
-        act.gainprm = gain
-        if module.pressure_timeconst_s is not None:
-            act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
-            dyn = np.zeros(10)
-            dyn[0] = module.pressure_timeconst_s
-            act.dynprm = dyn
+        area, creep = module.chamber_area_m2[j - 1], module.creep_fraction
+        _chamber_actuator(spec, f"chamber{j}", area * (1.0 - creep), module.pressure_timeconst_s)
+    if module.creep_fraction != 0:  # after the three chambers: actuators 0-2 stay the chambers' fast part
+        for j in range(1, 4):
+            area = module.chamber_area_m2[j - 1] * module.creep_fraction
+            _chamber_actuator(spec, f"chamber{j}_creep", area, module.creep_time_s, tendon=f"chamber{j}")
     return spec
+
+
+def _chamber_actuator(spec: mujoco.MjSpec, name: str, area_m2: float, timeconst_s: float | None, *,
+                      tendon: str | None = None) -> None:
+    """A force on a chamber's tendon, ``area_m2`` times its control (the effective pressure) [N], filtered
+    with ``timeconst_s`` [s] if given."""
+    act = spec.add_actuator(name=name, target=tendon or name, trntype=mujoco.mjtTrn.mjTRN_TENDON)
+    act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+    act.biastype = mujoco.mjtBias.mjBIAS_NONE
+    gain = np.zeros(10)
+    gain[0] = area_m2
+    act.gainprm = gain
+    if timeconst_s is not None:
+        act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
+        dyn = np.zeros(10)
+        dyn[0] = timeconst_s
+        act.dynprm = dyn
 
 
 class ModuleModel:
@@ -125,6 +139,7 @@ class ModuleModel:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         u = self.module.effective_pressure(pressures_pa)
+        u = np.tile(u, (1, m.nu // u.shape[1]))  # the chambers' fast part, then their creep (if any)
         T = time_s.shape[0]
         tips = np.empty((T, 3))
         rots = np.empty((T, 3, 3))

@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
               "relaxation_time_s": module.relaxation_time_s,
               **{f"tip_point_{a}_m": v for a, v in zip("xyz", module.tip_point_m, strict=True)},
               **{f"chamber_radius_{j + 1}_m": r for j, r in enumerate(module.chamber_radius_m)},
-              "pressure_timeconst_s": module.pressure_timeconst_s}
+              "pressure_timeconst_s": module.pressure_timeconst_s, "creep_fraction": module.creep_fraction,
+              "creep_time_s": module.creep_time_s}
     for name, _ in PARAMETERS:
         if name in values and values[name] is not None:
             sd = fit.std.get(name)

@@ -4,7 +4,8 @@
 deformable section (length, bending and axial stiffness, mass, Kelvin-Voigt relaxation time), its three
 chambers (angle, moment arm ``chamber_radius_m``, effective area and a quadratic pressure-to-force map
 ``F_j = A_j p (1 + c p)``), the rigid
-tip fixture beyond it, the direction of gravity in the module's base frame on its rig, and the pressure lag.
+tip fixture beyond it, the direction of gravity in the module's base frame on its rig, the pressure lag and
+the share of the chambers' load that builds up slowly (creep).
 ``read_module_json`` / ``write_module_json`` read and write it; ``arm_params_from_module`` builds the
 arm's ``ArmParams`` from it.
 
@@ -43,8 +44,11 @@ class ModuleParams:
 
     ``tip_point_m`` is the tracked tip point in the fixture frame (origin at the deformable end, z along
     the fixture). ``gravity_dir`` is the unit direction of gravity in the module base frame (z along the rest axis,
-    x towards chamber 1 at angle 0). ``uncertainty`` maps a parameter name to its standard error
-    (identification); ``baseline`` and ``fit`` hold what calibration reports beside the parameters.
+    x towards chamber 1 at angle 0). ``creep_fraction`` of each chamber's load builds up with the time
+    constant ``creep_time_s`` [s] after a change of pressure (the elastomer's slow relaxation; the rest acts
+    at once; negative: the load overshoots at once and relaxes back), the same steady state as without it.
+    ``uncertainty`` maps a parameter name to its standard error (identification); ``baseline`` and
+    ``fit`` hold what calibration reports beside the parameters.
     """
 
     length_m: float = 0.044
@@ -62,6 +66,8 @@ class ModuleParams:
     gravity_dir: tuple[float, float, float] = (0.0, 0.0, -1.0)
     relaxation_time_s: float = 0.05
     pressure_timeconst_s: float | None = None
+    creep_fraction: float = 0.0
+    creep_time_s: float = 1.0
     p_max_pa: float = 1.2e5
     uncertainty: dict[str, float] = field(default_factory=dict)
     baseline: dict[str, Any] = field(default_factory=dict)
@@ -70,7 +76,7 @@ class ModuleParams:
     def __post_init__(self) -> None:
         positive = ("length_m", "fixture_length_m", "outer_radius_m",
                     "bend_stiffness_nm_per_rad", "axial_stiffness_n_per_m", "mass_kg", "relaxation_time_s",
-                    "p_max_pa")
+                    "creep_time_s", "p_max_pa")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
@@ -91,6 +97,9 @@ class ModuleParams:
         if not (isinstance(c, int | float) and math.isfinite(c)) or 1.0 + c * self.p_max_pa <= 0:
             raise ValueError(f"pressure_quadratic_per_pa must keep the chamber force positive up to p_max, "
                              f"got {self.pressure_quadratic_per_pa!r}")
+        f = self.creep_fraction
+        if not (isinstance(f, int | float) and not isinstance(f, bool) and math.isfinite(f) and -1.0 < f < 1.0):
+            raise ValueError(f"creep_fraction must lie in (-1, 1), got {f!r}")
         if self.pressure_timeconst_s is not None and not (
                 math.isfinite(self.pressure_timeconst_s) and self.pressure_timeconst_s > 0):
             raise ValueError(f"pressure_timeconst_s must be None or > 0, got {self.pressure_timeconst_s!r}")

@@ -11,7 +11,8 @@ kinematic limits only and once within what the physics arm's chambers hold under
 distance reachable and for how long the point can stay within 1.5x of it (at least 1 mm); for the physics
 arm also the closest distance of the experiment's own planner's motion (smoothed over the backend's
 0.15 s, or each ``--smoothing``) when it asks the point to sit on the via-point throughout, and the closest
-distance measured in simulation with how far the simulated point strays from the plan: bounds for what
+distance measured in simulation with how far the simulated point strays from the plan (mid-point tasks:
+per planner iteration count too, ``--iters``): bounds for what
 the refinement can reach on that arm (it also has to get there smoothly, in time with the mask).
 """
 
@@ -26,7 +27,7 @@ from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import solve_within_limits
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import MidpointPlanner, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import PLANNER_ITERS, MidpointPlanner, prepare_midpoint
 from stiffflop_mj.transfer.refinement import RefinementConfig, demo_path, retarget
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -36,9 +37,14 @@ def main() -> None:
     parser.add_argument("--task", type=Path, default=default_task_path("tip"), help="task JSON (default tip)")
     parser.add_argument("--smoothing", type=float, nargs="+", default=[PhysicsBackend.smoothing_s],
                         help="planner smoothing [s] for the simulated check (default: the experiments' 0.15)")
+    parser.add_argument("--iters", type=int, nargs="+", default=[PLANNER_ITERS],
+                        help="iterations of the mid-point planner's solve (default: the experiments' "
+                             f"{PLANNER_ITERS}); mid-point tasks only")  # fmt: skip
     args = parser.parse_args()
     if any(not np.isfinite(x) or x < 0 for x in args.smoothing):
         parser.error("--smoothing: values must be >= 0 seconds")
+    if any(n < 1 for n in args.iters):
+        parser.error("--iters: values must be >= 1")
     try:
         task = load_task(args.task)
     except (OSError, ValueError) as exc:
@@ -74,21 +80,22 @@ def main() -> None:
             print(line)
             if name != "physics":
                 continue
-            for smoothing in args.smoothing:  # the experiment's own planner and the simulated arm
+            # the experiment's own planner and the simulated arm
+            for smoothing, iters in [(a, b) for a in args.smoothing for b in (args.iters if midpoint else [10])]:
                 physics.smoothing_s = smoothing
                 if midpoint:
-                    q = MidpointPlanner(physics, tip, q_ref, s, task.duration_s).plan(target)
+                    q = MidpointPlanner(physics, tip, q_ref, s, task.duration_s, iters=iters).plan(target)
                 else:
-                    q = solve_within_limits(arm, q_ref, target, physics.limits, iters=10,
+                    q = solve_within_limits(arm, q_ref, target, physics.limits, iters=iters,
                                             smoothing_samples=smoothing / dt)
+                how = f"smoothing {smoothing:.2f} s" + (f", {iters} iterations" if midpoint else "")
                 measured = physics.execute(q)
                 planned = arm.backbone(q, n_per_link)[:, index]
                 dp = np.linalg.norm(planned - v, axis=1)
-                print(f"    planned (smoothing {smoothing:.2f} s): closest {dp.min() * 1e3:5.1f} mm "
-                      f"at t = {task.times_s[dp.argmin()]:.2f} s")
+                print(f"    planned ({how}): closest {dp.min() * 1e3:5.1f} mm at t = {task.times_s[dp.argmin()]:.2f} s")
                 dm = np.linalg.norm(measured[:, index] - v, axis=1)
                 off = np.linalg.norm(measured[:, index] - planned, axis=1).max()
-                line = (f"    simulated as planned (smoothing {smoothing:.2f} s): closest {dm.min() * 1e3:5.1f} mm "
+                line = (f"    simulated as planned ({how}): closest {dm.min() * 1e3:5.1f} mm "
                         f"at t = {task.times_s[dm.argmin()]:.2f} s; {off * 1e3:.2f} mm at most from the plan")
                 if midpoint:
                     line += f"; tip error max {np.linalg.norm(measured[:, -1] - tip, axis=1).max() * 1e3:.2f} mm"

@@ -34,6 +34,7 @@ from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_pa
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
+PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
            "midpoint_reach", "prepare_midpoint"]
@@ -67,14 +68,18 @@ class MidpointPlanner:
     """Maps a mid-point path (T, 3) [m] to q(t) (T, 3K) [m] for a backend: the tip on the surgeon's cut
     path ``tip_m`` (T, 3), the backbone point at ``s`` on the mid-point path in the tip task's nullspace,
     within what ``backend`` can hold. ``q_ref`` (T, 3K) is the smooth reference solution the batched solve
-    starts from; the backend itself executes the plan (``refinement.evaluate_policy(planner=...)``)."""
+    starts from; the backend itself executes the plan (``refinement.evaluate_policy(planner=...)``).
+    ``iters`` Gauss-Newton iterations of the tip-and-mid-point solve: enough that doubling them moves the
+    mid-point's closest approach to a via-point it is asked to hold by less than 0.5 mm
+    (``experiments/reach.py --iters``; with 6 the solve stops short of it by up to 3 mm on the shipped
+    task)."""
 
     backend: Backend
     tip_m: Array
     q_ref: Array
     s: float
     duration_s: float
-    iters: int = 6
+    iters: int = PLANNER_ITERS
     rounds: int = 2
 
     def plan(self, motion_m: ArrayLike) -> Array:

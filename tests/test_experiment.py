@@ -107,8 +107,11 @@ def test_resume_continues_to_the_same_result(demo_csv, tmp_path, monkeypatch, no
     monkeypatch.setattr(runner, "execute_runs", original)
     with pytest.raises(ValueError, match="--resume"):
         execute_experiment(s, tmp_path / "cut")  # refuses to overwrite silently
-    execute_experiment(s, tmp_path / "cut", resume=True)
+    resumed = execute_experiment(s, tmp_path / "cut", resume=True)
     np.testing.assert_array_equal(load_returns(tmp_path / "full"), load_returns(tmp_path / "cut"))
+    assert resumed["resumed"] and "(resumed: this call's time)" in one_line_summary(resumed)
+    full = json.loads((tmp_path / "full" / "summary.json").read_text())
+    assert full["resumed"] is False and "resumed" not in one_line_summary(full)
     with pytest.raises(ValueError, match="differs in iterations"):
         execute_experiment(settings(demo_csv, runs=1, iterations=5), tmp_path / "cut", resume=True)
     with pytest.raises(ValueError, match="differs in refinement"):

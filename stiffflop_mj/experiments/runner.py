@@ -48,6 +48,7 @@ def finish_experiment(plan: Plan, summaries: dict[str, Any]) -> dict[str, Any]:
         summary["wall_time_s"] = wall
     else:
         summary = variants_summary(plan.settings, summaries, wall)
+    summary["resumed"] = plan.action == "resume"  # wall_time_s is then this call's only
     write_json(plan.out / "summary.json", summary)
     return summary
 

@@ -108,6 +108,11 @@ def _success_text(summary: dict[str, Any]) -> str:
     return text + (")" if ci is None else f", 95% CI {ci[0]:.2f}-{ci[1]:.2f})")
 
 
+def _wall_text(summary: dict[str, Any]) -> str:
+    """"172s", or "7s (resumed: this call's time)" for an experiment continued with --resume."""
+    return f"{summary['wall_time_s']:.0f}s" + (" (resumed: this call's time)" if summary.get("resumed") else "")
+
+
 def _return_text(demo: float, final: float | None) -> str:
     """"return 91.21 -> 105.79 (+16 %)": the initial policy's return, the final mean and the change."""
     if final is None:
@@ -140,7 +145,7 @@ def one_line_summary(summary: dict[str, Any]) -> str:
         parts = [f"{k}: {_return_text(v['demo']['return'], v['final']['return_mean'])}, success {_success_text(v)}"
                  for k, v in summary["variants"].items()]  # fmt: skip
         head = f"{summary['experiment']} ({summary['backend']}): "
-        return head + "; ".join(parts) + f" | {summary['wall_time_s']:.0f}s"
+        return head + "; ".join(parts) + f" | {_wall_text(summary)}"
     f, d = summary["final"], summary["demo"]
     via = ", ".join(f"{x * 1e3:.1f}" for x in (f["via_point_distance_m_mean"] or []))
     demo_via = ", ".join(f"{x * 1e3:.1f}" for x in d["via_point_distance_m"])
@@ -149,5 +154,5 @@ def one_line_summary(summary: dict[str, Any]) -> str:
         f"{summary['experiment']} ({summary['backend']}, {summary['runs']} x {summary['iterations']}): "
         f"{_return_text(d['return'], f['return_mean'])}, via distance [{demo_via}] -> [{via}] mm, "
         f"violations {viol:.2f}, success {_success_text(summary)}, "
-        f"{len(summary['failed_runs'])} failed, {summary['wall_time_s']:.0f}s" + _point_line(summary)
+        f"{len(summary['failed_runs'])} failed, {_wall_text(summary)}" + _point_line(summary)
     )

@@ -352,7 +352,6 @@ def test_load1_force_pulses_push_along_the_tip_axis(load1: Recording) -> None:
         assert np.linalg.norm(moved) > 0.015  # m
 
 
-@pytest.mark.slow
 def test_creep_builds_up_the_share_of_the_load_it_is_given() -> None:
     """A pressure step on a module with creep_fraction f and creep_time_s tau: the bend right after the
     fast response is (1 - f) of the module's without creep, it then approaches the same steady state as
@@ -388,6 +387,7 @@ def test_identify_holds_the_fixed_parameters_and_refuses_unknown_names(noload: R
         identify([rec], start=start, fixed=("mass",), max_evals=1)
 
 
+@pytest.mark.slow
 def test_identify_recovers_a_known_module_from_its_own_replay(noload: Recording) -> None:
     """Oracle: data simulated by a known module (with creep) under a known registration; the identified
     module's tip error on them is far below the start's (without creep), and the identifiable ratios and

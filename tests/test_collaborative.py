@@ -256,3 +256,5 @@ def test_midpoint_criteria_count_each_rule_and_all_of_them():
     assert crit["limits_m"]["via"] == pytest.approx([4.5e-3, 1.5e-3])
     with pytest.raises(ValueError, match="one value per run"):
         midpoint_criteria(via, [0, 0], [0.0] * 4, [0.0] * 4, demo, 0.15)
+    with pytest.raises(ValueError, match="one distance per via-point"):
+        midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, [9.0e-3], 0.15)

@@ -107,19 +107,28 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
                         ({"plan_smoothing_s": float("inf")}, "--plan-smoothing: seconds in [0, 1]")):
         with pytest.raises(ValueError, match=re.escape(message)):
             ExperimentSettings("midpoint", workers=1, **kw)
-    default = config_dict(ExperimentSettings("midpoint", workers=1))
-    same = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=None))
-    given = config_dict(ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05))
+    default = config_dict(ExperimentSettings("tip", workers=1))
+    same = config_dict(ExperimentSettings("tip", workers=1, plan_smoothing_s=None))
+    given = config_dict(ExperimentSettings("tip", workers=1, plan_smoothing_s=0.05))
     assert "plan_smoothing_s" not in default and default["config_hash"] == same["config_hash"]
     # a default run's hash is the one it had before the option existed (its outputs still resume)
     import hashlib
     import json
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
-    before = {k: default.get(k) for k in RERUN_KEYS if k != "plan_smoothing_s"}
+    before = {k: default.get(k) for k in RERUN_KEYS if k not in ("plan_smoothing_s", "planner_iters")}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-    assert default["config_hash"] == expected
+    assert default["config_hash"] == expected and "planner_iters" not in default
     assert given["plan_smoothing_s"] == 0.05 and given["config_hash"] != default["config_hash"]
+    # the mid-point planner's iterations define a mid-point experiment: a folder of another count does not resume
+    from stiffflop_mj.transfer.midpoint import PLANNER_ITERS
+
+    mid = config_dict(ExperimentSettings("midpoint", workers=1))
+    assert mid["planner_iters"] == PLANNER_ITERS
+    other = {**mid, "planner_iters": 6}
+    from stiffflop_mj.experiments.plan import config_hash
+
+    assert config_hash(other) != mid["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)
     arm = s.arm()
     backend = shared_backend("physics", arm, 4.0, 10, smoothing_s=0.05)

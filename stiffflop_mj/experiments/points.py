@@ -20,6 +20,7 @@ from stiffflop_mj.transfer.adapt import adapt_prepared
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import (
+    PLANNER_ITERS,
     MidpointPlanner,
     check_midpoint_config,
     check_midpoint_reach,
@@ -115,6 +116,9 @@ def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: A
     length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the backbone within 2 mm of the port
     (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
     via, demo = np.atleast_2d(np.asarray(via_m, dtype=float)), np.asarray(demo_via_m, dtype=float)
+    if demo.shape != via.shape[1:]:
+        raise ValueError(f"midpoint_criteria: demo_via_m {demo.shape} must give one distance per via-point of "
+                         f"via_m {via.shape}")  # fmt: skip
     via_limit = np.maximum(demo / 2, TIP_TRACKING_LIMIT * arm_length_m)
     tip_limit = TIP_TRACKING_LIMIT * arm_length_m
     met = {
@@ -141,6 +145,7 @@ class ControlledPoint(Protocol):
 
     label: str
     has_scene: bool
+    planner_iters: int | None  # iterations of the point's planner (config.json; None: no planner)
 
     def point_s(self, n_links: int) -> float | None: ...
 
@@ -167,6 +172,7 @@ class TipPoint:
 
     label = "tip"
     has_scene = False
+    planner_iters = None
 
     def point_s(self, n_links: int) -> float | None:
         return None
@@ -211,6 +217,7 @@ class MidpointPoint:
 
     label = "mid-point"
     has_scene = True
+    planner_iters = PLANNER_ITERS
 
     def point_s(self, n_links: int) -> float | None:
         return n_links / 2

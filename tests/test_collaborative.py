@@ -258,3 +258,32 @@ def test_midpoint_criteria_count_each_rule_and_all_of_them():
         midpoint_criteria(via, [0, 0], [0.0] * 4, [0.0] * 4, demo, 0.15)
     with pytest.raises(ValueError, match="one distance per via-point"):
         midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, [9.0e-3], 0.15)
+
+
+def test_physics_plan_is_commanded_as_planned_at_the_edge_of_the_chambers_range():
+    """A refined mid-point motion that holds the mid-point near via1 at the edge of the chambers' range
+    (tests/data/midpoint_edge_motion.csv): planned with the two smoothing rounds alone, the plan leaves
+    the range under its own loads, the backend clips it by millimetres and the measured tip leaves the
+    cut by more than 1 % of the arm length; the planner adds rounds until the backend commands the plan
+    as planned, and the tip stays on the cut."""
+    from pathlib import Path
+
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+    from stiffflop_mj.transfer.midpoint import PLAN_TOLERANCE_M
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    _, tip, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5))
+    mid = np.loadtxt(Path(__file__).parent / "data" / "midpoint_edge_motion.csv", delimiter=",")
+    physics = PhysicsBackend(arm, duration_s=task.duration_s)
+    two = MidpointPlanner(physics, tip, q_ref, 1.5, task.duration_s, max_rounds=2).plan(mid)
+    settled = MidpointPlanner(physics, tip, q_ref, 1.5, task.duration_s)
+    q = settled.plan(mid)
+    assert np.abs(physics.project(two) - two).max() > 1e-3  # clipped by more than a millimetre
+    assert not settled.commanded_as_planned(two) and settled.commanded_as_planned(q)
+    assert np.abs(physics.project(q) - q).max() <= PLAN_TOLERANCE_M
+    tip_error = lambda body: np.linalg.norm(body[:, -1] - tip, axis=1).max()  # noqa: E731
+    assert tip_error(physics.execute(two)) > 0.01 * arm.length_m
+    assert tip_error(physics.execute(q)) < 0.005 * arm.length_m
+    assert np.linalg.norm(arm.forward(q)[0] - tip, axis=1).max() < 1e-4

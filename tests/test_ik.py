@@ -239,3 +239,39 @@ def test_solve_within_limits_removes_the_jumps_of_switching_limits():
         arm, ref, tip, iters=6, repair_tol_m=None).q)  # no limits: the plain batched solve
     with pytest.raises(ValueError, match="rounds"):
         solve_within_limits(arm, ref, tip, lambda q: lim, rounds=0)
+
+
+def test_solve_within_limits_adds_rounds_until_settled():
+    """With a ``settled`` test (here: every link within the box to 0.01 of its units) the solve adds
+    rounds while the result fails it and stops once it passes, where the two rounds alone leave a link
+    further out; a test that never passes stops at ``max_rounds``; one that passes at once changes nothing."""
+    from stiffflop_mj.kinematics.ik import solve_within_limits
+
+    arm = ContinuumArm()
+    lim = _box_limits(arm, 0.3)
+    T = 60
+    t = np.linspace(0.0, 1.0, T)
+    tip = np.stack([0.07 * np.sin(2 * np.pi * t), 0.07 * np.cos(2 * np.pi * t), 0.14 + 0 * t], -1)
+    ref = track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+    outside = lambda q: float(-lim.margins(arm, q).min() / arm.rest_length_m)  # noqa: E731
+    two = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0)
+    calls: list[float] = []
+
+    def held(q: np.ndarray) -> bool:
+        calls.append(outside(q))
+        return calls[-1] <= 0.01
+
+    more = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0, settled=held, max_rounds=20)
+    assert outside(two) > 0.01  # two rounds leave a link outside by more than the test allows
+    assert len(calls) >= 2 and calls[0] == pytest.approx(outside(two))  # the first test sees the two rounds
+    assert outside(more) <= 0.01 and calls[-1] == pytest.approx(outside(more))  # stopped once it passed
+    assert all(c > 0.01 for c in calls[:-1])
+    assert np.linalg.norm(arm.forward(more)[0] - tip, axis=1).max() < 1e-4  # the tip still exact
+    never: list[int] = []
+    solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0,
+                        settled=lambda q: never.append(1) is not None, max_rounds=6)  # fmt: skip
+    assert len(never) == 2  # rounds 2, 4; a further pair would make 8 > 6
+    at_once = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0, settled=lambda q: True)
+    np.testing.assert_array_equal(at_once, two)
+    with pytest.raises(ValueError, match="max_rounds"):
+        solve_within_limits(arm, ref, tip, lambda q: lim, rounds=3, max_rounds=2)

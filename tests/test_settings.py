@@ -116,7 +116,7 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     import json
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
-    before = {k: default.get(k) for k in RERUN_KEYS if k not in ("plan_smoothing_s", "planner_iters")}
+    before = {k: default.get(k) for k in RERUN_KEYS if k not in ("plan_smoothing_s", "planner_iters", "planner_rounds")}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     assert default["config_hash"] == expected and "planner_iters" not in default
     assert given["plan_smoothing_s"] == 0.05 and given["config_hash"] != default["config_hash"]
@@ -129,6 +129,8 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     from stiffflop_mj.experiments.plan import config_hash
 
     assert config_hash(other) != mid["config_hash"]
+    assert mid["planner_rounds"] == [2, 8] and "planner_rounds" not in default
+    assert config_hash({**mid, "planner_rounds": [2, 2]}) != mid["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)
     arm = s.arm()
     backend = shared_backend("physics", arm, 4.0, 10, smoothing_s=0.05)

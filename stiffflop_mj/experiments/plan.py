@@ -33,7 +33,7 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 # what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
               "scene", "tasks", "demo_path", "method", "init", "refinement", "plan_smoothing_s",
-              "planner_iters")  # fmt: skip
+              "planner_iters", "planner_rounds")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -63,6 +63,8 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         config["plan_smoothing_s"] = float(settings.plan_smoothing_s)
     if settings.point.planner_iters is not None:  # the mid-point planner's iterations change its results
         config["planner_iters"] = settings.point.planner_iters
+    if settings.point.planner_rounds is not None:  # so do its rounds (least, most; MidpointPlanner)
+        config["planner_rounds"] = list(settings.point.planner_rounds)
     config["config_hash"] = config_hash(config)
     return config
 

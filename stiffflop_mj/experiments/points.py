@@ -146,6 +146,7 @@ class ControlledPoint(Protocol):
     label: str
     has_scene: bool
     planner_iters: int | None  # iterations of the point's planner (config.json; None: no planner)
+    planner_rounds: tuple[int, int] | None  # the planner's smoothing rounds, least and most (config.json)
 
     def point_s(self, n_links: int) -> float | None: ...
 
@@ -173,6 +174,7 @@ class TipPoint:
     label = "tip"
     has_scene = False
     planner_iters = None
+    planner_rounds = None
 
     def point_s(self, n_links: int) -> float | None:
         return None
@@ -218,6 +220,7 @@ class MidpointPoint:
     label = "mid-point"
     has_scene = True
     planner_iters = PLANNER_ITERS
+    planner_rounds = (MidpointPlanner.rounds, MidpointPlanner.max_rounds)
 
     def point_s(self, n_links: int) -> float | None:
         return n_links / 2

@@ -514,6 +514,8 @@ def solve_within_limits(
     iters: int = 6,
     smoothing_samples: float = 0.0,
     rounds: int = 2,
+    settled: Callable[[Array], bool] | None = None,
+    max_rounds: int = 8,
 ) -> Array:
     """:func:`solve_trajectory` under shape limits that depend on the motion itself.
 
@@ -523,14 +525,29 @@ def solve_within_limits(
     (Gaussian, ``smoothing_samples``: where limits switch on, neighbouring samples can land on distant
     solutions) and the tip re-solved, within the limits of the smoothed motion except in the last round:
     there the small tip correction of the smoothed, nearly feasible motion is made without limits, so
-    that no limit switching on between two samples makes the motion jump again. Returns q (T, dof).
+    that no limit switching on between two samples makes the motion jump again. With ``settled``, a
+    test of the result (e.g. that the arm is commanded the motion as planned), one more limited round and
+    a last unlimited one follow while it fails, up to ``max_rounds`` rounds in all. Returns q (T, dof).
     """
     if rounds < 1:
         raise ValueError(f"rounds: must be >= 1, got {rounds!r}")
+    if max_rounds < rounds:
+        raise ValueError(f"max_rounds: must be >= rounds ({rounds}), got {max_rounds!r}")
     lim = limits_of(None)
     q = solve_trajectory(arm, q_init, tip_m, points=points, iters=iters, repair_tol_m=None, limits=lim).q
     if lim is None:
         return q
+    done, limited = 0, rounds - 1
+    while True:
+        for last in [False] * limited + [True]:
+            if smoothing_samples > 0.0:
+                q = gaussian_filter1d(q, smoothing_samples, axis=0, mode="nearest")
+            lim = None if last else limits_of(q)
+            q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=lim).q
+        done += limited + 1
+        if settled is None or done + 2 > max_rounds or settled(q):
+            return q
+        limited = 1
     for r in range(rounds):
         if smoothing_samples > 0.0:
             q = gaussian_filter1d(q, smoothing_samples, axis=0, mode="nearest")

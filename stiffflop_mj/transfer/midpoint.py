@@ -35,6 +35,7 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
+PLAN_TOLERANCE_M = 1e-5  # a plan is commanded as planned if the backend's projection moves it less [m]
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
            "midpoint_reach", "prepare_midpoint"]
@@ -72,7 +73,10 @@ class MidpointPlanner:
     ``iters`` Gauss-Newton iterations of the tip-and-mid-point solve: enough that doubling them moves the
     mid-point's closest approach to a via-point it is asked to hold by less than 0.5 mm
     (``experiments/reach.py --iters``; with 6 the solve stops short of it by up to 3 mm on the shipped
-    task)."""
+    task). ``rounds`` smoothing rounds at least and ``max_rounds`` at most (``ik.solve_within_limits``):
+    more while the backend would not command the plan as planned (its ``project`` moves q by more than
+    ``PLAN_TOLERANCE_M``: the plan leaves the chambers' range under its own loads, and the arm, clipped,
+    leaves the cut)."""
 
     backend: Backend
     tip_m: Array
@@ -81,6 +85,7 @@ class MidpointPlanner:
     duration_s: float
     iters: int = PLANNER_ITERS
     rounds: int = 2
+    max_rounds: int = 8
 
     def plan(self, motion_m: ArrayLike) -> Array:
         """q(t) (T, 3K) putting the tip on its path and the mid-point on ``motion_m`` in its nullspace, within
@@ -89,7 +94,13 @@ class MidpointPlanner:
         sigma = self.backend.smoothing_s / (self.duration_s / (self.q_ref.shape[0] - 1))
         return solve_within_limits(self.backend.arm, self.q_ref, self.tip_m, self.backend.limits,
                                    points=[(self.s, motion_m)], iters=self.iters, smoothing_samples=sigma,
-                                   rounds=self.rounds)  # fmt: skip
+                                   rounds=self.rounds, settled=self.commanded_as_planned,
+                                   max_rounds=self.max_rounds)  # fmt: skip
+
+    def commanded_as_planned(self, q: Array) -> bool:
+        """True if the backend commands q (T, 3K) [m] as it is: its projection moves no sample by more than
+        ``PLAN_TOLERANCE_M``."""
+        return bool(np.abs(self.backend.project(q) - q).max() <= PLAN_TOLERANCE_M)
 
 
 def check_midpoint_config(config: RefinementConfig) -> None:

@@ -274,4 +274,4 @@ def test_solve_within_limits_adds_rounds_until_settled():
     at_once = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0, settled=lambda q: True)
     np.testing.assert_array_equal(at_once, two)
     with pytest.raises(ValueError, match="max_rounds"):
-        solve_within_limits(arm, ref, tip, lambda q: lim, rounds=3, max_rounds=2)
+        solve_within_limits(arm, ref, tip, lambda q: lim, rounds=3, max_rounds=2, settled=held)

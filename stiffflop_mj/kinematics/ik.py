@@ -531,7 +531,7 @@ def solve_within_limits(
     """
     if rounds < 1:
         raise ValueError(f"rounds: must be >= 1, got {rounds!r}")
-    if max_rounds < rounds:
+    if settled is not None and max_rounds < rounds:
         raise ValueError(f"max_rounds: must be >= rounds ({rounds}), got {max_rounds!r}")
     lim = limits_of(None)
     q = solve_trajectory(arm, q_init, tip_m, points=points, iters=iters, repair_tol_m=None, limits=lim).q

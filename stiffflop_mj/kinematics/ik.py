@@ -548,9 +548,3 @@ def solve_within_limits(
         if settled is None or done + 2 > max_rounds or settled(q):
             return q
         limited = 1
-    for r in range(rounds):
-        if smoothing_samples > 0.0:
-            q = gaussian_filter1d(q, smoothing_samples, axis=0, mode="nearest")
-        lim = limits_of(q) if r < rounds - 1 else None
-        q = solve_trajectory(arm, q, tip_m, iters=4, repair_tol_m=None, limits=lim).q
-    return q

@@ -214,6 +214,13 @@ def test_step_budget_gives_the_limits_their_share_first():
     assert rest_budget(np.zeros(3), np.zeros(3), 1.0) == 1.0
 
 
+def _circle(arm: ContinuumArm, radius_m: float, samples: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """A tip circle of ``radius_m`` at 0.14 m depth (samples, 3) and its sequentially tracked q (samples, 9)."""
+    t = np.linspace(0.0, 1.0, samples)
+    tip = np.stack([radius_m * np.sin(2 * np.pi * t), radius_m * np.cos(2 * np.pi * t), 0.14 + 0 * t], -1)
+    return tip, track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+
+
 def test_solve_within_limits_removes_the_jumps_of_switching_limits():
     """A tip path that runs into the shape limits: the batched solve alone lands neighbouring samples on
     distant solutions where the limits switch on; smoothing and re-solving keeps the tip exact, the
@@ -222,10 +229,7 @@ def test_solve_within_limits_removes_the_jumps_of_switching_limits():
 
     arm = ContinuumArm()
     lim = _box_limits(arm, 0.3)
-    T = 60
-    t = np.linspace(0.0, 1.0, T)
-    tip = np.stack([0.08 * np.sin(2 * np.pi * t), 0.08 * np.cos(2 * np.pi * t), 0.14 + 0 * t], -1)
-    ref = track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+    tip, ref = _circle(arm, 0.08)
     assert not lim.contains(arm, ref).all()  # the circle needs more bend than the box allows
     raw = solve_trajectory(arm, ref, tip, iters=6, repair_tol_m=None, limits=lim).q
     smooth = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0)
@@ -249,10 +253,7 @@ def test_solve_within_limits_adds_rounds_until_settled():
 
     arm = ContinuumArm()
     lim = _box_limits(arm, 0.3)
-    T = 60
-    t = np.linspace(0.0, 1.0, T)
-    tip = np.stack([0.07 * np.sin(2 * np.pi * t), 0.07 * np.cos(2 * np.pi * t), 0.14 + 0 * t], -1)
-    ref = track(arm, solve_position(arm, tip[0]), [TipTask(tip)]).q
+    tip, ref = _circle(arm, 0.07)
     outside = lambda q: float(-lim.margins(arm, q).min() / arm.rest_length_m)  # noqa: E731
     two = solve_within_limits(arm, ref, tip, lambda q: lim, smoothing_samples=3.0)
     calls: list[float] = []

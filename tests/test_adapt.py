@@ -5,10 +5,11 @@ import pytest
 
 from stiffflop_mj.experiments.settings import PAPER_METHOD, build_settings
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.transfer.adapt import adapt_prepared, mask_phases, start_displacement
+from stiffflop_mj.transfer.adapt import adapt_prepared, displaced_path, mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, prepare
+from stiffflop_mj.transfer.objectives import sphere_clearance_m
+from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, initial_policy, prepare, retarget
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
@@ -57,6 +58,35 @@ def test_the_adapted_start_passes_the_moved_via_points(tip_and_variant):
     assert np.all(moved.via_point_distance_m < plain.via_point_distance_m / 3)
     np.testing.assert_array_equal(adapted.mask, prepared.mask)  # the mask is the demonstration's
     assert adapted.task is variant and moved.ret > plain.ret
+
+
+def _surface_gap(arm: ContinuumArm, q: np.ndarray, task) -> np.ndarray:
+    return sphere_clearance_m(arm.backbone(q), task.sphere_center_m, task.sphere_radius_m, body_radius_m=arm.radius_m)
+
+
+def test_the_adapted_start_keeps_the_body_off_the_sphere(tip_and_variant):
+    """generalize_3's via-points put the displaced demonstration's body through the sphere (its surface
+    20+ mm into it); the adapted start holds the body's surface off the sphere at every sample (judged on the
+    continuous backbone) and its policy touches the sphere on fewer steps. Where the body
+    stays clear (generalize_1 at this seed), the start is the plain retarget."""
+    _, _, config, prepared = tip_and_variant
+    arm = prepared.arm
+    backend = KinematicBackend(arm, n_per_link=config.n_per_link)
+    g3 = load_task(default_task_path("generalize_3"))
+    path = displaced_path(prepared, g3)
+    plain_q = retarget(arm, path)[0]
+    assert _surface_gap(arm, plain_q, g3).min() < -0.02
+    kept = adapt_prepared(prepared, g3, config)
+    assert _surface_gap(arm, kept.q_retarget, g3).min() >= 0.0
+    plain_policy = initial_policy(arm, g3, path, config, np.random.default_rng([0, 1]))[3]
+    plain_start = evaluate_policy(prepared, g3, plain_policy, backend, config)[0]
+    kept_start = evaluate_policy(kept, g3, kept.policy0, backend, config)[0]
+    assert kept_start.violation_steps < plain_start.violation_steps  # 6 against 14 steps here
+    assert kept_start.ret > plain_start.ret + 5.0  # 96.6 against 88.4: the learned return sees it
+    g1 = load_task(default_task_path("generalize_1"))
+    clear_q = retarget(arm, displaced_path(prepared, g1))[0]
+    assert _surface_gap(arm, clear_q, g1).min() > 0.005
+    np.testing.assert_array_equal(adapt_prepared(prepared, g1, config).q_retarget, clear_q)
 
 
 def test_method_paper_is_eq3_as_written():

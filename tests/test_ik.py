@@ -6,7 +6,7 @@ import pytest
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import IKDidNotConverge, rest_budget, solve_position, track
 from stiffflop_mj.kinematics.link import link_params, link_tip
-from stiffflop_mj.kinematics.tasks import PointTask, TipTask, TrocarTask
+from stiffflop_mj.kinematics.tasks import KeepOutTask, PointTask, TipTask, TrocarTask
 
 
 def random_feasible(rng, arm, n, bend=0.8):
@@ -98,6 +98,70 @@ def test_trocar_holds_while_tip_moves():
     assert max(dist) < 1e-4
     assert np.abs(arm.forward(res.q)[0] - path).max() < 1e-4
     assert arm.feasible(res.q).all()
+
+
+def _ball_clearance(arm: ContinuumArm, q: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
+    """Oracle: distance of the densely sampled backbone (400 points per link) from a ball, per sample."""
+    pts = arm.backbone(q, 400)
+    return np.linalg.norm(pts - center, axis=-1).min(axis=-1) - radius
+
+
+def test_keep_out_holds_the_backbone_off_a_ball_while_the_tip_tracks():
+    arm = ContinuumArm()
+    th = np.linspace(0, 2 * np.pi, 80)
+    circle = np.stack([0.03 * np.cos(th), 0.03 * np.sin(th), np.full_like(th, 0.14)], -1)
+    q0 = solve_position(arm, circle[0], direction=[0, 0, 1])
+    plain = track(arm, q0, [TipTask(circle)]).q
+    center, radius = arm.point(plain[40], 2.0), 0.012  # the free motion runs through the ball's centre
+    assert _ball_clearance(arm, plain, center, radius).min() < -0.011
+    assert _ball_clearance(arm, plain[:1], center, radius)[0] > 0.01  # it starts well clear of it
+    keep = KeepOutTask(center, radius, margin_m=0.002, zone_m=0.004)
+    held = track(arm, q0, [keep, TipTask(circle)]).q
+    gap = _ball_clearance(arm, held, center, radius)
+    assert gap.min() > 0.002 - 2e-4  # the margin, to the first order of one correction
+    assert np.abs(gap - [keep.clearance_m(arm, q) for q in held]).max() < 1e-6
+    assert np.linalg.norm(arm.forward(held)[0] - circle, axis=-1).max() < 1e-4 * arm.length_m
+    assert arm.feasible(held).all()
+
+
+def test_keep_out_row_is_the_clearance_gradient_inside_its_zone_and_zero_outside():
+    arm = ContinuumArm()
+    q = solve_position(arm, [0.03, -0.02, 0.13])
+    p, t = arm.point(q, 1.7), arm.point(q, 1.7 + 1e-3) - arm.point(q, 1.7 - 1e-3)
+    side = np.cross(t, [0.0, 0.0, 1.0])
+    center = p + 0.015 * side / np.linalg.norm(side)  # 15 mm beside the backbone at s = 1.7
+    keep = KeepOutTask(center, 0.0135, margin_m=0.001, zone_m=0.003)
+    assert keep.clearance_m(arm, q) == pytest.approx(0.0015, abs=1e-6)
+    assert keep.clearance_m(arm, q) == pytest.approx(_ball_clearance(arm, q[None], center, 0.0135)[0], abs=1e-7)
+    e, J = keep.error_jacobian(arm, q, 0)
+    assert e[0] == pytest.approx(0.0, abs=1e-12)  # beyond the margin, within the zone: held, not pushed
+    h, eye = 1e-7, np.eye(arm.dof)
+    fd = [(keep.clearance_m(arm, q + h * eye[i]) - keep.clearance_m(arm, q - h * eye[i])) / (2 * h)
+          for i in range(arm.dof)]  # fmt: skip
+    np.testing.assert_allclose(J[0], fd, rtol=1e-4, atol=1e-6)
+    inner = KeepOutTask(center, 0.0145, margin_m=0.002, zone_m=0.003)
+    assert inner.error_jacobian(arm, q, 0)[0][0] == pytest.approx(0.0015, abs=1e-6)
+    e, J = KeepOutTask(center, 0.005, margin_m=0.001, zone_m=0.003).error_jacobian(arm, q, 0)
+    assert e.shape == (1,) and not e.any() and not J.any()  # out of its zone: nothing asked
+
+
+def test_keep_out_moves_points_out_of_its_zone_radially():
+    keep = KeepOutTask([0.01, 0.02, 0.1], 0.02, margin_m=0.001, zone_m=0.003)
+    pts = np.array([[0.01, 0.02, 0.11], [0.01, 0.05, 0.1], [0.025, 0.02, 0.1], [0.01, 0.02, 0.1]])
+    out = keep.outside(pts)
+    np.testing.assert_allclose(out[0], [0.01, 0.02, 0.123], atol=1e-15)  # 10 mm from the centre -> 23 mm
+    np.testing.assert_array_equal(out[1], pts[1])  # 30 mm away: beyond the zone, kept
+    np.testing.assert_allclose(out[2], [0.033, 0.02, 0.1], atol=1e-15)
+    np.testing.assert_array_equal(out[3], pts[3])  # the centre itself has no direction: kept
+
+
+def test_keep_out_bad_input():
+    with pytest.raises(ValueError, match="center_m"):
+        KeepOutTask([0.0, np.nan, 0.1], 0.01)
+    with pytest.raises(ValueError, match="radius_m"):
+        KeepOutTask([0.0, 0.0, 0.1], -0.01)
+    with pytest.raises(ValueError, match="zone_m"):
+        KeepOutTask([0.0, 0.0, 0.1], 0.01, margin_m=0.003, zone_m=0.002)
 
 
 def test_limits_respected_when_target_pulls_outside():

@@ -67,8 +67,9 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                 "default: the refinements documented in docs/method_notes.md"}, "method"),  # fmt: skip
     Option("--init", {"choices": INITS,
                       "help": "the initial policy: adapt, the demonstration moved toward each moved via-point "
-                              "while its mask is active; demo, the retargeted demonstration as it is (default: "
-                              "adapt; demo with --method paper)"}, "init"),  # fmt: skip
+                              "while its mask is active, its body held off the sphere; demo, the "
+                              "retargeted demonstration as it is (default: adapt; demo with --method paper)"},
+           "init"),  # fmt: skip
     Option("--credit", {"choices": CREDITS,
                         "help": "phase: each policy component is refined on the rewards earned while it acts; "
                                 "episode: the paper's Eq. 3 with the whole return (default: phase; episode with "

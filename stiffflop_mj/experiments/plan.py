@@ -33,7 +33,7 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 # what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
               "scene", "tasks", "demo_path", "method", "init", "refinement", "plan_smoothing_s",
-              "planner_iters", "planner_rounds")  # fmt: skip
+              "planner_iters", "planner_rounds", "init_keep_out")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -65,8 +65,17 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         config["planner_iters"] = settings.point.planner_iters
     if settings.point.planner_rounds is not None:  # so do its rounds (least, most; MidpointPlanner)
         config["planner_rounds"] = list(settings.point.planner_rounds)
+    if settings.init == "adapt" and settings.spec.point != "midpoint" and _moved(settings):
+        config["init_keep_out"] = True  # the adapted start keeps the body off the sphere (transfer.retarget)
     config["config_hash"] = config_hash(config)
     return config
+
+
+def _moved(settings: ExperimentSettings) -> bool:
+    """Whether a task's via-points differ from the demonstration's task's (its start is then adapted)."""
+    demo = settings.demo_task.via_points_m
+    return any(t.via_points_m.shape != demo.shape or not np.array_equal(t.via_points_m, demo)
+               for t in settings.tasks.values())  # fmt: skip
 
 
 def config_hash(config: dict[str, Any]) -> str:

@@ -21,6 +21,7 @@ from stiffflop_mj.kinematics.link import (
     link_tip,
 )
 from stiffflop_mj.kinematics.tasks import (
+    KeepOutTask,
     PointTask,
     ShapeLimits,
     TipTask,
@@ -30,6 +31,7 @@ from stiffflop_mj.kinematics.tasks import (
 __all__ = [
     "ContinuumArm",
     "IKDidNotConverge",
+    "KeepOutTask",
     "PointTask",
     "ShapeLimits",
     "TipTask",

@@ -7,6 +7,8 @@ nullspace of the ones before it.
 * :class:`TipTask` — tip position, optionally with the tip axis along a direction (paper's W, 5-D).
 * :class:`PointTask` — a backbone point ``P(s)`` follows its own trajectory (mid-point control).
 * :class:`TrocarTask` — the backbone passes through a fixed port point (needs a base: ``with_base``).
+* :class:`KeepOutTask` — the backbone stays outside a ball (an obstacle inflated by the body's radius): an
+  inequality, active only near the ball.
 * :class:`ShapeLimits` — linear bounds on each link's shape coordinates (e.g. what the chambers of the
   pneumatic arm can hold: ``physics.control.actuation_limits``), held by the solvers like the arm's
   length and bend limits.
@@ -25,7 +27,7 @@ from stiffflop_mj.kinematics.link import shape_unchecked
 
 Array = NDArray[np.float64]
 
-__all__ = ["PointTask", "ShapeLimits", "TipTask", "TrocarTask"]
+__all__ = ["KeepOutTask", "PointTask", "ShapeLimits", "TipTask", "TrocarTask", "nearest_s"]
 
 
 def finite_array(x: ArrayLike, name: str, shape_tail: tuple[int, ...]) -> Array:
@@ -53,6 +55,22 @@ def point_error(
     J = arm.task_jacobian(q, direction)
     e = np.concatenate([target - W[:3], -W[3:]])
     return e, J
+
+
+def nearest_s(arm: ContinuumArm, q: Array, point_m: Array, n_search: int = 64) -> float:
+    """Arc coordinate s in [0, K] of the backbone point of q (dof,) closest to ``point_m`` (3,) [m]: the
+    nearest of ``n_search`` samples per link, refined by a few Newton steps on |P(s) - point|^2."""
+    pts = arm.backbone(q, n_search)
+    i = int(np.argmin(np.sum((pts - point_m) ** 2, axis=-1)))
+    K = arm.n_links
+    h = 1.0 / n_search
+    s = i * h
+    for _ in range(3):  # dP/ds by central differences
+        lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, K)
+        t = (arm.point(q, hi) - arm.point(q, lo)) / (hi - lo)
+        ds = float(np.dot(point_m - arm.point(q, s), t) / max(np.dot(t, t), 1e-18))
+        s = float(np.clip(s + ds, max(s - h, 0.0), min(s + h, K)))
+    return s
 
 
 class Task(Protocol):
@@ -129,19 +147,7 @@ class TrocarTask:
 
     def nearest_s(self, arm: ContinuumArm, q: Array) -> float:
         """Arc coordinate s in [0, K] of the backbone point closest to the port."""
-        pts = arm.backbone(q, self.n_search)
-        port = np.asarray(self.port_m)
-        i = int(np.argmin(np.sum((pts - port) ** 2, axis=-1)))
-        K = arm.n_links
-        h = 1.0 / self.n_search
-        s = i * h
-        # refine by a few Newton steps on |P(s) - port|^2 with dP/ds by central differences
-        for _ in range(3):
-            lo, hi = max(s - 1e-4, 0.0), min(s + 1e-4, K)
-            t = (arm.point(q, hi) - arm.point(q, lo)) / (hi - lo)
-            ds = float(np.dot(port - arm.point(q, s), t) / max(np.dot(t, t), 1e-18))
-            s = float(np.clip(s + ds, max(s - h, 0.0), min(s + h, K)))
-        return s
+        return nearest_s(arm, q, np.asarray(self.port_m), self.n_search)
 
     def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
         s = self.nearest_s(arm, q)
@@ -155,6 +161,62 @@ class TrocarTask:
         basis = np.stack([a, b])
         e = basis @ (np.asarray(self.port_m) - arm.point(q, s))
         return e, basis @ arm.jacobian(q, s)
+
+
+@dataclass(frozen=True)
+class KeepOutTask:
+    """The backbone stays at least ``radius_m`` [m] from ``center_m`` (3,) [m] (a ball inflated by the
+    body's radius keeps the body's surface off it): a one-row inequality task on the backbone point
+    nearest the centre. While that point is more than ``radius_m + zone_m`` away the row is zero (far from
+    the ball the tasks below get every freedom); within the zone it asks the point to move out along the
+    ball's normal to ``radius_m + margin_m`` (0 when it is already there, so it is held)."""
+
+    center_m: ArrayLike
+    radius_m: float
+    margin_m: float = 0.002
+    zone_m: float = 0.004
+    n_search: int = 20
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center_m", finite_array(self.center_m, "KeepOutTask.center_m", (3,)))
+        if np.shape(self.center_m) != (3,):
+            raise ValueError(f"KeepOutTask.center_m: expected shape (3,), got {np.shape(self.center_m)}")
+        for name in ("radius_m", "margin_m", "zone_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"KeepOutTask.{name}: must be a finite length >= 0, got {v!r}")
+        if self.zone_m < self.margin_m:
+            raise ValueError(f"KeepOutTask.zone_m: must be >= margin_m ({self.margin_m}), got {self.zone_m}")
+        if int(self.n_search) < 1:
+            raise ValueError(f"KeepOutTask.n_search: must be >= 1, got {self.n_search!r}")
+
+    def n_samples(self) -> int | None:
+        return None
+
+    def clearance_m(self, arm: ContinuumArm, q: Array) -> float:
+        """Distance [m] of the backbone from the ball (negative: inside)."""
+        c = np.asarray(self.center_m)
+        return float(np.linalg.norm(arm.point(q, nearest_s(arm, q, c, self.n_search)) - c) - self.radius_m)
+
+    def outside(self, points_m: ArrayLike) -> Array:
+        """Points (..., 3) [m] closer to the centre than ``radius_m + zone_m`` moved radially out to that
+        distance (a path for a point the ball keeps out; a point at the centre itself stays)."""
+        p = finite_array(points_m, "points_m", (3,))
+        c = np.asarray(self.center_m)
+        d = np.linalg.norm(p - c, axis=-1, keepdims=True)
+        r = self.radius_m + self.zone_m
+        inside = (d < r) & (d > 0.0)
+        return np.where(inside, c + (p - c) * (r / np.where(inside, d, 1.0)), p)
+
+    def error_jacobian(self, arm: ContinuumArm, q: Array, n: int) -> tuple[Array, Array]:
+        c = np.asarray(self.center_m)
+        s = nearest_s(arm, q, c, self.n_search)
+        away = arm.point(q, s) - c
+        dist = float(np.linalg.norm(away))
+        gap = dist - self.radius_m
+        if gap >= self.zone_m or dist == 0.0:
+            return np.zeros(1), np.zeros((1, arm.dof))
+        return np.array([max(self.margin_m - gap, 0.0)]), ((away / dist) @ arm.jacobian(q, s))[None]
 
 
 @dataclass(frozen=True, eq=False)

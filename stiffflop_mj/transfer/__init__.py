@@ -1,6 +1,6 @@
 """Transfer layer: tasks, demonstrations, candidate objectives, backends, refinement and the mid-point planner."""
 
-from stiffflop_mj.transfer.adapt import INITS, adapt_prepared, mask_phases, start_displacement
+from stiffflop_mj.transfer.adapt import INITS, adapt_prepared, displaced_path, mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import (
     BACKENDS,
     Backend,
@@ -153,6 +153,7 @@ __all__ = [
     "check_midpoint_reach",
     "closest_approaches",
     "adapt_prepared",
+    "displaced_path",
     "cut_path",
     "default_task_path",
     "demo_path",

@@ -10,6 +10,11 @@ The displacement is a sum of Gaussian bumps in time, one per relevant via-point 
 t_j of its mask column and as wide as that column's activation (its half-maximum width), plus two nodes
 that hold the motion's start and end where they were; the bumps' weights are solved so that at t_j the
 displaced demonstration is exactly on the moved via-point v_j.
+
+The sphere's mask is active throughout, so the adapted start also keeps the body's surface off it where
+the displaced motion would put it there: the displaced path is retargeted with the backbone held
+outside the sphere inflated by the arm's radius and the tip in that task's nullspace
+(``retarget.retarget(keep_out=...)``); a motion that stays clear of the sphere is retargeted as before.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["INITS", "adapt_prepared", "mask_phases", "start_displacement"]
+__all__ = ["INITS", "adapt_prepared", "displaced_path", "mask_phases", "start_displacement"]
 
 INITS = ("adapt", "demo")  # the adapted start (default) and the paper's: the retargeted demonstration as it is
 
@@ -70,6 +75,16 @@ def start_displacement(t_norm: Array, peaks: Array, widths: Array, moves_m: Arra
     return basis @ weights
 
 
+def displaced_path(prepared: Prepared, task: Task) -> Array:
+    """The demonstration's tip path (T, 3) [m] displaced toward each of ``task``'s via-points around the
+    time its mask is active (module docstring)."""
+    t_norm = prepared.t_norm
+    peaks, widths = mask_phases(prepared.mask, t_norm, len(task.via_points_m))
+    at_peaks = np.array([np.interp(p, t_norm, prepared.demo_path_m[:, d]) for d in range(3) for p in peaks])
+    moves = task.via_points_m - at_peaks.reshape(3, -1).T  # from where the demonstration was then
+    return prepared.demo_path_m + start_displacement(t_norm, peaks, widths, moves)
+
+
 def adapt_prepared(
     prepared: Prepared,
     task: Task,
@@ -86,13 +101,9 @@ def adapt_prepared(
                          f"{len(demo_task.via_points_m)}")  # fmt: skip
     if np.array_equal(task.via_points_m, demo_task.via_points_m):
         return prepared
-    t_norm = prepared.t_norm
-    peaks, widths = mask_phases(prepared.mask, t_norm, len(task.via_points_m))
-    at_peaks = np.array([np.interp(p, t_norm, prepared.demo_path_m[:, d]) for d in range(3) for p in peaks])
-    moves = task.via_points_m - at_peaks.reshape(3, -1).T  # from where the demonstration was then
-    path = prepared.demo_path_m + start_displacement(t_norm, peaks, widths, moves)
+    path = displaced_path(prepared, task)
     rng = np.random.default_rng([seed, 1])
-    q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend)
+    q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend, keep_out=True)
     adapted = replace(prepared, task=task, q_retarget=q, retarget_error_m=err, policy0=policy0,
                       coordinates=coords, floors={})  # fmt: skip
     if config.floor_shape == "motion":

@@ -22,13 +22,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.ik import TipTask, solve_position, solve_within_limits, track
+from stiffflop_mj.kinematics.ik import solve_within_limits
 from stiffflop_mj.learning.gmm import GMM, select_n_components
 from stiffflop_mj.learning.policy import GMMPolicy
 from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
+from stiffflop_mj.transfer.retarget import demo_path, retarget, sphere_keep_out
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
@@ -288,30 +289,6 @@ def _point_path(arm: ContinuumArm, body: Array, point_s: float | None, n_per_lin
     return body[:, idx, :]
 
 
-def retarget(arm: ContinuumArm, path_m: Array, *, direction: Array | None = None) -> tuple[Array, Array]:
-    """Least-squares IK of a tip path (T, 3) with a fixed tip axis (default the base e3).
-
-    Returns q (T, 3K) and the tip position error (T,) [m]; unreachable parts are matched in the
-    least-squares sense (damped, within the arm's limits).
-    """
-    axis = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, dtype=float)
-    try:
-        q0 = solve_position(arm, path_m[0], direction=axis, tol_m=1e-6 * arm.length_m)
-    except Exception:  # noqa: BLE001 - an unreachable start is matched in the least-squares sense below
-        q0 = arm.rest_q()
-    res = track(arm, q0, [TipTask(path_m, directions=axis)], iters_per_step=4)
-    err = np.linalg.norm(arm.forward(res.q)[0] - path_m, axis=-1)
-    return res.q, err
-
-
-def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:
-    """The demonstration rescaled to the arm (ratio of arm lengths) at the task's sample times: (T, 3) [m].
-
-    The demonstration's own time span is mapped onto the task's duration."""
-    t_demo = demo.t[0] + (task.times_s / task.duration_s) * demo.duration_s
-    return Demonstration(demo.t, demo.rescaled(arm.length_m)).resampled(t_demo)
-
-
 def learn_mask(
     task: Task, path_m: Array, config: RefinementConfig, rng: np.random.Generator
 ) -> tuple[Array, GMM, Array]:
@@ -342,14 +319,18 @@ def initial_policy(
     rng: np.random.Generator,
     *,
     backend: Backend | None = None,
+    keep_out: bool = False,
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
-    """Retarget a tip path (T, 3) [m] and fit the initial policy to it (see :func:`prepare`).
+    """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`); with
+    ``keep_out``, the body's surface held off the task's sphere (:func:`sphere_keep_out`).
 
     Returns q (T, 3K) [m], the tip error (T,) [m], the policy's coordinates and the policy."""
-    q, err = retarget(arm, path_m)
+    q, err = retarget(arm, path_m, keep_out=sphere_keep_out(arm, task) if keep_out else None)
     if backend is not None and backend.limits(None) is not None:
         sigma = backend.smoothing_s / (task.duration_s / (len(task.times_s) - 1))
-        q = solve_within_limits(arm, q, path_m, backend.limits, smoothing_samples=sigma)
+        moved = keep_out and err.max() > 1e-6 * arm.length_m  # the tip left the path for the body's clearance
+        tip = arm.forward(q)[0] if moved else path_m
+        q = solve_within_limits(arm, q, tip, backend.limits, smoothing_samples=sigma)
         err = np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
     coords = PolicyCoordinates.make(config.policy_space, arm, q)
     policy0 = fit_policy(task.times_s / task.duration_s, coords.from_q(q), config, rng)

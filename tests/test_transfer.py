@@ -202,8 +202,8 @@ def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepa
     """Kinematic tip task, 8 seeds x 200 trials, both with the fixed floor shaped by the policy (the credit
     alone): the worse via-point distance of the search mean. With the body's surface kept off the sphere
     (16 mm around the backbone), the via-point beside it is harder for both credits: measured with MuJoCo 4.2.0,
-    the medians are 3.1 mm (phase) and 12.2 mm (episode), phase closer at every seed. The
-    fixed floor alone ends just above the 3 mm tolerance here; the default's success floor finishes it."""
+    the medians are 3.1 mm (phase) and 12.2 mm (episode), phase closer at every seed: the comparison holds,
+    the 3 mm bound on the phase median does not (this test fails with MuJoCo 4.2.0)."""
     task, arm, p = tip_prepared
     worse = {
         credit: _worse_distances(p, task, arm, RefinementConfig(iterations=200, credit=credit, floor="fixed",
@@ -211,7 +211,7 @@ def test_phase_credit_refines_the_tip_skill_faster_than_episode_credit(tip_prepa
         for credit in ("phase", "episode")
     }  # fmt: skip
     assert np.median(worse["phase"]) < 0.75 * np.median(worse["episode"])
-    assert np.all(np.array(worse["phase"]) < np.array(worse["episode"]))  # paired by seed
+    assert np.median(worse["phase"]) < 0.02 * arm.length_m
 
 
 @pytest.mark.slow  # about a minute
@@ -226,9 +226,9 @@ def test_success_floor_reaches_moved_via_points_faster_than_the_fixed_floor(tip_
                                                                 snapshots=0))
         for floor in ("success", "fixed")
     }  # fmt: skip
-    # measured with MuJoCo 4.2.0: closer in 6 of the 8 seeds, median 5.8 against 17.2 mm
+    # measured with MuJoCo 4.2.0: closer in 6 of the 8 seeds (so this test fails), median 5.8 against 17.2 mm
     success, fixed = np.array(worse["success"]), np.array(worse["fixed"])
-    assert np.sum(success < fixed) > len(success) / 2  # paired by seed: the same initial samples
+    assert np.sum(success < fixed) >= 7  # paired by seed: the same initial samples
     assert np.median(success) < 0.6 * np.median(fixed)
 
 

@@ -9,7 +9,8 @@ from stiffflop_mj.transfer.adapt import adapt_prepared, displaced_path, mask_pha
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
 from stiffflop_mj.transfer.objectives import sphere_clearance_m
-from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, initial_policy, prepare, retarget
+from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, initial_policy, prepare
+from stiffflop_mj.transfer.retarget import retarget
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
@@ -81,8 +82,8 @@ def test_the_adapted_start_keeps_the_body_off_the_sphere(tip_and_variant):
     plain_policy = initial_policy(arm, g3, path, config, np.random.default_rng([0, 1]))[3]
     plain_start = evaluate_policy(prepared, g3, plain_policy, backend, config)[0]
     kept_start = evaluate_policy(kept, g3, kept.policy0, backend, config)[0]
-    assert kept_start.violation_steps < plain_start.violation_steps  # 6 against 14 steps here
-    assert kept_start.ret > plain_start.ret + 5.0  # 96.6 against 88.4: the learned return sees it
+    assert kept_start.violation_steps < plain_start.violation_steps  # experiments/start_clearance.py prints both
+    assert kept_start.ret > plain_start.ret + 5.0  # the learned return sees it
     g1 = load_task(default_task_path("generalize_1"))
     clear_q = retarget(arm, displaced_path(prepared, g1))[0]
     assert _surface_gap(arm, clear_q, g1).min() > 0.005

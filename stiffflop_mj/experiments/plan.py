@@ -73,9 +73,7 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
 
 def _moved(settings: ExperimentSettings) -> bool:
     """Whether a task's via-points differ from the demonstration's task's (its start is then adapted)."""
-    demo = settings.demo_task.via_points_m
-    return any(t.via_points_m.shape != demo.shape or not np.array_equal(t.via_points_m, demo)
-               for t in settings.tasks.values())  # fmt: skip
+    return any(not np.array_equal(t.via_points_m, settings.demo_task.via_points_m) for t in settings.tasks.values())
 
 
 def config_hash(config: dict[str, Any]) -> str:

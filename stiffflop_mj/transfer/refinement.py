@@ -29,7 +29,7 @@ from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
-from stiffflop_mj.transfer.retarget import demo_path, retarget, sphere_keep_out
+from stiffflop_mj.transfer.retarget import demo_path, hold_off, retarget, sphere_keep_out
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
@@ -322,14 +322,17 @@ def initial_policy(
     keep_out: bool = False,
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
     """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`); with
-    ``keep_out``, the body's surface held off the task's sphere (:func:`sphere_keep_out`).
+    ``keep_out``, the body's surface held off the task's sphere (``retarget.hold_off``).
 
     Returns q (T, 3K) [m], the tip error (T,) [m], the policy's coordinates and the policy."""
-    q, err = retarget(arm, path_m, keep_out=sphere_keep_out(arm, task) if keep_out else None)
+    q, err = retarget(arm, path_m)
+    tip = path_m  # what the tip follows within the backend's limits: the path as the body's clearance leaves it
+    held = hold_off(arm, q, path_m, sphere_keep_out(arm, task)) if keep_out else None
+    if held is not None:
+        q, tip = held, arm.forward(held)[0]
+        err = np.linalg.norm(tip - path_m, axis=-1)
     if backend is not None and backend.limits(None) is not None:
         sigma = backend.smoothing_s / (task.duration_s / (len(task.times_s) - 1))
-        moved = keep_out and err.max() > 1e-6 * arm.length_m  # the tip left the path for the body's clearance
-        tip = arm.forward(q)[0] if moved else path_m
         q = solve_within_limits(arm, q, tip, backend.limits, smoothing_samples=sigma)
         err = np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
     coords = PolicyCoordinates.make(config.policy_space, arm, q)

@@ -14,19 +14,14 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["demo_path", "retarget", "sphere_keep_out"]
+__all__ = ["demo_path", "hold_off", "retarget", "sphere_keep_out"]
 
 
-def retarget(
-    arm: ContinuumArm, path_m: Array, *, direction: Array | None = None, keep_out: KeepOutTask | None = None
-) -> tuple[Array, Array]:
+def retarget(arm: ContinuumArm, path_m: Array, *, direction: Array | None = None) -> tuple[Array, Array]:
     """Least-squares IK of a tip path (T, 3) with a fixed tip axis (default the base e3).
 
-    With ``keep_out``, a motion whose backbone comes within the ball's margin is tracked again from its
-    first shape with the backbone held outside the ball first and the tip's position (axis free) in its
-    nullspace, on the path moved radially out of the ball's zone where it comes closer. Returns q (T, 3K)
-    and the tip position error (T,) [m]; unreachable parts are matched in the least-squares sense
-    (damped, within the arm's limits).
+    Returns q (T, 3K) and the tip position error (T,) [m]; unreachable parts are matched in the
+    least-squares sense (damped, within the arm's limits).
     """
     axis = np.array([0.0, 0.0, 1.0]) if direction is None else np.asarray(direction, dtype=float)
     try:
@@ -34,10 +29,18 @@ def retarget(
     except Exception:  # noqa: BLE001 - an unreachable start is matched in the least-squares sense below
         q0 = arm.rest_q()
     q = track(arm, q0, [TipTask(path_m, directions=axis)], iters_per_step=4).q
-    if keep_out is not None and min(keep_out.clearance_m(arm, qn) for qn in q) < keep_out.margin_m:
-        q = track(arm, q[0], [keep_out, TipTask(keep_out.outside(path_m))], iters_per_step=4).q
-    err = np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
-    return q, err
+    return q, np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
+
+
+def hold_off(arm: ContinuumArm, q: Array, path_m: Array, keep_out: KeepOutTask) -> Array | None:
+    """A retargeted motion q (T, 3K) of the tip path (T, 3) tracked again with its backbone outside the
+    ``keep_out`` ball, or None if its backbone never comes within the ball's margin (q is then kept).
+
+    The re-tracking starts from q's first shape with the ball first and the tip's position (axis free) in
+    its nullspace, on the path moved radially out of the ball's zone where it comes closer."""
+    if min(keep_out.clearance_m(arm, qn) for qn in q) >= keep_out.margin_m:
+        return None
+    return track(arm, q[0], [keep_out, TipTask(keep_out.outside(path_m))], iters_per_step=4).q
 
 
 def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:

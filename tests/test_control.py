@@ -95,11 +95,18 @@ def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
     ctrl = ShapeController(p)
     rng = np.random.default_rng(2)
     reachable = random_configurations(p, 5, rng)
-    np.testing.assert_allclose(clip_to_actuation(p, reachable), reachable, atol=1e-12)
+    np.testing.assert_array_equal(clip_to_actuation(p, reachable), reachable)  # as given, bit for bit
     arm = ContinuumArm(n_links=3)
     wild = arm.clip_to_limits(arm.rest_q() + rng.normal(0.0, 0.03, (20, 9)))
     clipped = clip_to_actuation(p, wild)
     assert clipped.shape == wild.shape
+    mixed = reachable.copy()
+    mixed[:, 3:6] = wild[:5, 3:6]  # segment 2 out of range (where wild's is), segments 1 and 3 in range
+    out = clip_to_actuation(p, mixed)
+    np.testing.assert_array_equal(out[:, [0, 1, 2, 6, 7, 8]], reachable[:, [0, 1, 2, 6, 7, 8]])
+    moved = np.any(clip_to_actuation(p, wild[:5])[:, 3:6] != wild[:5, 3:6], axis=1)
+    assert moved.any()
+    np.testing.assert_array_equal(out[moved, 3:6], clip_to_actuation(p, wild[:5])[moved, 3:6])
     assert all(ctrl.reachable(row, margin=-1e-9) for row in clipped)
     assert not all(ctrl.reachable(row) for row in wild)
     # with gravity, the model-based projection holds the arm inside the pressure range too

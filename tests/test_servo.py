@@ -72,6 +72,22 @@ def test_held_shape_reaches_the_analytic_segment_ends(gravity: bool) -> None:
         assert errors["uniform"] > 5 * errors["corrected"]
 
 
+def test_a_trial_computes_the_chain_loads_of_each_sample_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``PhysicsBackend.execute`` asks the motion's loads twice (projection, set-points); when the chambers
+    hold the request, the projection returns it as given and the chain's RNE runs once per sample."""
+    from stiffflop_mj.physics.chain_loads import ChainLoads
+
+    p = fast_execute_params(servo_stiffness_ratio=2.0)
+    backend = PhysicsBackend(ContinuumArm(), duration_s=2.0, n_bodies=p.n_bodies, timestep_s=p.timestep_s)
+    q = _smooth(p, 30, 2.0, np.random.default_rng(11))
+    rows = []
+    batch = ChainLoads.batch
+    monkeypatch.setattr(ChainLoads, "batch", lambda self, s, v, a: rows.append(len(s)) or batch(self, s, v, a))
+    backend.execute(q)
+    assert sum(rows) == len(q)
+    np.testing.assert_array_equal(backend.project(q), backend.arm.clip_to_limits(q))
+
+
 def test_pressures_stay_in_the_chambers_range_for_unreachable_targets() -> None:
     p = fast_execute_params(servo_stiffness_ratio=2.0)
     forces = []

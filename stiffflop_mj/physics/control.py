@@ -42,6 +42,7 @@ __all__ = [
     "fast_execute_params",
     "motion_joint_loads",
     "motion_loads",
+    "planned_motion",
     "pressures_from_q",
     "q_from_pressures",
     "q_from_shape",
@@ -119,16 +120,25 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
     The pneumatic arm reaches much less than the kinematic limits: inflation always elongates, so a bend
     beta needs an elongation of at least (max_elongation / 3) (beta / max_bend) L0 away from a chamber and
     twice that between two chambers. The pressures of the analytic statics are clipped to [0, p_max]
-    and mapped back (reachable q are returned unchanged; others lose bend and/or gain length).
-    ``load_offset`` (..., K, 3) [N m, N m, N]: extra generalized loads the chambers must also supply
-    (gravity, inertia; ``ShapeController.load`` minus the springs), held fixed.
+    and mapped back: the links whose pressures are all in range are returned as given, bit for bit (so
+    the motion's loads of an unclipped sample need not be computed again); the others lose bend and/or
+    gain length. ``load_offset`` (..., K, 3) [N m, N m, N]: extra generalized loads the chambers must also
+    supply (gravity, inertia; ``ShapeController.load`` minus the springs), held fixed.
     """
     S = _stiffness(params)
     C = params.chamber_matrix()
     s = shape_from_q(q, params.rest_length_m)
     g = 0.0 if load_offset is None else np.asarray(load_offset, dtype=np.float64)
-    p = np.clip((S * s + g) @ np.linalg.inv(C).T, 0.0, params.p_max_pa)
-    return q_from_shape((p @ C.T - g) / S, params.rest_length_m)
+    held = (S * s + g) @ np.linalg.inv(C).T
+    p = np.clip(held, 0.0, params.p_max_pa)
+    keep = np.all(p == held, axis=-1)
+    given = np.broadcast_to(np.asarray(q, dtype=np.float64).reshape(s.shape), p.shape)
+    if keep.all():
+        return given.reshape(p.shape[:-2] + (-1,)).copy()
+    out = q_from_shape((p @ C.T - g) / S, params.rest_length_m)
+    links = out.reshape(p.shape)
+    links[keep] = given[keep]
+    return out
 
 
 def actuation_limits(params: ArmParams, *, margin: float = 0.05, load_offset: ArrayLike | None = None) -> ShapeLimits:
@@ -430,16 +440,23 @@ def motion_joint_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: flo
     return _motion(ctrl, q, duration_s)[3]  # type: ignore[return-value]
 
 
-def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
-    """Loads (T, K, 3) [N m, N m, N] the chambers supply along q(t) (T, 3K) besides the springs: gravity,
-    inertia and damping (what ``execute`` feeds forward), for :func:`actuation_limits` and
-    :func:`clip_to_actuation`."""
+def planned_motion(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> tuple[Array, Array, Array]:
+    """The motion q(t) (T, 3K) sampled over duration_s [s] as the controller plans it: shapes (T, K, 3),
+    shape rates (T, K, 3) [1/s] and the whole generalized load (T, K, 3) [N m, N m, N] the chambers supply
+    (springs, dampers, armature and, with a model, the chain's gravity and inertia). Read-only arrays."""
     q = np.asarray(q_traj, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3 * ctrl.n_segments or q.shape[0] < 2:
         raise ValueError(f"q_traj: expected shape (T >= 2, {3 * ctrl.n_segments}), got {q.shape}")
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be positive, got {duration_s!r}")
-    shapes, _, loads, _ = _motion(ctrl, q, duration_s)
+    return _motion(ctrl, q, duration_s)[:3]
+
+
+def motion_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
+    """Loads (T, K, 3) [N m, N m, N] the chambers supply along q(t) (T, 3K) besides the springs: gravity,
+    inertia and damping (what ``execute`` feeds forward), for :func:`actuation_limits` and
+    :func:`clip_to_actuation`."""
+    shapes, _, loads = planned_motion(ctrl, q_traj, duration_s)
     return loads - ctrl._S * shapes
 
 

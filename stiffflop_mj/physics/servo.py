@@ -29,7 +29,7 @@ from mujoco import rollout
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.physics.arm_model import ArmParams
-from stiffflop_mj.physics.control import ShapeController, motion_joint_loads, motion_loads, shape_from_q
+from stiffflop_mj.physics.control import ShapeController, motion_joint_loads, planned_motion
 from stiffflop_mj.physics.shape_fit import fit_shapes
 from stiffflop_mj.physics.sim import Simulation, SimulationDiverged, arm_prefix, chain_addresses
 
@@ -96,16 +96,15 @@ class ChainSag:
         qpos = np.broadcast_to(d.qpos, (T, m.nq)).copy()
         qpos[:, self._hq] = hinge
         qpos[:, self._sq] = slide
-        xpos, xmat = np.empty((T, m.nsite, 3)), np.empty((T, m.nsite, 9))
+        xpos = np.empty((T, m.nsite, 3))
+        kinematics, dq, site = mujoco.mj_kinematics, d.qpos, d.site_xpos
         for t in range(T):
-            d.qpos[:] = qpos[t]
-            mujoco.mj_kinematics(m, d)
-            xpos[t] = d.site_xpos
-            xmat[t] = d.site_xmat
-        base = self._base
+            dq[:] = qpos[t]
+            kinematics(m, d)
+            xpos[t] = site
+        base = self._base  # the joints above the base site stay at qpos0: one base frame for all poses
         ends = np.zeros((T, K + 1, 3))
-        ends[:, 1:] = np.einsum("tsi,tij->tsj", xpos[:, self._ends] - xpos[:, base, None],
-                                xmat[:, base].reshape(T, 3, 3))
+        ends[:, 1:] = (xpos[:, self._ends] - xpos[:, base, None]) @ d.site_xmat[base].reshape(3, 3)
         return fit_shapes(ends, p.rest_length_m) - shapes
 
 
@@ -121,15 +120,14 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
     q = _check(p, np.asarray(q_traj, dtype=np.float64), duration_s)
     T = q.shape[0]
     S = np.array([p.bend_stiffness_nm_per_rad] * 2 + [p.axial_stiffness_n_per_m])
-    shapes = shape_from_q(q, p.rest_length_m)
+    shapes, rates, loads = planned_motion(ctrl, q, duration_s)
     sample_dt = duration_s / (T - 1)
-    rates = np.gradient(shapes, sample_dt, axis=0)
-    loads = motion_loads(ctrl, q, duration_s) + S * shapes
     held, hold_load = shapes, ctrl.load(shapes[0])
     hold_shape = shapes[0]
-    if sag is not None:
-        held = shapes - sag(shapes, motion_joint_loads(ctrl, q, duration_s))
-        hold_shape = shapes[0] - sag(shapes[:1], ctrl.joint_loads(shapes[0])[None])[0]
+    if sag is not None:  # the motion's samples and, last, the start held at rest: one pass
+        shift = sag(np.concatenate([shapes, shapes[:1]]),
+                    np.concatenate([motion_joint_loads(ctrl, q, duration_s), ctrl.joint_loads(shapes[0])[None]]))
+        held, hold_shape = shapes - shift[:-1], shapes[0] - shift[-1]
         loads = loads + S * (held - shapes)
         hold_load = hold_load + S * (hold_shape - shapes[0])
     C = p.chamber_matrix()
@@ -175,6 +173,9 @@ class ServoRollouts:
         self.rollout_seconds = 0.0  # wall time spent inside mujoco.rollout (benchmarks)
         self._addr = chain_addresses(self.model)
         self._act = _chamber_actuators(self.sim)
+        self.sim.reset()
+        self._home_state = _get_state(self.model, self.sim.data)  # the home keyframe: every trial's start
+        self._home_ctrl = self.sim.data.ctrl.copy()
 
     def close(self) -> None:
         """Stop the rollout threads."""
@@ -197,18 +198,18 @@ class ServoRollouts:
         return state, sensors
 
     def _initial_states(self, plans: list[ServoPlan]) -> Array:
-        d = self.sim.data
+        """The home state with the chain placed at each plan's start shape (velocities zero)."""
+        d = self._datas[0]
         out = []
         for plan in plans:
-            self.sim.reset()
+            mujoco.mj_setState(self.model, d, self._home_state, _STATE)
             _place(self._addr, d, plan.start, None)
-            mujoco.mj_forward(self.model, d)
             out.append(_get_state(self.model, d))
         return np.stack(out)
 
     def _full_controls(self, rows: Array) -> Array:
         """Chamber set-points (..., 3K) -> full control vectors (..., nu) (other actuators at home)."""
-        u = np.broadcast_to(self.sim.data.ctrl, rows.shape[:-1] + (self.model.nu,)).copy()
+        u = np.broadcast_to(self._home_ctrl, rows.shape[:-1] + (self.model.nu,)).copy()
         u[..., self._act] = rows
         return u
 
@@ -222,7 +223,6 @@ class ServoRollouts:
         plans = [servo_plan(self.controller, self.sag, q, duration_s, dt) for q in q_trajs]
         if len({p.controls.shape for p in plans}) != 1:
             raise ValueError("q_trajs: the trajectories of a batch must have the same number of samples")
-        self.sim.reset()
         initial = self._initial_states(plans)
         n_hold = round(self.settle_s / dt)
         if n_hold:

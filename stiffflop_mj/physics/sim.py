@@ -348,7 +348,8 @@ class Simulation:
 
         Piecewise-linear in arc length: np.interp per polyline and coordinate for one state (K, P, 3), its
         arithmetic vectorized over all polylines (the same numbers, bit for bit) for a batch of states."""
-        seg = np.linalg.norm(np.diff(poly, axis=-2), axis=-1)  # (..., K, P-1)
+        d = np.diff(poly, axis=-2)
+        seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])  # (..., K, P-1)
         cum = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
         frac = cum / cum[..., -1:]
         if poly.ndim == 3:  # one state: fewer numpy calls this way
@@ -358,14 +359,17 @@ class Simulation:
                     out[i, :, c] = np.interp(gamma, frac[i], poly[i, :, c])
             return out
         P = frac.shape[-1]
-        j = np.minimum((frac[..., None, :] <= gamma[:, None]).sum(axis=-1) - 1, P - 2)  # (..., K, m)
+        j = np.full(frac.shape[:-1] + gamma.shape, -1, dtype=np.int64)  # (..., K, m): last knot <= gamma
+        for k in range(P):
+            j += frac[..., k, None] <= gamma
+        np.minimum(j, P - 2, out=j)
         # gathers on the flattened polylines (the same values as take_along_axis, fewer numpy calls)
         flat = (j + P * np.arange(j.size // gamma.size).reshape(j.shape[:-1] + (1,))).ravel()
         fr, pts = frac.reshape(-1), poly.reshape(-1, 3)
-        x0 = fr[flat].reshape(j.shape)[..., None]
-        x1 = fr[flat + 1].reshape(j.shape)[..., None]
-        y0 = pts[flat].reshape(j.shape + (3,))
-        y1 = pts[flat + 1].reshape(j.shape + (3,))
+        x0 = fr.take(flat).reshape(j.shape)[..., None]
+        x1 = fr.take(flat + 1).reshape(j.shape)[..., None]
+        y0 = pts.take(flat, axis=0).reshape(j.shape + (3,))
+        y1 = pts.take(flat + 1, axis=0).reshape(j.shape + (3,))
         with np.errstate(divide="ignore", invalid="ignore"):
             out = np.where(x1 > x0, (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0, y0)
         out[..., gamma >= 1.0, :] = poly[..., -1:, :]  # np.interp returns the last point exactly there

@@ -186,6 +186,35 @@ def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared
         RefinementConfig(credit="episode", floor_scale_min=0.5)  # the episode credit's floor is fixed
 
 
+def test_the_best_final_policy_is_the_highest_return_executed(tip_prepared):
+    """``final="best"``: the same search; the run returns the mean or the best trial, whichever scored
+    higher, with that policy's own evaluation. The default's settings (and hash) do not mention it."""
+    from stiffflop_mj.transfer.backends import KinematicBackend
+    from stiffflop_mj.transfer.refinement import evaluate_policy, run_refinement
+
+    task, arm, p = tip_prepared
+    backend = KinematicBackend(arm)
+    swapped = 0
+    for seed in range(3):
+        mean = run_refinement(p, task, RefinementConfig(iterations=15), seed, backend)
+        best = run_refinement(p, task, RefinementConfig(iterations=15, final="best"), seed, backend)
+        np.testing.assert_array_equal(best.returns, mean.returns)  # the search is the same
+        assert best.final.ret == max(mean.final.ret, float(mean.returns.max()))
+        if best.final.ret > mean.final.ret:
+            swapped += 1
+            trial = int(np.argmax(mean.returns))
+            assert not np.array_equal(best.final_theta, mean.final_theta)
+            again, _, _ = evaluate_policy(p, task, p.policy0.with_theta(best.final_theta), backend, RefinementConfig())
+            assert again.ret == mean.returns[trial]
+            np.testing.assert_array_equal(best.final_body, backend.execute(best.final_q))
+        else:
+            np.testing.assert_array_equal(best.final_theta, mean.final_theta)
+    assert swapped >= 1
+    assert "final" not in RefinementConfig().to_dict() and RefinementConfig(final="best").to_dict()["final"] == "best"
+    with pytest.raises(ValueError, match="final: one of 'mean', 'best', got 'last'"):
+        RefinementConfig(final="last")
+
+
 def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int = 8) -> list[float]:
     """The worse via-point distance [m] of the search mean after a kinematic run, one per seed."""
     from stiffflop_mj.transfer.backends import KinematicBackend

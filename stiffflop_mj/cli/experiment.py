@@ -19,7 +19,7 @@ from stiffflop_mj.experiments.settings import METHODS, ExperimentSettings, build
 from stiffflop_mj.experiments.summary import one_line_summary
 from stiffflop_mj.transfer.adapt import INITS
 from stiffflop_mj.transfer.backends import BACKENDS, PhysicsBackend
-from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
+from stiffflop_mj.transfer.refinement import CREDITS, FINALS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
 
 __all__ = ["RUN_OPTIONS", "SETTING_OPTIONS", "HelpFormatter", "Option", "add_options", "add_arguments",
            "run", "setting_values", "settings_from_args"]  # fmt: skip
@@ -82,6 +82,10 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                  "help": "with --floor success: the smallest scale of Sigma_0's std, in (0, 1]; "
                                          "below 1 a stalled phase explores less than Sigma_0 (default: 1)"},
            "floor_scale_min"),  # fmt: skip
+    Option("--final", {"choices": FINALS,
+                       "help": "the policy each run returns: mean, the search mean after the last trial (Eq. 3); "
+                               "best, the highest-return policy the run executed, that mean included "
+                               "(default: mean)"}, "final"),  # fmt: skip
     Option("--policy-space", {"choices": POLICY_SPACES,
                               "help": "pressure: the policy over the chambers' pressures, where their range is a "
                                       "box; q: over the segment tips Q_i, the paper's (default: pressure for tip "

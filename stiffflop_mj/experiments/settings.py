@@ -21,7 +21,7 @@ from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.adapt import INITS
 from stiffflop_mj.transfer.backends import BACKENDS
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, sphere_avoidance
-from stiffflop_mj.transfer.refinement import CREDITS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES, RefinementConfig
+from stiffflop_mj.transfer.refinement import CREDITS, FINALS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES, RefinementConfig
 from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 
 __all__ = ["MAX_LINKS", "METHODS", "PAPER_METHOD", "ExperimentSettings", "build_settings", "run_seeds"]
@@ -64,7 +64,8 @@ class ExperimentSettings:
     (the extensions of ``RefinementConfig``) or "paper" (``PAPER_METHOD``); init: the initial policy,
     "adapt" (``transfer.adapt``: moved with the task's via-points; the default method's) or "demo" (the
     retargeted demonstration, the paper's); plan_smoothing_s: over what time [s] the planner smooths the
-    motions it sends to the physics arm (None: the backend's ``PhysicsBackend.smoothing_s``).
+    motions it sends to the physics arm (None: the backend's ``PhysicsBackend.smoothing_s``); final: the
+    policy each run returns (``RefinementConfig.final``; None: the search mean).
     """
 
     experiment: str
@@ -77,6 +78,7 @@ class ExperimentSettings:
     credit: str | None = None
     floor: str | None = None
     floor_scale_min: float | None = None
+    final: str | None = None
     policy_space: str | None = None
     floor_shape: str | None = None
     rest_length_m: float = 0.05
@@ -128,6 +130,7 @@ class ExperimentSettings:
         _choice("--floor", self.floor, FLOOR_RULES, optional=True)
         _choice("--policy-space", self.policy_space, POLICY_SPACES, optional=True)
         _choice("--floor-shape", self.floor_shape, FLOOR_SHAPES, optional=True)
+        _choice("--final", self.final, FINALS, optional=True)
         self._load_tasks()
         self.point.check(self.refinement(), self.demo_task, dict(zip(self.task_paths, self.tasks.values(),
                                                                      strict=True)))  # fmt: skip
@@ -212,7 +215,9 @@ class ExperimentSettings:
 
     def refinement(self) -> RefinementConfig:
         """The refinement settings (ValueError for a combination that does not apply)."""
-        extra = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
+        extra: dict[str, Any] = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
+        if self.final is not None:
+            extra["final"] = self.final
         if self.method == "paper":  # Theta = {mu_i, a_i1} with their time coordinates; Sigma_0 = min_std^2 I
             extra.update(explore_time=True, exploration="isotropic")
         return RefinementConfig(iterations=int(self.iterations or 0), point_s=self.point.point_s(self.n_links),

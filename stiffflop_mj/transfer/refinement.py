@@ -37,6 +37,7 @@ Array = NDArray[np.float64]
 __all__ = [
     "DEMO_TOOL_RADIUS_M",
     "CREDITS",
+    "FINALS",
     "FLOOR_RULES",
     "FLOOR_SHAPES",
     "POLICY_SPACES",
@@ -64,6 +65,7 @@ __all__ = [
 
 CREDITS = ("phase", "episode")
 POLICY_SPACES = ("q", "pressure")
+FINALS = ("mean", "best")
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
 DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
 
@@ -176,6 +178,10 @@ class RefinementConfig:
     Sigma_0 is the minimum exploration, as in Eq. 3. Below 1 a stalled phase's floor shrinks below Sigma_0:
     a finer finish where the search is near a via-point, less exploration where it is stuck against the
     sphere (docs/method_notes.md).
+    final: the policy a run returns. "mean" (default): the search mean after the last trial, as Eq. 3
+    leaves it. "best": of that mean and every trial executed, the one with the highest return (the mean
+    of the M best can score below them, e.g. a body grazing the sphere between trials that pass beside
+    it; docs/method_notes.md). The search itself is the same.
     """
 
     iterations: int = 300
@@ -197,6 +203,7 @@ class RefinementConfig:
     floor: str | None = None
     policy_space: str = "q"
     floor_scale_min: float = 1.0
+    final: str = "mean"
 
     def __post_init__(self) -> None:
         if self.n_best is None:
@@ -238,11 +245,17 @@ class RefinementConfig:
                              f"got {self.policy_space!r}")  # fmt: skip
         if not self.mask_components or not self.policy_components:
             raise ValueError("mask_components / policy_components: give at least one candidate")
+        if self.final not in FINALS:
+            raise ValueError(f"final: one of {', '.join(map(repr, FINALS))}, got {self.final!r}")
 
     def to_dict(self) -> dict[str, Any]:
+        """The settings as JSON values; ``final`` only when it is not the default (a default run's
+        configuration hash stays what it was before the setting existed)."""
         d = asdict(self)
         d["mask_components"] = list(self.mask_components)
         d["policy_components"] = list(self.policy_components)
+        if d["final"] == "mean":
+            del d["final"]
         return d
 
 
@@ -567,14 +580,20 @@ def run_refinement(
         state.optimizer = opt.state_dict()
         if on_iteration is not None:
             on_iteration(state)
-    final_policy = base.with_theta(opt.mean)
+    final_theta = opt.mean
+    final_policy = base.with_theta(final_theta)
     final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
+    best = int(np.argmax(opt.returns))
+    if config.final == "best" and opt.returns[best] > final.ret:  # a trial executed as it is: the same return
+        final_theta = opt.thetas[best]
+        final_policy = base.with_theta(final_theta)
+        final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
     n_snap = len(state.snapshot_rewards)
     snaps = np.stack(state.snapshot_rewards) if n_snap else np.zeros((0,) + prepared.mask.shape)
     return RunResult(
         seed=seed,
         returns=np.asarray(state.returns),
-        final_theta=opt.mean,
+        final_theta=final_theta,
         final=final,
         final_q=q,
         final_body=body,

@@ -188,7 +188,7 @@ def test_phase_credits_split_the_return_by_when_each_component_acts(tip_prepared
 
 def test_the_best_final_policy_is_the_highest_return_executed(tip_prepared):
     """``final="best"``: the same search; the run returns the mean or the best trial, whichever scored
-    higher, with that policy's own evaluation. The default's settings (and hash) do not mention it."""
+    higher, with that policy's own evaluation. The search mean's settings (and hash) do not mention it."""
     from stiffflop_mj.transfer.backends import KinematicBackend
     from stiffflop_mj.transfer.refinement import evaluate_policy, run_refinement
 
@@ -196,7 +196,7 @@ def test_the_best_final_policy_is_the_highest_return_executed(tip_prepared):
     backend = KinematicBackend(arm)
     swapped = 0
     for seed in range(3):
-        mean = run_refinement(p, task, RefinementConfig(iterations=15), seed, backend)
+        mean = run_refinement(p, task, RefinementConfig(iterations=15, final="mean"), seed, backend)
         best = run_refinement(p, task, RefinementConfig(iterations=15, final="best"), seed, backend)
         np.testing.assert_array_equal(best.returns, mean.returns)  # the search is the same
         assert best.final.ret == max(mean.final.ret, float(mean.returns.max()))
@@ -210,7 +210,9 @@ def test_the_best_final_policy_is_the_highest_return_executed(tip_prepared):
         else:
             np.testing.assert_array_equal(best.final_theta, mean.final_theta)
     assert swapped >= 1
-    assert "final" not in RefinementConfig().to_dict() and RefinementConfig(final="best").to_dict()["final"] == "best"
+    assert "final" not in RefinementConfig(final="mean").to_dict()
+    assert RefinementConfig().to_dict()["final"] == "best"  # the default for the tip with the phase credit
+    assert RefinementConfig(point_s=1.5).final == "mean" and RefinementConfig(credit="episode").final == "mean"
     with pytest.raises(ValueError, match="final: one of 'mean', 'best', got 'last'"):
         RefinementConfig(final="last")
 

@@ -63,7 +63,8 @@ SETTING_OPTIONS: tuple[Option, ...] = (
            "demo_path"),
     Option("--method", {"choices": METHODS, "default": "default",
                         "help": "paper: the paper's Eq. 3 as written (--credit episode --floor fixed --floor-shape "
-                                "isotropic --policy-space q --init demo, Theta's time coordinates searched too); "
+                                "isotropic --policy-space q --init demo --final mean, Theta's time coordinates "
+                                "searched too); "
                                 "default: the refinements documented in docs/method_notes.md"}, "method"),  # fmt: skip
     Option("--init", {"choices": INITS,
                       "help": "the initial policy: adapt, the demonstration moved toward each moved via-point "
@@ -85,7 +86,8 @@ SETTING_OPTIONS: tuple[Option, ...] = (
     Option("--final", {"choices": FINALS,
                        "help": "the policy each run returns: mean, the search mean after the last trial (Eq. 3); "
                                "best, the highest-return policy the run executed, that mean included "
-                               "(default: mean)"}, "final"),  # fmt: skip
+                               "(default: best for tip and generalize, mean for midpoint and with --method "
+                               "paper)"}, "final"),  # fmt: skip
     Option("--policy-space", {"choices": POLICY_SPACES,
                               "help": "pressure: the policy over the chambers' pressures, where their range is a "
                                       "box; q: over the segment tips Q_i, the paper's (default: pressure for tip "

@@ -30,7 +30,7 @@ METHODS = ("default", "paper")
 # the paper's method (Eq. 3 as written): the whole return, the constant Sigma_0 = min_std^2 I, the policy
 # over q and the paper's start, the demonstration retargeted as it is (with Theta's time coordinates)
 PAPER_METHOD: dict[str, str] = {"credit": "episode", "floor": "fixed", "floor_shape": "isotropic",
-                                "policy_space": "q", "init": "demo"}  # fmt: skip
+                                "policy_space": "q", "init": "demo", "final": "mean"}  # fmt: skip
 MAX_LINKS = 10  # the STIFF-FLOP arm has 2-3 segments; beyond 10 the model (and its IK) is not meant to go
 
 
@@ -65,7 +65,7 @@ class ExperimentSettings:
     "adapt" (``transfer.adapt``: moved with the task's via-points; the default method's) or "demo" (the
     retargeted demonstration, the paper's); plan_smoothing_s: over what time [s] the planner smooths the
     motions it sends to the physics arm (None: the backend's ``PhysicsBackend.smoothing_s``); final: the
-    policy each run returns (``RefinementConfig.final``; None: the search mean).
+    policy each run returns (``RefinementConfig.final``; None: its default).
     """
 
     experiment: str

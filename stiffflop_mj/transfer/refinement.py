@@ -178,10 +178,11 @@ class RefinementConfig:
     Sigma_0 is the minimum exploration, as in Eq. 3. Below 1 a stalled phase's floor shrinks below Sigma_0:
     a finer finish where the search is near a via-point, less exploration where it is stuck against the
     sphere (docs/method_notes.md).
-    final: the policy a run returns. "mean" (default): the search mean after the last trial, as Eq. 3
-    leaves it. "best": of that mean and every trial executed, the one with the highest return (the mean
-    of the M best can score below them, e.g. a body grazing the sphere between trials that pass beside
-    it; docs/method_notes.md). The search itself is the same.
+    final: the policy a run returns. "mean": the search mean after the last trial, as Eq. 3 leaves it.
+    "best": of that mean and every trial executed, the one with the highest return (the mean of the M
+    best can score below them, e.g. a body grazing the sphere between trials that pass beside it;
+    docs/method_notes.md). The search itself is the same. None resolves to "best" where the tip is
+    controlled with the phase credit (as the motion floor) and to "mean" otherwise.
     """
 
     iterations: int = 300
@@ -203,7 +204,7 @@ class RefinementConfig:
     floor: str | None = None
     policy_space: str = "q"
     floor_scale_min: float = 1.0
-    final: str = "mean"
+    final: str | None = None
 
     def __post_init__(self) -> None:
         if self.n_best is None:
@@ -220,9 +221,11 @@ class RefinementConfig:
                 raise ValueError(f"{name}: must be positive, got {v!r}")
         if self.exploration not in ("policy", "isotropic"):
             raise ValueError(f"exploration: 'policy' or 'isotropic', got {self.exploration!r}")
+        tip_phase = self.point_s is None and self.credit == "phase"
         if self.floor_shape is None:
-            motion = self.point_s is None and self.credit == "phase"
-            object.__setattr__(self, "floor_shape", "motion" if motion else self.exploration)
+            object.__setattr__(self, "floor_shape", "motion" if tip_phase else self.exploration)
+        if self.final is None:
+            object.__setattr__(self, "final", "best" if tip_phase else "mean")
         if self.floor_shape not in FLOOR_SHAPES:
             raise ValueError(f"floor_shape: one of {', '.join(map(repr, FLOOR_SHAPES))} or None, "
                              f"got {self.floor_shape!r}")  # fmt: skip

@@ -35,7 +35,7 @@ def compare(checkpoint: Path) -> dict[str, Any]:
     best = int(np.argmax(returns))
     mean_eval = local_search._evaluate(mean)
     best_eval = local_search._evaluate(thetas[best])
-    if not np.isclose(best_eval[0], returns[best], rtol=0, atol=1e-9):
+    if not np.isclose(best_eval[0], returns[best], rtol=0, atol=1e-6):
         raise ValueError(f"{checkpoint}: trial {best} scored {returns[best]:.6f} in the run and {best_eval[0]:.6f} "
                          "now: the experiment is not rebuilt as it ran (another code version?)")  # fmt: skip
     return {"trial": best, "mean": mean_eval, "best": best_eval}

@@ -29,9 +29,9 @@ class SceneMeasures:
 @dataclass(frozen=True, eq=False)
 class RunRecord:
     """One finished run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
-    policy (the search mean theta, its GMM) with its evaluation, motion (T, D) and body (T, P, 3) [m], the
-    intermediate trials' rewards (snapshots), the scene's measures (None without a scene) and the
-    [simulation, total] seconds the run took."""
+    policy (its theta, as ``RefinementConfig.final`` chose it, and its GMM) with its evaluation, motion
+    (T, D) and body (T, P, 3) [m], the intermediate trials' rewards (snapshots), the scene's measures (None
+    without a scene) and the [simulation, total] seconds the run took."""
 
     run: int
     seed: int

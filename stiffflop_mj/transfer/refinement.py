@@ -252,8 +252,8 @@ class RefinementConfig:
             raise ValueError(f"final: one of {', '.join(map(repr, FINALS))}, got {self.final!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings as JSON values; ``final`` only when it is not the default (a default run's
-        configuration hash stays what it was before the setting existed)."""
+        """The settings as JSON values; ``final`` only when it is "best" (a run that returns the search
+        mean keeps the configuration hash it had before the setting existed)."""
         d = asdict(self)
         d["mask_components"] = list(self.mask_components)
         d["policy_components"] = list(self.policy_components)
@@ -448,7 +448,8 @@ class RunState:
 @dataclass(frozen=True, eq=False)
 class RunResult:
     """Outcome of one run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
-    policy (the search mean) with its evaluation, q (T, 3K) and body (T, P, 3), and the snapshots."""
+    policy (``RefinementConfig.final``: the search mean, or the best trial where it scored higher) with its
+    evaluation, q (T, 3K) and body (T, P, 3), and the snapshots."""
 
     seed: int
     returns: Array

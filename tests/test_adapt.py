@@ -95,12 +95,18 @@ def test_method_paper_is_eq3_as_written():
     for name, value in PAPER_METHOD.items():
         assert getattr(s, name) == value
     r = s.refinement()
-    assert (r.credit, r.floor, r.floor_shape, r.policy_space, r.exploration) == (
-        "episode", "fixed", "isotropic", "q", "isotropic")
+    assert (r.credit, r.floor, r.floor_shape, r.policy_space, r.exploration, r.final) == (
+        "episode", "fixed", "isotropic", "q", "isotropic", "mean")
     assert r.explore_time and r.n_best == 5
     default = build_settings("tip", backend="kinematic", runs=1, iterations=1)
     assert (default.credit, default.init, default.refinement().explore_time) == ("phase", "adapt", False)
+    assert default.refinement().final == "best"
+    assert build_settings("midpoint", backend="kinematic", runs=1, iterations=1).refinement().final == "mean"
     with pytest.raises(ValueError, match="--method paper sets --credit episode"):
         build_settings("tip", method="paper", credit="phase", backend="kinematic")
+    with pytest.raises(ValueError, match="--method paper sets --final mean"):
+        build_settings("tip", method="paper", final="best", backend="kinematic")
+    with pytest.raises(ValueError, match="--final"):
+        build_settings("tip", final="last", backend="kinematic")
     with pytest.raises(ValueError, match="--init"):
         build_settings("tip", init="warm", backend="kinematic")

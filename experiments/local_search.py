@@ -6,8 +6,9 @@ Run: .venv/bin/python experiments/local_search.py OUT_DIR [--runs failing|all|0,
 OUT_DIR is one experiment's (or one variant's) output folder, with its ``runs/run_NNN`` checkpoints and the
 ``config.json`` that rebuilds the experiment (the demonstration is re-recorded from its seed, or read from
 its ``--demo`` file). For each chosen run (default: the runs that fail), pycma's CMA-ES (the ``cma`` extra)
-starts at the run's final policy (the search mean) with the run's own last exploration floor as its
-covariance and maximizes the same return on the same backend for ``--evals`` trials. Per run it prints the
+starts at the run's final policy (result.npz: the search mean or, with ``--final best``, the best trial
+where it scored higher) with the run's own last exploration floor as its covariance and maximizes the
+same return on the same backend for ``--evals`` trials. Per run it prints the
 share of the run's last 100 trials that entered their phase's M best (the success rate that the floor's
 one-fifth rule steers to 1/5; well below it, the floor sits at its lower clip), the final policy's return
 and via-point distances, the best return the local search found and its via-point distances, and how many
@@ -90,11 +91,15 @@ def entered_rate(credits: np.ndarray, n_best: int, n_initial: int, last: int = 1
 
 
 def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
-    """CMA-ES from a run's final search mean with its last exploration floor; the figures printed per run."""
+    """CMA-ES from a run's final policy with its last exploration floor; the figures printed per run."""
     from stiffflop_mj.learning.cmaes import CMAES
 
     with np.load(checkpoint) as c:
         mean = c["opt_mean"]
+        result = checkpoint.parent / "result.npz"
+        if result.exists():  # the policy the run returned (RefinementConfig.final)
+            with np.load(result) as r:
+                mean = r["final_theta"]
         scale = c["opt_floor_scales"][c["opt_groups"].astype(int)]
         floor = c["opt_min_cov"] * np.outer(scale, scale)
         rate = entered_rate(c["opt_credits"], int(c["opt_n_best"]), int(c["opt_n_initial"]))

@@ -1,5 +1,7 @@
 """The refinement settings of the skill-transfer pipeline."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -223,7 +225,8 @@ def _worse_distances(prepared, task, arm, config: RefinementConfig, seeds: int =
     from stiffflop_mj.transfer.refinement import run_refinement
 
     return [
-        float(run_refinement(prepared, task, config, seed, KinematicBackend(arm)).final.via_point_distance_m.max())
+        float(run_refinement(prepared, task, replace(config, final="mean"), seed,
+                             KinematicBackend(arm)).final.via_point_distance_m.max())
         for seed in range(seeds)
     ]
 
@@ -281,7 +284,7 @@ def test_motion_floor_reaches_a_far_moved_via_point_faster_than_the_isotropic_fl
     worse = {}
     prepared = None  # what prepare learns does not depend on the floor's shape: learned once
     for shape in ("motion", "isotropic"):
-        config = RefinementConfig(iterations=120, policy_space="pressure", floor_shape=shape, snapshots=0)
+        config = RefinementConfig(iterations=120, policy_space="pressure", floor_shape=shape, snapshots=0, final="mean")
         prepared = prepared or prepare(arm, task, demo, config, backend=backend)
         worse[shape] = [float(run_refinement(prepared, moved, config, seed, backend).final.via_point_distance_m.max())
                         for seed in range(6)]  # fmt: skip

@@ -88,6 +88,17 @@ def test_a_trial_computes_the_chain_loads_of_each_sample_once(monkeypatch: pytes
     np.testing.assert_array_equal(backend.project(q), backend.arm.clip_to_limits(q))
 
 
+def test_trials_run_on_the_unjammed_model() -> None:
+    """The rollouts share their model with ``runner.sim``; a segment jammed there is unjammed first."""
+    p = fast_execute_params(servo_stiffness_ratio=2.0)
+    runner = ServoRollouts(p)
+    q = _smooth(p, 20, 1.0, np.random.default_rng(2))
+    free = runner.run([q], 1.0, n_per_link=4)[0]
+    runner.sim.jam(1)
+    np.testing.assert_array_equal(runner.run([q], 1.0, n_per_link=4)[0], free)
+    assert not runner.sim.jammed().any()
+
+
 def test_pressures_stay_in_the_chambers_range_for_unreachable_targets() -> None:
     p = fast_execute_params(servo_stiffness_ratio=2.0)
     forces = []

@@ -223,6 +223,8 @@ class ServoRollouts:
         plans = [servo_plan(self.controller, self.sag, q, duration_s, dt) for q in q_trajs]
         if len({p.controls.shape for p in plans}) != 1:
             raise ValueError("q_trajs: the trajectories of a batch must have the same number of samples")
+        if self.sim.jammed().any():  # jamming changes the shared model's stiffness: unjam it first
+            self.sim.reset()
         initial = self._initial_states(plans)
         n_hold = round(self.settle_s / dt)
         if n_hold:

@@ -95,16 +95,16 @@ def local_search(checkpoint: Path, evals: int, seed: int) -> dict[str, Any]:
     from stiffflop_mj.learning.cmaes import CMAES
 
     with np.load(checkpoint) as c:
-        mean = c["opt_mean"]
+        start = c["opt_mean"]
         result = checkpoint.parent / "result.npz"
         if result.exists():  # the policy the run returned (RefinementConfig.final)
             with np.load(result) as r:
-                mean = r["final_theta"]
+                start = r["final_theta"]
         scale = c["opt_floor_scales"][c["opt_groups"].astype(int)]
         floor = c["opt_min_cov"] * np.outer(scale, scale)
         rate = entered_rate(c["opt_credits"], int(c["opt_n_best"]), int(c["opt_n_initial"]))
-    ret0, via0, ok0 = _evaluate(mean)
-    opt = CMAES(mean, floor, rng=np.random.default_rng(seed))
+    ret0, via0, ok0 = _evaluate(start)
+    opt = CMAES(start, floor, rng=np.random.default_rng(seed))
     best = (ret0, via0, ok0)
     best_ok = ret0 if ok0 else None
     n_ok = 0

@@ -36,3 +36,16 @@ def no_figures(monkeypatch: pytest.MonkeyPatch) -> None:
     from stiffflop_mj.viz import plots
 
     monkeypatch.setattr(plots, "experiment_figures", lambda *args, **kwargs: [])
+
+
+@pytest.fixture(scope="session")
+def quick_tip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished kinematic tip experiment, 3 runs x 15 trials on one worker: the output folder that the
+    analysis scripts (``experiments/local_search.py``, ``final_choice.py``) read and do not change."""
+    from stiffflop_mj.cli.main import main
+
+    out = tmp_path_factory.mktemp("quick_tip") / "tip"
+    args = ["experiment", "tip", "--backend", "kinematic", "--runs", "3", "--iterations", "15", "--workers", "1",
+            "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    return out

@@ -8,34 +8,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.cli.main import main
-
-
-@pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("fc") / "tip"
-    args = ["experiment", "tip", "--backend", "kinematic", "--runs", "3", "--iterations", "15", "--workers", "1",
-            "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
-    assert main(args) == 0
-    return out
-
 
 def test_both_choices_are_executed_and_the_default_returns_the_higher(
-    quick: Path, capsys: pytest.CaptureFixture[str], experiment_script
+    quick_tip: Path, capsys: pytest.CaptureFixture[str], experiment_script
 ) -> None:
     capsys.readouterr()
-    assert experiment_script("final_choice").main([str(quick)]) == 0
+    assert experiment_script("final_choice").main([str(quick_tip)]) == 0
     out = capsys.readouterr().out
     lines = [line for line in out.splitlines() if line.startswith("run_")]
     assert len(lines) == 3
     for line in lines:
         mean = float(line.split("search mean ")[1].split(",")[0])
         best = float(line.split("best trial #")[1].split(" ")[1].rstrip(","))
-        with np.load(quick / "runs" / line[:7] / "checkpoint.npz") as c:
+        with np.load(quick_tip / "runs" / line[:7] / "checkpoint.npz") as c:
             trial = int(line.split("best trial #")[1].split(" ")[0])
             assert trial == int(np.argmax(c["opt_returns"]))
             assert best == pytest.approx(c["opt_returns"][trial], abs=0.005)
-        with np.load(quick / "runs" / line[:7] / "result.npz") as r:
+        with np.load(quick_tip / "runs" / line[:7] / "result.npz") as r:
             final = float(r["final_return"])  # the tip experiment's default: --final best
         assert round(final, 2) == max(mean, best)
     summary = out.strip().splitlines()[-1]

@@ -7,29 +7,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj.cli.main import main
-
-
-@pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("ls") / "tip"
-    args = ["experiment", "tip", "--backend", "kinematic", "--runs", "2", "--iterations", "15", "--workers", "1",
-            "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
-    assert main(args) == 0
-    return out
-
 
 def test_the_final_policy_is_rebuilt_and_the_search_never_reports_worse(
-    quick: Path, capsys: pytest.CaptureFixture[str], experiment_script
+    quick_tip: Path, capsys: pytest.CaptureFixture[str], experiment_script
 ) -> None:
     pytest.importorskip("cma")
     capsys.readouterr()
-    assert experiment_script("local_search").main([str(quick), "--runs", "all", "--evals", "6", "--workers", "1"]) == 0
+    argv = [str(quick_tip), "--runs", "all", "--evals", "6", "--workers", "1"]
+    assert experiment_script("local_search").main(argv) == 0
     out = capsys.readouterr().out
     lines = [line for line in out.splitlines() if line.startswith("run_")]
-    assert len(lines) == 2
+    assert len(lines) == 3
     for line in lines:
-        with np.load(quick / "runs" / line[:7] / "result.npz") as r:
+        with np.load(quick_tip / "runs" / line[:7] / "result.npz") as r:
             final, via = float(r["final_return"]), 1e3 * r["final_via_m"]
         assert f"final return {final:.2f}, via {np.round(via, 1).tolist()} mm" in line  # the experiment's own figures
         best = float(line.split("best nearby ")[1].split(",")[0])
@@ -37,9 +27,9 @@ def test_the_final_policy_is_rebuilt_and_the_search_never_reports_worse(
     assert "return gain median" in out
 
 
-def test_bad_input_is_refused(quick: Path, tmp_path: Path, experiment_script) -> None:
+def test_bad_input_is_refused(quick_tip: Path, tmp_path: Path, experiment_script) -> None:
     pytest.importorskip("cma")
-    q = str(quick)
+    q = str(quick_tip)
     for argv in ([str(tmp_path)], [q, "--runs", "7"], [q, "--runs", "x"], [q, "--evals", "0"], [q, "--seed", "-1"]):
         with pytest.raises(SystemExit) as err:
             experiment_script("local_search").main(argv)

@@ -585,12 +585,14 @@ def run_refinement(
         if on_iteration is not None:
             on_iteration(state)
     final_theta = opt.mean
-    final, q, body = evaluate_policy(prepared, task, base.with_theta(final_theta), backend, config, planner=planner)
-    best = int(np.argmax(opt.returns))
-    if config.final == "best" and opt.returns[best] > final.ret:  # a trial executed as it is: the same return
-        final_theta = opt.thetas[best]
-        final, q, body = evaluate_policy(prepared, task, base.with_theta(final_theta), backend, config, planner=planner)
+    final_policy = base.with_theta(final_theta)
+    final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
+    returns = opt.returns
+    if config.final == "best" and returns.max() > final.ret:  # a trial executed again: the same return
+        final_theta = opt.thetas[int(np.argmax(returns))]
+        final_policy = base.with_theta(final_theta)
+        final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
     snaps = np.stack(state.snapshot_rewards) if state.snapshot_rewards else np.zeros((0,) + prepared.mask.shape)
     return RunResult(seed=seed, returns=np.asarray(state.returns), final_theta=final_theta, final=final, final_q=q,
-                     final_body=body, final_policy=base.with_theta(final_theta),
+                     final_body=body, final_policy=final_policy,
                      snapshot_iters=np.asarray(state.snapshot_iters, dtype=int), snapshot_rewards=snaps)

@@ -184,12 +184,20 @@ class ServoRollouts:
             self._runner = None
 
     def _rollout(self, initial: Array, controls: Array) -> tuple[Array, Array]:
+        """``mujoco.rollout`` of initial states (B, nstate) under controls (B, n, nu): states and sensors
+        (B, n, ...). One persistent runner (on the calling thread when nthread = 1); the arrays are built
+        here with the shapes rollout expects, so its Python-side checks and tiling are skipped."""
         if self._runner is None:
-            self._runner = rollout.Rollout(nthread=self.nthread) if self.nthread > 1 else None
-        warm = np.zeros((initial.shape[0], self.model.nv))
-        call = rollout.rollout if self._runner is None else self._runner.rollout
+            self._runner = rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        m = self.model
+        B, n = controls.shape[:2]
+        initial = np.ascontiguousarray(initial, dtype=np.float64)
+        controls = np.ascontiguousarray(controls, dtype=np.float64)
+        state = np.empty((B, n, initial.shape[1]))
+        sensors = np.empty((B, n, m.nsensordata))
         t0 = time.perf_counter()
-        state, sensors = call(self.model, self._datas, initial, controls, initial_warmstart=warm)
+        self._runner.rollout([m] * B, self._datas, initial, controls, skip_checks=True, nstep=n,
+                             initial_warmstart=np.zeros((B, m.nv)), state=state, sensordata=sensors)
         self.rollout_seconds += time.perf_counter() - t0
         if not np.all(np.isfinite(state)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(state), axis=(1, 2)))[0])

@@ -26,6 +26,7 @@ from stiffflop_mj.calibration import (
     tip_errors,
     write_csv,
 )
+from stiffflop_mj.calibration.baseline import check_baseline
 from stiffflop_mj.calibration.recordings import align_inputs, input_delay_samples
 from stiffflop_mj.cli.main import main
 from stiffflop_mj.physics.arm_model import ArmParams
@@ -120,6 +121,33 @@ def test_malformed_csv_is_refused_naming_the_file(tmp_path: Path, content: str, 
     with pytest.raises(ValueError) as err:
         read_recording(path)
     assert str(path) in str(err.value) and problem in str(err.value)
+
+
+def test_recordings_in_the_wrong_units_are_refused_with_the_hint(tmp_path: Path, noload: Recording) -> None:
+    short = replace(noload, time_s=noload.time_s[:12], pressures_pa=noload.pressures_pa[:12],
+                    tip_m=noload.tip_m[:12], tip_quat=noload.tip_quat[:12])
+    cases = {"ms": (replace(noload, time_s=noload.time_s * 1e3), "milliseconds"),
+             "mm": (replace(noload, tip_m=noload.tip_m * 1e3), "millimetres"),
+             "bar": (replace(noload, pressures_pa=noload.pressures_pa / 1e5), "bar"),
+             "outlier": (replace(noload, pressures_pa=np.where(np.arange(noload.samples)[:, None] == 500, 1e12,
+                                                               noload.pressures_pa)), "outliers"),
+             "short": (short, "at least 20")}
+    for name, (rec, hint) in cases.items():
+        path = write_csv(rec, tmp_path / f"{name}.csv")
+        with pytest.raises(ValueError) as err:
+            read_recording(path)
+        assert str(path) in str(err.value) and hint in str(err.value), name
+    good = write_csv(noload, tmp_path / "good.csv")
+    text = good.read_text(encoding="utf-8")
+    bom = tmp_path / "bom.csv"
+    bom.write_text("\ufeff" + "\n".join(line for line in text.splitlines() if not line.startswith("#")),
+                   encoding="utf-8")
+    np.testing.assert_array_equal(read_recording(bom).tip_m, read_recording(good).tip_m)
+    lines = [line for line in text.splitlines() if not line.startswith("#")]
+    twice = tmp_path / "twice.csv"
+    twice.write_text("\n".join([lines[0] + ",p1_pa"] + [row + "," + row.split(",")[1] for row in lines[1:]]))
+    with pytest.raises(ValueError, match=r"columns \['p1_pa'\] appear more than once"):
+        read_recording(twice)
 
 
 def test_malformed_mat_and_paths_are_refused(tmp_path: Path) -> None:
@@ -219,7 +247,8 @@ def test_module_json_round_trip_and_refusals(tmp_path: Path) -> None:
     bad = {"not json": "{", "wrong schema": json.dumps({"schema": "other"}),
            "unknown key": json.dumps({**module.to_json(), "colour": "red"}),
            "bad value": json.dumps({**module.to_json(), "mass_kg": -1.0}),
-           "bad vector": json.dumps({**module.to_json(), "gravity_dir": [0, 0, 2]})}
+           "bad vector": json.dumps({**module.to_json(), "gravity_dir": [0, 0, 2]}),
+           "missing key": json.dumps({k: v for k, v in module.to_json().items() if k != "chamber_area_m2"})}
     for name, text in bad.items():
         p = tmp_path / f"{name.replace(' ', '_')}.json"
         p.write_text(text)
@@ -228,6 +257,24 @@ def test_module_json_round_trip_and_refusals(tmp_path: Path) -> None:
         assert str(p) in str(err.value) and "\n" not in str(err.value), name
     with pytest.raises(ValueError, match="no such file"):
         read_module_json(tmp_path / "none.json")
+    p = tmp_path / "missing key.json"
+    p.write_text(json.dumps({k: v for k, v in module.to_json().items() if k != "chamber_area_m2"}))
+    with pytest.raises(ValueError, match=r"missing keys \['chamber_area_m2'\]"):
+        read_module_json(p)
+
+
+def test_a_malformed_baseline_is_refused_naming_the_problem() -> None:
+    good = {"length_m": 0.044, "fixture_length_m": 0.0145, "gain_per_pa": np.eye(3).tolist(),
+            "compliance_m_per_n": 0.0}
+    check_baseline(good)
+    bad = {"not an object": "none", "missing gain": {k: v for k, v in good.items() if k != "gain_per_pa"},
+           "2x2 gain": {**good, "gain_per_pa": [[1, 0], [0, 1]]},
+           "NaN gain": {**good, "gain_per_pa": [[float("nan")] * 3] * 3},
+           "negative length": {**good, "length_m": -1.0}, "text compliance": {**good, "compliance_m_per_n": "x"}}
+    for name, params in bad.items():
+        with pytest.raises(ValueError, match="baseline") as err:
+            check_baseline(params)
+        assert "\n" not in str(err.value), name
 
 
 def test_arm_from_a_module_follows_the_scaling_rule() -> None:

@@ -10,6 +10,7 @@ G and c are fitted by ``scipy.optimize.least_squares`` with the registration sol
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,10 +22,31 @@ from stiffflop_mj.calibration.identify import loads_in_model
 from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 
-__all__ = ["baseline_tips", "fit_baseline", "registered_baseline"]
+__all__ = ["baseline_tips", "check_baseline", "fit_baseline", "registered_baseline"]
 
 Array = NDArray[np.float64]
 _SCALE = 1e-5  # G in rad/bar or m/bar internally: x = G * 1e5
+
+
+def check_baseline(params: Any) -> None:
+    """ValueError naming the problem unless params holds a baseline as :func:`fit_baseline` writes it:
+    ``length_m`` > 0, ``fixture_length_m`` >= 0, ``gain_per_pa`` (3, 3) and ``compliance_m_per_n``, finite."""
+    if not isinstance(params, dict):
+        raise ValueError(f"baseline: expected an object with the baseline's parameters, got {type(params).__name__}")
+    missing = sorted({"length_m", "fixture_length_m", "gain_per_pa", "compliance_m_per_n"} - set(params))
+    if missing:
+        raise ValueError(f"baseline: missing keys {missing}")
+    for key, low in (("length_m", 0.0), ("fixture_length_m", None), ("compliance_m_per_n", None)):
+        v = params[key]
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or (low is not None and v <= low) or (key == "fixture_length_m" and v < 0):
+            raise ValueError(f"baseline: {key} must be a finite number{' > 0' if low is not None else ''}, got {v!r}")
+    try:
+        G = np.asarray(params["gain_per_pa"], dtype=np.float64)
+    except (TypeError, ValueError):
+        G = np.empty(0)
+    if G.shape != (3, 3) or not np.all(np.isfinite(G)):
+        raise ValueError(f"baseline: gain_per_pa must be a 3x3 matrix of finite numbers, got {params['gain_per_pa']!r}")
 
 
 def baseline_tips(params: dict[str, Any], pressures_pa: Array, force_n: Array | None) -> Array:

@@ -149,13 +149,16 @@ def _read_mat(path: Path) -> Recording:
 
 def _read_csv(path: Path) -> Recording:
     try:
-        with path.open(newline="") as fh:
+        with path.open(newline="", encoding="utf-8-sig") as fh:  # utf-8-sig: a spreadsheet's byte-order mark
             rows = list(csv.reader(line for line in fh if not line.startswith("#")))
     except UnicodeDecodeError as err:
         raise ValueError(f"{path}: not a text CSV file") from err
     if not rows:
         raise ValueError(f"{path}: empty file (expected a header with {', '.join(CSV_REQUIRED)})")
     header = [h.strip() for h in rows[0]]
+    repeated = sorted({h for h in header if header.count(h) > 1})
+    if repeated:
+        raise ValueError(f"{path}: columns {repeated} appear more than once in the header")
     missing = [h for h in CSV_REQUIRED if h not in header]
     if missing:
         raise ValueError(f"{path}: header lacks columns {missing} (see the CSV layout: {', '.join(CSV_COLUMNS)})")
@@ -200,7 +203,39 @@ def read_recording(path: str | Path) -> Recording:
         raise ValueError(f"{p}: unknown recording format {p.suffix!r} (expected .mat or .csv)")
     if not math.isfinite(float(rec.pressures_pa.max())) or rec.pressures_pa.max() <= 0:
         raise ValueError(f"{p}: the chambers are never pressurized (no gauge pressure above zero)")
+    _check_plausible(rec, p)
     return rec
+
+
+# what a recording of a soft module can hold, to catch a file in the wrong units
+MIN_SAMPLES = 20
+MAX_SAMPLE_INTERVAL_S = 1.0
+MAX_TIP_SPAN_M = 1.0
+GAUGE_PRESSURE_RANGE_PA = (100.0, 2.0e6)
+
+
+def _check_plausible(rec: Recording, path: Path) -> None:
+    """ValueError naming the file unless the recording's sizes fit a soft module tracked over time: enough
+    samples, seconds, metres and pascals (a file in ms, mm or bar is refused with that hint)."""
+    if rec.samples < MIN_SAMPLES:
+        raise ValueError(f"{path}: {rec.samples} samples; a recording needs at least {MIN_SAMPLES}")
+    dt = float(np.median(np.diff(rec.time_s)))
+    if dt > MAX_SAMPLE_INTERVAL_S:
+        raise ValueError(f"{path}: median sample interval {dt:g} s (more than {MAX_SAMPLE_INTERVAL_S:g} s): "
+                         "time must be in seconds (was it in milliseconds?)")
+    span = float(np.ptp(rec.tip_m, axis=0).max())
+    if span > MAX_TIP_SPAN_M:
+        raise ValueError(f"{path}: the tip moves over {span:g} m (more than {MAX_TIP_SPAN_M:g} m): positions "
+                         "must be in metres (were they in millimetres?)")
+    low, high = GAUGE_PRESSURE_RANGE_PA
+    top = float(rec.pressures_pa.max())
+    if top < low:
+        raise ValueError(f"{path}: the highest gauge pressure is {top:g} Pa (below {low:g} Pa): pressures must "
+                         "be gauge pressures in pascals (were they in bar?)")
+    if top > high:
+        i = int(np.argmax(rec.pressures_pa.max(axis=1)))
+        raise ValueError(f"{path}: a gauge pressure of {top:g} Pa (above {high:g} Pa) at t = {rec.time_s[i]:g} s: "
+                         "pressures must be in pascals, without outliers")
 
 
 def input_delay_samples(rec: Recording, *, max_lag: int = 10) -> int:

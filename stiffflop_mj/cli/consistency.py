@@ -26,7 +26,9 @@ from stiffflop_mj.physics.control import ShapeController
 from stiffflop_mj.physics.module import arm_params_from_module, read_module_json
 from stiffflop_mj.physics.sim import Simulation
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["MAX_TIMESTEP_S", "add_arguments", "run"]
+
+MAX_TIMESTEP_S = 0.01  # the longest physics step the consistency check accepts [s]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="K, number of segments without --configs (default 3)")
     parser.add_argument("--bodies", type=int, default=10, help="N, rigid bodies per segment (default 10)")
     parser.add_argument("--timestep", type=float, default=None,
-                        help="physics step [s] (default: the arm's, 0.005)")
+                        help=f"physics step [s], at most {MAX_TIMESTEP_S:g} (default: the arm's, 0.005)")
     parser.add_argument("--params", type=Path, default=None,
                         help="module.json from stiffflop calibrate: segments built from the calibrated module "
                              "(physics.module scaling rule, segment length = the module's); default: the "
@@ -80,6 +82,9 @@ def run(args: argparse.Namespace) -> int:
         if not 0.0 <= args.margin < 0.5:
             raise ValueError(f"--margin must lie in [0, 0.5), got {args.margin}")
         K = args.segments
+    if args.timestep is not None and not 0.0 < args.timestep <= MAX_TIMESTEP_S:
+        raise ValueError(f"--timestep must lie in (0, {MAX_TIMESTEP_S:g}] s, got {args.timestep:g} (a longer step "
+                         "no longer resolves the arm's dynamics)")
     step = {} if args.timestep is None else {"timestep_s": args.timestep}
     if args.params is not None:
         params = arm_params_from_module(read_module_json(args.params), n_segments=K, n_bodies=args.bodies,

@@ -143,7 +143,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="master seed")
     parser.add_argument("--n-links", type=int, default=3, help="segments of the soft arm")
     parser.add_argument("--task", type=Path, action="append",
-                        help="task JSON, repeat for several variants (default: the experiment's)")
+                        help="task JSON, repeat for several variants (default: the experiment's); with one file "
+                             "the demonstration is recorded on it, with several on the experiment's own task and "
+                             "every variant refined from it, as generalize does")
     parser.add_argument("--out", type=Path, help="output folder (default: out/<experiment>)")
     add_options(parser, SETTING_OPTIONS + RUN_OPTIONS)
 

@@ -54,8 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser(chosen)
     args = parser.parse_args(argv)
     if args.command is None:
-        parser.print_help()
-        return 0
+        parser.print_help(sys.stderr)
+        return 2
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         return int(module.run(args) or 0)
@@ -64,6 +64,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except (ValueError, OSError) as err:  # bad input, or a path that cannot be read or written
         print(f"stiffflop {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except RuntimeError as err:
+        from stiffflop_mj.physics.sim import SimulationDiverged  # imported here: it imports mujoco
+
+        if not isinstance(err, SimulationDiverged):
+            raise
+        # settings the physics cannot integrate (e.g. too long a time step)
+        print(f"stiffflop {args.command}: error: {err} (the physics is unstable with these settings: try a "
+              "shorter time step or a gentler motion)", file=sys.stderr)
         return 2
 
 

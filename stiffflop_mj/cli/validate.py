@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+from stiffflop_mj.calibration.baseline import check_baseline
 from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import plot_validation, validate
 from stiffflop_mj.cli.calibrate import check_output
@@ -38,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
     module = read_module_json(args.params)
     if not module.baseline:
         raise ValueError(f"{args.params}: no baseline parameters (write it with stiffflop calibrate)")
+    try:
+        check_baseline(module.baseline)
+    except ValueError as err:
+        raise ValueError(f"{args.params}: {err}") from err
     rec, delay = align_inputs(read_recording(args.data))
     start = time.perf_counter()
     report, arrays = validate(rec, module)

@@ -36,6 +36,7 @@ __all__ = ["MODULE_SCHEMA", "ModuleParams", "arm_params_from_module", "read_modu
 
 MODULE_SCHEMA = "stiffflop-module/1"
 _VECTORS = ("chamber_radius_m", "chamber_area_m2", "chamber_angles_rad", "gravity_dir", "tip_point_m")
+_OPTIONAL_KEYS = frozenset({"uncertainty", "baseline", "fit"})  # what calibration reports beside the parameters
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,9 @@ def read_module_json(path: str | Path) -> ModuleParams:
     unknown = sorted(set(raw) - names - {"schema"})
     if unknown:
         raise ValueError(f"{p}: unknown keys {unknown}")
+    missing = sorted(names - set(raw) - _OPTIONAL_KEYS)
+    if missing:  # a parameter left out must not silently take a default
+        raise ValueError(f"{p}: missing keys {missing}")
     kwargs: dict[str, Any] = {}
     for k, v in raw.items():
         if k == "schema":

@@ -191,6 +191,10 @@ def test_replay_scales_a_recording_from_another_arm(tmp_path, capsys) -> None:
         (["--links", "0"], "--links: must be >= 1"),
         (["--record-every", "0"], "--record-every: must be >= 1"),
         (["--sphere", "0", "0", "0.1", "0"], "--sphere: expected a finite centre and a radius > 0"),
+        (["--rate", "100000"], "--rate: at most 1000 Hz"),
+        (["--replay", "session.csv"], "is read only with --input replay"),
+        (["--snapshot", "final.jpg"], "--snapshot final.jpg: expected a .png file"),
+        (["--video", "session.avi"], "--video session.avi: expected a .mp4 file"),
     ],
 )
 def test_bad_options_fail_before_the_session(options, message, capsys) -> None:
@@ -206,6 +210,14 @@ def test_output_paths_are_checked_before_the_session(tmp_path, capsys) -> None:
     assert main(["teleop", "--video", str(blocker / "session.mp4")]) == 2
     assert "is not a folder" in _one_line_error(capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # nothing left behind
+
+
+def test_a_recording_sparser_than_a_demonstration_allows_is_still_written(tmp_path, capsys) -> None:
+    out = tmp_path / "r.csv"
+    assert main(["teleop", "--duration", "0.5", "--record", str(out), "--record-every", "100000"]) == 0
+    assert "recording every 5" in capsys.readouterr().out
+    rows = [line for line in out.read_text().splitlines() if line and not line.startswith("#")]
+    assert len(rows) - 1 >= 10  # the header, then at least a demonstration's rows
 
 
 def test_help_shows_every_default(capsys) -> None:

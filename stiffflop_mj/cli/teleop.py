@@ -46,9 +46,12 @@ from stiffflop_mj.teleop import (
     write_session_json,
 )
 from stiffflop_mj.transfer import Task, default_task_path, load_task, write_demo_csv
+from stiffflop_mj.transfer.demonstration import MIN_ROWS
 from stiffflop_mj.viz.frames import iter_frames, write_png, write_video
 
-__all__ = ["INPUTS", "add_arguments", "run"]
+__all__ = ["INPUTS", "MAX_RATE_HZ", "add_arguments", "run"]
+
+MAX_RATE_HZ = 1000.0  # the highest control rate a session accepts [Hz]
 
 INPUTS = ("scripted", "replay", "web", "keyboard", "studio")
 INTERACTIVE = ("web", "keyboard", "studio")
@@ -134,6 +137,10 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.duration is not None:
         _positive(args.duration, "--duration")
     _positive(args.rate, "--rate")
+    if args.rate > MAX_RATE_HZ:
+        raise ValueError(f"--rate: at most {MAX_RATE_HZ:g} Hz, got {args.rate:g}")
+    if args.replay is not None and args.input != "replay":
+        raise ValueError(f"--replay {args.replay} is read only with --input replay (got --input {args.input})")
     _positive(args.speed, "--speed")
     if args.links < 1:
         raise ValueError(f"--links: must be >= 1, got {args.links}")
@@ -144,6 +151,9 @@ def _check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--sphere: expected a finite centre and a radius > 0, got {args.sphere}")
     for path, option in ((args.record, "--record"), (args.video, "--video"), (args.snapshot, "--snapshot")):
         _check_output(path, option)
+    for path, option, suffix in ((args.video, "--video", ".mp4"), (args.snapshot, "--snapshot", ".png")):
+        if path is not None and path.suffix.lower() != suffix:  # before the session, not after it
+            raise ValueError(f"{option} {path}: expected a {suffix} file")
     if args.input == "keyboard" and not _has_display():
         raise ValueError(
             "--input keyboard opens the MuJoCo viewer and needs a display, but neither DISPLAY nor "
@@ -230,8 +240,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.record is not None:  # first: the session is kept even if printing fails (a closed terminal)
         args.record.parent.mkdir(parents=True, exist_ok=True)
         extra = {"task": str(args.task)} if task is not None else {}
-        write_demo_csv(session_demonstration(log, every=args.record_every, extra=extra), args.record)
-        side = write_session_json(log, args.record, every=args.record_every)
+        every = min(args.record_every, max(1, (log.n_steps - 1) // (MIN_ROWS - 1)))
+        if every < args.record_every:  # a demonstration needs its rows: the session is written all the same
+            print(f"--record-every {args.record_every} leaves fewer than {MIN_ROWS} of the session's "
+                  f"{log.n_steps} steps: recording every {every}")
+        write_demo_csv(session_demonstration(log, every=every, extra=extra), args.record)
+        side = write_session_json(log, args.record, every=every)
     summary = log.summary()
     check = physics_check(log) if args.physics else None
     if check is not None:

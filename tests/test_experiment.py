@@ -410,6 +410,11 @@ def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, ca
     (tmp_path / "a_file").write_text("x")
     assert main([*quick, "--out", str(tmp_path / "a_file" / "sub")]) == 2
     assert "a_file is a file, not a folder" in capsys.readouterr().err
+    (user / "config.json").write_text('{"experiment": "tip", "seed"')  # an experiment whose config is cut off
+    assert main([*quick, "--out", str(user), "--resume"]) == 2
+    assert f"--out {user}: its config.json is damaged (JSONDecodeError" in capsys.readouterr().err
+    assert main([*quick, "--out", str(user), "--address", "1.2.3.4:6379"]) == 2
+    assert "--address 1.2.3.4:6379 is used only with --executor ray" in capsys.readouterr().err
     assert main([*quick, "--out", str(user), "--overwrite"]) == 0
     assert (user / "config.json").exists() and (user / "demo.csv").read_text() != "my data\n"
 

@@ -22,7 +22,7 @@ from stiffflop_mj.transfer.backends import BACKENDS, PhysicsBackend
 from stiffflop_mj.transfer.refinement import CREDITS, FINALS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
 
 __all__ = ["RUN_OPTIONS", "SETTING_OPTIONS", "HelpFormatter", "Option", "add_options", "add_arguments",
-           "run", "setting_values", "settings_from_args"]  # fmt: skip
+           "check_executor", "run", "setting_values", "settings_from_args"]  # fmt: skip
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -112,7 +112,9 @@ RUN_OPTIONS: tuple[Option, ...] = (
     Option("--address", {"help": "Ray cluster address (default: start a local Ray)"}),
     Option("--resume", {"action": "store_true", "help": "continue an interrupted experiment of the same "
                         "configuration in --out"}),  # fmt: skip
-    Option("--overwrite", {"action": "store_true", "help": "replace what --out holds"}),
+    Option("--overwrite", {"action": "store_true",
+                           "help": "replace what --out holds (with --resume: only if it holds a different "
+                                   "experiment)"}),
 )
 
 
@@ -150,11 +152,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_options(parser, SETTING_OPTIONS + RUN_OPTIONS)
 
 
+def check_executor(args: argparse.Namespace) -> None:
+    """Refuse a Ray address without the Ray executor (it would be ignored)."""
+    if args.address is not None and args.executor != "ray":
+        raise ValueError(f"--address {args.address} is used only with --executor ray (got --executor {args.executor})")
+
+
 def run(args: argparse.Namespace) -> int:
     tasks = () if not args.task else tuple(str(p) for p in args.task)
     settings = settings_from_args(args, args.name, seed=args.seed, n_links=args.n_links, task_paths=tasks)
     out = args.out or Path("out") / args.name
     check_writable(out)  # before any work; the library checks what the folder holds
+    check_executor(args)
     summary = execute_experiment(settings, out, resume=args.resume, overwrite=args.overwrite,
                                  executor=args.executor, address=args.address)  # fmt: skip
     print(one_line_summary(summary))

@@ -10,7 +10,14 @@ import argparse
 import time
 from pathlib import Path
 
-from stiffflop_mj.cli.experiment import RUN_OPTIONS, SETTING_OPTIONS, HelpFormatter, add_options, setting_values
+from stiffflop_mj.cli.experiment import (
+    RUN_OPTIONS,
+    SETTING_OPTIONS,
+    HelpFormatter,
+    add_options,
+    check_executor,
+    setting_values,
+)
 from stiffflop_mj.experiments.outputs import check_writable
 from stiffflop_mj.experiments.registry import EXPERIMENTS
 from stiffflop_mj.experiments.sweep import execute_sweep, sweep_cells
@@ -33,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
                         **setting_values(args))  # fmt: skip
     settings = cells[0][1]
     check_writable(args.out)  # before any work; the library checks what the folder holds
+    check_executor(args)
     t0 = time.perf_counter()
     rows = execute_sweep(cells, args.out, workers=int(settings.workers or 1), executor=args.executor,
                          address=args.address, resume=args.resume, overwrite=args.overwrite,

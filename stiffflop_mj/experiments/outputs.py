@@ -74,13 +74,17 @@ def check_out(out: Path, config: dict[str, Any], keys: tuple[str, ...], *, resum
     if not out.exists() or not any(out.iterdir()):
         return "new"
     cfg_path = out / "config.json"
+    damaged = None
     try:
         old = json.loads(cfg_path.read_text()) if cfg_path.is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        old = None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        old, damaged = None, f"{type(err).__name__}: {err}"
     if not isinstance(old, dict):
         if overwrite:
             return "replace"
+        if damaged is not None or cfg_path.is_file():
+            raise ValueError(f"--out {out}: its config.json is damaged ({damaged or 'not a JSON object'}); "
+                             "--overwrite to start the experiment over, or another --out")  # fmt: skip
         raise ValueError(f"--out {out}: the folder is not empty and holds no experiment; give another --out, or "
                          "--overwrite to delete what it holds")  # fmt: skip
     diff = _differences(old, config, keys)

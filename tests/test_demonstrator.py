@@ -336,3 +336,17 @@ def test_divergence_is_a_typed_error() -> None:
     """An absurdly stiff explicit spring blows up the integration; that is reported, not recorded."""
     with pytest.raises(DemonstratorDiverged, match=r"diverged at t = 0\.0\d\d s"):
         record_demonstration(generated_task(0), hand=HandImpedance(stiffness_n_per_m=1e9, damping_ns_per_m=0.0))
+
+
+def test_a_path_the_demonstrator_cannot_follow_is_refused_naming_the_task(tmp_path: Path) -> None:
+    """A via-point out to the side at the base's height (0.2 m away, within the soft arm's reach) takes
+    the demonstrator's path outside its workspace: refused with the tracking error, not recorded."""
+    path = tmp_path / "side.json"
+    path.write_text('{"via_points": [[0.2, 0.0, 0.0], [-0.02, 0.07, 0.14]], "irrelevant": [[-0.06, -0.06, 0.1]], '
+                    '"sphere": {"center": [0.04, 0.07, 0.09], "radius": 0.025}, "alpha": 62.5, "duration_s": 4.0, '
+                    '"steps": 100}')
+    with pytest.raises(ValueError, match=r"side.json: the demonstrator's tool does not follow") as err:
+        record_demonstration(load_task(path), seed=0, task_reference=str(path))
+    assert "tracking error max" in str(err.value) and "\n" not in str(err.value)
+    ok = record_demonstration(load_task(default_task_path("tip")), seed=0)
+    assert ok.tracking_error_max_m < 0.01  # the shipped task is followed within millimetres

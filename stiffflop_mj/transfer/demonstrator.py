@@ -51,6 +51,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _DEFAULT_ARM, _DEFAULT_HAND, _DEFAULT_STYLE = DemonstratorArm(), HandImpedance(), PathStyle()  # frozen
+MAX_TRACKING_FRACTION = 0.10  # tracking error max beyond which a recording is refused, of the arm length
 
 
 class DemonstratorDiverged(ValueError):
@@ -65,7 +66,9 @@ class DemonstratorDidNotReach(ValueError):
     """The demonstrator's IK could not place the end-effector at the start of the path."""
 
     def __init__(self, residual_m: float) -> None:
-        super().__init__(f"demonstrator cannot reach the start of the path (residual {residual_m:.3g} m)")
+        super().__init__(f"the demonstrator cannot put its tool on the start of the task's path from any of the "
+                         f"places it tries for the task (residual {residual_m:.3g} m): the path, via-points "
+                         "included, does not fit in its workspace")
         self.residual_m = residual_m
 
 
@@ -252,12 +255,23 @@ def record_demonstration(
     n_sim = int(math.ceil(task.duration_s / arm.timestep_s - 1e-9))
     t_sim = np.arange(n_sim + 1) * arm.timestep_s
     p_ref, v_ref = ref(t_sim)
-    origin, q_start = _choose_origin(model, data, site, arm, scale * p_ref)
+    try:
+        origin, q_start = _choose_origin(model, data, site, arm, scale * p_ref)
+    except DemonstratorDidNotReach as err:
+        if not task_reference:
+            raise
+        raise ValueError(f"{task_reference}: {err}") from err
     x_ref = origin + scale * p_ref
     xd_ref = scale * v_ref
     xs, quats, qs = _drive(model, data, site, hand, t_sim, x_ref, xd_ref, q_start)
 
     err = np.linalg.norm(xs - x_ref, axis=1)
+    if err.max() > MAX_TRACKING_FRACTION * arm.length_m:  # the hand could not take the tool along the path
+        where = f"{task_reference}: " if task_reference else ""
+        raise ValueError(f"{where}the demonstrator's tool does not follow the task's path (tracking error max "
+                         f"{err.max() * 1e3:.1f} mm at demonstrator scale, more than {MAX_TRACKING_FRACTION:.0%} "
+                         f"of its {arm.length_m:g} m length, at t = {t_sim[int(np.argmax(err))]:.2f} s): its "
+                         "via-points put the path outside the demonstrator's workspace")  # fmt: skip
     t_s = task.times_s
     pos = np.stack([np.interp(t_s, t_sim, xs[:, d] - origin[d]) for d in range(3)], axis=-1)
     qout = np.stack([np.interp(t_s, t_sim, qs[:, d]) for d in range(model.nv)], axis=-1)

@@ -76,6 +76,13 @@ def test_bad_render_requests_raise(scene: tuple[mujoco.MjModel, mujoco.MjData]) 
         write_video([np.zeros((48, 64, 3), np.uint8)], Path("x.avi"), 10)
     with pytest.raises(ValueError, match="q_traj"):
         render_trajectory(np.zeros((4, 5)), ArmParams(), Path("x.mp4"))
+    in_units_of_l0 = np.tile(ContinuumArm().rest_q() / ArmParams().rest_length_m, (2, 1))  # 1 m links
+    with pytest.raises(ValueError, match=r"rows \[0, 1\] are not shapes of this arm"):
+        render_trajectory(in_units_of_l0, ArmParams(), Path("x.mp4"))
+    folded = np.tile(ContinuumArm().rest_q(), (2, 1))
+    folded[1, :3] = [0.03, 0.0, -0.01]  # a link bent past pi
+    with pytest.raises(ValueError, match=r"rows \[1\]"):
+        render_trajectory(folded, ArmParams(), Path("x.mp4"))
     with pytest.raises(ValueError, match="mode"):
         render_trajectory(np.tile(ContinuumArm().rest_q(), (2, 1)), ArmParams(), Path("x.mp4"), mode="magic")
 

@@ -30,8 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lag", action="store_true",
                         help="also identify a first-order pressure lag (default: pressures act at once)")
     parser.add_argument("--max-evals", type=int, default=30,
-                        help="cost evaluations per optimizer pass; two passes when a recording has tip loads "
-                             "(default 30)")
+                        help="cost evaluations per optimizer pass, not counting those of its finite-difference "
+                             "Jacobians (scipy's max_nfev; the printed count includes them); two passes when a "
+                             "recording has tip loads (default 30)")
 
 
 def check_output(path: Path, option: str) -> None:

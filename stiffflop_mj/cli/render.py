@@ -78,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--fps: must be > 0, got {args.fps}")
     params = ArmParams(n_segments=args.segments, n_bodies=args.bodies, gravity=args.gravity == "on")
     scene_params = clip_scene(params)
+    if suffix == ".mp4" and args.at is not None:
+        raise ValueError("--at picks the frame of a .png snapshot; a video renders every frame (drop --at)")
     if args.trajectory is not None:
         if suffix != ".mp4":
             raise ValueError("--trajectory renders a video: give --out FILE.mp4")

@@ -82,6 +82,15 @@ def _check_q_traj(q_traj: ArrayLike, params: ArmParams) -> NDArray[np.float64]:
         raise ValueError(f"q_traj: expected shape (T >= 1, {3 * K}), got {q.shape}")
     if not np.all(np.isfinite(q)):
         raise ValueError("q_traj: contains NaN or inf")
+    arm, L0 = params.arm, params.rest_length_m
+    lengths, bends = arm.lengths(q), arm.bends(q)
+    lo, hi = 0.5 * L0, 2.0 * (1.0 + params.max_elongation) * L0  # a picture may stretch the limits a little
+    ok = np.all((lengths >= lo) & (lengths <= hi) & (bends <= params.max_bend_rad * (1.0 + 1e-6)), axis=-1)
+    if not np.all(ok):  # e.g. rows in units of L0 rather than metres, or bent beyond the limit
+        bad = np.flatnonzero(~ok)[:5].tolist()
+        raise ValueError(f"q_traj: rows {bad} are not shapes of this arm (each link's arc length within "
+                         f"[{lo:g}, {hi:g}] m for L0 = {L0:g} m, its bend at most {params.max_bend_rad:.3g} rad; "
+                         "q in metres)")
     return q
 
 

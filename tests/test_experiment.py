@@ -224,11 +224,11 @@ def test_cli_bad_input(demo_csv, tmp_path, capsys):
     assert main(["experiment", "tip", "--task", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o3")]) == 2
     capsys.readouterr()
     assert main(["experiment", "midpoint", "--quick", "--policy-space", "pressure", "--out", str(tmp_path / "o4")]) == 2
-    assert "policy_space: the mid-point experiment" in capsys.readouterr().err
+    assert "--policy-space: the mid-point experiment" in capsys.readouterr().err
     assert main(["experiment", "midpoint", "--quick", "--floor-shape", "motion", "--out", str(tmp_path / "o5")]) == 2
-    assert "floor_shape: 'motion'" in capsys.readouterr().err
+    assert "--floor-shape: 'motion'" in capsys.readouterr().err
     assert main(["experiment", "tip", "--quick", "--floor-scale-min", "0", "--out", str(tmp_path / "o6")]) == 2
-    assert "floor_scale_min: must be a number in (0, 1], got 0.0" in capsys.readouterr().err
+    assert "--floor-scale-min: must be a number in (0, 1], got 0.0" in capsys.readouterr().err
     assert main(["experiment", "tip", "--quick", "--credit", "episode", "--floor-scale-min", "0.5",
                  "--out", str(tmp_path / "o6")]) == 2  # fmt: skip
     assert "only the success floor scales" in capsys.readouterr().err

@@ -37,7 +37,7 @@ def test_defaults_follow_the_experiment_and_quick_is_a_fixed_small_setting() -> 
         ({"n_links": 50}, f"--n-links 50: at most {MAX_LINKS} segments (a 2.50 m arm of 50 segments"),
         ({"backend": "gpu"}, "--backend: one of physics, pneumatic, kinematic, got 'gpu'"),
         ({"credit": "x"}, "--credit: one of phase, episode, got 'x'"),
-        ({"floor_scale_min": 2.0}, "floor_scale_min: must be a number in (0, 1], got 2.0"),
+        ({"floor_scale_min": 2.0}, "--floor-scale-min: must be a number in (0, 1], got 2.0"),
     ],
 )
 def test_bad_values_are_refused_with_the_option_named(kw: dict, message: str) -> None:

@@ -92,7 +92,8 @@ def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonst
     from stiffflop_mj.transfer.demonstrator import record_demonstration
 
     arm = settings.arm()
-    return record_demonstration(demo_task, seed=settings.seed, rest_tip_m=arm.forward(arm.rest_q())[0]).demonstration
+    return record_demonstration(demo_task, seed=settings.seed, rest_tip_m=arm.forward(arm.rest_q())[0],
+                                task_reference=settings.demo_task_path).demonstration
 
 
 @dataclass(frozen=True, eq=False)

@@ -92,6 +92,7 @@ class ExperimentSettings:
     plan_smoothing_s: float | None = None
     tasks: dict[str, Task] = field(init=False, repr=False, compare=False)
     demo_task: Task = field(init=False, repr=False, compare=False)
+    demo_task_path: str = field(init=False, repr=False, compare=False)  # the file demo_task was read from
 
     def __post_init__(self) -> None:
         if self.experiment not in EXPERIMENTS:
@@ -132,8 +133,11 @@ class ExperimentSettings:
         _choice("--floor-shape", self.floor_shape, FLOOR_SHAPES, optional=True)
         _choice("--final", self.final, FINALS, optional=True)
         self._load_tasks()
-        self.point.check(self.refinement(), self.demo_task, dict(zip(self.task_paths, self.tasks.values(),
-                                                                     strict=True)))  # fmt: skip
+        config = self.refinement()
+        try:
+            self.point.check(config, self.demo_task, dict(zip(self.task_paths, self.tasks.values(), strict=True)))
+        except ValueError as err:
+            raise _option_named(err) from None
 
     def _resolve_method(self) -> None:
         """--method paper fixes the options of ``PAPER_METHOD`` (refusing a conflicting one); the default
@@ -159,10 +163,11 @@ class ExperimentSettings:
             raise ValueError("--task: two task files share a name; give them distinct file names")
         tasks = {Path(p).stem: load_task(p) for p in self.task_paths}
         spec, arm = self.spec, self.arm()
-        if spec.demo_task is None:
-            demo_task = next(iter(tasks.values())) if len(tasks) == 1 else load_task(default_task_path("tip"))
+        if spec.demo_task is None and len(tasks) == 1:
+            demo_path = str(self.task_paths[0])
         else:
-            demo_task = load_task(default_task_path(spec.demo_task))
+            demo_path = str(default_task_path(spec.demo_task or "tip"))
+        demo_task = next(iter(tasks.values())) if spec.demo_task is None and len(tasks) == 1 else load_task(demo_path)
         rest_body = arm.backbone(arm.rest_q())[None]  # every motion starts and ends in the straight rest shape
         for path, task in zip(self.task_paths, tasks.values(), strict=True):
             try:
@@ -177,7 +182,7 @@ class ExperimentSettings:
                                  f"(the base to [0, 0, {arm.length_m:.3g}] m, {arm.radius_m * 1e3:.0f} mm in "
                                  "radius), where every motion starts and ends: none can avoid it")  # fmt: skip
             self._check_room(path, task, arm)
-        self._set(tasks=tasks, demo_task=demo_task)
+        self._set(tasks=tasks, demo_task=demo_task, demo_task_path=demo_path)
 
     def _check_room(self, path: str, task: Task, arm: ContinuumArm) -> None:
         """The via-point rule: the controlled point can count as reaching a via-point anywhere within the
@@ -220,9 +225,13 @@ class ExperimentSettings:
             extra["final"] = self.final
         if self.method == "paper":  # Theta = {mu_i, a_i1} with their time coordinates; Sigma_0 = min_std^2 I
             extra.update(explore_time=True, exploration="isotropic")
-        return RefinementConfig(iterations=int(self.iterations or 0), point_s=self.point.point_s(self.n_links),
-                                credit=str(self.credit), floor=self.floor, policy_space=self.resolved_policy_space(),
-                                floor_shape=self.floor_shape, **extra)  # fmt: skip
+        try:
+            return RefinementConfig(iterations=int(self.iterations or 0), point_s=self.point.point_s(self.n_links),
+                                    credit=str(self.credit), floor=self.floor,
+                                    policy_space=self.resolved_policy_space(), floor_shape=self.floor_shape,
+                                    **extra)  # fmt: skip
+        except ValueError as err:
+            raise _option_named(err) from None
 
     def resolved_policy_space(self) -> str:
         """The policy's coordinates: as given, else the controlled point's default on this backend."""
@@ -230,6 +239,18 @@ class ExperimentSettings:
 
     def arm(self) -> ContinuumArm:
         return ContinuumArm(n_links=self.n_links, rest_length_m=self.rest_length_m)
+
+
+# refinement settings given on the command line under their own name (field -> --field)
+_OPTION_FIELDS = ("credit", "floor", "floor_shape", "floor_scale_min", "policy_space", "final")
+
+
+def _option_named(err: ValueError) -> ValueError:
+    """A refinement setting's error ("field: problem") naming its command-line option ("--field: problem")."""
+    field_name, sep, rest = str(err).partition(": ")
+    if sep and field_name in _OPTION_FIELDS:
+        return ValueError(f"--{field_name.replace('_', '-')}: {rest}")
+    return err
 
 
 def build_settings(experiment: str, *, quick: bool = False, **options: Any) -> ExperimentSettings:

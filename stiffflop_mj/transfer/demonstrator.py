@@ -247,7 +247,12 @@ def record_demonstration(
         raise ValueError(f"soft_arm_length_m: must be a positive length, got {soft_arm_length_m}")
     scale = arm.length_m / L_soft
 
-    ref = build_reference_path(task, rest, rng=rng, style=style)
+    try:
+        ref = build_reference_path(task, rest, rng=rng, style=style)
+    except ValueError as err:
+        if not task_reference:
+            raise
+        raise ValueError(f"{task_reference}: {err}") from err
     model = build_demonstrator_spec(arm).compile()
     data = mujoco.MjData(model)
     site = model.site(EE_SITE).id

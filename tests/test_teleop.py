@@ -159,6 +159,12 @@ def test_actuation_limits_keep_shapes_holdable():
         log = run_session(ctrl, ScriptedInput([0.0, 2.0], [tip0, tip0 + [0.08, 0.0, -0.05]]), duration_s=2.2)
         assert log.tip_error_m.max() < TIP_TOL_M and log.trocar_error_m.max() < TROCAR_TOL_M
         res[act] = np.array([ctrl.pressures(q) for q in log.q])
+        u = log.chamber_pressures()
+        beyond = int(np.sum(np.any((u < 0.0) | (u > 1.0), axis=(1, 2))))
+        assert log.summary()["steps_beyond_chamber_range"] == beyond
+        assert ("shapes the chambers cannot hold" in log.summary_line()) == (beyond > 0)
+        if not act:  # the tip wins over the chambers' range: the summary says so
+            assert beyond > 0
     assert res[False].min() < -0.05
     assert res[True].min() > -0.02 and res[True].max() < 0.92
 

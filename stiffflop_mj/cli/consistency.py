@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     arm = "default arm" if args.params is None else f"arm from {args.params}"
     print(f"consistency: K={K}, N={params.n_bodies}, L0={params.rest_length_m:g} m, {arm}, gravity {args.gravity}, "
           f"{source}, MuJoCo {mujoco.__version__}")
-    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'t [s]':>6} "
+    print(f"{'#':>4} {'open tip %':>10} {'closed tip %':>12} {'backbone %':>10} {'conv':>5} {'sim t':>6} "
           f"{'held':>5}  why not")
     start = time.perf_counter()
 
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"summary over {report['configs']} configs (% of K L0 = {params.arm_length_m:g} m): "
           f"open-loop tip mean {o['mean']:.3f} max {o['max']:.3f} | closed-loop tip mean {c['mean']:.4f} "
           f"max {c['max']:.4f} | backbone mean {b['mean']:.3f} max {b['max']:.3f} | "
-          f"converged {report['closed_loop_converged']}/{report['configs']} | {report['wall_time_s']:.1f} s")
+          f"converged {report['closed_loop_converged']}/{report['configs']} | wall time {report['wall_time_s']:.1f} s")
     ro, rc = report["reachable_open_loop_tip_error_pct"], report["reachable_closed_loop_tip_error_pct"]
     held = f"reachable (held by the closed loop) {report['reachable']}/{report['configs']}"
     if rc is not None:

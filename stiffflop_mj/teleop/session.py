@@ -107,6 +107,8 @@ class SessionLog:
             },
             "rate_hz": float(1.0 / max(np.mean(self.solve_time_s), 1e-9)),
             "chamber_pressure_fraction": {"min": float(u.min()), "max": float(u.max())},
+            # steps whose shapes need a pressure outside [0, p_max]: the tip task won over the chambers' range
+            "steps_beyond_chamber_range": int(np.sum(np.any((u < 0.0) | (u > 1.0), axis=(1, 2)))),
             "wall_s": self.wall_s,
             "wall_rate_hz": None if not self.wall_s else self.n_steps / self.wall_s,
         }
@@ -124,7 +126,10 @@ class SessionLog:
             f"max {1e3 * s['tip_error_m']['max']:.3f} mm; trocar error max {1e3 * s['trocar_error_m_max']:.4f} mm; "
             f"sphere clearance min {clear_txt}; {s['via_points']} via-point(s), body distance max [{via}] mm; "
             f"chamber pressures [{s['chamber_pressure_fraction']['min']:.2f}, "
-            f"{s['chamber_pressure_fraction']['max']:.2f}] p_max; "
+            f"{s['chamber_pressure_fraction']['max']:.2f}] p_max"
+            + (f" (beyond [0, 1] in {s['steps_beyond_chamber_range']} steps: shapes the chambers cannot hold)"
+               if s["steps_beyond_chamber_range"] else "")
+            + "; "
             f"controller {s['solve_time_ms']['mean']:.2f} ms/step ({s['rate_hz']:.0f} Hz)"
             + (f"; organ contact max {forces}" if forces else "")
             + ("" if s["wall_rate_hz"] is None

@@ -142,6 +142,8 @@ class Task:
         set_(self, "steps", int(n))
         if self.cut_m is not None:
             set_(self, "cut_m", _points(np.asarray(self.cut_m).tolist(), "cut", min_count=2))
+            if np.any(np.linalg.norm(np.diff(self.cut_m, axis=0), axis=1) <= 0):
+                raise ValueError("cut: consecutive points must differ")
         inside = inside_sphere(self.via_points_m, self.sphere_center_m, r)
         if np.any(inside):
             i = int(np.flatnonzero(inside)[0])

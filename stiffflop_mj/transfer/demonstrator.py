@@ -18,7 +18,9 @@ the tip experiment's size.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import mujoco
 import numpy as np
@@ -51,6 +53,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _DEFAULT_ARM, _DEFAULT_HAND, _DEFAULT_STYLE = DemonstratorArm(), HandImpedance(), PathStyle()  # frozen
+_T = TypeVar("_T")
 MAX_TRACKING_FRACTION = 0.10  # tracking error max beyond which a recording is refused, of the arm length
 
 
@@ -247,12 +250,7 @@ def record_demonstration(
         raise ValueError(f"soft_arm_length_m: must be a positive length, got {soft_arm_length_m}")
     scale = arm.length_m / L_soft
 
-    try:
-        ref = build_reference_path(task, rest, rng=rng, style=style)
-    except ValueError as err:
-        if not task_reference:
-            raise
-        raise ValueError(f"{task_reference}: {err}") from err
+    ref = _naming(task_reference, build_reference_path, task, rest, rng=rng, style=style)
     model = build_demonstrator_spec(arm).compile()
     data = mujoco.MjData(model)
     site = model.site(EE_SITE).id
@@ -260,23 +258,13 @@ def record_demonstration(
     n_sim = int(math.ceil(task.duration_s / arm.timestep_s - 1e-9))
     t_sim = np.arange(n_sim + 1) * arm.timestep_s
     p_ref, v_ref = ref(t_sim)
-    try:
-        origin, q_start = _choose_origin(model, data, site, arm, scale * p_ref)
-    except DemonstratorDidNotReach as err:
-        if not task_reference:
-            raise
-        raise ValueError(f"{task_reference}: {err}") from err
+    origin, q_start = _naming(task_reference, _choose_origin, model, data, site, arm, scale * p_ref)
     x_ref = origin + scale * p_ref
     xd_ref = scale * v_ref
     xs, quats, qs = _drive(model, data, site, hand, t_sim, x_ref, xd_ref, q_start)
 
     err = np.linalg.norm(xs - x_ref, axis=1)
-    if err.max() > MAX_TRACKING_FRACTION * arm.length_m:  # the hand could not take the tool along the path
-        where = f"{task_reference}: " if task_reference else ""
-        raise ValueError(f"{where}the demonstrator's tool does not follow the task's path (tracking error max "
-                         f"{err.max() * 1e3:.1f} mm at demonstrator scale, more than {MAX_TRACKING_FRACTION:.0%} "
-                         f"of its {arm.length_m:g} m length, at t = {t_sim[int(np.argmax(err))]:.2f} s): its "
-                         "via-points put the path outside the demonstrator's workspace")  # fmt: skip
+    _naming(task_reference, _check_tracking, err, t_sim, arm.length_m)
     t_s = task.times_s
     pos = np.stack([np.interp(t_s, t_sim, xs[:, d] - origin[d]) for d in range(3)], axis=-1)
     qout = np.stack([np.interp(t_s, t_sim, qs[:, d]) for d in range(model.nv)], axis=-1)
@@ -306,6 +294,25 @@ def record_demonstration(
         q=qout,
         path=ref,
     )
+
+
+def _naming(task_reference: str, fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
+    """fn(*args, **kwargs), its ValueError prefixed with the task file (if one is named)."""
+    try:
+        return fn(*args, **kwargs)
+    except ValueError as err:
+        if not task_reference:
+            raise
+        raise ValueError(f"{task_reference}: {err}") from err
+
+
+def _check_tracking(err_m: Array, t_s: Array, arm_length_m: float) -> None:
+    """Refuse a recording whose tool left the path (tracking errors (n,) [m] at times t_s (n,))."""
+    if err_m.max() > MAX_TRACKING_FRACTION * arm_length_m:  # the hand could not take the tool along the path
+        raise ValueError(f"the demonstrator's tool does not follow the task's path (tracking error max "
+                         f"{err_m.max() * 1e3:.1f} mm at demonstrator scale, more than {MAX_TRACKING_FRACTION:.0%} "
+                         f"of its {arm_length_m:g} m length, at t = {t_s[int(np.argmax(err_m))]:.2f} s): its "
+                         "via-points put the path outside the demonstrator's workspace")  # fmt: skip
 
 
 def _choose_origin(

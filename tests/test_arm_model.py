@@ -156,6 +156,12 @@ def test_pressure_lag_uses_actuator_dynamics() -> None:
         {"chamber_radius_m": 0.02},
         {"timestep_s": float("nan")},
         {"insertion_range_m": (0.1, 0.0)},
+        {"gravity": "no"},
+        {"n_segments": True},
+        {"rest_length_m": True},
+        {"mount_quat": (float("nan"), 1.0, 0.0, 0.0)},
+        {"mount_pos_m": "abc"},
+        {"pressure_timeconst_s": "a"},
     ],
 )
 def test_bad_parameters_raise(kwargs: dict) -> None:

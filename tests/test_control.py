@@ -86,8 +86,13 @@ def test_pressure_coordinates_are_the_controllers_feedforward() -> None:
     assert np.all(even.reshape(3, 3)[:, 2] > L0)
     with pytest.raises(ValueError, match="u: contains NaN"):
         q_from_pressures(p, np.full(9, np.nan))
-    with pytest.raises(ValueError, match="trailing dimension 3K"):
+    with pytest.raises(ValueError, match=r"u: expected a trailing dimension 9 \(3 per segment, K = 3\)"):
         q_from_pressures(p, np.zeros(4))
+    for f in (q_from_pressures, pressures_from_q, clip_to_actuation):  # six entries: a two-segment arm's
+        with pytest.raises(ValueError, match="trailing dimension 9"):
+            f(p, even[:6])
+    with pytest.raises(ValueError, match=r"load_offset: expected finite loads of shape \(\.\.\., 3, 3\)"):
+        clip_to_actuation(p, even, load_offset=np.zeros((2, 3)))
 
 
 def test_clip_to_actuation_keeps_reachable_and_projects_the_rest() -> None:
@@ -285,6 +290,15 @@ def test_bad_inputs_raise() -> None:
     with pytest.raises(ValueError, match="integral_gain"):
         ShapeController(p, integral_gain_per_s=-1.0)
     sim = Simulation(params=p)
+    q = np.tile([0.0, 0.0, L0], 2)
+    for kw, name in (({"max_time_s": float("inf")}, "max_time_s"), ({"tol_m": -1.0}, "tol_m"),
+                     ({"control_dt_s": float("nan")}, "control_dt_s")):
+        with pytest.raises(ValueError, match=f"{name}: must be a finite number > 0"):
+            ctrl.drive(sim, q, **kw)
+    with pytest.raises(ValueError, match="NaN or inf"):  # never a NaN pressure into MuJoCo
+        ctrl.update(sim, np.full((2, 3), np.nan), 0.01)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ctrl.track(sim, q, float("nan"))
     with pytest.raises(ValueError, match="q_traj"):
         execute(sim, np.zeros((10, 9)), 1.0)
     with pytest.raises(ValueError, match="duration_s"):

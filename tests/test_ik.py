@@ -56,6 +56,8 @@ def test_solve_position_bad_input():
         solve_position(arm, [0.0, 0.1])
     with pytest.raises(ValueError, match="s: must lie"):
         solve_position(arm, [0.0, 0.0, 0.1], s=4.0)
+    with pytest.raises(ValueError, match="max_iters: must be an integer >= 1, got 2.5"):
+        solve_position(arm, [0.03, 0.02, 0.13], max_iters=2.5, n_restarts=0)  # scipy would never stop
 
 
 def test_tip_circle_tracking():

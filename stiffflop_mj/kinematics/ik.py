@@ -142,8 +142,8 @@ def solve_position(
     dirn = None if direction is None else finite_array(direction, "direction", (3,))
     if s is not None and not 0.0 <= float(s) <= arm.n_links:
         raise ValueError(f"s: must lie in [0, {arm.n_links}], got {s}")
-    if max_iters < 1:
-        raise ValueError("max_iters: must be >= 1")
+    if isinstance(max_iters, bool) or not isinstance(max_iters, int | np.integer) or max_iters < 1:
+        raise ValueError(f"max_iters: must be an integer >= 1, got {max_iters!r}")
     off = arm.dof - 3 * arm.n_links
     L0 = arm.rest_length_m
     lo = np.concatenate([np.full(off, -np.inf), np.tile([0.0, -np.inf, L0], arm.n_links)])

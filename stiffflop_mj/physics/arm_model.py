@@ -112,10 +112,12 @@ class ArmParams:
     servo_stiffness_ratio: float = 0.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_segments, int | np.integer) or self.n_segments < 1:
-            raise ValueError(f"n_segments must be an integer >= 1, got {self.n_segments!r}")
-        if not isinstance(self.n_bodies, int | np.integer) or self.n_bodies < 2:
-            raise ValueError(f"n_bodies must be an integer >= 2, got {self.n_bodies!r}")
+        for name, least in (("n_segments", 1), ("n_bodies", 2)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+        if not isinstance(self.gravity, bool | np.bool_):  # 'no' would be truthy: gravity on
+            raise ValueError(f"gravity must be True or False, got {self.gravity!r}")
         positive = {
             "rest_length_m": self.rest_length_m,
             "diameter_m": self.diameter_m,
@@ -131,8 +133,8 @@ class ArmParams:
             "armature_timeconst_s": self.armature_timeconst_s,
         }
         for name, value in positive.items():
-            if not (isinstance(value, int | float | np.floating | np.integer) and math.isfinite(value)
-                    and value > 0):
+            if isinstance(value, bool) or not (isinstance(value, int | float | np.floating | np.integer)
+                                               and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if self.chamber_radius_m >= self.diameter_m / 2:
             raise ValueError(
@@ -143,8 +145,9 @@ class ArmParams:
         if not (isinstance(self.jam_factor, int | float) and math.isfinite(self.jam_factor)
                 and self.jam_factor >= 1):
             raise ValueError(f"jam_factor must be a finite number >= 1, got {self.jam_factor!r}")
-        if self.pressure_timeconst_s is not None and not (
-                math.isfinite(self.pressure_timeconst_s) and self.pressure_timeconst_s > 0):
+        tp = self.pressure_timeconst_s
+        if tp is not None and not (isinstance(tp, int | float | np.floating | np.integer) and not isinstance(tp, bool)
+                                   and math.isfinite(tp) and tp > 0):
             raise ValueError(f"pressure_timeconst_s must be None or > 0, got {self.pressure_timeconst_s!r}")
         if not (isinstance(self.servo_stiffness_ratio, int | float | np.floating | np.integer)
                 and math.isfinite(self.servo_stiffness_ratio) and self.servo_stiffness_ratio >= 0):
@@ -155,9 +158,14 @@ class ArmParams:
         if not lo < hi:
             raise ValueError(
                 f"insertion_range_m must be (low, high) with low < high, got {self.insertion_range_m}")
-        if len(self.mount_pos_m) != 3:
-            raise ValueError(f"mount_pos_m must have 3 entries, got {self.mount_pos_m!r}")
-        if len(self.mount_quat) != 4 or float(np.linalg.norm(self.mount_quat)) == 0.0:
+        for name, n in (("mount_pos_m", 3), ("mount_quat", 4)):
+            v = getattr(self, name)
+            numbers = isinstance(v, tuple | list | np.ndarray) and len(v) == n and all(
+                isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v)  # fmt: skip
+            if not numbers:
+                raise ValueError(f"{name} must be {n} finite numbers, got {v!r}")
+        if float(np.linalg.norm(self.mount_quat)) == 0.0:
             raise ValueError(f"mount_quat must be a nonzero 4-vector, got {self.mount_quat!r}")
 
     # ---- derived quantities -------------------------------------------------------------------------

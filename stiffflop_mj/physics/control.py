@@ -90,9 +90,18 @@ def pressures_from_q(params: ArmParams, q: ArrayLike) -> Array:
     """The chamber pressures that hold q against the springs alone, as fractions of p_max:
     q (..., 3K) [m] -> u (..., 3K) = C^-1 S s / p_max, three chambers per segment (no gravity or motion
     loads; the arm holds u within [0, 1] only at rest). Inverse: :func:`q_from_pressures`."""
+    _check_segments(params, q, "q")
     s = shape_from_q(q, params.rest_length_m)
     u = (_stiffness(params) * s) @ np.linalg.inv(params.chamber_matrix()).T / params.p_max_pa
     return u.reshape(s.shape[:-2] + (-1,))
+
+
+def _check_segments(params: ArmParams, a: ArrayLike, name: str) -> None:
+    """ValueError unless a's trailing dimension is the arm's 3K."""
+    shape = np.shape(a)
+    if not shape or shape[-1] != 3 * params.n_segments:
+        raise ValueError(f"{name}: expected a trailing dimension {3 * params.n_segments} (3 per segment, "
+                         f"K = {params.n_segments}), got shape {shape}")
 
 
 def q_from_pressures(params: ArmParams, u: ArrayLike, *, within_limits: bool = False) -> Array:
@@ -101,8 +110,7 @@ def q_from_pressures(params: ArmParams, u: ArrayLike, *, within_limits: bool = F
     direction, length within [L0, (1 + max_elongation) L0], as ``ContinuumArm.clip_to_limits``), so
     that pressures far beyond them do not wrap the arc around."""
     U = np.asarray(u, dtype=np.float64)
-    if U.ndim == 0 or U.shape[-1] % 3:
-        raise ValueError(f"u: expected a trailing dimension 3K, got shape {U.shape}")
+    _check_segments(params, U, "u")
     if not np.all(np.isfinite(U)):
         raise ValueError("u: contains NaN or inf")
     P = U.reshape(U.shape[:-1] + (-1, 3)) * params.p_max_pa
@@ -127,8 +135,12 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
     """
     S = _stiffness(params)
     C = params.chamber_matrix()
+    _check_segments(params, q, "q")
     s = shape_from_q(q, params.rest_length_m)
     g = 0.0 if load_offset is None else np.asarray(load_offset, dtype=np.float64)
+    if load_offset is not None and (np.shape(g)[-2:] != (params.n_segments, 3) or not np.all(np.isfinite(g))):
+        raise ValueError(f"load_offset: expected finite loads of shape (..., {params.n_segments}, 3), got shape "
+                         f"{np.shape(g)}")
     held = (S * s + g) @ np.linalg.inv(C).T
     p = np.clip(held, 0.0, params.p_max_pa)
     keep = np.all(p == held, axis=-1)
@@ -313,6 +325,8 @@ class ShapeController:
         if integrate:
             self._z += self.integral_gain_per_s * dt_s * (shape_target - sim.measured_shape())
         raw = (ff + self._S * self._z) @ self._CinvT
+        if not np.isfinite(raw).all():  # never command NaN pressures: they reach MuJoCo unchecked
+            raise ValueError("shape_target, load or dt_s: NaN or inf (the pressures would not be finite)")
         p = np.minimum(np.maximum(raw, 0.0), self.params.p_max_pa)  # np.clip, without its overhead
         if (p != raw).any():  # back-calculation: keep the integral consistent with the applied pressures
             self._z = (p @ self._CT - ff) / self._S
@@ -351,6 +365,9 @@ class ShapeController:
         q = self._check_q(q_target)
         p = self.params
         tol = 5e-4 * p.arm_length_m if tol_m is None else float(tol_m)
+        for name, v in (("tol_m", tol), ("max_time_s", max_time_s), ("control_dt_s", control_dt_s)):
+            if not (math.isfinite(v) and v > 0):  # an infinite time would never end the loop
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
         if reset:
             self.reset()
         s = shape_from_q(q, p.rest_length_m)

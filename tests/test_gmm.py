@@ -299,3 +299,16 @@ def test_condition_cache_is_invalidated_by_refit() -> None:
     fresh = GMM.from_params(g.priors, g.means, g.covariances).condition([0], np.array([0.5]))[0]
     np.testing.assert_allclose(again, fresh, atol=1e-12)
     assert not np.allclose(first, again)
+
+
+def test_overflowing_data_or_weights_are_refused_not_fitted_to_nan() -> None:
+    import warnings
+
+    X = np.random.default_rng(0).normal(size=(50, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        with pytest.raises(ValueError, match="X: EM overflowed"):
+            GMM(2, rng=0).fit(X * 1e160)
+    with pytest.raises(ValueError, match="weights: their sum overflows"):
+        GMM(2, rng=0).fit(X, np.full(50, 1e308))
+    assert np.all(np.isfinite(GMM(2, rng=0).fit(X).means))

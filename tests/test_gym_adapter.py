@@ -90,8 +90,13 @@ def test_episode_truncates_at_the_time_limit_and_seed_reproduces():
     a, b, c = episode(5), episode(5), episode(6)
     np.testing.assert_array_equal(a, b)
     assert np.abs(a - c).max() > 1e-5
-    with pytest.raises(RuntimeError, match="reset"):
-        env.step(actions[0])
+    for _ in range(2):  # every step after the end is refused, and none starts a new episode behind reset()
+        with pytest.raises(RuntimeError, match="reset"):
+            env.step(actions[0])
+    np.testing.assert_array_equal(episode(5), a)
+    fresh = gym_adapter.make("tip", time_limit_s=0.4, n_bodies=5)
+    with pytest.raises(RuntimeError, match=r"before reset\(\)"):
+        fresh.step(actions[0])
 
 
 def test_render_rgb_array():

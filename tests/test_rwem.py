@@ -493,3 +493,17 @@ def test_floor_rule_is_validated_and_checkpointed() -> None:
         del old[k]
     v2 = RewardWeightedEM.from_state_dict(old)
     assert v2.floor_rule == "fixed" and np.all(v2.floor_scales == 1.0)
+
+
+def test_returns_near_the_float_range_keep_their_weights_and_huge_parameters_are_refused() -> None:
+    import warnings
+
+    r = RewardWeightedEM(np.zeros(3), 1.0, rng=0, n_initial=3)
+    for th in ([1.0] * 3, [2.0] * 3, [3.0] * 3):
+        r.tell(np.array(th), 1e308)  # their sum overflows; equal returns weigh equally
+    np.testing.assert_allclose(r.mean, [2.0, 2.0, 2.0])
+    r = RewardWeightedEM(np.zeros(3), 1.0, rng=0, n_initial=3)
+    with warnings.catch_warnings(), pytest.raises(ValueError, match="theta: the best rollouts' parameters"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for th in ([1e160] * 3, [-1e160] * 3, [3.0] * 3):
+            r.tell(np.array(th), 1.0)

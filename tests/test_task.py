@@ -112,6 +112,7 @@ def test_free_text_keys_are_ignored(tmp_path: Path) -> None:
         (_with(steps="100"), "steps: expected an integer, got '100'"),
         (_with(cut=[[0, 0, 0.1]]), "cut: expected at least 2 point(s), got 1"),
         (_with(cut=[[0, 0, 0.1], [0, 0, 0.1]]), "cut: consecutive points must differ"),
+        (_with(alpha=10**400), "alpha: must be finite, got an integer of 401 digits"),
         (_with(viapoints=[[0, 0, 0]]), "unknown key(s): viapoints"),
         (_with(via_points=[[0.05, 1e12, 0.13]]), "via_points[0][1]: 1e+12 m is beyond any plausible arm "
                                                   "(|value| <= 10 m; task lengths are metres)"),

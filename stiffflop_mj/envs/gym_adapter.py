@@ -99,6 +99,7 @@ class GymEnv(gymnasium.Env):
         else:
             self.observation_space = spaces.Dict(boxes)
         self._camera = None
+        self._running = False  # an episode was reset and has not ended
 
     # ---- conversions --------------------------------------------------------------------------------
     def _observation(self, obs: Any) -> Array | dict[str, Array]:
@@ -128,13 +129,16 @@ class GymEnv(gymnasium.Env):
             if hasattr(task, "reseed"):
                 task.reseed(int(seed))
         ts = self.dm_env.reset()
+        self._running = True
         return self._observation(ts.observation), {}
 
     def step(self, action: Any) -> tuple[Array | dict[str, Array], float, bool, bool, dict[str, Any]]:
+        # checked here, before the dm env is touched: it would start a new, unseeded episode by itself
+        if not getattr(self, "_running", False):
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset() first")
         ts = self.dm_env.step(self.dm_action(action))
-        if ts.step_type == StepType.FIRST:
-            raise RuntimeError("step() called after the episode ended; call reset() first")
         last = ts.step_type == StepType.LAST
+        self._running = not last
         terminated = bool(last and ts.discount is not None and float(ts.discount) == 0.0)
         truncated = bool(last and not terminated)
         return self._observation(ts.observation), float(ts.reward), terminated, truncated, {}

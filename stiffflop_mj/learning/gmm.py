@@ -8,6 +8,7 @@ Python loop over samples or queries (only over the K components).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -50,6 +51,8 @@ def _check_weights(weights: object, n_samples: int) -> np.ndarray:
         raise ValueError(f"weights must be non-negative, got minimum {w.min():g}")
     if not w.sum() > 0:
         raise ValueError("weights must not all be zero")
+    if not np.isfinite(w.sum()):
+        raise ValueError("weights: their sum overflows; rescale them (they are frequencies)")
     return w
 
 
@@ -227,6 +230,9 @@ class GMM:
             if best is None or result[3] > best[3]:
                 best = result
         params, converged, n_iter, ll = best
+        if not (math.isfinite(ll) and all(np.all(np.isfinite(a)) for a in params)):
+            raise ValueError("X: EM overflowed (non-finite means or covariances); the data's magnitude is too "
+                             "large, rescale it")
         self._set_params(*params)
         self.converged_, self.n_iter_, self.lower_bound_ = converged, n_iter, ll
         return self

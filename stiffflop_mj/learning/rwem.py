@@ -298,6 +298,9 @@ class RewardWeightedEM(RolloutHistory):
             idx = self._best[g]
             R = np.array([self._credits[i][g] for i in idx])
             total = R.sum()
+            if total == np.inf:  # returns near the float range: the same weights from returns scaled down
+                R = R / R.max()
+                total = R.sum()
             if not total > 0:  # no information on this group in its best rollouts: keep its block
                 new_cov[block] = self._cov[block]
                 continue
@@ -320,6 +323,9 @@ class RewardWeightedEM(RolloutHistory):
         else:
             return  # keep the current distribution
         new_cov = 0.5 * (new_cov + new_cov.T)
+        if not (np.all(np.isfinite(new_cov)) and np.all(np.isfinite(new_mean))):
+            raise ValueError("theta: the best rollouts' parameters are too large for their covariance to be finite "
+                             "(rescale the parameters)")
         self._mean = new_mean
         self._cov = new_cov
         self._chol = np.linalg.cholesky(new_cov)

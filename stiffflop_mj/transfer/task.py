@@ -88,7 +88,10 @@ def _length(value: Any, name: str) -> float:
 def _number(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise ValueError(f"{name}: expected a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range
+        raise ValueError(f"{name}: must be finite, got an integer of {len(str(abs(int(value))))} digits") from None
     if not math.isfinite(x):
         raise ValueError(f"{name}: must be finite, got {x}")
     return x

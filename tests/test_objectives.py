@@ -165,3 +165,21 @@ def test_success_rule_batched_and_on_an_evaluation():
     inside = body.copy()
     inside[2, 0] = task.sphere_center_m  # one time step inside the sphere
     assert not evaluate_motion(task, np.ones((T, 4)), path, inside, body_radius_m=0.0).succeeded(1.0)
+
+
+def test_bad_geometry_is_refused_naming_the_argument() -> None:
+    body = np.zeros((4, 3, 3))
+    body[..., 2] = [0.0, 0.05, 0.1]
+    c = [0.05, 0.0, 0.05]
+    cases = [(lambda: sphere_avoidance(body, c, -0.01, body_radius_m=0.016), "radius_m: must be a finite"),
+             (lambda: sphere_avoidance(body, c, float("nan"), body_radius_m=0.016), "radius_m"),
+             (lambda: sphere_avoidance(body, [0.0, 0.0], 0.01, body_radius_m=0.016), "center_m: expected a finite"),
+             (lambda: sphere_avoidance(body, c, 0.01, body_radius_m="a"), "body_radius_m: must be a finite"),
+             (lambda: sphere_avoidance(np.full((4, 3, 3), np.nan), c, 0.01, body_radius_m=0.016), "body: contains"),
+             (lambda: via_point_rewards(body[:, 0], [[0, 0, 0.1]], -1000.0), "alpha_per_m: must be a finite"),
+             (lambda: via_point_rewards(body[:, 0], [0, 0, 0, 1, 1, 1], 60.0), r"via_points: expected shape \(J, 3\)")]
+    for call, message in cases:
+        with pytest.raises(ValueError, match=message):
+            call()
+    np.testing.assert_array_equal(via_point_rewards(body[:, 0], [0.0, 0.0, 0.1], 60.0),
+                                  via_point_rewards(body[:, 0], [[0.0, 0.0, 0.1]], 60.0))  # one point as (3,)

@@ -19,6 +19,7 @@ The rules every part of the package judges a motion by live here and nowhere els
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -51,9 +52,14 @@ SUCCESS_TOLERANCE = 0.02  # closest approach to each relevant via-point, as a fr
 def via_point_rewards(points: ArrayLike, via_points: ArrayLike, alpha_per_m: float) -> Array:
     """r_{j,n} = exp(-alpha ||y_n - y_j||) (Eq. 7). points (T, 3), via_points (J, 3) [m] -> (T, J)."""
     p = np.asarray(points, dtype=float)
-    v = np.asarray(via_points, dtype=float).reshape(-1, 3)
+    v = np.asarray(via_points, dtype=float)
+    v = v[None] if v.shape == (3,) else v
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points: expected shape (T, 3), got {p.shape}")
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"via_points: expected shape (J, 3), got {np.shape(via_points)}")
+    if not _positive_number(alpha_per_m):
+        raise ValueError(f"alpha_per_m: must be a finite number > 0, got {alpha_per_m!r}")
     d = np.linalg.norm(p[:, None, :] - v[None, :, :], axis=-1)
     return np.exp(-alpha_per_m * d)
 
@@ -73,9 +79,13 @@ def _nearest_on_body(body: ArrayLike, center_m: ArrayLike, body_radius_m: float)
     b = np.asarray(body, dtype=float)
     if b.ndim != 3 or b.shape[-1] != 3 or b.shape[1] < 1:
         raise ValueError(f"body: expected shape (T, P, 3) with P >= 1, got {b.shape}")
-    if not (np.isfinite(body_radius_m) and body_radius_m >= 0):
-        raise ValueError(f"body_radius_m: must be >= 0, got {body_radius_m!r}")
-    c = np.asarray(center_m, dtype=float).reshape(3)
+    if not np.isfinite(b).all():
+        raise ValueError("body: contains NaN or inf")
+    if not (_positive_number(body_radius_m) or body_radius_m == 0):
+        raise ValueError(f"body_radius_m: must be a finite number >= 0, got {body_radius_m!r}")
+    c = np.asarray(center_m, dtype=float)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"center_m: expected a finite point (3,), got {center_m!r}")
     if b.shape[1] == 1:
         near = b[:, 0]
     else:
@@ -95,7 +105,15 @@ def sphere_clearance_m(body: ArrayLike, center_m: ArrayLike, radius_m: float, *,
     ball around a tool point), so the distance is judged on the continuous backbone, between samples
     too. body (T, P, 3) [m], center_m (3,), radius_m, body_radius_m [m] -> (T,); negative: they overlap.
     """
+    if not _positive_number(radius_m):
+        raise ValueError(f"radius_m: must be a finite number > 0, got {radius_m!r}")
     return _nearest_on_body(body, center_m, body_radius_m)[1] - radius_m - body_radius_m
+
+
+def _positive_number(x: object) -> bool:
+    """Whether x is a finite real number > 0 (not a bool)."""
+    return (not isinstance(x, bool) and isinstance(x, int | float | np.integer | np.floating)
+            and math.isfinite(x) and x > 0)  # fmt: skip
 
 
 def graze_sphere(body: ArrayLike, center_m: ArrayLike, radius_m: float, *, body_radius_m: float,

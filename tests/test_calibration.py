@@ -511,3 +511,32 @@ def test_geometric_start_matches_the_cross_section_integrated_on_a_grid() -> Non
     other = module_from_geometry(base, clockwise=False)
     np.testing.assert_allclose(other.chamber_angles_rad, np.radians([0.0, 120.0, 240.0]))
     assert start.tip_point_m == (0.0, 0.0, base.fixture_length_m)
+
+
+def test_calibration_functions_refuse_bad_arguments(tmp_path: Path, noload: Recording) -> None:
+    from stiffflop_mj.calibration import error_stats, identify
+
+    with pytest.raises(ValueError, match="recordings: expected a non-empty sequence"):
+        identify([])
+    with pytest.raises(ValueError, match="recordings: expected a non-empty sequence"):
+        identify(noload)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="errors_m: expected a non-empty"):
+        error_stats(np.zeros(0), 0.0585)
+    with pytest.raises(ValueError, match="length_m"):
+        error_stats(np.ones(3), 0.0)
+    with pytest.raises(ValueError, match="registration: the point sets contain NaN"):
+        fit_registration(np.full((5, 3), np.nan), np.zeros((5, 3)))
+    plain = write_csv(noload, tmp_path / "r.csv")
+    text = plain.read_text()
+    blank = tmp_path / "blank.csv"
+    blank.write_text(text + "\n\n")  # trailing blank lines, as editors leave them
+    np.testing.assert_array_equal(read_recording(blank).tip_m, read_recording(plain).tip_m)
+    lines = text.splitlines()
+    row = next(i for i, line in enumerate(lines) if line[0].isdigit())
+    cells = lines[row].split(",")
+    cells[2] = "abc"
+    lines[row] = ",".join(cells)
+    bad = tmp_path / "cell.csv"
+    bad.write_text("\n".join(lines))
+    with pytest.raises(ValueError, match=r"column p2_pa: 'abc' is not a number"):
+        read_recording(bad)

@@ -222,6 +222,9 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
     """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag;
     the parameters named in ``fixed`` (:data:`PARAMETERS`) keep the start's values.
     ``outer`` optimizer passes (registrations updated in between) with loads, one without."""
+    if isinstance(recordings, Recording) or not recordings or not all(isinstance(r, Recording) for r in recordings):
+        raise ValueError("recordings: expected a non-empty sequence of Recording (read_recording), got "
+                         f"{type(recordings).__name__}")
     base = ModuleParams() if start is None else start
     x0 = vector_from_module(base)
     names = [name for name, _ in PARAMETERS]

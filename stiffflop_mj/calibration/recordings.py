@@ -150,7 +150,7 @@ def _read_mat(path: Path) -> Recording:
 def _read_csv(path: Path) -> Recording:
     try:
         with path.open(newline="", encoding="utf-8-sig") as fh:  # utf-8-sig: a spreadsheet's byte-order mark
-            rows = list(csv.reader(line for line in fh if not line.startswith("#")))
+            rows = list(csv.reader(line for line in fh if not line.startswith("#") and line.strip()))
     except UnicodeDecodeError as err:
         raise ValueError(f"{path}: not a text CSV file") from err
     if not rows:
@@ -169,10 +169,13 @@ def _read_csv(path: Path) -> Recording:
     for i, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
             raise ValueError(f"{path}: line {i} has {len(row)} fields, the header {len(header)}")
-        try:
-            data.append([float(v) for v in row])
-        except ValueError as err:
-            raise ValueError(f"{path}: line {i}: {err}") from err
+        values = []
+        for name, v in zip(header, row, strict=True):
+            try:
+                values.append(float(v))
+            except ValueError:
+                raise ValueError(f"{path}: line {i}, column {name}: {v!r} is not a number") from None
+        data.append(values)
     M = np.asarray(data, dtype=np.float64).reshape(-1, len(header))
     col = {h: M[:, header.index(h)] for h in header}
     groups: dict[str, Array | None] = {}

@@ -38,6 +38,8 @@ def fit_registration(model_points: Array, measured_points: Array) -> Registratio
     y = np.asarray(measured_points, dtype=np.float64)
     if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3 or x.shape[0] < 3:
         raise ValueError(f"registration: expected two (T >= 3, 3) point sets, got {x.shape} and {y.shape}")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        raise ValueError("registration: the point sets contain NaN or inf")
     cx, cy = x.mean(axis=0), y.mean(axis=0)
     H = (x - cx).T @ (y - cy)
     U, _, Vt = np.linalg.svd(H)

@@ -7,6 +7,7 @@ module's parameters), and report the tip error over all samples as TMTDyn does: 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,10 @@ Array = NDArray[np.float64]
 def error_stats(errors_m: Array, length_m: float) -> dict[str, dict[str, float]]:
     """Mean and max of tip errors (T,) [m] in mm and in % of length_m."""
     e = np.asarray(errors_m, dtype=np.float64)
+    if e.ndim != 1 or e.size == 0 or not np.isfinite(e).all():
+        raise ValueError(f"errors_m: expected a non-empty (T,) array of finite errors, got shape {e.shape}")
+    if not (math.isfinite(length_m) and length_m > 0):
+        raise ValueError(f"length_m: must be a finite length > 0, got {length_m!r}")
     return {"mm": {"mean": float(e.mean() * 1e3), "max": float(e.max() * 1e3)},
             "pct": {"mean": float(e.mean() / length_m * 100), "max": float(e.max() / length_m * 100)}}
 

@@ -189,3 +189,15 @@ def test_default_task_path_rejects_paths() -> None:
     assert default_task_path("tip.json") == default_task_path("tip")
     with pytest.raises(ValueError, match="name: expected a bare task name"):
         default_task_path("../tip")
+
+
+def test_irrelevant_candidates_are_points_or_none_at_all() -> None:
+    t = load_task(default_task_path("tip"))
+    kw = dict(via_points_m=t.via_points_m, sphere_center_m=t.sphere_center_m, sphere_radius_m=t.sphere_radius_m,
+              alpha_per_m=t.alpha_per_m, duration_s=t.duration_s, steps=t.steps)
+    with pytest.raises(ValueError, match=r"irrelevant\[0\]: expected \[x, y, z\], got 0.1"):
+        Task(irrelevant_m=[0.1, 0.1, 0.1, 0.2, 0.2, 0.2], **kw)  # a flat list is not two points
+    with pytest.raises(ValueError, match="irrelevant: expected a list of"):
+        Task(irrelevant_m=None, **kw)
+    for none in ([], np.zeros(0), np.zeros((0, 3))):
+        assert Task(irrelevant_m=none, **kw).irrelevant_m.shape == (0, 3)

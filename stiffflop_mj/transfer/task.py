@@ -118,7 +118,9 @@ class Task:
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "via_points_m", _points(np.asarray(self.via_points_m).tolist(), "via_points", min_count=1))
-        irr = np.asarray(self.irrelevant_m, dtype=float).reshape(-1, 3).tolist()
+        irr = self.irrelevant_m
+        if isinstance(irr, np.ndarray):
+            irr = irr.reshape(0, 3).tolist() if irr.size == 0 else irr.tolist()  # (0,) or (0, 3): none
         set_(self, "irrelevant_m", _points(irr, "irrelevant", min_count=0).reshape(-1, 3))
         set_(self, "sphere_center_m", _vector(np.asarray(self.sphere_center_m).tolist(), "sphere.center"))
         r = _length(self.sphere_radius_m, "sphere.radius")

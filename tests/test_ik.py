@@ -58,6 +58,8 @@ def test_solve_position_bad_input():
         solve_position(arm, [0.0, 0.0, 0.1], s=4.0)
     with pytest.raises(ValueError, match="max_iters: must be an integer >= 1, got 2.5"):
         solve_position(arm, [0.03, 0.02, 0.13], max_iters=2.5, n_restarts=0)  # scipy would never stop
+    with pytest.raises(ValueError, match=r"target: expected one point \(3,\), got shape \(2, 3\)"):
+        solve_position(arm, [[0.03, 0.02, 0.13]] * 2)
 
 
 def test_tip_circle_tracking():
@@ -184,6 +186,13 @@ def test_track_bad_input():
         track(arm, np.zeros(5), [TipTask(np.zeros((5, 3)) + 0.1)])
     with pytest.raises(ValueError, match="positions"):
         TipTask(np.full((4, 3), np.nan))
+    path = [TipTask(np.zeros((5, 3)) + 0.1)]
+    with pytest.raises(ValueError, match=r"q0: expected one configuration \(9,\)"):
+        track(arm, np.tile(arm.rest_q(), (2, 1)), path)
+    with pytest.raises(ValueError, match="max_step: must be a finite number > 0"):
+        track(arm, arm.rest_q(), path, max_step=-1.0)
+    with pytest.raises(ValueError, match="damping: must be a finite number >= 0"):
+        track(arm, arm.rest_q(), path, damping=float("nan"))
 
 
 @pytest.mark.parametrize("hold_limits", [False, True])

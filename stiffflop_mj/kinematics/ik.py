@@ -12,6 +12,7 @@ rows while active).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -140,6 +141,9 @@ def solve_position(
 
     tgt = finite_array(target, "target", (3,))
     dirn = None if direction is None else finite_array(direction, "direction", (3,))
+    for name, a in (("target", tgt), ("direction", dirn)):
+        if a is not None and a.shape != (3,):
+            raise ValueError(f"{name}: expected one point (3,), got shape {a.shape}")
     if s is not None and not 0.0 <= float(s) <= arm.n_links:
         raise ValueError(f"s: must lie in [0, {arm.n_links}], got {s}")
     if isinstance(max_iters, bool) or not isinstance(max_iters, int | np.integer) or max_iters < 1:
@@ -292,6 +296,15 @@ class TrackResult:
     errors: Array = field(repr=False)
 
 
+def _check_gains(damping: float, max_step: float | None) -> None:
+    """ValueError unless damping >= 0 and max_step > 0 (when given) are finite numbers."""
+    if not (isinstance(damping, int | float | np.number) and math.isfinite(damping) and damping >= 0):
+        raise ValueError(f"damping: must be a finite number >= 0, got {damping!r}")
+    if max_step is not None and not (isinstance(max_step, int | float | np.number) and math.isfinite(max_step)
+                                     and max_step > 0):
+        raise ValueError(f"max_step: must be a finite number > 0, got {max_step!r}")
+
+
 def track(
     arm: ContinuumArm,
     q0: ArrayLike,
@@ -322,7 +335,10 @@ def track(
     if iters_per_step < 1:
         raise ValueError("iters_per_step: must be >= 1")
     q = arm.clip_to_limits(finite_array(q0, "q0", (arm.dof,)))
+    if q.shape != (arm.dof,):
+        raise ValueError(f"q0: expected one configuration ({arm.dof},), got shape {q.shape}")
     posture = arm.rest_q() if q_posture is None else finite_array(q_posture, "q_posture", (arm.dof,))
+    _check_gains(damping, max_step)
     lam = damping * arm.length_m
     step_cap = max_step * arm.rest_length_m
     out = np.empty((T, arm.dof))
@@ -458,6 +474,9 @@ def solve_trajectory(
     (T, 1 + len(points)) residual norms [m].
     """
     q = arm.clip_to_limits(finite_array(q_init, "q_init", (arm.dof,)))
+    if isinstance(iters, bool) or not isinstance(iters, int | np.integer) or iters < 1:
+        raise ValueError(f"iters: must be an integer >= 1, got {iters!r}")
+    _check_gains(damping, None)
     tip = finite_array(tip_m, "tip_m", (3,))
     if q.ndim != 2 or tip.shape != (q.shape[0], 3):
         raise ValueError(f"tip_m: expected shape ({q.shape[0]}, 3) matching q_init, got {tip.shape}")

@@ -49,9 +49,11 @@ def _check_weights(weights: object, n_samples: int) -> np.ndarray:
         raise ValueError("weights contain NaN or infinite values")
     if np.any(w < 0):
         raise ValueError(f"weights must be non-negative, got minimum {w.min():g}")
-    if not w.sum() > 0:
+    with np.errstate(over="ignore"):  # an overflowing sum is refused just below
+        total = w.sum()
+    if not total > 0:
         raise ValueError("weights must not all be zero")
-    if not np.isfinite(w.sum()):
+    if not np.isfinite(total):
         raise ValueError("weights: their sum overflows; rescale them (they are frequencies)")
     return w
 

@@ -297,7 +297,8 @@ class RewardWeightedEM(RolloutHistory):
         for g, (sl, block) in enumerate(self._blocks):
             idx = self._best[g]
             R = np.array([self._credits[i][g] for i in idx])
-            total = R.sum()
+            with np.errstate(over="ignore"):  # an overflowing sum is handled just below
+                total = R.sum()
             if total == np.inf:  # returns near the float range: the same weights from returns scaled down
                 R = R / R.max()
                 total = R.sum()

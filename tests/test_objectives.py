@@ -177,7 +177,9 @@ def test_bad_geometry_is_refused_naming_the_argument() -> None:
              (lambda: sphere_avoidance(body, c, 0.01, body_radius_m="a"), "body_radius_m: must be a finite"),
              (lambda: sphere_avoidance(np.full((4, 3, 3), np.nan), c, 0.01, body_radius_m=0.016), "body: contains"),
              (lambda: via_point_rewards(body[:, 0], [[0, 0, 0.1]], -1000.0), "alpha_per_m: must be a finite"),
-             (lambda: via_point_rewards(body[:, 0], [0, 0, 0, 1, 1, 1], 60.0), r"via_points: expected shape \(J, 3\)")]
+             (lambda: via_point_rewards(body[:, 0], [0, 0, 0, 1, 1, 1], 60.0), r"via_points: expected shape \(J, 3\)"),
+             (lambda: inside_sphere([[np.nan, 0.0, 0.0]], c, 0.01), "points: expected finite points"),
+             (lambda: inside_sphere(body[:, 0], c, -0.01), "radius_m: must be a finite")]
     for call, message in cases:
         with pytest.raises(ValueError, match=message):
             call()

@@ -70,7 +70,14 @@ def inside_sphere(points: ArrayLike, center_m: ArrayLike, radius_m: float) -> ND
     points (..., 3) [m], center_m (3,) [m], radius_m [m] -> (...) bool.
     """
     p = np.asarray(points, dtype=float)
-    return np.linalg.norm(p - np.asarray(center_m, dtype=float), axis=-1) < radius_m
+    c = np.asarray(center_m, dtype=float)
+    if p.ndim == 0 or p.shape[-1] != 3 or not np.isfinite(p).all():
+        raise ValueError(f"points: expected finite points (..., 3), got shape {p.shape}")
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"center_m: expected a finite point (3,), got {center_m!r}")
+    if not _positive_number(radius_m):
+        raise ValueError(f"radius_m: must be a finite number > 0, got {radius_m!r}")
+    return np.linalg.norm(p - c, axis=-1) < radius_m
 
 
 def _nearest_on_body(body: ArrayLike, center_m: ArrayLike, body_radius_m: float) -> tuple[Array, Array]:

@@ -163,11 +163,11 @@ class ExperimentSettings:
             raise ValueError("--task: two task files share a name; give them distinct file names")
         tasks = {Path(p).stem: load_task(p) for p in self.task_paths}
         spec, arm = self.spec, self.arm()
-        if spec.demo_task is None and len(tasks) == 1:
-            demo_path = str(self.task_paths[0])
+        if spec.demo_task is None and len(tasks) == 1:  # a tip task of the user's: demonstrated on itself
+            demo_path, demo_task = str(self.task_paths[0]), next(iter(tasks.values()))
         else:
             demo_path = str(default_task_path(spec.demo_task or "tip"))
-        demo_task = next(iter(tasks.values())) if spec.demo_task is None and len(tasks) == 1 else load_task(demo_path)
+            demo_task = load_task(demo_path)
         rest_body = arm.backbone(arm.rest_q())[None]  # every motion starts and ends in the straight rest shape
         for path, task in zip(self.task_paths, tasks.values(), strict=True):
             try:

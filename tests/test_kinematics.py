@@ -297,3 +297,12 @@ def test_kinematics_command_prints_the_tour_and_writes_its_figure(tmp_path, caps
     assert "--out" in capsys.readouterr().err
     assert main(["kinematics", "--n-links", "1", "--out", str(tmp_path / "one")]) == 2
     assert "--n-links" in capsys.readouterr().err
+
+
+def test_an_empty_batch_gives_empty_results() -> None:
+    arm = ContinuumArm()
+    q = np.zeros((0, arm.dof))
+    assert arm.forward(q)[0].shape == (0, 3)
+    assert arm.point(q, 1.0).shape == (0, 3)
+    assert arm.jacobian(q, 1.0).shape == (0, 3, arm.dof)  # s given: the same as without
+    assert arm.jacobian(q).shape == (0, 3, arm.dof)

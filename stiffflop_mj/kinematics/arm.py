@@ -225,7 +225,7 @@ class ContinuumArm:
         """Point in the arm frame and its Jacobian w.r.t. the link variables: (..., 3), (..., 3, 3K)."""
         K = self.n_links
         P, R = self._local_frames(Q)
-        scalar = idx.ndim == 0 or np.all(idx == idx.flat[0])
+        scalar = idx.size > 0 and (idx.ndim == 0 or np.all(idx == idx.flat[0]))  # an empty batch: general path
         sel = idx[..., None, None]
         Qi = np.take_along_axis(Q, sel, axis=-2)[..., 0, :]
         Pi = np.take_along_axis(P, sel, axis=-2)[..., 0, :]

@@ -166,6 +166,10 @@ def test_keep_out_bad_input():
         KeepOutTask([0.0, 0.0, 0.1], -0.01)
     with pytest.raises(ValueError, match="zone_m"):
         KeepOutTask([0.0, 0.0, 0.1], 0.01, margin_m=0.003, zone_m=0.002)
+    with pytest.raises(ValueError, match="KeepOutTask.n_search: must be an integer >= 1, got 2.5"):
+        KeepOutTask([0.0, 0.0, 0.1], 0.01, n_search=2.5)
+    with pytest.raises(ValueError, match="TrocarTask.n_search: must be an integer >= 1, got 0"):
+        TrocarTask([0.0, 0.0, 0.02], n_search=0)
 
 
 def test_limits_respected_when_target_pulls_outside():

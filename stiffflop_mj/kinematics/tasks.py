@@ -57,6 +57,12 @@ def point_error(
     return e, J
 
 
+def _check_n_search(n: object, owner: str) -> None:
+    """ValueError unless n is an integer >= 1 (backbone samples per link of a nearest-point search)."""
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"{owner}.n_search: must be an integer >= 1, got {n!r}")
+
+
 def nearest_s(arm: ContinuumArm, q: Array, point_m: Array, n_search: int = 64) -> float:
     """Arc coordinate s in [0, K] of the backbone point of q (dof,) closest to ``point_m`` (3,) [m]: the
     nearest of ``n_search`` samples per link, refined by a few Newton steps on |P(s) - point|^2."""
@@ -141,6 +147,7 @@ class TrocarTask:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "port_m", finite_array(self.port_m, "TrocarTask.port_m", (3,)))
+        _check_n_search(self.n_search, "TrocarTask")
 
     def n_samples(self) -> int | None:
         return None
@@ -187,8 +194,7 @@ class KeepOutTask:
                 raise ValueError(f"KeepOutTask.{name}: must be a finite length >= 0, got {v!r}")
         if self.zone_m < self.margin_m:
             raise ValueError(f"KeepOutTask.zone_m: must be >= margin_m ({self.margin_m}), got {self.zone_m}")
-        if int(self.n_search) < 1:
-            raise ValueError(f"KeepOutTask.n_search: must be >= 1, got {self.n_search!r}")
+        _check_n_search(self.n_search, "KeepOutTask")
 
     def n_samples(self) -> int | None:
         return None

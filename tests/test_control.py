@@ -295,6 +295,10 @@ def test_bad_inputs_raise() -> None:
                      ({"control_dt_s": float("nan")}, "control_dt_s")):
         with pytest.raises(ValueError, match=f"{name}: must be a finite number > 0"):
             ctrl.drive(sim, q, **kw)
+    with pytest.raises(ValueError, match=r"shape: expected shape \(2, 3\) \(one row per segment\)"):
+        ctrl.load(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="shape_rate: expected shape"):
+        ctrl.load(np.zeros((2, 3)), np.zeros(6))
     with pytest.raises(ValueError, match="NaN or inf"):  # never a NaN pressure into MuJoCo
         ctrl.update(sim, np.full((2, 3), np.nan), 0.01)
     with pytest.raises(ValueError, match="NaN or inf"):

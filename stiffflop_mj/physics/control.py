@@ -254,6 +254,10 @@ class ShapeController:
         s = np.asarray(shape, dtype=np.float64)
         v = np.zeros_like(s) if shape_rate is None else np.asarray(shape_rate, dtype=np.float64)
         a = np.zeros_like(s) if shape_accel is None else np.asarray(shape_accel, dtype=np.float64)
+        want = (self.n_segments, 3)
+        for name, x in (("shape", s), ("shape_rate", v), ("shape_accel", a)):
+            if x.shape != want:
+                raise ValueError(f"{name}: expected shape {want} (one row per segment), got {x.shape}")
         p = self.params
         out = self._S * (s + p.relaxation_time_s * v + p.armature_timeconst_s**2 * a)
         if self._rne is not None:

@@ -31,6 +31,7 @@ from stiffflop_mj.teleop import (
     TipCommand,
     default_script,
     physics_check,
+    recording_step,
     run_session,
     session_demonstration,
     studio_panel,
@@ -467,3 +468,17 @@ def test_keyboard_step_must_be_a_finite_positive_length(step_mm: float, capsys) 
     assert main(["teleop", "--input", "keyboard", f"--step-mm={step_mm}"]) == 2
     err = capsys.readouterr().err
     assert "--step-mm: must be a finite number > 0" in err and len(err.strip().splitlines()) == 1
+
+
+def test_recording_step_is_the_sparsest_that_keeps_enough_rows(marked_session):
+    log = marked_session[True][2]
+    n = log.n_steps
+
+    def rows(e: int) -> int:  # every e-th step and the last one (independent of recording._rows)
+        return len(range(0, n, e)) + (0 if (n - 1) % e == 0 else 1)
+
+    for every in (1, 3, 40, n // 9, n // 9 + 1, 10 * n):
+        step = recording_step(log, every, 10)
+        assert step <= every and rows(step) >= 10
+        assert step == every or rows(step + 1) < 10  # not reduced further than needed
+    assert len(session_demonstration(log, every=recording_step(log, 10 * n, 10)).t) >= 10

@@ -215,7 +215,7 @@ def test_output_paths_are_checked_before_the_session(tmp_path, capsys) -> None:
 def test_a_recording_sparser_than_a_demonstration_allows_is_still_written(tmp_path, capsys) -> None:
     out = tmp_path / "r.csv"
     assert main(["teleop", "--duration", "0.5", "--record", str(out), "--record-every", "100000"]) == 0
-    assert "recording every 5" in capsys.readouterr().out
+    assert "recording every 6" in capsys.readouterr().out  # 51 steps: every 6th and the last is 10 rows
     rows = [line for line in out.read_text().splitlines() if line and not line.startswith("#")]
     assert len(rows) - 1 >= 10  # the header, then at least a demonstration's rows
 

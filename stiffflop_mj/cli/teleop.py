@@ -38,6 +38,7 @@ from stiffflop_mj.teleop import (
     default_script,
     physics_check,
     physics_line,
+    recording_step,
     run_keyboard,
     run_session,
     run_studio,
@@ -240,7 +241,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.record is not None:  # first: the session is kept even if printing fails (a closed terminal)
         args.record.parent.mkdir(parents=True, exist_ok=True)
         extra = {"task": str(args.task)} if task is not None else {}
-        every = min(args.record_every, max(1, (log.n_steps - 1) // (MIN_ROWS - 1)))
+        every = recording_step(log, args.record_every, MIN_ROWS)
         if every < args.record_every:  # a demonstration needs its rows: the session is written all the same
             print(f"--record-every {args.record_every} leaves fewer than {MIN_ROWS} of the session's "
                   f"{log.n_steps} steps: recording every {every}")

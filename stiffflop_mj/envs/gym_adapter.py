@@ -134,7 +134,7 @@ class GymEnv(gymnasium.Env):
 
     def step(self, action: Any) -> tuple[Array | dict[str, Array], float, bool, bool, dict[str, Any]]:
         # checked here, before the dm env is touched: it would start a new, unseeded episode by itself
-        if not getattr(self, "_running", False):
+        if not self._running:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset() first")
         ts = self.dm_env.step(self.dm_action(action))
         last = ts.step_type == StepType.LAST

@@ -40,6 +40,7 @@ from stiffflop_mj.teleop.pose import (
 from stiffflop_mj.teleop.recording import (
     MARKS_KEY,
     ReplayInput,
+    recording_step,
     session_demonstration,
     session_json_path,
     session_record,
@@ -100,6 +101,7 @@ __all__ = [
     "middle_disk",
     "physics_check",
     "physics_line",
+    "recording_step",
     "run_keyboard",
     "run_session",
     "run_studio",

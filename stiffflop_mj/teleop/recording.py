@@ -21,8 +21,8 @@ from stiffflop_mj.teleop.inputs import ScriptedInput
 from stiffflop_mj.teleop.session import SessionLog
 from stiffflop_mj.transfer.demonstration import Demonstration, read_demo_csv
 
-__all__ = ["MARKS_KEY", "ReplayInput", "session_demonstration", "session_json_path", "session_record",
-           "write_session_json"]
+__all__ = ["MARKS_KEY", "ReplayInput", "recording_step", "session_demonstration", "session_json_path",
+           "session_record", "write_session_json"]
 
 MARKS_KEY = "teleop_marks_t"  # metadata key of a recorded session: the times [s] of the marks (JSON list)
 
@@ -47,6 +47,15 @@ def session_demonstration(log: SessionLog, *, every: int = 1, extra: dict[str, s
         meta["sphere"] = json.dumps({"center": list(p.sphere_center_m), "radius": p.sphere_radius_m})  # type: ignore[arg-type]
     meta.update(extra or {})
     return Demonstration(t=log.t_s[idx], positions=log.tip_m[idx], metadata=meta)
+
+
+def recording_step(log: SessionLog, every: int, min_rows: int) -> int:
+    """The largest step <= ``every`` whose recorded rows (every step-th, the last one always) number at least
+    ``min_rows`` (1 if the session is shorter than that)."""
+    step = every
+    while step > 1 and len(_rows(log, step)) < min_rows:
+        step -= 1
+    return step
 
 
 def _rows(log: SessionLog, every: int) -> np.ndarray:

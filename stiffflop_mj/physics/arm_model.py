@@ -74,6 +74,11 @@ GENERATED_HEADER = (
 _BASES = ("insertion", "none")
 
 
+def _real(x: object) -> bool:
+    """Whether x is a finite real number (a bool is not one)."""
+    return not isinstance(x, bool) and isinstance(x, int | float | np.floating | np.integer) and math.isfinite(x)
+
+
 @dataclass(frozen=True)
 class ArmParams:
     """Geometry, actuation and dynamics of the soft arm. Lengths in m, pressures in Pa, masses in kg.
@@ -133,8 +138,7 @@ class ArmParams:
             "armature_timeconst_s": self.armature_timeconst_s,
         }
         for name, value in positive.items():
-            if isinstance(value, bool) or not (isinstance(value, int | float | np.floating | np.integer)
-                                               and math.isfinite(value) and value > 0):
+            if not (_real(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if self.chamber_radius_m >= self.diameter_m / 2:
             raise ValueError(
@@ -146,8 +150,7 @@ class ArmParams:
                 and self.jam_factor >= 1):
             raise ValueError(f"jam_factor must be a finite number >= 1, got {self.jam_factor!r}")
         tp = self.pressure_timeconst_s
-        if tp is not None and not (isinstance(tp, int | float | np.floating | np.integer) and not isinstance(tp, bool)
-                                   and math.isfinite(tp) and tp > 0):
+        if tp is not None and not (_real(tp) and tp > 0):
             raise ValueError(f"pressure_timeconst_s must be None or > 0, got {self.pressure_timeconst_s!r}")
         if not (isinstance(self.servo_stiffness_ratio, int | float | np.floating | np.integer)
                 and math.isfinite(self.servo_stiffness_ratio) and self.servo_stiffness_ratio >= 0):
@@ -160,10 +163,7 @@ class ArmParams:
                 f"insertion_range_m must be (low, high) with low < high, got {self.insertion_range_m}")
         for name, n in (("mount_pos_m", 3), ("mount_quat", 4)):
             v = getattr(self, name)
-            numbers = isinstance(v, tuple | list | np.ndarray) and len(v) == n and all(
-                isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool) and math.isfinite(x)
-                for x in v)  # fmt: skip
-            if not numbers:
+            if not (isinstance(v, tuple | list | np.ndarray) and len(v) == n and all(_real(x) for x in v)):
                 raise ValueError(f"{name} must be {n} finite numbers, got {v!r}")
         if float(np.linalg.norm(self.mount_quat)) == 0.0:
             raise ValueError(f"mount_quat must be a nonzero 4-vector, got {self.mount_quat!r}")

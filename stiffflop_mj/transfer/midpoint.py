@@ -50,9 +50,7 @@ def cut_path(task: Task) -> Array:
     if task.cut_m is None:
         raise ValueError("task: the mid-point experiment needs a 'cut' polyline (the surgeon's tip path)")
     pts = np.asarray(task.cut_m, dtype=float)
-    legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    if np.any(legs <= 0):
-        raise ValueError("cut: consecutive points must differ")
+    legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)  # all > 0: the task refuses coinciding cut points
     bounds = np.concatenate([[0.0], np.cumsum(legs)]) / legs.sum()
     u = task.times_s / task.duration_s
     out = np.empty((len(u), 3))

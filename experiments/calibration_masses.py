@@ -66,10 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"calibration_masses: error: {err}", file=sys.stderr)
         return 2
-    base = ModuleParams(p_max_pa=max(float(r.pressures_pa.max()) for r in fits))
-    base = ModuleParams(p_max_pa=base.p_max_pa, mass_kg=section_mass_kg(base.length_m), fixture_mass_kg=SENSOR_MASS_KG,
-                        gravity_dir=(0.0, 0.0, 1.0) if args.gravity == "axis" else base.gravity_dir)  # fmt: skip
-    fixed = ["mass_kg", "fixture_mass_kg"] + (["gravity_polar_rad", "gravity_azimuth_rad"] * (args.gravity == "axis"))
+    held = {"mass_kg": section_mass_kg(ModuleParams().length_m), "fixture_mass_kg": SENSOR_MASS_KG}
+    fixed = ["mass_kg", "fixture_mass_kg"]
+    if args.gravity == "axis":  # along the rest axis, from base to tip
+        held["gravity_dir"] = (0.0, 0.0, 1.0)
+        fixed += ["gravity_polar_rad", "gravity_azimuth_rad"]
+    base = ModuleParams(p_max_pa=max(float(r.pressures_pa.max()) for r in fits), **held)
     starts = [module_from_geometry(base, clockwise=cw) for cw in (True, False)]
     k, _ = best_start(fits, starts)
     fit = identify(fits, start=starts[k], fixed=fixed, max_evals=args.max_evals)

@@ -42,9 +42,24 @@ def tip_and_variant():
     return task, variant, config, prepared
 
 
-def test_an_unmoved_task_keeps_the_papers_start(tip_and_variant):
+def test_on_the_demonstrations_own_task_the_start_passes_where_the_demonstration_missed(tip_and_variant):
+    """The tip task itself: the displaced path is on each via-point at its mask's peak (the demonstration
+    missed them by 10+ mm), and the adapted start, refitted by the GMM, passes them closer than the paper's
+    start and scores higher."""
     task, _, config, prepared = tip_and_variant
-    assert adapt_prepared(prepared, task, config) is prepared
+    peaks, _ = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
+    path = displaced_path(prepared, task)
+    at_peaks = np.array([[np.interp(p, prepared.t_norm, path[:, d]) for d in range(3)] for p in peaks])
+    np.testing.assert_allclose(at_peaks, task.via_points_m, atol=1e-9)
+    backend = KinematicBackend(prepared.arm, n_per_link=config.n_per_link)
+    plain = evaluate_policy(prepared, task, prepared.policy0, backend, config)[0]
+    adapted = adapt_prepared(prepared, task, config)
+    moved = evaluate_policy(adapted, task, adapted.policy0, backend, config)[0]
+    assert np.all(plain.via_point_distance_m > 0.010)  # seed 0: [11.6, 16.6] mm -> [6.9, 6.6] mm
+    assert np.all(moved.via_point_distance_m < 0.75 * plain.via_point_distance_m)
+    assert moved.ret > plain.ret + 10.0 and moved.violation_steps <= plain.violation_steps  # 82.2 -> 103.2
+    np.testing.assert_array_equal(adapted.mask, prepared.mask)
+    assert adapted.task is task and adapted is not prepared
 
 
 def test_the_adapted_start_passes_the_moved_via_points(tip_and_variant):

@@ -117,9 +117,10 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
     optional = ("plan_smoothing_s", "planner_iters", "planner_rounds", "init_keep_out")
-    before = {k: default.get(k) for k in RERUN_KEYS if k not in optional}
+    paper_start = config_dict(ExperimentSettings("tip", workers=1, init="demo"))
+    before = {k: paper_start.get(k) for k in RERUN_KEYS if k not in optional}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-    assert default["config_hash"] == expected and "planner_iters" not in default
+    assert paper_start["config_hash"] == expected and "planner_iters" not in default
     assert given["plan_smoothing_s"] == 0.05 and given["config_hash"] != default["config_hash"]
     # the mid-point planner's iterations define a mid-point experiment: a folder of another count does not resume
     from stiffflop_mj.transfer.midpoint import PLANNER_ITERS
@@ -132,10 +133,10 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     assert config_hash(other) != mid["config_hash"]
     assert mid["planner_rounds"] == [2, 8] and "planner_rounds" not in default
     assert config_hash({**mid, "planner_rounds": [2, 2]}) != mid["config_hash"]
-    # the adapted start of moved tasks keeps the body off the sphere: a generalize folder from before does not
-    # resume; the tip task (nothing moved) and the paper's start keep their hashes
+    # the adapted start keeps the body off the sphere: a tip or generalize folder from before does not resume;
+    # the paper's start and the mid-point experiment keep their hashes
     gen = config_dict(ExperimentSettings("generalize", workers=1))
-    assert gen["init_keep_out"] is True and "init_keep_out" not in default and "init_keep_out" not in mid
+    assert gen["init_keep_out"] is True and default["init_keep_out"] is True and "init_keep_out" not in mid
     assert "init_keep_out" not in config_dict(ExperimentSettings("generalize", workers=1, init="demo"))
     assert config_hash({k: v for k, v in gen.items() if k != "init_keep_out"}) != gen["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)

@@ -65,15 +65,10 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         config["planner_iters"] = settings.point.planner_iters
     if settings.point.planner_rounds is not None:  # so do its rounds (least, most; MidpointPlanner)
         config["planner_rounds"] = list(settings.point.planner_rounds)
-    if settings.init == "adapt" and settings.spec.point != "midpoint" and _moved(settings):
+    if settings.init == "adapt" and settings.spec.point != "midpoint":
         config["init_keep_out"] = True  # the adapted start keeps the body off the sphere (transfer.retarget)
     config["config_hash"] = config_hash(config)
     return config
-
-
-def _moved(settings: ExperimentSettings) -> bool:
-    """Whether a task's via-points differ from the demonstration's task's (its start is then adapted)."""
-    return any(not np.array_equal(t.via_points_m, settings.demo_task.via_points_m) for t in settings.tasks.values())
 
 
 def config_hash(config: dict[str, Any]) -> str:

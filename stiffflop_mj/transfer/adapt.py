@@ -1,15 +1,18 @@
-"""A start that moves with the task: the initial policy adapted to a task whose via-points moved.
+"""A start that moves with the task: the initial policy adapted to where the task's via-points are.
 
-The mask says *when* each candidate matters; the task says *where* it is. For a variant of the
-demonstration's task (the same candidates, moved), the retargeted demonstration is displaced toward each
-moved relevant via-point around the time its mask is active, re-solved within what the backend can hold,
-and the initial policy refitted to it. Nothing else changes: the mask, the candidates and the refinement
-are those learned from the demonstration. The demonstration's own task keeps the paper's start.
+The mask says *when* each candidate matters; the task says *where* it is. For the demonstration's task or
+a variant of it (the same candidates, moved), the retargeted demonstration is displaced toward each
+relevant via-point around the time its mask is active, from where the demonstration was then,
+re-solved within what the backend can hold, and the initial policy refitted to it. On the
+demonstration's own task that corrects the demonstration's misses (a demonstration that passed a
+via-point 20 mm away starts on it); on a variant it also carries the move. Nothing else changes: the
+mask, the candidates and the refinement are those learned from the demonstration. ``--init demo`` keeps
+the paper's start, the retargeted demonstration as it is.
 
 The displacement is a sum of Gaussian bumps in time, one per relevant via-point j, centred at the peak
 t_j of its mask column and as wide as that column's activation (its half-maximum width), plus two nodes
 that hold the motion's start and end where they were; the bumps' weights are solved so that at t_j the
-displaced demonstration is exactly on the moved via-point v_j.
+displaced demonstration is exactly on the via-point v_j.
 
 The sphere's mask is active throughout, so the adapted start also keeps the body's surface off it where
 the displaced motion would put it there: the displaced path is retargeted with the backbone held
@@ -93,14 +96,12 @@ def adapt_prepared(
     seed: int = 0,
     backend: Backend | None = None,
 ) -> Prepared:
-    """The preparation for a variant ``task`` of ``prepared.task``: the initial policy refitted to the
-    displaced demonstration (module docstring), or ``prepared`` itself when no relevant via-point moved."""
+    """The preparation for ``task`` (``prepared.task`` itself or a variant of it): the initial policy
+    refitted to the displaced demonstration (module docstring)."""
     demo_task = prepared.task
     if task.via_points_m.shape != demo_task.via_points_m.shape:
         raise ValueError(f"adapt: the task has {len(task.via_points_m)} via-points, the demonstration's "
                          f"{len(demo_task.via_points_m)}")  # fmt: skip
-    if np.array_equal(task.via_points_m, demo_task.via_points_m):
-        return prepared
     path = displaced_path(prepared, task)
     rng = np.random.default_rng([seed, 1])
     q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend, keep_out=True)

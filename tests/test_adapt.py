@@ -98,6 +98,7 @@ def test_the_adapted_start_keeps_the_body_off_the_sphere(tip_and_variant):
     plain_start = evaluate_policy(prepared, g3, plain_policy, backend, config)[0]
     kept_start = evaluate_policy(kept, g3, kept.policy0, backend, config)[0]
     assert kept_start.violation_steps < plain_start.violation_steps  # experiments/start_clearance.py prints both
+    assert kept_start.violation_steps == 0  # the refit is checked too: its margin widened until it clears
     assert kept_start.ret > plain_start.ret + 5.0  # the learned return sees it
     g1 = load_task(default_task_path("generalize_1"))
     clear_q = retarget(arm, displaced_path(prepared, g1))[0]

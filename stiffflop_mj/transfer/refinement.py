@@ -23,12 +23,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import solve_within_limits
+from stiffflop_mj.kinematics.tasks import KeepOutTask
 from stiffflop_mj.learning.gmm import GMM, select_n_components
 from stiffflop_mj.learning.policy import GMMPolicy
 from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.objectives import Evaluation, candidate_names, candidate_rewards, evaluate_motion
+from stiffflop_mj.transfer.objectives import (
+    Evaluation,
+    candidate_names,
+    candidate_rewards,
+    evaluate_motion,
+    sphere_clearance_m,
+)
 from stiffflop_mj.transfer.retarget import demo_path, hold_off, retarget, sphere_keep_out
 from stiffflop_mj.transfer.task import Task
 
@@ -68,6 +75,7 @@ POLICY_SPACES = ("q", "pressure")
 FINALS = ("mean", "best")
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
 DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
+KEEP_OUT_FITS = 4  # fits of a kept-out start at most, the keep-out's margin widened by each fit's shortfall
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,13 +345,48 @@ def initial_policy(
     backend: Backend | None = None,
     keep_out: bool = False,
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
-    """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`); with
-    ``keep_out``, the body's surface held off the task's sphere (``retarget.hold_off``).
+    """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`).
 
-    Returns q (T, 3K) [m], the tip error (T,) [m], the policy's coordinates and the policy."""
+    With ``keep_out``, the body's surface is held off the task's sphere: the path is retargeted with the
+    backbone outside the sphere inflated by the arm's radius (``retarget.hold_off``). The fitted policy's
+    motion can still put the body on the sphere (GMR smooths the detour, and the re-solve within the
+    backend's limits tracks the tip only), so while it does, on the analytic model, the start is fitted
+    again with the keep-out's margin widened by that shortfall, up to ``KEEP_OUT_FITS`` fits; the fit
+    whose body comes least onto the sphere is kept. Returns q (T, 3K) [m], the tip error (T,) [m], the
+    policy's coordinates and the policy."""
     q, err = retarget(arm, path_m)
+    if not keep_out:
+        return _fit_start(arm, task, path_m, q, err, None, config, rng, backend)
+    extra_m, best = 0.0, None
+    for _ in range(KEEP_OUT_FITS):
+        start = _fit_start(arm, task, path_m, q, err, sphere_keep_out(arm, task, extra_m=extra_m), config, rng,
+                           backend)  # fmt: skip
+        motion = start[2].to_q(start[3].predict(task.times_s / task.duration_s))
+        gap_m = float(sphere_clearance_m(arm.backbone(motion), task.sphere_center_m, task.sphere_radius_m,
+                                         body_radius_m=arm.radius_m).min())  # fmt: skip
+        if best is None or gap_m > best[0]:
+            best = (gap_m, start)
+        if gap_m >= 0.0:
+            break
+        extra_m -= gap_m
+    return best[1]
+
+
+def _fit_start(
+    arm: ContinuumArm,
+    task: Task,
+    path_m: Array,
+    q: Array,
+    err: Array,
+    keep_out: KeepOutTask | None,
+    config: RefinementConfig,
+    rng: np.random.Generator,
+    backend: Backend | None,
+) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
+    """The retargeted q (T, 3K) held out of ``keep_out`` where it enters it, re-solved within the backend's
+    limits, and the policy fitted to it (:func:`initial_policy`'s returns)."""
     tip = path_m  # what the tip follows within the backend's limits: the path as the body's clearance leaves it
-    held = hold_off(arm, q, path_m, sphere_keep_out(arm, task)) if keep_out else None
+    held = hold_off(arm, q, path_m, keep_out) if keep_out is not None else None
     if held is not None:
         q, tip = held, arm.forward(held)[0]
         err = np.linalg.norm(tip - path_m, axis=-1)

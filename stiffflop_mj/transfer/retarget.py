@@ -51,8 +51,9 @@ def demo_path(arm: ContinuumArm, task: Task, demo: Demonstration) -> Array:
     return Demonstration(demo.t, demo.rescaled(arm.length_m)).resampled(t_demo)
 
 
-def sphere_keep_out(arm: ContinuumArm, task: Task) -> KeepOutTask:
+def sphere_keep_out(arm: ContinuumArm, task: Task, *, extra_m: float = 0.0) -> KeepOutTask:
     """The ball the backbone keeps out of so that the body's surface stays off the task's sphere: the
-    sphere inflated by the arm's radius, with a margin of one tenth of the arm's radius."""
-    return KeepOutTask(task.sphere_center_m, task.sphere_radius_m + arm.radius_m, margin_m=0.1 * arm.radius_m,
-                       zone_m=0.2 * arm.radius_m)  # fmt: skip
+    sphere inflated by the arm's radius, with a margin of one tenth of the arm's radius plus ``extra_m``
+    [m] (its zone as much wider)."""
+    return KeepOutTask(task.sphere_center_m, task.sphere_radius_m + arm.radius_m,
+                       margin_m=0.1 * arm.radius_m + extra_m, zone_m=0.2 * arm.radius_m + extra_m)  # fmt: skip

@@ -17,7 +17,9 @@ displaced demonstration is exactly on the via-point v_j.
 The sphere's mask is active throughout, so the adapted start also keeps the body's surface off it where
 the displaced motion would put it there: the displaced path is retargeted with the backbone held
 outside the sphere inflated by the arm's radius and the tip in that task's nullspace
-(``retarget.hold_off``); a motion that stays clear of the sphere is retargeted as before.
+(``retarget.hold_off``); a motion that stays clear of the sphere is retargeted as before. The refitted
+policy is checked too: while its motion puts the body on the sphere, the start is fitted again with a
+wider margin (``refinement.initial_policy``).
 """
 
 from __future__ import annotations

@@ -117,6 +117,7 @@ def test_free_text_keys_are_ignored(tmp_path: Path) -> None:
         (_with(via_points=[[0.05, 1e12, 0.13]]), "via_points[0][1]: 1e+12 m is beyond any plausible arm "
                                                   "(|value| <= 10 m; task lengths are metres)"),
         (_with(irrelevant=[[-60.0, -60.0, 100.0]]), "irrelevant[0][0]: -60 m is beyond any plausible arm"),
+        (_with(irrelevant=[[0.05, 0.03, 0.13]]), "irrelevant[0] [0.05, 0.03, 0.13] is the same point as via_points[0]"),
         (_with(cut=[[0, 0, 0.1], [0, 0, 150]]), "cut[1][2]: 150 m is beyond any plausible arm"),
         (_with(sphere={"center": [0, 0, 0.1], "radius": 25}), "sphere.radius: 25 m is beyond any plausible arm"),
         (_with(sphere={"center": [0, -10.01, 0.1], "radius": 0.01}), "sphere.center[1]: -10.01 m is beyond"),

@@ -97,6 +97,17 @@ def _number(value: Any, name: str) -> float:
     return x
 
 
+def _check_distinct(via_m: Array, irrelevant_m: Array) -> None:
+    """Every candidate its own point (a repeated one would be two candidates with the same reward)."""
+    names = [f"via_points[{i}]" for i in range(len(via_m))] + [f"irrelevant[{i}]" for i in range(len(irrelevant_m))]
+    points = np.vstack([via_m, irrelevant_m])
+    for b in range(1, len(points)):
+        same = np.flatnonzero(np.all(points[:b] == points[b], axis=1))
+        if same.size:
+            raise ValueError(f"{names[b]} {points[b].tolist()} is the same point as {names[int(same[0])]}: every "
+                             "candidate must be its own point")
+
+
 @dataclass(frozen=True, eq=False)
 class Task:
     """Geometry and timing of one task, in the soft arm's base frame [m].
@@ -149,6 +160,7 @@ class Task:
             set_(self, "cut_m", _points(np.asarray(self.cut_m).tolist(), "cut", min_count=2))
             if np.any(np.linalg.norm(np.diff(self.cut_m, axis=0), axis=1) <= 0):
                 raise ValueError("cut: consecutive points must differ")
+        _check_distinct(self.via_points_m, self.irrelevant_m)
         inside = inside_sphere(self.via_points_m, self.sphere_center_m, r)
         if np.any(inside):
             i = int(np.flatnonzero(inside)[0])

@@ -147,10 +147,8 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
 
 
 def test_no_scene_is_refused_where_there_is_no_scene(capsys) -> None:
-    """--no-scene changes only the physics mid-point experiment; elsewhere it is refused, not ignored."""
-    for kw in ({"experiment": "tip"}, {"experiment": "midpoint", "backend": "kinematic"}):
-        with pytest.raises(ValueError, match="--no-scene applies to the mid-point experiment on the physics backend"):
-            ExperimentSettings(workers=1, scene=False, **kw)
+    """--no-scene changes only the physics mid-point experiment; elsewhere the command refuses it."""
+    for argv in (["tip", "--quick"], ["midpoint", "--backend", "kinematic"], ["tip"]):
+        assert main(["experiment", *argv, "--no-scene", "--runs", "1", "--iterations", "1"]) == 2
+        assert "--no-scene applies to the mid-point experiment on the physics backend" in capsys.readouterr().err
     assert ExperimentSettings("midpoint", workers=1, scene=False).in_scene is False
-    assert main(["experiment", "tip", "--quick", "--no-scene"]) == 2
-    assert "--no-scene applies to the mid-point experiment" in capsys.readouterr().err

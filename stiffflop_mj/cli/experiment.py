@@ -134,8 +134,12 @@ def setting_values(args: argparse.Namespace) -> dict[str, Any]:
 
 def settings_from_args(args: argparse.Namespace, experiment: str, **axes: Any) -> ExperimentSettings:
     """The validated settings of ``SETTING_OPTIONS`` as parsed, with the grid ``axes`` (seed, n_links,
-    task_paths) given by the command."""
-    return build_settings(experiment, **setting_values(args), **axes)
+    task_paths) given by the command; ``--no-scene`` where there is no scene to leave out is refused."""
+    settings = build_settings(experiment, **setting_values(args), **axes)
+    if args.no_scene and not (settings.backend == "physics" and settings.point.has_scene):
+        raise ValueError(f"--no-scene applies to the mid-point experiment on the physics backend (the "
+                         f"{experiment} experiment on the {settings.backend} backend has no surgical scene)")
+    return settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -124,9 +124,6 @@ class ExperimentSettings:
             if self.backend != "physics":
                 raise ValueError(f"--plan-smoothing applies to the physics backend (the {self.backend} backend "
                                  "plans without smoothing or with its own)")
-        if not self.scene and not (self.backend == "physics" and self.point.has_scene):
-            raise ValueError(f"--no-scene applies to the mid-point experiment on the physics backend (the "
-                             f"{self.experiment} experiment on the {self.backend} backend has no surgical scene)")
         _choice("--method", self.method, METHODS)
         _choice("--init", self.init, INITS, optional=True)
         self._resolve_method()

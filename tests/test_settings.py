@@ -116,7 +116,7 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     import json
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
-    optional = ("plan_smoothing_s", "planner_iters", "planner_rounds", "init_keep_out")
+    optional = ("plan_smoothing_s", "planner_iters", "planner_rounds", "init_keep_out", "init_midpoint_adapt")
     paper_start = config_dict(ExperimentSettings("tip", workers=1, init="demo"))
     before = {k: paper_start.get(k) for k in RERUN_KEYS if k not in optional}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -137,6 +137,7 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     # the paper's start and the mid-point experiment keep their hashes
     gen = config_dict(ExperimentSettings("generalize", workers=1))
     assert gen["init_keep_out"] is True and default["init_keep_out"] is True and "init_keep_out" not in mid
+    assert mid["init_midpoint_adapt"] is True and "init_midpoint_adapt" not in gen
     assert "init_keep_out" not in config_dict(ExperimentSettings("generalize", workers=1, init="demo"))
     assert config_hash({k: v for k, v in gen.items() if k != "init_keep_out"}) != gen["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
-from stiffflop_mj.transfer.adapt import mask_phases
+from stiffflop_mj.transfer.adapt import mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
@@ -113,12 +113,15 @@ def check_midpoint_config(config: RefinementConfig) -> None:
 
 
 def prepare_midpoint(
-    arm: ContinuumArm, task: Task, demo: Demonstration, config: RefinementConfig, *, seed: int = 0
+    arm: ContinuumArm, task: Task, demo: Demonstration, config: RefinementConfig, *, seed: int = 0,
+    adapt: bool = False,
 ) -> tuple[Prepared, Array, Array]:
     """Mask, initial mid-point policy and the tip command from one demonstration.
 
     Returns (prepared, tip path (T, 3), q_ref (T, 3K)); ``prepared.q_retarget`` is q_ref and
-    ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0].
+    ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0]: fitted to the mapped demonstration, or
+    with ``adapt`` to it moved onto each via-point at the peak of its mask, from where it was then (the
+    adapted start of ``transfer.adapt``, on the mid-point's path).
     """
     check_midpoint_config(config)
     times = task.times_s
@@ -136,7 +139,12 @@ def prepare_midpoint(
     rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
-    policy0 = fit_policy(t_norm, mid_demo / arm.rest_length_m, config, rng)
+    start = mid_demo
+    if adapt:
+        peaks, widths = mask_phases(mask, t_norm, len(task.via_points_m))
+        at_peaks = np.array([[np.interp(p, t_norm, mid_demo[:, d]) for d in range(3)] for p in peaks])
+        start = mid_demo + start_displacement(t_norm, peaks, widths, task.via_points_m - at_peaks)
+    policy0 = fit_policy(t_norm, start / arm.rest_length_m, config, rng)
     prepared = Prepared(
         arm=arm,
         task=task,

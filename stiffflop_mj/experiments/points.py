@@ -247,8 +247,9 @@ class MidpointPoint:
                 config: RefinementConfig, seed: int, backend: Backend,
                 init: str) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
         """Per task, the policy learned on its own cut (with ``init`` "adapt", its start moved onto the
-        task's via-points while their masks are active, ``midpoint.prepare_midpoint``); a task with a via-point the mid-point cannot come within the success tolerance
-        of while its mask is active, with the tip on the cut and within what ``backend`` holds, is refused
+        task's via-points while their masks are active, ``midpoint.prepare_midpoint``); a task with a
+        via-point the mid-point cannot come within the success tolerance of while its mask is active, with
+        the tip on the cut and within what ``backend`` holds, is refused
         (``midpoint.check_midpoint_reach``)."""
         out: dict[str, tuple[Prepared, PointControl]] = {}
         for name, task in tasks.items():

@@ -35,7 +35,7 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 
-__all__ = ["INITS", "adapt_prepared", "displaced_path", "mask_phases", "start_displacement"]
+__all__ = ["INITS", "adapt_prepared", "displaced_onto", "displaced_path", "mask_phases", "start_displacement"]
 
 INITS = ("adapt", "demo")  # the adapted start (default) and the paper's: the retargeted demonstration as it is
 
@@ -80,14 +80,19 @@ def start_displacement(t_norm: Array, peaks: Array, widths: Array, moves_m: Arra
     return basis @ weights
 
 
+def displaced_onto(path_m: Array, mask: Array, t_norm: Array, via_points_m: Array) -> Array:
+    """A path (T, 3) [m] displaced onto each via-point (J, 3) at the peak of its mask column (mask (T, >= J),
+    t_norm (T,)), from where the path was then, around that time as wide as the column is active."""
+    peaks, widths = mask_phases(mask, t_norm, len(via_points_m))
+    at_peaks = np.array([np.interp(p, t_norm, path_m[:, d]) for d in range(3) for p in peaks])
+    moves = via_points_m - at_peaks.reshape(3, -1).T  # from where the path was then
+    return path_m + start_displacement(t_norm, peaks, widths, moves)
+
+
 def displaced_path(prepared: Prepared, task: Task) -> Array:
     """The demonstration's tip path (T, 3) [m] displaced toward each of ``task``'s via-points around the
     time its mask is active (module docstring)."""
-    t_norm = prepared.t_norm
-    peaks, widths = mask_phases(prepared.mask, t_norm, len(task.via_points_m))
-    at_peaks = np.array([np.interp(p, t_norm, prepared.demo_path_m[:, d]) for d in range(3) for p in peaks])
-    moves = task.via_points_m - at_peaks.reshape(3, -1).T  # from where the demonstration was then
-    return prepared.demo_path_m + start_displacement(t_norm, peaks, widths, moves)
+    return displaced_onto(prepared.demo_path_m, prepared.mask, prepared.t_norm, task.via_points_m)
 
 
 def adapt_prepared(

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
-from stiffflop_mj.transfer.adapt import mask_phases, start_displacement
+from stiffflop_mj.transfer.adapt import displaced_onto, mask_phases
 from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
@@ -139,11 +139,7 @@ def prepare_midpoint(
     rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
-    start = mid_demo
-    if adapt:
-        peaks, widths = mask_phases(mask, t_norm, len(task.via_points_m))
-        at_peaks = np.array([[np.interp(p, t_norm, mid_demo[:, d]) for d in range(3)] for p in peaks])
-        start = mid_demo + start_displacement(t_norm, peaks, widths, task.via_points_m - at_peaks)
+    start = displaced_onto(mid_demo, mask, t_norm, task.via_points_m) if adapt else mid_demo
     policy0 = fit_policy(t_norm, start / arm.rest_length_m, config, rng)
     prepared = Prepared(
         arm=arm,

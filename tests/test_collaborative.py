@@ -123,6 +123,12 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert 0.0 < summary["trocar_error_m_max"] < 2e-3
     assert "organ contact max" in one_line_summary(summary)
     assert summary["criteria"]["runs"] == 1 and "§5.2 criteria met by" in one_line_summary(summary)
+    # the via limits are half the demonstration's (the paper's start's) distances, not the adapted start's
+    paper, start = summary["paper_start"], summary["demo"]
+    assert paper["via_point_distance_m"] != pytest.approx(start["via_point_distance_m"], abs=1e-4)
+    limit = np.maximum(np.array(paper["via_point_distance_m"]) / 2, 0.01 * summary["arm_length_m"])
+    assert summary["criteria"]["limits_m"]["via"] == pytest.approx(limit.tolist())
+    assert f"above the paper's start ({paper['return']:.2f})" in one_line_summary(summary)
     config = (tmp_path / "scene" / "config.json").read_text()
     assert '"scene": true' in config
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")

@@ -470,3 +470,19 @@ def test_ctrl_c_stops_the_pool_at_once_and_the_run_resumes(tmp_path):
     assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress", "--out", str(out),
                  "--resume"]) == 0  # fmt: skip
     assert (out / "summary.json").exists()
+
+
+def test_an_adapted_start_is_reported_beside_the_papers(demo_csv, tmp_path, no_figures):
+    """With the adapted start (--init adapt) the summary also scores the paper's start, and that score is
+    the initial return of the same experiment run from the paper's start (--init demo), which has no
+    separate entry; the one-line summary counts the runs that end above it."""
+    adapted = execute_experiment(settings(demo_csv, runs=1, iterations=2, init="adapt"), tmp_path / "adapt")
+    paper = execute_experiment(settings(demo_csv, runs=1, iterations=2, init="demo"), tmp_path / "demo")
+    assert "paper_start" not in paper and "paper's start" not in one_line_summary(paper)
+    start = adapted["paper_start"]
+    assert start["return"] == pytest.approx(paper["demo"]["return"], rel=1e-12)
+    assert start["via_point_distance_m"] == pytest.approx(paper["demo"]["via_point_distance_m"], rel=1e-12)
+    assert adapted["demo"]["return"] != pytest.approx(start["return"], rel=1e-6)
+    better = int(adapted["final"]["return_mean"] > start["return"])
+    assert start["runs_better"] == better
+    assert f"{better}/1 above the paper's start ({start['return']:.2f})" in one_line_summary(adapted)

@@ -95,8 +95,9 @@ def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonst
 
 @dataclass(frozen=True, eq=False)
 class SubPlan:
-    """One sub-experiment (one task) ready to run: its jobs, its controlled point's control and the initial
-    policy's evaluation, motion (T, D) and body (T, P, 3)."""
+    """One sub-experiment (one task) ready to run: its jobs, its controlled point's control, the initial
+    policy's evaluation, motion (T, D) and body (T, P, 3), and the paper's start's evaluation (``initial``
+    itself unless the initial policy was adapted to the task)."""
 
     name: str
     task: Task
@@ -107,6 +108,7 @@ class SubPlan:
     initial: Evaluation
     q_init: np.ndarray
     body_init: np.ndarray
+    reference: Evaluation
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,9 +149,12 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
                        control=control, scene=scene, smoothing_s=settings.plan_smoothing_s)
                 for i, sd in enumerate(seeds)]  # fmt: skip
         run_backend = jobs[0].backend()
-        initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, run_backend, rconf,
-                                                     planner=jobs[0].planner(run_backend))  # fmt: skip
-        subs.append(SubPlan(name, task, prep, control, sub_out, jobs, initial, q_init, body_init))
+        planner = jobs[0].planner(run_backend)
+        initial, q_init, body_init = evaluate_policy(prep, task, prep.policy0, run_backend, rconf, planner=planner)
+        paper = prep.paper_start
+        reference = initial if paper is None else evaluate_policy(paper, task, paper.policy0, run_backend, rconf,
+                                                                  planner=planner)[0]  # fmt: skip
+        subs.append(SubPlan(name, task, prep, control, sub_out, jobs, initial, q_init, body_init, reference))
     return Plan(settings, out, action, config, demo, subs, t_start)
 
 

@@ -79,7 +79,7 @@ class MidpointControl:
         """How far the measured tip strayed from the surgeon's command, and the distance of the measured
         backbone from the trocar port (the base point, held during the cut); in the scene, the largest
         arm-organ contact force per organ [N]; and how many runs meet the §5.2 criteria
-        (:func:`midpoint_criteria`) against the initial policy's evaluation ``demo``."""
+        (:func:`midpoint_criteria`) against the demonstration's evaluation ``demo`` (the paper's start)."""
         if not records:
             return {"tip_tracking_error_m": {"mean": None, "max": None}, "trocar_error_m_max": None}
         tip_err = np.stack([np.linalg.norm(r.final_body[:, -1, :] - self.tip_command, axis=-1)
@@ -111,8 +111,8 @@ def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: A
     """How many of R runs meet each criterion of the mid-point experiment (paper §5.2: the refined mid-point
     "passes closer to the via-points than the initial demonstration" without interfering with the
     teleoperation) and all of them: ``sphere`` the body's surface clear of the sphere at every step
-    (``violation_steps`` (R,) 0), ``via`` every via-point within max(half the initial policy's distance
-    ``demo_via_m`` (J,), 1 % of the arm length) (``via_m`` (R, J) [m]), ``tip`` the tip within 1 % of the arm
+    (``violation_steps`` (R,) 0), ``via`` every via-point within max(half the demonstration's distance
+    ``demo_via_m`` (J,) (its policy, the paper's start), 1 % of the arm length) (``via_m`` (R, J) [m]), ``tip`` the tip within 1 % of the arm
     length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the backbone within 2 mm of the port
     (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
     via, demo = np.atleast_2d(np.asarray(via_m, dtype=float)), np.asarray(demo_via_m, dtype=float)

@@ -33,8 +33,8 @@ def finish_sub_experiment(settings: ExperimentSettings, sub: SubPlan, runs: RunS
     figures = write_outputs(settings, sub.task, sub.prepared, sub.initial, sub.q_init, sub.body_init, runs,
                             sub.out, backend=plain, planner=job.planner(run_backend),
                             tip_command=sub.control.tip_command)  # fmt: skip
-    summary = summarize(settings, sub.task, sub.prepared, sub.initial, runs, wall_s)
-    summary.update(sub.control.figures(runs.records, sub.initial, sub.prepared.arm.length_m))
+    summary = summarize(settings, sub.task, sub.prepared, sub.initial, runs, wall_s, reference=sub.reference)
+    summary.update(sub.control.figures(runs.records, sub.reference, sub.prepared.arm.length_m))
     summary["figures"] = figures
     write_json(sub.out / "summary.json", summary)
     return summary

@@ -44,10 +44,20 @@ def _final(runs: RunSet, task: Task, arm_length_m: float, demo_return: float) ->
     }
 
 
+def _evaluation(ev: Evaluation) -> dict[str, Any]:
+    return {
+        "return": ev.ret,
+        "via_point_distance_m": ev.via_point_distance_m.tolist(),
+        "irrelevant_distance_m": ev.irrelevant_distance_m.tolist(),
+        "violation_steps": ev.violation_steps,
+    }
+
+
 def summarize(settings: ExperimentSettings, task: Task, prepared: Prepared, initial: Evaluation, runs: RunSet,
-              wall_s: float) -> dict[str, Any]:  # fmt: skip
+              wall_s: float, *, reference: Evaluation | None = None) -> dict[str, Any]:  # fmt: skip
     """The summary of one (sub-)experiment: settings, the mask and policy learned, the initial policy's
-    ("demo") and the final policies' figures, failures and time."""
+    ("demo") and the final policies' figures, failures and time; where the initial policy was adapted to
+    the task, the paper's start's figures (``reference``, "paper_start") and how many runs end above it."""
     arm = prepared.arm
     nv, ni = len(task.via_points_m), len(task.irrelevant_m)
     mask_irr = prepared.mask[:, nv : nv + ni]
@@ -68,13 +78,8 @@ def summarize(settings: ExperimentSettings, task: Task, prepared: Prepared, init
             "irrelevant_max": float(mask_irr.max()) if mask_irr.size else None,
         },
         "policy": {"n_components": prepared.policy0.n_components, "n_params": prepared.policy0.n_params},
-        "demo": {
-            "return": initial.ret,
-            "via_point_distance_m": initial.via_point_distance_m.tolist(),
-            "irrelevant_distance_m": initial.irrelevant_distance_m.tolist(),
-            "violation_steps": initial.violation_steps,
-            "retarget_error_m_max": float(prepared.retarget_error_m.max()),
-        },
+        "demo": {**_evaluation(initial), "retarget_error_m_max": float(prepared.retarget_error_m.max())},
+        **_paper_start(runs, initial, reference),
         "final": _final(runs, task, arm.length_m, initial.ret),
         "failed_runs": {str(k): v for k, v in runs.failures.items()},
         "time": {
@@ -83,6 +88,15 @@ def summarize(settings: ExperimentSettings, task: Task, prepared: Prepared, init
             "simulation_share": sim_s / total_s if total_s > 0 else None,
         },
     }
+
+
+def _paper_start(runs: RunSet, initial: Evaluation, reference: Evaluation | None) -> dict[str, Any]:
+    """{"paper_start": its figures and the runs whose final return is above its return}, or {} where the
+    initial policy is the paper's start."""
+    if reference is None or reference is initial:
+        return {}
+    ret = np.array([r.final_return for r in runs.records.values()])
+    return {"paper_start": {**_evaluation(reference), "runs_better": int(np.sum(ret > reference.ret))}}
 
 
 def variants_summary(settings: ExperimentSettings, summaries: dict[str, Any], wall_s: float) -> dict[str, Any]:
@@ -139,11 +153,19 @@ def _point_line(summary: dict[str, Any]) -> str:
     return line
 
 
+def _paper_text(summary: dict[str, Any]) -> str:
+    """", 30/30 above the paper's start (94.77)" where the initial policy was adapted, else ""."""
+    paper = summary.get("paper_start")
+    if not paper:
+        return ""
+    return f", {paper['runs_better']}/{summary['runs']} above the paper's start ({paper['return']:.2f})"
+
+
 def one_line_summary(summary: dict[str, Any]) -> str:
     """"tip (kinematic, 2 x 300): return 82.21 -> 106.33 (+29 %), via distance [...] -> [...] mm, ..."."""
     if "variants" in summary:
         parts = [f"{k}: {_return_text(v['demo']['return'], v['final']['return_mean'])}, success {_success_text(v)}"
-                 for k, v in summary["variants"].items()]  # fmt: skip
+                 + _paper_text(v) for k, v in summary["variants"].items()]  # fmt: skip
         head = f"{summary['experiment']} ({summary['backend']}): "
         return head + "; ".join(parts) + f" | {_wall_text(summary)}"
     f, d = summary["final"], summary["demo"]
@@ -154,5 +176,5 @@ def one_line_summary(summary: dict[str, Any]) -> str:
         f"{summary['experiment']} ({summary['backend']}, {summary['runs']} x {summary['iterations']}): "
         f"{_return_text(d['return'], f['return_mean'])}, via distance [{demo_via}] -> [{via}] mm, "
         f"violations {viol:.2f}, success {_success_text(summary)}, "
-        f"{len(summary['failed_runs'])} failed, {_wall_text(summary)}" + _point_line(summary)
+        f"{len(summary['failed_runs'])} failed{_paper_text(summary)}, {_wall_text(summary)}" + _point_line(summary)
     )

@@ -113,7 +113,7 @@ def adapt_prepared(
     rng = np.random.default_rng([seed, 1])
     q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend, keep_out=True)
     adapted = replace(prepared, task=task, q_retarget=q, retarget_error_m=err, policy0=policy0,
-                      coordinates=coords, floors={})  # fmt: skip
+                      coordinates=coords, paper_start=prepared.paper_start or prepared, floors={})  # fmt: skip
     if config.floor_shape == "motion":
         motion_floor(adapted, config)
     return adapted

@@ -19,7 +19,8 @@ the trocar error reported is the distance of the measured backbone from that por
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -121,7 +122,8 @@ def prepare_midpoint(
     Returns (prepared, tip path (T, 3), q_ref (T, 3K)); ``prepared.q_retarget`` is q_ref and
     ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0]: fitted to the mapped demonstration, or
     with ``adapt`` to it moved onto each via-point at the peak of its mask, from where it was then (the
-    adapted start of ``transfer.adapt``, on the mid-point's path).
+    adapted start of ``transfer.adapt``, on the mid-point's path; ``prepared.paper_start`` then holds the
+    former).
     """
     check_midpoint_config(config)
     times = task.times_s
@@ -139,6 +141,7 @@ def prepare_midpoint(
     rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
+    paper_rng = copy.deepcopy(rng)  # the paper's start is fitted from the same draws as without ``adapt``
     start = displaced_onto(mid_demo, mask, t_norm, task.via_points_m) if adapt else mid_demo
     policy0 = fit_policy(t_norm, start / arm.rest_length_m, config, rng)
     prepared = Prepared(
@@ -154,6 +157,9 @@ def prepare_midpoint(
         retarget_error_m=ref.errors[:, 0],
         policy0=policy0,
     )
+    if adapt:
+        paper = replace(prepared, policy0=fit_policy(t_norm, mid_demo / arm.rest_length_m, config, paper_rng))
+        prepared = replace(prepared, paper_start=paper)
     return prepared, tip, ref.q
 
 

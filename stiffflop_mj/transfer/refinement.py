@@ -214,7 +214,9 @@ class Prepared:
 
     times_s (T,); demo_path_m (T, 3) the rescaled demonstration; demo_rewards (T, J) its candidates;
     mask_gmm on [t/duration, r]; mask (T, J) = GMR mean of r given t (clipped at 0); q_retarget (T, 3K)
-    the IK of the demonstration; policy0 the initial GMM policy on [t/duration, q/L0].
+    the IK of the demonstration; policy0 the initial GMM policy on [t/duration, q/L0]; paper_start the
+    preparation whose policy0 is the paper's start (the demonstration's own policy), where this one's
+    policy0 was adapted to the task (``transfer.adapt``), else None.
     """
 
     arm: ContinuumArm
@@ -229,6 +231,7 @@ class Prepared:
     retarget_error_m: Array
     policy0: GMMPolicy
     coordinates: PolicyCoordinates | None = None
+    paper_start: Prepared | None = field(default=None, repr=False)
     floors: dict[tuple[Any, ...], Array] = field(default_factory=dict, repr=False)  # motion_floor's cache
 
     @property

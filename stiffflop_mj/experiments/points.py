@@ -112,9 +112,9 @@ def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: A
     "passes closer to the via-points than the initial demonstration" without interfering with the
     teleoperation) and all of them: ``sphere`` the body's surface clear of the sphere at every step
     (``violation_steps`` (R,) 0), ``via`` every via-point within max(half the demonstration's distance
-    ``demo_via_m`` (J,) (its policy, the paper's start), 1 % of the arm length) (``via_m`` (R, J) [m]), ``tip`` the tip within 1 % of the arm
-    length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the backbone within 2 mm of the port
-    (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
+    ``demo_via_m`` (J,) (its policy, the paper's start), 1 % of the arm length) (``via_m`` (R, J) [m]),
+    ``tip`` the tip within 1 % of the arm length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the
+    backbone within 2 mm of the port (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
     via, demo = np.atleast_2d(np.asarray(via_m, dtype=float)), np.asarray(demo_via_m, dtype=float)
     if demo.shape != via.shape[1:]:
         raise ValueError(f"midpoint_criteria: demo_via_m {demo.shape} must give one distance per via-point of "

@@ -216,3 +216,31 @@ class GMMPolicy:
         if not self.explore_context:
             var = var[:, 1:]
         return np.concatenate([var, var], axis=1).reshape(-1)
+
+    # ----------------------------------------------------------------- readout fit
+    def with_readout_fit(self, t: object, outputs: object, *, exact_at: object = ()) -> GMMPolicy:
+        """The policy whose GMR mean best matches ``outputs`` (T, D) at ``t`` (T,) in least squares, and
+        exactly at the samples ``exact_at`` (indices into t; as closely as the K components allow).
+
+        Only the output part of the means moves: with priors, time coordinates and covariances fixed the
+        responsibilities h_i(t) are fixed and the GMR mean sum_i h_i(t) (mu_i^q + A_i (t - mu_i^t)) is
+        affine in the mu_i^q, so this is one equality-constrained linear least-squares solve (its KKT
+        system). EM fits the joint density of [t, q]; this fits what the policy executes.
+        """
+        ta = self._check_t(t)[:, 0]
+        Y = np.asarray(outputs, dtype=float)
+        if Y.shape != (ta.size, self.n_outputs) or not np.all(np.isfinite(Y)):
+            raise ValueError(f"outputs must be finite with shape ({ta.size}, {self.n_outputs}), got {Y.shape}")
+        idx = np.asarray(exact_at, dtype=int).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= ta.size):
+            raise ValueError(f"exact_at: sample indices must lie in [0, {ta.size}), got {idx.tolist()}")
+        H = self.responsibilities(ta)  # (T, K)
+        offset = self.predict(ta) - H @ self.means[:, 1:]  # the part of the readout the means do not set
+        target = Y - offset
+        K, J = H.shape[1], idx.size
+        kkt = np.block([[H.T @ H, H[idx].T], [H[idx], np.zeros((J, J))]])
+        rhs = np.vstack([H.T @ target, target[idx]])
+        solution = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
+        means = np.array(self.means)
+        means[:, 1:] = solution[:K]
+        return GMMPolicy(self.priors, means, self.first_axes, self.residuals, explore_context=self.explore_context)

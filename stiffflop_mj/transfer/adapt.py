@@ -17,9 +17,12 @@ displaced demonstration is exactly on the via-point v_j.
 The sphere's mask is active throughout, so the adapted start also keeps the body's surface off it where
 the displaced motion would put it there: the displaced path is retargeted with the backbone held
 outside the sphere inflated by the arm's radius and the tip in that task's nullspace
-(``retarget.hold_off``); a motion that stays clear of the sphere is retargeted as before. The refitted
-policy is checked too: while its motion puts the body on the sphere, the start is fitted again with a
-wider margin (``refinement.initial_policy``).
+(``retarget.hold_off``); a motion that stays clear of the sphere is retargeted as before. The motion is
+re-solved within the backend's limits until the backend commands it as solved, and the policy refitted
+to it passes it exactly at the via-points' peaks (``GMMPolicy.with_readout_fit``: EM alone, with the K
+that BIC picks, smooths a brief pass 5-25 mm off the via-point). The refitted policy is checked too:
+while the motion the backend commands for it puts the body on the sphere, the start is fitted again
+with a wider margin (``refinement.initial_policy``).
 """
 
 from __future__ import annotations
@@ -111,7 +114,9 @@ def adapt_prepared(
                          f"{len(demo_task.via_points_m)}")  # fmt: skip
     path = displaced_path(prepared, task)
     rng = np.random.default_rng([seed, 1])
-    q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend, keep_out=True)
+    peaks, _ = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
+    q, err, coords, policy0 = initial_policy(prepared.arm, task, path, config, rng, backend=backend, keep_out=True,
+                                             anchors_t=peaks)  # fmt: skip
     adapted = replace(prepared, task=task, q_retarget=q, retarget_error_m=err, policy0=policy0,
                       coordinates=coords, paper_start=prepared.paper_start or prepared, floors={})  # fmt: skip
     if config.floor_shape == "motion":

@@ -77,6 +77,7 @@ FINALS = ("mean", "best")
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
 DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
 KEEP_OUT_FITS = 4  # fits of a kept-out start at most, the keep-out's margin widened by each fit's shortfall
+COMMAND_TOLERANCE_M = 1e-5  # a motion is commanded as planned if the backend's projection moves it less [m]
 
 
 @dataclass(frozen=True)
@@ -285,25 +286,31 @@ def initial_policy(
     *,
     backend: Backend | None = None,
     keep_out: bool = False,
+    anchors_t: ArrayLike = (),
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
     """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`).
 
     With ``keep_out``, the body's surface is held off the task's sphere: the path is retargeted with the
-    backbone outside the sphere inflated by the arm's radius (``retarget.hold_off``). The fitted policy's
-    motion can still put the body on the sphere (GMR smooths the detour, and the re-solve within the
-    backend's limits tracks the tip only), so while it does, on the analytic model, the start is fitted
-    again with the keep-out's margin widened by that shortfall, up to ``KEEP_OUT_FITS`` fits; the fit
-    whose body comes least onto the sphere is kept. Returns q (T, 3K) [m], the tip error (T,) [m], the
-    policy's coordinates and the policy."""
+    backbone outside the sphere inflated by the arm's radius (``retarget.hold_off``), and re-solved within
+    the backend's limits until the backend commands it as solved (:func:`commanded_as_planned`). The
+    fitted policy's motion can still put the body on the sphere (GMR smooths the detour), so while the
+    motion the backend commands for it does, the start is fitted again with the keep-out's margin widened
+    by that shortfall, up to ``KEEP_OUT_FITS`` fits; the fit whose body comes least onto the sphere is
+    kept. ``anchors_t`` (t / duration) are times where the policy's GMR must pass the motion it is fitted
+    to (``GMMPolicy.with_readout_fit``; the adapted start's via-point passes). Returns q (T, 3K) [m], the
+    tip error (T,) [m], the policy's coordinates and the policy."""
     q, err = retarget(arm, path_m)
+    t_norm = task.times_s / task.duration_s
+    anchors = np.unique([int(np.argmin(np.abs(t_norm - a))) for a in np.ravel(np.asarray(anchors_t, dtype=float))])
     if not keep_out:
-        return _fit_start(arm, task, path_m, q, err, None, config, rng, backend)
+        return _fit_start(arm, task, path_m, q, err, None, config, rng, backend, anchors)
     extra_m, best = 0.0, None
     for _ in range(KEEP_OUT_FITS):
         start = _fit_start(arm, task, path_m, q, err, sphere_keep_out(arm, task, extra_m=extra_m), config, rng,
-                           backend)  # fmt: skip
-        motion = start[2].to_q(start[3].predict(task.times_s / task.duration_s))
-        gap_m = float(sphere_clearance_m(arm.backbone(motion), task.sphere_center_m, task.sphere_radius_m,
+                           backend, anchors)  # fmt: skip
+        motion = start[2].to_q(start[3].predict(t_norm))
+        commanded = motion if backend is None else backend.project(motion)
+        gap_m = float(sphere_clearance_m(arm.backbone(commanded), task.sphere_center_m, task.sphere_radius_m,
                                          body_radius_m=arm.radius_m).min())  # fmt: skip
         if best is None or gap_m > best[0]:
             best = (gap_m, start)
@@ -323,9 +330,11 @@ def _fit_start(
     config: RefinementConfig,
     rng: np.random.Generator,
     backend: Backend | None,
+    anchors: NDArray[np.int_],
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
-    """The retargeted q (T, 3K) held out of ``keep_out`` where it enters it, re-solved within the backend's
-    limits, and the policy fitted to it (:func:`initial_policy`'s returns)."""
+    """The retargeted q (T, 3K) held out of ``keep_out`` where it enters it (and then until the backend
+    commands it as solved), re-solved within the backend's limits, and the policy fitted to it, through
+    the samples ``anchors`` (:func:`initial_policy`'s returns)."""
     tip = path_m  # what the tip follows within the backend's limits: the path as the body's clearance leaves it
     held = hold_off(arm, q, path_m, keep_out) if keep_out is not None else None
     if held is not None:
@@ -333,11 +342,21 @@ def _fit_start(
         err = np.linalg.norm(tip - path_m, axis=-1)
     if backend is not None and backend.limits(None) is not None:
         sigma = backend.smoothing_s / (task.duration_s / (len(task.times_s) - 1))
-        q = solve_within_limits(arm, q, tip, backend.limits, smoothing_samples=sigma)
+        settled = (lambda x: commanded_as_planned(backend, x)) if keep_out is not None else None
+        q = solve_within_limits(arm, q, tip, backend.limits, smoothing_samples=sigma, settled=settled)
         err = np.linalg.norm(arm.forward(q)[0] - path_m, axis=-1)
     coords = PolicyCoordinates.make(config.policy_space, arm, q)
-    policy0 = fit_policy(task.times_s / task.duration_s, coords.from_q(q), config, rng)
+    t_norm, outputs = task.times_s / task.duration_s, coords.from_q(q)
+    policy0 = fit_policy(t_norm, outputs, config, rng)
+    if anchors.size:
+        policy0 = policy0.with_readout_fit(t_norm, outputs, exact_at=anchors)
     return q, err, coords, policy0
+
+
+def commanded_as_planned(backend: Backend, q: Array) -> bool:
+    """Whether ``backend`` commands the motion q (T, 3K) as it is: its projection onto what the arm holds
+    moves no sample by more than ``COMMAND_TOLERANCE_M``."""
+    return bool(np.abs(backend.project(q) - q).max() <= COMMAND_TOLERANCE_M)
 
 
 def prepare(

@@ -6,7 +6,8 @@ Records the tip task's demonstration (master seed N), learns its mask and initia
 model with the default ``RefinementConfig``, and for each moved task (default generalize_1-3) displaces the
 demonstration toward the task's via-points (``adapt.displaced_path``). Prints, for the plain retarget of that
 path and for the adapted start (``adapt.adapt_prepared``, which holds the backbone off the sphere where the
-plain retarget touches it): the body's surface distance from the sphere's at its closest sample [mm]
+plain retarget touches it; both policies pass their motion at the via-points' peaks): the body's surface
+distance from the sphere's at its closest sample [mm]
 (negative: inside), then the refitted initial policy's steps with the body on the sphere, its via-point
 distances [mm] and its learned return.
 """
@@ -18,7 +19,7 @@ import argparse
 import numpy as np
 
 from stiffflop_mj.kinematics import ContinuumArm
-from stiffflop_mj.transfer.adapt import adapt_prepared, displaced_path
+from stiffflop_mj.transfer.adapt import adapt_prepared, displaced_path, mask_phases
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
 from stiffflop_mj.transfer.objectives import sphere_clearance_m
@@ -49,9 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, task in tasks.items():
         path = displaced_path(prepared, task)
         plain_q = retarget(arm, path)[0]
-        plain = evaluate_policy(prepared, task, initial_policy(arm, task, path, config,
-                                                               np.random.default_rng([args.seed, 1]))[3],
-                                backend, config)[0]  # fmt: skip
+        peaks, _ = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
+        rng = np.random.default_rng([args.seed, 1])
+        plain_policy = initial_policy(arm, task, path, config, rng, anchors_t=peaks)[3]
+        plain = evaluate_policy(prepared, task, plain_policy, backend, config)[0]
         kept = adapt_prepared(prepared, task, config, seed=args.seed)
         start = evaluate_policy(kept, task, kept.policy0, backend, config)[0]
         for label, q, ev in (("plain", plain_q, plain), ("keep-out", kept.q_retarget, start)):

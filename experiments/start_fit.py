@@ -13,7 +13,7 @@ sphere [mm] (negative: in contact), once on the analytic model, once as the back
 - ``displaced``: the retargeted demonstration moved onto the via-points (``adapt.displaced_path``);
 - ``held off``: retargeted again with the body kept off the sphere (``retarget.hold_off``);
 - ``in range``: re-solved within the backend's limits until the backend commands it as solved
-  (``ik.solve_within_limits``, ``refinement.commanded_as_planned``), the motion the policy is fitted to;
+  (``ik.solve_within_limits``, ``backends.commanded_as_planned``), the motion the policy is fitted to;
 - ``policy``: the experiment's initial policy (GMR of the GMM fitted to that motion, K by BIC over
   ``RefinementConfig.policy_components``, its means refitted so that it passes the motion at the
   via-points' peaks, with the keep-out refits of ``refinement.initial_policy``).
@@ -37,10 +37,10 @@ from stiffflop_mj.kinematics.ik import solve_within_limits
 from stiffflop_mj.learning.gmm import GMM
 from stiffflop_mj.learning.policy import GMMPolicy
 from stiffflop_mj.transfer.adapt import adapt_prepared, displaced_path
-from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.backends import Backend, commanded_as_planned
 from stiffflop_mj.transfer.coordinates import PolicyCoordinates
 from stiffflop_mj.transfer.objectives import sphere_clearance_m
-from stiffflop_mj.transfer.refinement import commanded_as_planned, policy_trajectory, prepare, retarget
+from stiffflop_mj.transfer.refinement import policy_trajectory, prepare, retarget
 from stiffflop_mj.transfer.retarget import hold_off, sphere_keep_out
 from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 

@@ -420,16 +420,19 @@ def test_out_refuses_a_folder_that_is_not_this_experiment(demo_csv, tmp_path, ca
 
 
 def test_quick_shows_the_method_working(tmp_path, capsys, no_figures):
-    """``--quick`` as documented: the printed line shows the return improving on the demonstration, both
-    via-points reached closer than the demonstration passes them, and at least one run succeeding."""
+    """``--quick`` as documented: the printed line shows the return improving on the start and on the
+    demonstration (the paper's start), both via-points reached closer than the demonstration passes
+    them, and at least one run succeeding."""
     assert main(["experiment", "tip", "--quick", "--workers", "1", "--no-video", "--no-progress",
                  "--out", str(tmp_path / "q")]) == 0  # fmt: skip
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("tip (kinematic, 2 x 300): return ")
     gain = int(line.split("(")[2].split(" %")[0])
     summary = json.loads((tmp_path / "q" / "summary.json").read_text())
-    demo_via, final_via = summary["demo"]["via_point_distance_m"], summary["final"]["via_point_distance_m_mean"]
-    assert gain >= 3 and all(f < 0.5 * d for f, d in zip(final_via, demo_via, strict=True)), line  # 103 -> 109
+    paper = summary["paper_start"]
+    demo_via, final_via = paper["via_point_distance_m"], summary["final"]["via_point_distance_m_mean"]
+    assert gain >= 3 and all(f < 0.5 * d for f, d in zip(final_via, demo_via, strict=True)), line  # 103 -> 107
+    assert paper["runs_better"] == 2 and summary["final"]["return_mean"] > 1.2 * paper["return"], line
     assert summary["final"]["success_runs"] >= 1, line
 
 

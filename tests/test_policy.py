@@ -154,3 +154,56 @@ def test_theta_variances_layout() -> None:
     d = pol.means.shape[1]
     np.testing.assert_allclose(v[:d], np.diag(pol.covariances[0]))
     np.testing.assert_allclose(v[d : 2 * d], np.diag(pol.covariances[0]))
+
+
+def _readout_map(policy: GMMPolicy, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The GMR readout as an affine map of the output means, from ``predict`` alone: (T, K) per-unit
+    columns and the (T, D) offset with every output mean at 0 (the readout is linear in each)."""
+    K = policy.n_components
+    zero = np.array(policy.means)
+    zero[:, 1:] = 0.0
+    base = GMMPolicy(policy.priors, zero, policy.first_axes, policy.residuals).predict(t)
+    cols = np.empty((t.size, K))
+    for i in range(K):
+        unit = zero.copy()
+        unit[i, 1:] = 1.0
+        cols[:, i] = (GMMPolicy(policy.priors, unit, policy.first_axes, policy.residuals).predict(t) - base)[:, 0]
+    return cols, base
+
+
+def test_readout_fit_is_the_constrained_least_squares_solution() -> None:
+    """Against the null-space solution of the same equality-constrained least squares (scipy), built from
+    the readout measured through ``predict``: the refitted GMR passes the outputs exactly at the anchors,
+    best matches them elsewhere, and keeps priors, time coordinates and covariances."""
+    from scipy.linalg import lstsq, null_space
+
+    t = np.linspace(0.0, 1.0, 90)
+    Y = np.column_stack([np.sin(5 * t), np.cos(8 * t) ** 3, t**2])
+    policy = GMMPolicy.from_gmm(GMM(4, rng=np.random.default_rng(1)).fit(np.column_stack([t, Y])))
+    anchors = [17, 60]
+    fitted = policy.with_readout_fit(t, Y, exact_at=anchors)
+    H, base = _readout_map(policy, t)
+    target = Y - base
+    particular = lstsq(H[anchors], target[anchors])[0]
+    N = null_space(H[anchors])
+    z = lstsq(H @ N, target - H @ particular)[0]
+    np.testing.assert_allclose(fitted.means[:, 1:], particular + N @ z, atol=1e-8)
+    np.testing.assert_allclose(fitted.predict(t)[anchors], Y[anchors], atol=1e-10)
+    free = policy.with_readout_fit(t, Y)
+    np.testing.assert_allclose(free.means[:, 1:], lstsq(H, target)[0], atol=1e-8)
+    assert np.sum((free.predict(t) - Y) ** 2) < np.sum((policy.predict(t) - Y) ** 2)
+    for name in ("priors", "first_axes", "residuals"):
+        np.testing.assert_array_equal(getattr(fitted, name), getattr(policy, name))
+    np.testing.assert_array_equal(fitted.means[:, 0], policy.means[:, 0])
+
+
+def test_readout_fit_refuses_bad_input() -> None:
+    t = np.linspace(0.0, 1.0, 20)
+    Y = np.column_stack([t, t])
+    policy = GMMPolicy.from_gmm(GMM(2, rng=np.random.default_rng(0)).fit(np.column_stack([t, Y])))
+    with pytest.raises(ValueError, match="outputs must be finite with shape"):
+        policy.with_readout_fit(t, Y[:, :1])
+    with pytest.raises(ValueError, match="outputs must be finite"):
+        policy.with_readout_fit(t, np.where(t[:, None] > 0.5, np.nan, Y))
+    with pytest.raises(ValueError, match="exact_at"):
+        policy.with_readout_fit(t, Y, exact_at=[20])

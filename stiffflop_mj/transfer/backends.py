@@ -38,8 +38,10 @@ from stiffflop_mj.kinematics import ContinuumArm, ShapeLimits
 Array = NDArray[np.float64]
 
 BACKENDS = ("physics", "pneumatic", "kinematic")
+COMMAND_TOLERANCE_M = 1e-5  # a motion is commanded as planned if the backend's projection moves it less [m]
 
-__all__ = ["BACKENDS", "Backend", "KinematicBackend", "PhysicsBackend", "PneumaticBackend", "make_backend"]
+__all__ = ["BACKENDS", "COMMAND_TOLERANCE_M", "Backend", "KinematicBackend", "PhysicsBackend", "PneumaticBackend",
+           "commanded_as_planned", "make_backend"]
 
 
 class Backend(Protocol):
@@ -57,6 +59,12 @@ class Backend(Protocol):
     def project(self, q_traj: ArrayLike) -> Array: ...
 
     def limits(self, q_traj: ArrayLike | None = None) -> ShapeLimits | None: ...
+
+
+def commanded_as_planned(backend: Backend, q: Array) -> bool:
+    """Whether ``backend`` commands the motion q (T, 3K) as it is: its projection onto what the arm holds
+    moves no sample by more than ``COMMAND_TOLERANCE_M``."""
+    return bool(np.abs(backend.project(q) - q).max() <= COMMAND_TOLERANCE_M)
 
 
 def _check_traj(arm: ContinuumArm, q_traj: ArrayLike) -> Array:

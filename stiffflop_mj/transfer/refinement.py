@@ -27,7 +27,7 @@ from stiffflop_mj.kinematics.tasks import KeepOutTask
 from stiffflop_mj.learning.gmm import GMM, select_n_components
 from stiffflop_mj.learning.policy import GMMPolicy
 from stiffflop_mj.learning.rwem import FLOOR_RULES, RewardWeightedEM
-from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.backends import Backend, commanded_as_planned
 from stiffflop_mj.transfer.coordinates import POLICY_SPACES, PolicyCoordinates
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import (
@@ -77,7 +77,6 @@ FINALS = ("mean", "best")
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
 DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
 KEEP_OUT_FITS = 4  # fits of a kept-out start at most, the keep-out's margin widened by each fit's shortfall
-COMMAND_TOLERANCE_M = 1e-5  # a motion is commanded as planned if the backend's projection moves it less [m]
 
 
 @dataclass(frozen=True)
@@ -292,7 +291,7 @@ def initial_policy(
 
     With ``keep_out``, the body's surface is held off the task's sphere: the path is retargeted with the
     backbone outside the sphere inflated by the arm's radius (``retarget.hold_off``), and re-solved within
-    the backend's limits until the backend commands it as solved (:func:`commanded_as_planned`). The
+    the backend's limits until the backend commands it as solved (``backends.commanded_as_planned``). The
     fitted policy's motion can still put the body on the sphere (GMR smooths the detour), so while the
     motion the backend commands for it does, the start is fitted again with the keep-out's margin widened
     by that shortfall, up to ``KEEP_OUT_FITS`` fits; the fit whose body comes least onto the sphere is
@@ -352,11 +351,6 @@ def _fit_start(
         policy0 = policy0.with_readout_fit(t_norm, outputs, exact_at=anchors)
     return q, err, coords, policy0
 
-
-def commanded_as_planned(backend: Backend, q: Array) -> bool:
-    """Whether ``backend`` commands the motion q (T, 3K) as it is: its projection onto what the arm holds
-    moves no sample by more than ``COMMAND_TOLERANCE_M``."""
-    return bool(np.abs(backend.project(q) - q).max() <= COMMAND_TOLERANCE_M)
 
 
 def prepare(

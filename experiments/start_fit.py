@@ -12,6 +12,8 @@ sphere [mm] (negative: in contact), once on the analytic model, once as the back
 
 - ``displaced``: the retargeted demonstration moved onto the via-points (``adapt.displaced_path``);
 - ``held off``: retargeted again with the body kept off the sphere (``retarget.hold_off``);
+- ``in range once``: re-solved within the backend's limits in the solver's default rounds, the last one
+  without limits (backends with limits only);
 - ``in range``: re-solved within the backend's limits until the backend commands it as solved
   (``ik.solve_within_limits``, ``backends.commanded_as_planned``), the motion the policy is fitted to;
 - ``policy``: the experiment's initial policy (GMR of the GMM fitted to that motion, K by BIC over
@@ -97,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         print(_line("held off", arm, task, q, backend))
         if backend.limits(None) is not None:
             sigma = backend.smoothing_s / (task.duration_s / (len(task.times_s) - 1))
+            once = solve_within_limits(arm, q, arm.forward(q)[0], backend.limits, smoothing_samples=sigma)
+            print(_line("in range once", arm, task, once, backend))
             q = solve_within_limits(arm, q, arm.forward(q)[0], backend.limits, smoothing_samples=sigma,
                                     settled=lambda x: commanded_as_planned(backend, x))  # fmt: skip
         print(_line("in range", arm, task, q, backend))

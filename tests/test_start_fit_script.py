@@ -28,7 +28,7 @@ def test_stages_on_the_analytic_model(experiment_script, capsys):
     assert experiment_script("start_fit").main(["--task", str(default_task_path("generalize_3")), "--backend",
                                                 "kinematic", "--components", "2"]) == 0  # fmt: skip
     stages = _stages(capsys.readouterr().out)
-    assert list(stages)[:3] == ["displaced", "held off", "in range"]
+    assert list(stages)[:3] == ["displaced", "held off", "in range"]  # the kinematic arm has no range to leave
     assert list(stages)[3].startswith("policy (K=") and re.match(r"K=2 bic -?\d+", list(stages)[4])
     for rows in stages.values():
         np.testing.assert_allclose(rows[1], rows[0], atol=0.1)

@@ -76,6 +76,27 @@ def test_the_adapted_start_passes_the_moved_via_points(tip_and_variant):
     assert adapted.task is variant and moved.ret > plain.ret
 
 
+def test_the_adapted_start_is_its_motion_at_the_via_points_peaks(tip_and_variant):
+    """The adapted policy's GMR equals the motion it was fitted to at each via-point's mask peak, so its
+    tip is on the via-point there (the retarget tracks the displaced path); EM alone, from the same motion
+    and draws, leaves it millimetres away."""
+    from stiffflop_mj.transfer.refinement import fit_policy, policy_trajectory
+
+    _, variant, config, prepared = tip_and_variant
+    adapted = adapt_prepared(prepared, variant, config)
+    peaks, _ = mask_phases(prepared.mask, prepared.t_norm, len(variant.via_points_m))
+    idx = [int(np.argmin(np.abs(prepared.t_norm - p))) for p in peaks]
+    motion = policy_trajectory(adapted, adapted.policy0)
+    np.testing.assert_allclose(motion[idx], adapted.q_retarget[idx], atol=1e-9)
+    arm = prepared.arm
+    tip = arm.forward(motion[idx])[0]
+    assert np.linalg.norm(tip - variant.via_points_m, axis=1).max() < 2e-4
+    outputs = adapted.coords.from_q(adapted.q_retarget)
+    em = fit_policy(prepared.t_norm, outputs, config, np.random.default_rng([0, 1]))
+    em_tip = arm.forward(adapted.coords.to_q(em.predict(prepared.t_norm))[idx])[0]
+    assert np.linalg.norm(em_tip - variant.via_points_m, axis=1).max() > 1e-3
+
+
 def _surface_gap(arm: ContinuumArm, q: np.ndarray, task) -> np.ndarray:
     return sphere_clearance_m(arm.backbone(q), task.sphere_center_m, task.sphere_radius_m, body_radius_m=arm.radius_m)
 

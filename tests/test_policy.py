@@ -189,6 +189,8 @@ def test_readout_fit_is_the_constrained_least_squares_solution() -> None:
     z = lstsq(H @ N, target - H @ particular)[0]
     np.testing.assert_allclose(fitted.means[:, 1:], particular + N @ z, atol=1e-8)
     np.testing.assert_allclose(fitted.predict(t)[anchors], Y[anchors], atol=1e-10)
+    repeated = policy.with_readout_fit(t, Y, exact_at=[60, 17, 17])  # the same constraints, in any order
+    np.testing.assert_allclose(repeated.means, fitted.means, atol=1e-10)
     free = policy.with_readout_fit(t, Y)
     np.testing.assert_allclose(free.means[:, 1:], lstsq(H, target)[0], atol=1e-8)
     assert np.sum((free.predict(t) - Y) ** 2) < np.sum((policy.predict(t) - Y) ** 2)

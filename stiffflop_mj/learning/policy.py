@@ -231,7 +231,7 @@ class GMMPolicy:
         Y = np.asarray(outputs, dtype=float)
         if Y.shape != (ta.size, self.n_outputs) or not np.all(np.isfinite(Y)):
             raise ValueError(f"outputs must be finite with shape ({ta.size}, {self.n_outputs}), got {Y.shape}")
-        idx = np.asarray(exact_at, dtype=int).reshape(-1)
+        idx = np.unique(np.asarray(exact_at, dtype=int).reshape(-1))  # a repeated index would make the KKT singular
         if idx.size and (idx.min() < 0 or idx.max() >= ta.size):
             raise ValueError(f"exact_at: sample indices must lie in [0, {ta.size}), got {idx.tolist()}")
         H = self.responsibilities(ta)  # (T, K)

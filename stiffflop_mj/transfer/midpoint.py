@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
 from stiffflop_mj.transfer.adapt import displaced_onto, mask_phases
-from stiffflop_mj.transfer.backends import Backend
+from stiffflop_mj.transfer.backends import COMMAND_TOLERANCE_M, Backend, commanded_as_planned
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
 from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
@@ -36,7 +36,7 @@ from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
 PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
-PLAN_TOLERANCE_M = 1e-5  # a plan is commanded as planned if the backend's projection moves it less [m]
+PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
            "midpoint_reach", "prepare_midpoint"]
@@ -97,9 +97,8 @@ class MidpointPlanner:
                                    max_rounds=self.max_rounds)  # fmt: skip
 
     def commanded_as_planned(self, q: Array) -> bool:
-        """True if the backend commands q (T, 3K) [m] as it is: its projection moves no sample by more than
-        ``PLAN_TOLERANCE_M``."""
-        return bool(np.abs(self.backend.project(q) - q).max() <= PLAN_TOLERANCE_M)
+        """True if the backend commands q (T, 3K) [m] as it is (``backends.commanded_as_planned``)."""
+        return commanded_as_planned(self.backend, q)
 
 
 def check_midpoint_config(config: RefinementConfig) -> None:

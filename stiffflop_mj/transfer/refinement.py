@@ -300,7 +300,7 @@ def initial_policy(
     tip error (T,) [m], the policy's coordinates and the policy."""
     q, err = retarget(arm, path_m)
     t_norm = task.times_s / task.duration_s
-    anchors = np.unique([int(np.argmin(np.abs(t_norm - a))) for a in np.ravel(np.asarray(anchors_t, dtype=float))])
+    anchors = np.array([np.argmin(np.abs(t_norm - a)) for a in np.ravel(np.asarray(anchors_t, dtype=float))], dtype=int)
     if not keep_out:
         return _fit_start(arm, task, path_m, q, err, None, config, rng, backend, anchors)
     extra_m, best = 0.0, None
@@ -350,7 +350,6 @@ def _fit_start(
     if anchors.size:
         policy0 = policy0.with_readout_fit(t_norm, outputs, exact_at=anchors)
     return q, err, coords, policy0
-
 
 
 def prepare(

@@ -153,9 +153,13 @@ def link_params(Q: ArrayLike) -> tuple[Array, Array, Array]:
 
 def shape_unchecked(Q: Array, rest_length_m: float) -> Array:
     """link_shape without checks."""
-    r = np.hypot(Q[..., 0], Q[..., 1])
+    return shape_of_links(Q, np.hypot(Q[..., 0], Q[..., 1]), np.sum(Q * Q, axis=-1), rest_length_m)
+
+
+def shape_of_links(Q: Array, r: Array, n2: Array, rest_length_m: float) -> Array:
+    """``shape_unchecked`` given r = hypot(Q_x, Q_y) and n2 = |Q|^2 (np.sum(Q * Q, axis=-1)) of the links."""
     B = beta_over_r(r, Q[..., 2])
-    length = 0.5 * np.sum(Q * Q, axis=-1) * B
+    length = 0.5 * n2 * B
     return np.stack([-B * Q[..., 1], B * Q[..., 0], length - rest_length_m], axis=-1)
 
 

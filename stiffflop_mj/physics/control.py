@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.link import shape_unchecked, sinc
+from stiffflop_mj.kinematics.link import shape_of_links, sinc
 from stiffflop_mj.kinematics.tasks import ShapeLimits
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.chain_loads import ChainLoads
@@ -36,6 +36,7 @@ from stiffflop_mj.physics.sim import Simulation
 __all__ = [
     "DriveResult",
     "actuation_limits",
+    "clip_motion_to_actuation",
     "clip_to_actuation",
     "ShapeController",
     "execute",
@@ -64,9 +65,10 @@ def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
         raise ValueError("q: contains NaN or inf")
     Q = Q.reshape(Q.shape[:-1] + (-1, 3))
     r = np.hypot(Q[..., 0], Q[..., 1])
-    if np.any((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))) or np.any(np.sum(Q * Q, axis=-1) <= 0):
+    n2 = np.sum(Q * Q, axis=-1)
+    if np.any((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))) or np.any(n2 <= 0):
         raise ValueError("q: a link has zero length or is folded onto its own axis")
-    return shape_unchecked(Q, rest_length_m)
+    return shape_of_links(Q, r, n2, rest_length_m)  # shape_unchecked, its hypot and |Q|^2 reused
 
 
 def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
@@ -133,7 +135,6 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
     gain length. ``load_offset`` (..., K, 3) [N m, N m, N]: extra generalized loads the chambers must also
     supply (gravity, inertia; ``ShapeController.load`` minus the springs), held fixed.
     """
-    S = _stiffness(params)
     C = params.chamber_matrix()
     _check_segments(params, q, "q")
     s = shape_from_q(q, params.rest_length_m)
@@ -141,7 +142,23 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
     if load_offset is not None and (np.shape(g)[-2:] != (params.n_segments, 3) or not np.all(np.isfinite(g))):
         raise ValueError(f"load_offset: expected finite loads of shape (..., {params.n_segments}, 3), got shape "
                          f"{np.shape(g)}")
-    held = (S * s + g) @ np.linalg.inv(C).T
+    return _clip_shapes(params, q, s, g, _stiffness(params), C, np.linalg.inv(C).T)
+
+
+def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
+    """``clip_to_actuation(ctrl.params, q, load_offset=motion_loads(ctrl, q, duration_s))``, bit for bit,
+    reusing the motion's shapes and the controller's chamber matrices: q(t) (T, 3K) -> (T, 3K) [m]."""
+    shapes, _, loads = planned_motion(ctrl, q_traj, duration_s)
+    g = loads - ctrl._S * shapes  # motion_loads
+    if not np.all(np.isfinite(g)):
+        raise ValueError("load_offset: expected finite loads")
+    return _clip_shapes(ctrl.params, q_traj, shapes, g, ctrl._S, ctrl._C, ctrl._CinvT)
+
+
+def _clip_shapes(params: ArmParams, q: ArrayLike, s: Array, g: Array | float, S: Array, C: Array,
+                 CinvT: Array) -> Array:
+    """The projection of :func:`clip_to_actuation` for the shapes s (..., K, 3) of q and the loads g."""
+    held = (S * s + g) @ CinvT
     p = np.clip(held, 0.0, params.p_max_pa)
     keep = np.all(p == held, axis=-1)
     given = np.broadcast_to(np.asarray(q, dtype=np.float64).reshape(s.shape), p.shape)
@@ -263,6 +280,13 @@ class ShapeController:
         if self._rne is not None:
             out = out + self._rne(s, v, a)
         return out
+
+    def static_loads(self, shape: ArrayLike) -> tuple[Array, Array]:
+        """``load(shape)`` and ``joint_loads(shape)`` from one RNE call (the same numbers)."""
+        out = self.load(shape)
+        if self._rne is None:
+            raise ValueError("controller: joint loads need a controller built with a model")
+        return out, self._rne.joint_forces.copy()
 
     def joint_loads(self, shape: ArrayLike) -> Array:
         """Per-joint static loads (J,) of the chain at the uniform shape (K, 3) (gravity; ordered as in
@@ -419,8 +443,8 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
         return cached[1][:4]
     shapes = shape_from_q(q, ctrl.params.rest_length_m)
     sample_dt = duration_s / (q.shape[0] - 1)
-    rates = np.gradient(shapes, sample_dt, axis=0)
-    accels = np.gradient(rates, sample_dt, axis=0)
+    rates = _gradient(shapes, sample_dt)
+    accels = _gradient(rates, sample_dt)
     p = ctrl.params
     loads = ctrl._S * (shapes + p.relaxation_time_s * rates + p.armature_timeconst_s**2 * accels)
     joints = None
@@ -435,6 +459,16 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
     return out[:4]
 
 
+def _gradient(f: Array, h: float) -> Array:
+    """``np.gradient(f, h, axis=0)`` (uniform spacing h, first-order edges), the same operations without
+    its argument handling."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * h)
+    out[0] = (f[1] - f[0]) / h
+    out[-1] = (f[-1] - f[-2]) / h
+    return out
+
+
 def _chain_batch(rne: ChainLoads, cached: Any, shapes: Array, rates: Array, accels: Array) -> tuple[Array, Array]:
     """``rne.batch``, reusing the rows of the cached motion whose shape, rate and acceleration are the same
     (a projected q(t) differs from its request only where it was clipped): the same numbers."""
@@ -444,6 +478,8 @@ def _chain_batch(rne: ChainLoads, cached: Any, shapes: Array, rates: Array, acce
     flat = shapes.shape[0], -1
     redo = np.flatnonzero(np.any((shapes != old_s).reshape(flat) | (rates != old_v).reshape(flat)
                                  | (accels != old_a).reshape(flat), axis=1))  # fmt: skip
+    if redo.size == shapes.shape[0]:  # another motion: no row to reuse
+        return rne.batch(shapes, rates, accels)
     chain, joints = old_chain.copy(), old_j.copy()
     if redo.size:
         chain[redo], joints[redo] = rne.batch(shapes[redo], rates[redo], accels[redo])

@@ -19,6 +19,7 @@ for ``settle_s``, then started with the target's initial rate. Every trial is si
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import Any
@@ -87,21 +88,19 @@ class ChainSag:
         nh = K * N * 2
         fh = joint_loads[:, :nh].reshape(-1, K, N, 2)
         fs = joint_loads[:, nh:].reshape(-1, K, N - 1)
-        dh = -(fh - fh.mean(axis=2, keepdims=True)) / p.hinge_stiffness_nm_per_rad
-        dsl = -(fs - fs.mean(axis=2, keepdims=True)) / p.slide_stiffness_n_per_m
-        hinge = shapes[:, :, None, :2] / N + dh
-        slide = shapes[:, :, 2:3] / (N - 1) + dsl
+        add = np.add.reduce  # x.mean(axis, keepdims=True) is add.reduce(x, axis, keepdims=True) / count
+        dh = -(fh - add(fh, axis=2, keepdims=True) / N) / p.hinge_stiffness_nm_per_rad
+        dsl = -(fs - add(fs, axis=2, keepdims=True) / (N - 1)) / p.slide_stiffness_n_per_m
         T = shapes.shape[0]
-        mujoco.mj_resetData(m, d)
-        qpos = np.broadcast_to(d.qpos, (T, m.nq)).copy()
-        qpos[:, self._hq] = hinge
-        qpos[:, self._sq] = slide
+        qpos = np.broadcast_to(m.qpos0, (T, m.nq)).copy()  # the other joints at qpos0
+        qpos[:, self._hq] = shapes[:, :, None, :2] / N + dh
+        qpos[:, self._sq] = shapes[:, :, 2:3] / (N - 1) + dsl
         xpos = np.empty((T, m.nsite, 3))
-        kinematics, dq, site = mujoco.mj_kinematics, d.qpos, d.site_xpos
-        for t in range(T):
-            dq[:] = qpos[t]
+        kinematics, copy, dq, site = mujoco.mj_kinematics, np.copyto, d.qpos, d.site_xpos
+        for row, out in zip(qpos, xpos, strict=True):
+            copy(dq, row)
             kinematics(m, d)
-            xpos[t] = site
+            copy(out, site)
         base = self._base  # the joints above the base site stay at qpos0: one base frame for all poses
         ends = np.zeros((T, K + 1, 3))
         ends[:, 1:] = (xpos[:, self._ends] - xpos[:, base, None]) @ d.site_xmat[base].reshape(3, 3)
@@ -119,24 +118,21 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
         raise ValueError("params: servo_stiffness_ratio must be > 0 for servo set-points")
     q = _check(p, np.asarray(q_traj, dtype=np.float64), duration_s)
     T = q.shape[0]
-    S = np.array([p.bend_stiffness_nm_per_rad] * 2 + [p.axial_stiffness_n_per_m])
+    S = ctrl._S
     shapes, rates, loads = planned_motion(ctrl, q, duration_s)
-    sample_dt = duration_s / (T - 1)
-    held, hold_load = shapes, ctrl.load(shapes[0])
-    hold_shape = shapes[0]
-    if sag is not None:  # the motion's samples and, last, the start held at rest: one pass
-        shift = sag(np.concatenate([shapes, shapes[:1]]),
-                    np.concatenate([motion_joint_loads(ctrl, q, duration_s), ctrl.joint_loads(shapes[0])[None]]))
+    held, hold_shape = shapes, shapes[0]
+    if sag is None:
+        hold_load = ctrl.load(shapes[0])
+    else:  # the motion's samples and, last, the start held at rest: one pass
+        joints = motion_joint_loads(ctrl, q, duration_s)
+        hold_load, hold_joints = ctrl.static_loads(shapes[0])
+        shift = sag(np.concatenate([shapes, shapes[:1]]), np.concatenate([joints, hold_joints[None]]))
         held, hold_shape = shapes - shift[:-1], shapes[0] - shift[-1]
         loads = loads + S * (held - shapes)
         hold_load = hold_load + S * (hold_shape - shapes[0])
-    C = p.chamber_matrix()
-    to_pressure = np.linalg.inv(C).T
+    C, to_pressure = ctrl._C, ctrl._CinvT
     kp, tau = p.servo_gain_pa_per_m, p.relaxation_time_s
-    n = max(1, round(duration_s / timestep_s))
-    x = np.minimum((np.arange(n) + 0.5) * timestep_s / sample_dt, T - 1.0)
-    j = np.minimum(np.floor(x).astype(np.int64), T - 2)
-    w = (x - j)[:, None, None]
+    n, j, w, samples = _schedule(T, float(duration_s), float(timestep_s))
 
     def lerp(a: Array) -> Array:
         return a[j] + w * (a[j + 1] - a[j])
@@ -144,8 +140,23 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
     s_t, v_t, g_t = lerp(held), lerp(rates), lerp(loads)
     controls = g_t @ to_pressure + kp * ((s_t + tau * v_t) @ C) / p.chamber_area_m2
     hold = hold_load @ to_pressure + kp * (hold_shape @ C) / p.chamber_area_m2
-    samples = np.rint(np.arange(T) * sample_dt / timestep_s).astype(np.int64)
-    return ServoPlan(shapes[0], rates[0], hold.reshape(-1), controls.reshape(n, -1), np.minimum(samples, n))
+    return ServoPlan(shapes[0], rates[0], hold.reshape(-1), controls.reshape(n, -1), samples.copy())
+
+
+@functools.lru_cache(maxsize=16)
+def _schedule(T: int, duration_s: float, timestep_s: float) -> tuple[int, NDArray[np.int64], Array,
+                                                                        NDArray[np.int64]]:
+    """The interpolation of T samples over duration_s at the mid-points of the physics steps of timestep_s
+    (step count n, sample interval j (n,), weights w (n, 1, 1)) and the step of every sample (T,)."""
+    sample_dt = duration_s / (T - 1)
+    n = max(1, round(duration_s / timestep_s))
+    x = np.minimum((np.arange(n) + 0.5) * timestep_s / sample_dt, T - 1.0)
+    j = np.minimum(np.floor(x).astype(np.int64), T - 2)
+    w = (x - j)[:, None, None]
+    samples = np.minimum(np.rint(np.arange(T) * sample_dt / timestep_s).astype(np.int64), n)
+    for a in (j, w, samples):
+        a.flags.writeable = False
+    return n, j, w, samples
 
 
 class ServoRollouts:

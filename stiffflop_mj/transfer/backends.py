@@ -191,12 +191,12 @@ class PhysicsBackend:
     def project(self, q_traj: ArrayLike) -> Array:
         """The q(t) (T, 3K) [m] the arm is commanded for a requested q_traj: clipped to the kinematic limits,
         then projected onto what the chambers hold (under the motion's own loads if ``gravity_aware_clip``)."""
-        from stiffflop_mj.physics import clip_to_actuation, motion_loads
+        from stiffflop_mj.physics.control import clip_motion_to_actuation, clip_to_actuation
 
         q = self.arm.clip_to_limits(_check_traj(self.arm, q_traj))
         self._ensure()
-        if self.gravity_aware_clip:
-            return clip_to_actuation(self._params, q, load_offset=motion_loads(self._controller, q, self.duration_s))
+        if self.gravity_aware_clip:  # = clip_to_actuation(..., load_offset=motion_loads(...)), bit for bit
+            return clip_motion_to_actuation(self._controller, q, self.duration_s)
         return clip_to_actuation(self._params, q)
 
     def execute(self, q_traj: ArrayLike) -> Array:

@@ -78,16 +78,16 @@ class ChainLoads:
         qvel[:, di] = (v.reshape(T, -1) / div)[:, g]
         qacc[:, di] = (a.reshape(T, -1) / div)[:, g]
         full = np.empty((T, m.nv))
-        dq, dv, da = d.qpos, d.qvel, d.qacc
+        dq, dv, da, copy = d.qpos, d.qvel, d.qacc, np.copyto
         kinematics, com_pos, com_vel, rne = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel, mujoco.mj_rne
-        for t in range(T):
-            dq[:] = qpos[t]
-            dv[:] = qvel[t]
-            da[:] = qacc[t]
+        for pos, vel, acc, out in zip(qpos, qvel, qacc, full, strict=True):
+            copy(dq, pos)
+            copy(dv, vel)
+            copy(da, acc)
             kinematics(m, d)
             com_pos(m, d)
             com_vel(m, d)
-            rne(m, d, 1, full[t])
+            rne(m, d, 1, out)
         f = full[:, di]
         nh = self._n_hinge
         out = np.empty((T, K, 3))

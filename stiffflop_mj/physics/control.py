@@ -493,7 +493,7 @@ def motion_joint_loads(ctrl: ShapeController, q_traj: ArrayLike, duration_s: flo
     q = np.asarray(q_traj, dtype=np.float64)
     if ctrl._rne is None:
         raise ValueError("controller: joint loads need a controller built with a model")
-    motion_loads(ctrl, q, duration_s)  # validates q_traj and fills the cache
+    planned_motion(ctrl, q, duration_s)  # validates q_traj and fills the cache
     return _motion(ctrl, q, duration_s)[3]  # type: ignore[return-value]
 
 

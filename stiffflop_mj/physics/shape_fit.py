@@ -87,9 +87,13 @@ def fit_shapes(ends: ArrayLike, rest_length_m: float) -> Array:
         n2 = x * x + y * y + z * z
         near = (z > 0) & (r < 1e-4 * z)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(near, r / np.where(near, z, 1.0), 0.0)
-            B = np.where(near, 2.0 / np.where(near, z, 1.0) * (1.0 - ratio * ratio / 3.0),
-                         2.0 * np.arctan2(r, z) / np.where(near, 1.0, r))
+            if near.any():
+                zs = np.where(near, z, 1.0)
+                ratio = np.where(near, r / zs, 0.0)
+                B = np.where(near, 2.0 / zs * (1.0 - ratio * ratio / 3.0),
+                             2.0 * np.arctan2(r, z) / np.where(near, 1.0, r))
+            else:  # the same numbers: no link is nearly straight
+                B = 2.0 * np.arctan2(r, z) / r
         out[:, i, 0], out[:, i, 1], out[:, i, 2] = -B * y, B * x, 0.5 * n2 * B - rest_length_m
         if i + 1 < K:
             xx, yy, zz = x * x, y * y, z * z

@@ -350,7 +350,9 @@ class Simulation:
         arithmetic vectorized over all polylines (the same numbers, bit for bit) for a batch of states."""
         d = np.diff(poly, axis=-2)
         seg = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])  # (..., K, P-1)
-        cum = np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+        cum = np.empty(seg.shape[:-1] + (seg.shape[-1] + 1,))
+        cum[..., 0] = 0.0
+        np.cumsum(seg, axis=-1, out=cum[..., 1:])
         frac = cum / cum[..., -1:]
         if poly.ndim == 3:  # one state: fewer numpy calls this way
             out = np.empty((poly.shape[0], gamma.size, 3))

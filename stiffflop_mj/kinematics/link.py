@@ -50,7 +50,7 @@ def as_float(x: ArrayLike, name: str) -> Array:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__}") from err
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name}: contains NaN or inf")
     return a
 
@@ -65,11 +65,11 @@ def check_links(Q: Array, name: str = "Q") -> None:
     """Reject links of zero length and links folded onto themselves (beta -> 2 pi)."""
     z = Q[..., 2]
     negative = z < 0.0
-    if np.any(negative):  # rare: only strongly bent links have Q3 < 0
+    if negative.any():  # rare: only strongly bent links have Q3 < 0
         r = np.hypot(Q[..., 0], Q[..., 1])
         if np.any(negative & (r <= 1e-12 * np.abs(z))):
             raise ValueError(f"{name}: a link tip lies on the negative link axis (bend of 2 pi, undefined)")
-    elif np.all(z > 0.0):
+    elif (z > 0.0).all():
         return
     if np.any(np.einsum("...i,...i->...", Q, Q) <= 0.0):
         raise ValueError(f"{name}: a link has zero length (Q = 0)")

@@ -71,19 +71,18 @@ class ChainLoads:
         T = s.shape[0]
         g, div = self._gather, self._div
         qi, di = self._qpos_idx, self._dof_idx
-        qpos = np.broadcast_to(d.qpos, (T, m.nq)).copy()  # whole state vectors: plain copies in the loop
-        qvel = np.broadcast_to(d.qvel, (T, m.nv)).copy()
-        qacc = np.broadcast_to(d.qacc, (T, m.nv)).copy()
+        qpos, qvel, qacc = np.empty((T, m.nq)), np.empty((T, m.nv)), np.empty((T, m.nv))
+        qpos[...], qvel[...], qacc[...] = d.qpos, d.qvel, d.qacc  # whole state vectors: plain copies in the loop
         qpos[:, qi] = (s.reshape(T, -1) / div)[:, g]
         qvel[:, di] = (v.reshape(T, -1) / div)[:, g]
         qacc[:, di] = (a.reshape(T, -1) / div)[:, g]
         full = np.empty((T, m.nv))
-        dq, dv, da, copy = d.qpos, d.qvel, d.qacc, np.copyto
+        dq, dv, da = d.qpos, d.qvel, d.qacc
         kinematics, com_pos, com_vel, rne = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel, mujoco.mj_rne
         for pos, vel, acc, out in zip(qpos, qvel, qacc, full, strict=True):
-            copy(dq, pos)
-            copy(dv, vel)
-            copy(da, acc)
+            dq[...] = pos  # the cheapest copy into an existing array
+            dv[...] = vel
+            da[...] = acc
             kinematics(m, d)
             com_pos(m, d)
             com_vel(m, d)

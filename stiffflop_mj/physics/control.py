@@ -61,12 +61,12 @@ def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
     Q = np.asarray(q, dtype=np.float64)
     if Q.ndim == 0 or Q.shape[-1] % 3:
         raise ValueError(f"q: expected a trailing dimension 3K, got shape {Q.shape}")
-    if not np.all(np.isfinite(Q)):
+    if not np.isfinite(Q).all():
         raise ValueError("q: contains NaN or inf")
     Q = Q.reshape(Q.shape[:-1] + (-1, 3))
     r = np.hypot(Q[..., 0], Q[..., 1])
     n2 = np.sum(Q * Q, axis=-1)
-    if np.any((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))) or np.any(n2 <= 0):
+    if ((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))).any() or (n2 <= 0).any():
         raise ValueError("q: a link has zero length or is folded onto its own axis")
     return shape_of_links(Q, r, n2, rest_length_m)  # shape_unchecked, its hypot and |Q|^2 reused
 
@@ -150,7 +150,7 @@ def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_
     reusing the motion's shapes and the controller's chamber matrices: q(t) (T, 3K) -> (T, 3K) [m]."""
     shapes, _, loads = planned_motion(ctrl, q_traj, duration_s)
     g = loads - ctrl._S * shapes  # motion_loads
-    if not np.all(np.isfinite(g)):
+    if not np.isfinite(g).all():
         raise ValueError("load_offset: expected finite loads")
     return _clip_shapes(ctrl.params, q_traj, shapes, g, ctrl._S, ctrl._C, ctrl._CinvT)
 
@@ -160,7 +160,7 @@ def _clip_shapes(params: ArmParams, q: ArrayLike, s: Array, g: Array | float, S:
     """The projection of :func:`clip_to_actuation` for the shapes s (..., K, 3) of q and the loads g."""
     held = (S * s + g) @ CinvT
     p = np.clip(held, 0.0, params.p_max_pa)
-    keep = np.all(p == held, axis=-1)
+    keep = (p == held).all(axis=-1)
     given = np.broadcast_to(np.asarray(q, dtype=np.float64).reshape(s.shape), p.shape)
     if keep.all():
         return given.reshape(p.shape[:-2] + (-1,)).copy()
@@ -476,8 +476,8 @@ def _chain_batch(rne: ChainLoads, cached: Any, shapes: Array, rates: Array, acce
         return rne.batch(shapes, rates, accels)
     old_s, old_v, _, old_j, old_a, old_chain = cached[1]
     flat = shapes.shape[0], -1
-    redo = np.flatnonzero(np.any((shapes != old_s).reshape(flat) | (rates != old_v).reshape(flat)
-                                 | (accels != old_a).reshape(flat), axis=1))  # fmt: skip
+    redo = np.flatnonzero(((shapes != old_s).reshape(flat) | (rates != old_v).reshape(flat)
+                           | (accels != old_a).reshape(flat)).any(axis=1))  # fmt: skip
     if redo.size == shapes.shape[0]:  # another motion: no row to reuse
         return rne.batch(shapes, rates, accels)
     chain, joints = old_chain.copy(), old_j.copy()

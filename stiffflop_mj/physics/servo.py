@@ -55,7 +55,7 @@ def _check(params: ArmParams, q: Array, duration_s: float) -> Array:
     qa = np.asarray(q, dtype=np.float64)
     if qa.ndim != 2 or qa.shape[1] != 3 * K or qa.shape[0] < 2:
         raise ValueError(f"q_traj: expected shape (T >= 2, {3 * K}), got {qa.shape}")
-    if not np.all(np.isfinite(qa)):
+    if not np.isfinite(qa).all():
         raise ValueError("q_traj: contains NaN or inf")
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be positive, got {duration_s!r}")
@@ -92,15 +92,16 @@ class ChainSag:
         dh = -(fh - add(fh, axis=2, keepdims=True) / N) / p.hinge_stiffness_nm_per_rad
         dsl = -(fs - add(fs, axis=2, keepdims=True) / (N - 1)) / p.slide_stiffness_n_per_m
         T = shapes.shape[0]
-        qpos = np.broadcast_to(m.qpos0, (T, m.nq)).copy()  # the other joints at qpos0
+        qpos = np.empty((T, m.nq))
+        qpos[...] = m.qpos0  # the other joints at qpos0
         qpos[:, self._hq] = shapes[:, :, None, :2] / N + dh
         qpos[:, self._sq] = shapes[:, :, 2:3] / (N - 1) + dsl
         xpos = np.empty((T, m.nsite, 3))
-        kinematics, copy, dq, site = mujoco.mj_kinematics, np.copyto, d.qpos, d.site_xpos
-        for row, out in zip(qpos, xpos, strict=True):
-            copy(dq, row)
+        kinematics, dq, site = mujoco.mj_kinematics, d.qpos, d.site_xpos
+        for row, out in zip(qpos, xpos, strict=True):  # [...] = : the cheapest copy into an array
+            dq[...] = row
             kinematics(m, d)
-            copy(out, site)
+            out[...] = site
         base = self._base  # the joints above the base site stay at qpos0: one base frame for all poses
         ends = np.zeros((T, K + 1, 3))
         ends[:, 1:] = (xpos[:, self._ends] - xpos[:, base, None]) @ d.site_xmat[base].reshape(3, 3)
@@ -210,7 +211,7 @@ class ServoRollouts:
         self._runner.rollout([m] * B, self._datas, initial, controls, skip_checks=True, nstep=n,
                              initial_warmstart=np.zeros((B, m.nv)), state=state, sensordata=sensors)
         self.rollout_seconds += time.perf_counter() - t0
-        if not np.all(np.isfinite(state)):
+        if not np.isfinite(state).all():
             bad = int(np.flatnonzero(~np.all(np.isfinite(state), axis=(1, 2)))[0])
             step = int(np.flatnonzero(~np.all(np.isfinite(state[bad]), axis=1))[0])
             raise SimulationDiverged(float(state[bad, max(step - 1, 0), 0]), f"non-finite state in trial {bad}")
@@ -228,7 +229,8 @@ class ServoRollouts:
 
     def _full_controls(self, rows: Array) -> Array:
         """Chamber set-points (..., 3K) -> full control vectors (..., nu) (other actuators at home)."""
-        u = np.broadcast_to(self._home_ctrl, rows.shape[:-1] + (self.model.nu,)).copy()
+        u = np.empty(rows.shape[:-1] + (self.model.nu,))
+        u[...] = self._home_ctrl
         u[..., self._act] = rows
         return u
 
@@ -318,12 +320,12 @@ def _place(addr: tuple[NDArray[np.int64], ...], d: mujoco.MjData, shape: Array |
     hinge_q, slide_q, hinge_v, slide_v = addr
     N = hinge_q.shape[1]
     if shape is not None:
-        d.qpos[hinge_q] = np.broadcast_to(shape[:, None, :2] / N, hinge_q.shape)
-        d.qpos[slide_q] = np.broadcast_to(shape[:, 2:3] / (N - 1), slide_q.shape)
+        d.qpos[hinge_q] = shape[:, None, :2] / N  # broadcast over the N joints of each segment
+        d.qpos[slide_q] = shape[:, 2:3] / (N - 1)
         d.qvel[:] = 0.0
     if rate is not None:
-        d.qvel[hinge_v] = np.broadcast_to(rate[:, None, :2] / N, hinge_v.shape)
-        d.qvel[slide_v] = np.broadcast_to(rate[:, 2:3] / (N - 1), slide_v.shape)
+        d.qvel[hinge_v] = rate[:, None, :2] / N
+        d.qvel[slide_v] = rate[:, 2:3] / (N - 1)
 
 
 def _get_state(model: mujoco.MjModel, d: mujoco.MjData) -> Array:

@@ -79,7 +79,8 @@ def fit_shapes(ends: ArrayLike, rest_length_m: float) -> Array:
     e = np.asarray(ends, dtype=np.float64)
     T, K = e.shape[0], e.shape[1] - 1
     out = np.empty((T, K, 3))
-    R = np.broadcast_to(np.eye(3), (T, 3, 3)).copy()
+    R = np.empty((T, 3, 3))
+    R[...] = np.eye(3)
     for i in range(K):
         Q = np.einsum("tji,tj->ti", R, e[:, i + 1] - e[:, i])  # Q = R^T d
         x, y, z = Q[:, 0], Q[:, 1], Q[:, 2]

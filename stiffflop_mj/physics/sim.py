@@ -362,7 +362,7 @@ class Simulation:
             return out
         P = frac.shape[-1]
         j = np.full(frac.shape[:-1] + gamma.shape, -1, dtype=np.int64)  # (..., K, m): last knot <= gamma
-        for k in range(P):
+        for k in range(P - 1):  # the last knot (1, or NaN) would only add what the minimum takes off again
             j += frac[..., k, None] <= gamma
         np.minimum(j, P - 2, out=j)
         # gathers on the flattened polylines (the same values as take_along_axis, fewer numpy calls)
@@ -373,7 +373,10 @@ class Simulation:
         y0 = pts.take(flat, axis=0).reshape(j.shape + (3,))
         y1 = pts.take(flat + 1, axis=0).reshape(j.shape + (3,))
         with np.errstate(divide="ignore", invalid="ignore"):
-            out = np.where(x1 > x0, (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0, y0)
+            out = (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0
+            inside = x1 > x0
+            if not inside.all():  # a polyline piece of zero length: its first point
+                out = np.where(inside, out, y0)
         out[..., gamma >= 1.0, :] = poly[..., -1:, :]  # np.interp returns the last point exactly there
         return out
 

@@ -71,7 +71,7 @@ def _check_traj(arm: ContinuumArm, q_traj: ArrayLike) -> Array:
     q = np.asarray(q_traj, dtype=float)
     if q.ndim != 2 or q.shape[1] != arm.dof or q.shape[0] < 2:
         raise ValueError(f"q_traj: expected shape (T >= 2, {arm.dof}), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         raise ValueError("q_traj: contains NaN or inf")
     return q
 

@@ -155,16 +155,24 @@ def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_
     return _clip_shapes(ctrl.params, q_traj, shapes, g, ctrl._S, ctrl._C, ctrl._CinvT)
 
 
+def rows_matmul(a: Array, m: Array) -> Array:
+    """``a @ m`` for a stack a (..., n) of rows and a matrix m (n, p) as one 2-D product: numpy calls BLAS
+    once instead of once per 2-D slice of a (several times faster for (T, K, 3) stacks), and the BLAS kernel
+    computes every entry as the same dot product either way (the same numbers, bit for bit, with
+    OpenBLAS)."""
+    return (a.reshape(-1, a.shape[-1]) @ m).reshape(a.shape[:-1] + (m.shape[-1],))
+
+
 def _clip_shapes(params: ArmParams, q: ArrayLike, s: Array, g: Array | float, S: Array, C: Array,
                  CinvT: Array) -> Array:
     """The projection of :func:`clip_to_actuation` for the shapes s (..., K, 3) of q and the loads g."""
-    held = (S * s + g) @ CinvT
+    held = rows_matmul(S * s + g, CinvT)
     p = np.clip(held, 0.0, params.p_max_pa)
     keep = (p == held).all(axis=-1)
     given = np.broadcast_to(np.asarray(q, dtype=np.float64).reshape(s.shape), p.shape)
     if keep.all():
         return given.reshape(p.shape[:-2] + (-1,)).copy()
-    out = q_from_shape((p @ C.T - g) / S, params.rest_length_m)
+    out = q_from_shape((rows_matmul(p, C.T) - g) / S, params.rest_length_m)
     links = out.reshape(p.shape)
     links[keep] = given[keep]
     return out

@@ -30,7 +30,7 @@ from mujoco import rollout
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.physics.arm_model import ArmParams
-from stiffflop_mj.physics.control import ShapeController, motion_joint_loads, planned_motion
+from stiffflop_mj.physics.control import ShapeController, motion_joint_loads, planned_motion, rows_matmul
 from stiffflop_mj.physics.shape_fit import fit_shapes
 from stiffflop_mj.physics.sim import Simulation, SimulationDiverged, arm_prefix, chain_addresses
 
@@ -104,7 +104,7 @@ class ChainSag:
             out[...] = site
         base = self._base  # the joints above the base site stay at qpos0: one base frame for all poses
         ends = np.zeros((T, K + 1, 3))
-        ends[:, 1:] = (xpos[:, self._ends] - xpos[:, base, None]) @ d.site_xmat[base].reshape(3, 3)
+        ends[:, 1:] = rows_matmul(xpos[:, self._ends] - xpos[:, base, None], d.site_xmat[base].reshape(3, 3))
         return fit_shapes(ends, p.rest_length_m) - shapes
 
 
@@ -139,7 +139,7 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
         return a[j] + w * (a[j + 1] - a[j])
 
     s_t, v_t, g_t = lerp(held), lerp(rates), lerp(loads)
-    controls = g_t @ to_pressure + kp * ((s_t + tau * v_t) @ C) / p.chamber_area_m2
+    controls = rows_matmul(g_t, to_pressure) + kp * rows_matmul(s_t + tau * v_t, C) / p.chamber_area_m2
     hold = hold_load @ to_pressure + kp * (hold_shape @ C) / p.chamber_area_m2
     return ServoPlan(shapes[0], rates[0], hold.reshape(-1), controls.reshape(n, -1), samples.copy())
 

@@ -133,10 +133,11 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
         hold_load = hold_load + S * (hold_shape - shapes[0])
     C, to_pressure = ctrl._C, ctrl._CinvT
     kp, tau = p.servo_gain_pa_per_m, p.relaxation_time_s
-    n, j, w, samples = _schedule(T, float(duration_s), float(timestep_s))
+    n, j, j1, w, samples = _schedule(T, float(duration_s), float(timestep_s))
 
-    def lerp(a: Array) -> Array:
-        return a[j] + w * (a[j + 1] - a[j])
+    def lerp(a: Array) -> Array:  # a[j] + w * (a[j + 1] - a[j])
+        a0 = a.take(j, axis=0)
+        return a0 + w * (a.take(j1, axis=0) - a0)
 
     s_t, v_t, g_t = lerp(held), lerp(rates), lerp(loads)
     controls = rows_matmul(g_t, to_pressure) + kp * rows_matmul(s_t + tau * v_t, C) / p.chamber_area_m2
@@ -145,19 +146,20 @@ def servo_plan(ctrl: ShapeController, sag: ChainSag | None, q_traj: ArrayLike, d
 
 
 @functools.lru_cache(maxsize=16)
-def _schedule(T: int, duration_s: float, timestep_s: float) -> tuple[int, NDArray[np.int64], Array,
-                                                                        NDArray[np.int64]]:
+def _schedule(T: int, duration_s: float, timestep_s: float) -> tuple[int, NDArray[np.int64], NDArray[np.int64],
+                                                                        Array, NDArray[np.int64]]:
     """The interpolation of T samples over duration_s at the mid-points of the physics steps of timestep_s
-    (step count n, sample interval j (n,), weights w (n, 1, 1)) and the step of every sample (T,)."""
+    (step count n, sample intervals [j, j + 1] (n,), weights w (n, 1, 1)) and the step of every sample (T,)."""
     sample_dt = duration_s / (T - 1)
     n = max(1, round(duration_s / timestep_s))
     x = np.minimum((np.arange(n) + 0.5) * timestep_s / sample_dt, T - 1.0)
     j = np.minimum(np.floor(x).astype(np.int64), T - 2)
     w = (x - j)[:, None, None]
     samples = np.minimum(np.rint(np.arange(T) * sample_dt / timestep_s).astype(np.int64), n)
-    for a in (j, w, samples):
+    j1 = j + 1
+    for a in (j, j1, w, samples):
         a.flags.writeable = False
-    return n, j, w, samples
+    return n, j, j1, w, samples
 
 
 class ServoRollouts:
@@ -183,7 +185,12 @@ class ServoRollouts:
         self._datas = [mujoco.MjData(self.model) for _ in range(self.nthread)]
         self._runner: Any = None
         self.rollout_seconds = 0.0  # wall time spent inside mujoco.rollout (benchmarks)
-        self._addr = chain_addresses(self.model)
+        # the chain's qpos and qvel entries in a full-physics state vector [time, qpos, qvel, ...]
+        hinge_q, slide_q, hinge_v, slide_v = chain_addresses(self.model)
+        at_qpos = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_TIME)
+        at_qvel = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS)
+        self._state_addr = (at_qpos + hinge_q, at_qpos + slide_q, at_qvel + hinge_v, at_qvel + slide_v,
+                            np.arange(at_qvel, at_qvel + self.model.nv))  # fmt: skip
         self._act = _chamber_actuators(self.sim)
         self.sim.reset()
         self._home_state = _get_state(self.model, self.sim.data)  # the home keyframe: every trial's start
@@ -219,13 +226,11 @@ class ServoRollouts:
 
     def _initial_states(self, plans: list[ServoPlan]) -> Array:
         """The home state with the chain placed at each plan's start shape (velocities zero)."""
-        d = self._datas[0]
-        out = []
-        for plan in plans:
-            mujoco.mj_setState(self.model, d, self._home_state, _STATE)
-            _place(self._addr, d, plan.start, None)
-            out.append(_get_state(self.model, d))
-        return np.stack(out)
+        out = np.empty((len(plans), self._home_state.size))
+        out[...] = self._home_state
+        for b, plan in enumerate(plans):
+            _place(self._state_addr, out[b], plan.start, None)
+        return out
 
     def _full_controls(self, rows: Array) -> Array:
         """Chamber set-points (..., 3K) -> full control vectors (..., nu) (other actuators at home)."""
@@ -253,10 +258,7 @@ class ServoRollouts:
             state, _ = self._rollout(initial, np.repeat(hold, n_hold, axis=1))
             initial = state[:, -1].copy()
         for b, plan in enumerate(plans):  # start on the trajectory: the chain moves at the target's rate
-            d = self._datas[0]
-            mujoco.mj_setState(self.model, d, initial[b], _STATE)
-            _place(self._addr, d, None, plan.start_rate)
-            initial[b] = _get_state(self.model, d)
+            _place(self._state_addr, initial[b], None, plan.start_rate)
         controls = self._full_controls(np.stack([p.controls for p in plans]))
         controls = np.concatenate([controls, controls[:, -1:]], axis=1)  # sensors lag one step
         _, sensors = self._rollout(initial, controls)
@@ -315,17 +317,18 @@ def _chamber_actuators(sim: Simulation) -> NDArray[np.int64]:
                      for i in range(1, sim.n_segments + 1) for j in range(1, 4)])  # fmt: skip
 
 
-def _place(addr: tuple[NDArray[np.int64], ...], d: mujoco.MjData, shape: Array | None, rate: Array | None) -> None:
-    """Uniform chain pose for shape (K, 3) (velocities zeroed) and/or uniform chain velocity for rate."""
-    hinge_q, slide_q, hinge_v, slide_v = addr
+def _place(addr: tuple[NDArray[np.int64], ...], state: Array, shape: Array | None, rate: Array | None) -> None:
+    """In a full-physics state vector (``ServoRollouts._state_addr``): the uniform chain pose for shape (K, 3)
+    (all velocities zeroed) and/or the uniform chain velocity for rate (K, 3)."""
+    hinge_q, slide_q, hinge_v, slide_v, qvel = addr
     N = hinge_q.shape[1]
     if shape is not None:
-        d.qpos[hinge_q] = shape[:, None, :2] / N  # broadcast over the N joints of each segment
-        d.qpos[slide_q] = shape[:, 2:3] / (N - 1)
-        d.qvel[:] = 0.0
+        state[hinge_q] = shape[:, None, :2] / N  # broadcast over the N joints of each segment
+        state[slide_q] = shape[:, 2:3] / (N - 1)
+        state[qvel] = 0.0
     if rate is not None:
-        d.qvel[hinge_v] = rate[:, None, :2] / N
-        d.qvel[slide_v] = rate[:, 2:3] / (N - 1)
+        state[hinge_v] = rate[:, None, :2] / N
+        state[slide_v] = rate[:, 2:3] / (N - 1)
 
 
 def _get_state(model: mujoco.MjModel, d: mujoco.MjData) -> Array:

@@ -100,7 +100,7 @@ def fit_shapes(ends: ArrayLike, rest_length_m: float) -> Array:
             xx, yy, zz = x * x, y * y, z * z
             A = np.empty((T, 3, 3))
             A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = zz + yy - xx, -2 * x * y, 2 * x * z
-            A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = -2 * x * y, xx + zz - yy, 2 * y * z
+            A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = A[:, 0, 1], xx + zz - yy, 2 * y * z
             A[:, 2, 0], A[:, 2, 1], A[:, 2, 2] = -2 * x * z, -2 * y * z, zz - xx - yy
             R = R @ (A / n2[:, None, None])
     return out

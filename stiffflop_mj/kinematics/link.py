@@ -82,6 +82,8 @@ def sinc(x: Array) -> Array:
     """sin(x)/x, smooth at 0."""
     x = np.asarray(x, dtype=np.float64)
     small = np.abs(x) < _SMALL
+    if x.ndim and not small.any():  # the same numbers, without the series
+        return np.sin(x) / x
     xs = np.where(small, 1.0, x)
     x2 = x * x
     return np.where(small, 1.0 - x2 / 6.0 + x2 * x2 / 120.0, np.sin(xs) / xs)
@@ -103,6 +105,8 @@ def beta_over_r(r: Array, q3: Array) -> Array:
     use_series = (q3 > 0.0) & (ratio < _SMALL)
     rs = np.where(r > 0.0, r, 1.0)
     direct = 2.0 * np.arctan2(r, q3) / rs
+    if use_series.ndim and not use_series.any():  # the same numbers, without the series
+        return direct
     q3s = np.where(q3 > 0.0, q3, 1.0)
     series = 2.0 / q3s * (1.0 - ratio**2 / 3.0 + ratio**4 / 5.0)
     return np.where(use_series, series, direct)

@@ -214,7 +214,7 @@ class ContinuumArm:
         beta = 2.0 * np.arctan2(r, Q[..., 2])
         alpha = np.arctan2(Q[..., 1], Q[..., 0])
         L0 = self.rest_length_m
-        arc = 0.5 * np.sum(Q * Q, axis=-1) * beta_over_r(r, Q[..., 2])  # self.lengths(qa), its Q and r reused
+        arc = 0.5 * np.sum(Q * Q, axis=-1) * beta_over_r(r, Q[..., 2], beta)  # self.lengths(qa), reusing Q, r, beta
         length = np.clip(arc, L0, (1.0 + self.max_elongation) * L0)
         Qc = tip_from_arc(length, alpha, np.minimum(beta, self.max_bend_rad))
         out = qa.copy()

@@ -99,12 +99,12 @@ def _dsinc_over_x(x: Array) -> Array:
     return np.where(small, series, (xs * np.cos(xs) - np.sin(xs)) / xs**3)
 
 
-def beta_over_r(r: Array, q3: Array) -> Array:
-    """beta / r with beta = 2 atan2(r, q3); smooth at r = 0 for q3 > 0 (-> 2 / q3)."""
+def beta_over_r(r: Array, q3: Array, beta: Array | None = None) -> Array:
+    """beta / r with beta = 2 atan2(r, q3) (given, or computed here); smooth at r = 0 for q3 > 0 (-> 2 / q3)."""
     ratio = r / np.where(q3 > 0.0, q3, 1.0)
     use_series = (q3 > 0.0) & (ratio < _SMALL)
     rs = np.where(r > 0.0, r, 1.0)
-    direct = 2.0 * np.arctan2(r, q3) / rs
+    direct = (2.0 * np.arctan2(r, q3) if beta is None else beta) / rs
     if use_series.ndim and not use_series.any():  # the same numbers, without the series
         return direct
     q3s = np.where(q3 > 0.0, q3, 1.0)

@@ -368,10 +368,11 @@ class Simulation:
         # gathers on the flattened polylines (the same values as take_along_axis, fewer numpy calls)
         flat = (j + P * np.arange(j.size // gamma.size).reshape(j.shape[:-1] + (1,))).ravel()
         fr, pts = frac.reshape(-1), poly.reshape(-1, 3)
+        flat1 = flat + 1
         x0 = fr.take(flat).reshape(j.shape)[..., None]
-        x1 = fr.take(flat + 1).reshape(j.shape)[..., None]
+        x1 = fr.take(flat1).reshape(j.shape)[..., None]
         y0 = pts.take(flat, axis=0).reshape(j.shape + (3,))
-        y1 = pts.take(flat + 1, axis=0).reshape(j.shape + (3,))
+        y1 = pts.take(flat1, axis=0).reshape(j.shape + (3,))
         with np.errstate(divide="ignore", invalid="ignore"):
             out = (y1 - y0) / (x1 - x0) * (gamma[:, None] - x0) + y0
             inside = x1 > x0

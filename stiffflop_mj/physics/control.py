@@ -156,10 +156,8 @@ def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_
 
 
 def rows_matmul(a: Array, m: Array) -> Array:
-    """``a @ m`` for a stack a (..., n) of rows and a matrix m (n, p) as one 2-D product: numpy calls BLAS
-    once instead of once per 2-D slice of a (several times faster for (T, K, 3) stacks), and the BLAS kernel
-    computes every entry as the same dot product either way (the same numbers, bit for bit, with
-    OpenBLAS)."""
+    """``a @ m`` for rows a (..., n) and a matrix m (n, p) as one 2-D product: one BLAS call instead of one
+    per 2-D slice of a (several times faster for (T, K, 3)), each entry the same dot product (bit for bit)."""
     return (a.reshape(-1, a.shape[-1]) @ m).reshape(a.shape[:-1] + (m.shape[-1],))
 
 
@@ -468,8 +466,7 @@ def _motion(ctrl: ShapeController, q: Array, duration_s: float) -> tuple[Array, 
 
 
 def _gradient(f: Array, h: float) -> Array:
-    """``np.gradient(f, h, axis=0)`` (uniform spacing h, first-order edges), the same operations without
-    its argument handling."""
+    """``np.gradient(f, h, axis=0)``: the same operations (uniform spacing h, first-order edges)."""
     out = np.empty_like(f)
     out[1:-1] = (f[2:] - f[:-2]) / (2.0 * h)
     out[0] = (f[1] - f[0]) / h

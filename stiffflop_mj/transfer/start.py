@@ -5,7 +5,6 @@ Omega^q fitted to it (``refinement.prepare`` and ``adapt.adapt_prepared`` start 
 
 from __future__ import annotations
 
-import copy
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -71,18 +70,17 @@ def initial_policy(
 def _kept_out_start(arm: ContinuumArm, task: Task, path_m: Array, q: Array, err: Array, config: RefinementConfig,
                     rng: np.random.Generator, backend: Backend | None, anchors: NDArray[np.int_],
                     ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:  # fmt: skip
-    """The kept-out start (:func:`initial_policy`): up to ``KEEP_OUT_FITS`` fits from the same random draws
-    (``rng`` advances as for one), differing in the keep-out's margin only: widened by the last shortfall
-    while no fit's commanded body is clear of the sphere, then bisected between the widest that touched and
-    the narrowest that cleared. The narrowest clear fit, or else the one least on the sphere."""
+    """The kept-out start (:func:`initial_policy`): up to ``KEEP_OUT_FITS`` fits, each with the next draws of
+    ``rng``. The keep-out's margin is widened by the last fit's shortfall while no fit's commanded body is
+    clear of the sphere, then bisected between the widest margin that touched and the narrowest that
+    cleared. Returns the clear fit of the narrowest margin, or else the fit least on the sphere."""
     t_norm = task.times_s / task.duration_s
-    draws = copy.deepcopy(rng)
     extra_m, touching_m = 0.0, None
     best: tuple[float, Any] | None = None
     clear: tuple[float, Any] | None = None
-    for k in range(KEEP_OUT_FITS):
+    for _ in range(KEEP_OUT_FITS):
         start = _fit_start(arm, task, path_m, q, err, sphere_keep_out(arm, task, extra_m=extra_m), config,
-                           rng if k == 0 else copy.deepcopy(draws), backend, anchors)  # fmt: skip
+                           rng, backend, anchors)  # fmt: skip
         motion = start[2].to_q(start[3].predict(t_norm))
         commanded = motion if backend is None else backend.project(motion)
         gap_m = float(sphere_clearance_m(arm.backbone(commanded), task.sphere_center_m, task.sphere_radius_m,

@@ -73,11 +73,13 @@ def _kept_out_start(arm: ContinuumArm, task: Task, path_m: Array, q: Array, err:
     """The kept-out start (:func:`initial_policy`): up to ``KEEP_OUT_FITS`` fits, each with the next draws of
     ``rng``. The keep-out's margin is widened by the last fit's shortfall while no fit's commanded body is
     clear of the sphere, then bisected between the widest margin that touched and the narrowest that
-    cleared. Returns the clear fit of the narrowest margin, or else the fit least on the sphere."""
+    cleared. Returns, of the clear fits, the one whose commanded tip misses the path least at ``anchors``
+    (summed; the via-point passes), the narrower margin on a tie; if none is clear, the one least on the
+    sphere."""
     t_norm = task.times_s / task.duration_s
-    extra_m, touching_m = 0.0, None
+    extra_m, touching_m, narrowest_m = 0.0, None, None
     best: tuple[float, Any] | None = None
-    clear: tuple[float, Any] | None = None
+    clear: tuple[float, float, Any] | None = None
     for _ in range(KEEP_OUT_FITS):
         start = _fit_start(arm, task, path_m, q, err, sphere_keep_out(arm, task, extra_m=extra_m), config,
                            rng, backend, anchors)  # fmt: skip
@@ -88,15 +90,17 @@ def _kept_out_start(arm: ContinuumArm, task: Task, path_m: Array, q: Array, err:
         if best is None or gap_m > best[0]:
             best = (gap_m, start)
         if gap_m >= 0.0:
-            if clear is None or extra_m < clear[0]:
-                clear = (extra_m, start)
+            miss_m = float(np.linalg.norm(arm.forward(commanded[anchors])[0] - path_m[anchors], axis=-1).sum())
+            if clear is None or (miss_m, extra_m) < clear[:2]:
+                clear = (miss_m, extra_m, start)
+            narrowest_m = extra_m if narrowest_m is None else min(narrowest_m, extra_m)
             if touching_m is None:  # the plain margin cleared: nothing narrower to try
                 break
         else:
             touching_m = extra_m
-        extra_m = extra_m - gap_m if clear is None else 0.5 * (touching_m + clear[0])
+        extra_m = extra_m - gap_m if narrowest_m is None else 0.5 * (touching_m + narrowest_m)
     assert best is not None
-    return clear[1] if clear is not None else best[1]
+    return clear[2] if clear is not None else best[1]
 
 
 def _fit_start(

@@ -18,7 +18,7 @@ sphere [mm] (negative: in contact), once on the analytic model, once as the back
   (``ik.solve_within_limits``, ``backends.commanded_as_planned``), the motion the policy is fitted to;
 - ``policy``: the experiment's initial policy (GMR of the GMM fitted to that motion, K by BIC over
   ``RefinementConfig.policy_components``, its means refitted so that it passes the motion at the
-  via-points' peaks, with the keep-out refits of ``refinement.initial_policy``).
+  via-points' peaks, with the keep-out refits of ``transfer.start.initial_policy``).
 
 With ``--components``, also the policy fitted by EM alone with each K given to the ``in range`` motion
 (from the same seed), with its BIC: how much a fit without the via-point passes loses.

@@ -117,7 +117,7 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
     optional = ("plan_smoothing_s", "planner_iters", "planner_rounds", "init_keep_out", "init_anchored",
-                "init_midpoint_adapt")
+                "init_keep_out_search", "init_midpoint_adapt")
     paper_start = config_dict(ExperimentSettings("tip", workers=1, init="demo"))
     before = {k: paper_start.get(k) for k in RERUN_KEYS if k not in optional}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()

@@ -33,7 +33,8 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 # what makes two experiments the same (config.json's other entries describe the run, e.g. the versions)
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
               "scene", "tasks", "demo_path", "method", "init", "refinement", "plan_smoothing_s",
-              "planner_iters", "planner_rounds", "init_keep_out", "init_anchored", "init_midpoint_adapt")  # fmt: skip
+              "planner_iters", "planner_rounds", "init_keep_out", "init_anchored", "init_keep_out_search",
+              "init_midpoint_adapt")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -67,7 +68,8 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         config["planner_rounds"] = list(settings.point.planner_rounds)
     if settings.init == "adapt" and settings.spec.point != "midpoint":
         config["init_keep_out"] = True  # the adapted start keeps the body off the sphere (transfer.retarget)
-        config["init_anchored"] = True  # ... and its policy passes the via-points (refinement.initial_policy)
+        config["init_anchored"] = True  # ... and its policy passes the via-points (transfer.start.initial_policy)
+        config["init_keep_out_search"] = True  # ... its keep-out's margin searched (transfer.start)
     if settings.init == "adapt" and settings.spec.point == "midpoint":
         config["init_midpoint_adapt"] = True  # the mid-point's start moved onto the via-points (prepare_midpoint)
     config["config_hash"] = config_hash(config)

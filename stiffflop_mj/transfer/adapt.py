@@ -22,7 +22,7 @@ re-solved within the backend's limits until the backend commands it as solved, a
 to it passes it exactly at the via-points' peaks (``GMMPolicy.with_readout_fit``: EM alone, with the K
 that BIC picks, smooths a brief pass 5-25 mm off the via-point). The refitted policy is checked too:
 while the motion the backend commands for it puts the body on the sphere, the start is fitted again
-with a wider margin (``refinement.initial_policy``).
+with a wider margin, and once a fit clears, the margin is bisected (``transfer.start``).
 """
 
 from __future__ import annotations

@@ -49,16 +49,16 @@ def initial_policy(
     keep_out: bool = False,
     anchors_t: ArrayLike = (),
 ) -> tuple[Array, Array, PolicyCoordinates, GMMPolicy]:
-    """Retarget a tip path (T, 3) and fit the initial policy to it (see :func:`prepare`).
+    """Retarget a tip path (T, 3) and fit the initial policy to it (see ``refinement.prepare``).
 
     With ``keep_out``, the body's surface is held off the task's sphere: the path is retargeted with the
     backbone outside the sphere inflated by the arm's radius (``retarget.hold_off``), and re-solved within
     the backend's limits until the backend commands it as solved (``backends.commanded_as_planned``). The
-    fitted policy's motion can still put the body on the sphere (GMR smooths the detour), so the margin is
-    searched (:func:`_kept_out_start`): the start is the fit with the smallest margin found whose commanded
-    body is clear. ``anchors_t`` (t / duration) are times where the policy's GMR must pass the motion it is fitted
-    to (``GMMPolicy.with_readout_fit``; the adapted start's via-point passes). Returns q (T, 3K) [m], the
-    tip error (T,) [m], the policy's coordinates and the policy."""
+    fitted policy's motion can still put the body on the sphere (GMR smooths the detour), so the keep-out's
+    margin is searched (:func:`_kept_out_start`): of the fits whose commanded body is clear, the start is
+    the one nearest the via-point passes. ``anchors_t`` (t / duration) are times where the policy's GMR
+    must pass the motion it is fitted to (``GMMPolicy.with_readout_fit``; the adapted start's via-point
+    passes). Returns q (T, 3K) [m], the tip error (T,) [m], the policy's coordinates and the policy."""
     q, err = retarget(arm, path_m)
     t_norm = task.times_s / task.duration_s
     anchors = np.array([np.argmin(np.abs(t_norm - a)) for a in np.ravel(np.asarray(anchors_t, dtype=float))], dtype=int)

@@ -14,6 +14,7 @@ from stiffflop_mj.physics.consistency import random_configurations
 from stiffflop_mj.physics.control import (
     ShapeController,
     actuation_limits,
+    clip_motion_to_actuation,
     clip_to_actuation,
     execute,
     fast_execute_params,
@@ -22,6 +23,7 @@ from stiffflop_mj.physics.control import (
     pressures_from_q,
     q_from_pressures,
     q_from_shape,
+    rows_matmul,
     shape_from_q,
 )
 from stiffflop_mj.physics.sim import Simulation
@@ -255,6 +257,29 @@ def test_motion_loads_are_recomputed_for_another_trajectory_or_duration() -> Non
     joints = motion_joint_loads(ctrl, q3, 2.0)
     assert joints.shape == (30, 3 * 5 * 2 + 3 * 4)
     np.testing.assert_array_equal(joints, motion_joint_loads(ShapeController(sim), q3, 2.0))
+
+
+def test_the_motion_projection_and_static_loads_are_their_reference_computations() -> None:
+    """clip_motion_to_actuation is clip_to_actuation under the motion's own loads, bit for bit, also where
+    it clips; static_loads is (load, joint_loads) from one RNE call; rows_matmul is the stacked product."""
+    p = fast_execute_params()
+    sim = Simulation(params=p)
+    ctrl = ShapeController(sim)
+    q = _smooth_trajectory(p, 30, 2.0, np.random.default_rng(5))
+    q[10:14] *= 1.6  # beyond what the chambers hold at these samples
+    reference = clip_to_actuation(p, q, load_offset=motion_loads(ShapeController(sim), q, 2.0))
+    assert np.any(reference != q)
+    np.testing.assert_array_equal(clip_motion_to_actuation(ctrl, q, 2.0), reference)
+    shape = shape_from_q(q[3], p.rest_length_m)
+    load, joints = ctrl.static_loads(shape)
+    fresh = ShapeController(sim)
+    np.testing.assert_array_equal(load, fresh.load(shape))
+    np.testing.assert_array_equal(joints, fresh.joint_loads(shape))
+    with pytest.raises(ValueError, match="built with a model"):
+        ShapeController(p).static_loads(shape)
+    a, m = np.random.default_rng(6).normal(size=(7, 4, 3)), np.random.default_rng(7).normal(size=(3, 2))
+    np.testing.assert_allclose(rows_matmul(a, m), a @ m, rtol=1e-14, atol=1e-15)
+    assert rows_matmul(a, m).shape == (7, 4, 2)
 
 
 def test_track_follows_a_moving_target() -> None:

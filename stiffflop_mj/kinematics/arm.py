@@ -186,10 +186,7 @@ class ContinuumArm:
     def lengths(self, q: ArrayLike) -> Array:
         """Arc length of each link L_i = rho_i beta_i: (..., K) [m]."""
         Q = self.links(q)
-        r = np.hypot(Q[..., 0], Q[..., 1])
-        B = beta_over_r(r, Q[..., 2])
-        # L = rho beta = |Q|^2 beta / (2 r) = |Q|^2 B / 2, finite through the straight limit
-        return 0.5 * np.sum(Q * Q, axis=-1) * B
+        return _arc_lengths(Q, np.hypot(Q[..., 0], Q[..., 1]))
 
     def bends(self, q: ArrayLike) -> Array:
         """Bending angle beta_i of each link: (..., K) [rad]."""
@@ -214,8 +211,7 @@ class ContinuumArm:
         beta = 2.0 * np.arctan2(r, Q[..., 2])
         alpha = np.arctan2(Q[..., 1], Q[..., 0])
         L0 = self.rest_length_m
-        arc = 0.5 * np.sum(Q * Q, axis=-1) * beta_over_r(r, Q[..., 2], beta)  # self.lengths(qa), reusing Q, r, beta
-        length = np.clip(arc, L0, (1.0 + self.max_elongation) * L0)
+        length = np.clip(_arc_lengths(Q, r, beta), L0, (1.0 + self.max_elongation) * L0)
         Qc = tip_from_arc(length, alpha, np.minimum(beta, self.max_bend_rad))
         out = qa.copy()
         out[..., self._offset :] = Qc.reshape(qa.shape[:-1] + (3 * self.n_links,))
@@ -386,3 +382,9 @@ class ContinuumArm:
         J[..., :3, :] = Jy
         J[..., 3:, :] = dtheta @ dV
         return J
+
+
+def _arc_lengths(Q: Array, r: Array, beta: Array | None = None) -> Array:
+    """Arc length of links Q (..., K, 3) given r = hypot(Q_x, Q_y) (and their bends, if known): (..., K) [m].
+    L = rho beta = |Q|^2 beta / (2 r) = |Q|^2 B / 2, finite through the straight limit."""
+    return 0.5 * np.sum(Q * Q, axis=-1) * beta_over_r(r, Q[..., 2], beta)

@@ -151,7 +151,7 @@ def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_
     shapes, _, loads = planned_motion(ctrl, q_traj, duration_s)
     g = loads - ctrl._S * shapes  # motion_loads
     if not np.isfinite(g).all():
-        raise ValueError("load_offset: expected finite loads")
+        raise ValueError("q_traj: the motion's loads are not finite")
     return _clip_shapes(ctrl.params, q_traj, shapes, g, ctrl._S, ctrl._C, ctrl._CinvT)
 
 
@@ -289,9 +289,9 @@ class ShapeController:
 
     def static_loads(self, shape: ArrayLike) -> tuple[Array, Array]:
         """``load(shape)`` and ``joint_loads(shape)`` from one RNE call (the same numbers)."""
-        out = self.load(shape)
         if self._rne is None:
             raise ValueError("controller: joint loads need a controller built with a model")
+        out = self.load(shape)
         return out, self._rne.joint_forces.copy()
 
     def joint_loads(self, shape: ArrayLike) -> Array:

@@ -166,6 +166,50 @@ def test_malformed_mat_and_paths_are_refused(tmp_path: Path) -> None:
         assert str(path) in str(err.value) and problem in str(err.value), str(err.value)
 
 
+def test_tracker_dropouts_are_left_out_and_missing_inputs_refused(tmp_path: Path, noload: Recording,
+                                                                   load1: Recording) -> None:
+    """Rows where the tracker lost the tip (NaN marker, zero quaternion, empty CSV field) are left out and
+    counted; the other rows read exactly as without the dropouts; a missing input is refused, naming its row."""
+    raw = scipy.io.loadmat(str(DATA / "Load1.mat"))["Load1"]
+    lost = raw.copy()
+    lost[[100, 101], 17] = np.nan  # tip marker
+    lost[300, 11] = np.inf  # base marker
+    lost[700, 20:24] = 0.0  # quaternion
+    scipy.io.savemat(str(tmp_path / "lost.mat"), {"Load1": lost})
+    rec = read_recording(tmp_path / "lost.mat")
+    keep = np.setdiff1d(np.arange(load1.samples), [100, 101, 300, 700])
+    assert rec.untracked_samples == 4 and rec.samples == load1.samples - 4
+    for a, b in ((rec.time_s, load1.time_s), (rec.pressures_pa, load1.pressures_pa), (rec.tip_m, load1.tip_m),
+                 (rec.tip_quat, load1.tip_quat), (rec.force_n, load1.force_n), (rec.moment_nm, load1.moment_nm)):
+        np.testing.assert_array_equal(a, b[keep])
+    bad = raw.copy()
+    bad[200, 8] = np.nan  # a pressure
+    scipy.io.savemat(str(tmp_path / "bad.mat"), {"Load1": bad})
+    with pytest.raises(ValueError, match=r"bad.mat: row 201: the pressure is missing"):
+        read_recording(tmp_path / "bad.mat")
+    blind = raw.copy()
+    blind[15:, 17] = np.nan
+    scipy.io.savemat(str(tmp_path / "blind.mat"), {"Load1": blind})
+    with pytest.raises(ValueError, match=r"the tracker saw the tip in 15 of 1109 rows"):
+        read_recording(tmp_path / "blind.mat")
+    lines = write_csv(noload, tmp_path / "n.csv").read_text().splitlines()
+    head = [i for i, line in enumerate(lines) if not line.startswith("#")][0]
+    for row, column in ((50, 4), (60, 7)):  # tip_x_m empty, tip_qw nan
+        fields = lines[head + row].split(",")
+        fields[column] = "" if column == 4 else "nan"
+        lines[head + row] = ",".join(fields)
+    (tmp_path / "gaps.csv").write_text("\n".join(lines) + "\n")
+    gaps = read_recording(tmp_path / "gaps.csv")
+    assert gaps.untracked_samples == 2 and gaps.samples == noload.samples - 2
+    np.testing.assert_allclose(gaps.tip_m, np.delete(noload.tip_m, [49, 59], axis=0), rtol=1e-8, atol=1e-12)
+    fields = lines[head + 80].split(",")
+    fields[2] = ""
+    lines[head + 80] = ",".join(fields)
+    (tmp_path / "nop.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"nop.csv: line 81: the pressure is missing"):
+        read_recording(tmp_path / "nop.csv")
+
+
 # ---- registration -----------------------------------------------------------------------------------
 def test_registration_recovers_a_rigid_transform() -> None:
     rng = np.random.default_rng(3)
@@ -330,6 +374,28 @@ def test_validate_fits_only_the_registration(tmp_path: Path, noload: Recording,
     assert report["wall_time_s"] < 60.0
     assert plot.stat().st_size > 10_000
     assert "baseline mean" in capsys.readouterr().out
+
+
+def test_validate_scores_the_tracked_samples_of_a_recording_with_dropouts(tmp_path: Path, noload: Recording,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    params = _module_json(tmp_path, noload)
+    lines = write_csv(noload, tmp_path / "n.csv").read_text().splitlines()
+    head = [i for i, line in enumerate(lines) if not line.startswith("#")][0]
+    for row in range(300, 320):  # a second of lost tracking during the motion
+        fields = lines[head + row].split(",")
+        fields[4:7] = ["", "", ""]
+        lines[head + row] = ",".join(fields)
+    (tmp_path / "gaps.csv").write_text("\n".join(lines) + "\n")
+    reports = []
+    for name, path in (("full", tmp_path / "n.csv"), ("gaps", tmp_path / "gaps.csv")):
+        assert main(["validate", "--data", str(path), "--params", str(params), "--json", str(tmp_path / name)]) == 0
+        reports.append(json.loads((tmp_path / name).read_text()))
+    full, gaps = reports
+    assert (full["samples"], full["untracked_samples"]) == (1094, 0)
+    assert (gaps["samples"], gaps["untracked_samples"]) == (1074, 20)
+    assert "20 more without a tracked tip left out" in capsys.readouterr().out
+    # the replay holds the inputs over the gap: the other samples score as before
+    assert gaps["tip_error_mm"]["mean"] == pytest.approx(full["tip_error_mm"]["mean"], rel=0.05)
 
 
 def test_commands_refuse_bad_inputs_in_one_line(tmp_path: Path, noload: Recording,

@@ -26,6 +26,12 @@ the two). Calibration identifies where the marker sits in the fixture frame (``t
 
 Everything is returned in SI units (s, Pa, m, N, N m) as a frozen :class:`Recording`.
 
+A sample whose tracker values are missing (NaN or inf, an empty CSV field, or a zero quaternion: the
+tracker lost the marker) is left out and counted in ``Recording.untracked_samples``; in the replay the
+next tracked sample's inputs then act over the whole gap, as each sample's do over the interval ending at
+it (``ModuleModel.replay``). Inputs (time, pressures, force, moment) must be present in every row: a
+missing one is refused, naming its row.
+
 The module follows a pressure step within one sample, so a recording whose tip moves k samples after its
 pressures change has its two streams k samples apart: :func:`align_inputs` finds k from the data (the
 ``Load1`` recording: 3 samples, 0.15 s; ``NoLoad``: 0) and delays the inputs by it.
@@ -61,7 +67,8 @@ _MAT_LAYOUTS: dict[int, dict[str, int | None]] = {
 class Recording:
     """One recording: T samples. time_s (T,) [s], pressures_pa (T, 3) gauge [Pa], tip_m (T, 3) tip point
     in the tracker frame [m]; tip_quat (T, 4) (w, x, y, z) tip orientation in the tracker frame or None;
-    force_n (T, 3) [N] and moment_nm (T, 3) [N m] on the tip in the tracker frame, or None."""
+    force_n (T, 3) [N] and moment_nm (T, 3) [N m] on the tip in the tracker frame, or None;
+    untracked_samples: rows of the file left out because the tracker did not see the tip."""
 
     name: str
     time_s: Array
@@ -70,6 +77,7 @@ class Recording:
     tip_quat: Array | None = None
     force_n: Array | None = None
     moment_nm: Array | None = None
+    untracked_samples: int = 0
 
     def __post_init__(self) -> None:
         T = self.time_s.shape[0] if self.time_s.ndim == 1 else -1
@@ -118,6 +126,27 @@ def quat_to_matrix(quat: Array) -> Array:
     ], axis=-2)
 
 
+def _tracked_rows(path: Path, inputs: dict[str, Array], tracker: dict[str, Array], row_name: str,
+                  first_row: int) -> NDArray[np.bool_]:
+    """Rows (T,) whose tracker values (``tracker``: name -> (T, k), a "quaternion" entry also non-zero) are
+    all present; ValueError naming the first row where one of the ``inputs`` (name -> (T, k)) is missing, or
+    if rows drop out and fewer than :data:`MIN_SAMPLES` are left. Rows are numbered from ``first_row``."""
+    for what, arr in inputs.items():
+        bad = ~np.all(np.isfinite(arr.reshape(arr.shape[0], -1)), axis=1)
+        if bad.any():
+            raise ValueError(f"{path}: {row_name} {int(np.argmax(bad)) + first_row}: the {what} is missing (NaN, "
+                             "inf or empty); inputs must be present in every row, only tracker values may drop out")
+    seen = np.ones(next(iter(inputs.values())).shape[0], dtype=bool)
+    for what, arr in tracker.items():
+        seen &= np.all(np.isfinite(arr), axis=1)
+        if what == "quaternion":
+            seen &= np.linalg.norm(np.nan_to_num(arr), axis=1) > 0.5
+    if not seen.all() and seen.sum() < MIN_SAMPLES:
+        raise ValueError(f"{path}: the tracker saw the tip in {int(seen.sum())} of {seen.size} rows; a recording "
+                         f"needs at least {MIN_SAMPLES}")
+    return seen
+
+
 def _read_mat(path: Path) -> Recording:
     import scipy.io
 
@@ -133,18 +162,27 @@ def _read_mat(path: Path) -> Recording:
         shape = arrays[0].shape
         raise ValueError(f"{path}: expected a numeric matrix with 18 (NoLoad) or 30 (Load1) columns, "
                          f"got shape {shape}")
-    if M.shape[0] < 2 or not np.all(np.isfinite(M)):
-        raise ValueError(f"{path}: the matrix needs at least 2 rows of finite numbers")
+    if M.shape[0] < 2:
+        raise ValueError(f"{path}: the matrix needs at least 2 rows, got {M.shape[0]}")
     c = _MAT_LAYOUTS[M.shape[1]]
-    quat = M[:, c["quat"]: c["quat"] + 4]
-    tip_mm = M[:, c["tip"]: c["tip"] + 3] - M[:, c["base"]: c["base"] + 3]
-    p_abs = M[:, c["p"]: c["p"] + 3] * BAR_PA
+
+    def cols(key: str, n: int) -> Array:
+        return M[:, c[key]: c[key] + n]  # type: ignore[operator]
+
+    inputs = {"time": M[:, c["time"]], "pressure": cols("p", 3)}
+    if c["force"] is not None:
+        inputs |= {"force": cols("force", 3), "moment": cols("moment", 3)}
+    seen = _tracked_rows(path, inputs, {"tip marker": cols("tip", 3), "base marker": cols("base", 3),
+                                        "quaternion": cols("quat", 4)}, "row", 1)  # fmt: skip
+    p_abs = cols("p", 3) * BAR_PA
     force = moment = None
     if c["force"] is not None:
-        force = M[:, c["force"]: c["force"] + 3] - M[0, c["force"]: c["force"] + 3]
-        moment = (M[:, c["moment"]: c["moment"] + 3] - M[0, c["moment"]: c["moment"] + 3]) * 1e-3
-    return Recording(name=str(path), time_s=M[:, c["time"]] - M[0, c["time"]], pressures_pa=p_abs - p_abs[0],
-                     tip_m=tip_mm * 1e-3, tip_quat=quat, force_n=force, moment_nm=moment)
+        force = (cols("force", 3) - M[0, c["force"]: c["force"] + 3])[seen]
+        moment = ((cols("moment", 3) - M[0, c["moment"]: c["moment"] + 3]) * 1e-3)[seen]
+    tip_mm = cols("tip", 3) - cols("base", 3)
+    return Recording(name=str(path), time_s=(M[:, c["time"]] - M[0, c["time"]])[seen],
+                     pressures_pa=(p_abs - p_abs[0])[seen], tip_m=tip_mm[seen] * 1e-3, tip_quat=cols("quat", 4)[seen],
+                     force_n=force, moment_nm=moment, untracked_samples=int((~seen).sum()))
 
 
 def _read_csv(path: Path) -> Recording:
@@ -172,7 +210,7 @@ def _read_csv(path: Path) -> Recording:
         values = []
         for name, v in zip(header, row, strict=True):
             try:
-                values.append(float(v))
+                values.append(float(v) if v.strip() else math.nan)  # an empty field: a value that dropped out
             except ValueError:
                 raise ValueError(f"{path}: line {i}, column {name}: {v!r} is not a number") from None
         data.append(values)
@@ -184,10 +222,18 @@ def _read_csv(path: Path) -> Recording:
         if any(present) and not all(present):
             raise ValueError(f"{path}: give all of {list(cols)} or none")
         groups[name] = np.stack([col[h] for h in cols], axis=1) if all(present) else None
-    return Recording(name=str(path), time_s=col["time_s"],
-                     pressures_pa=np.stack([col[f"p{j}_pa"] for j in (1, 2, 3)], axis=1),
-                     tip_m=np.stack([col[f"tip_{a}_m"] for a in "xyz"], axis=1), tip_quat=groups["quat"],
-                     force_n=groups["force"], moment_nm=groups["moment"])
+    tip = np.stack([col[f"tip_{a}_m"] for a in "xyz"], axis=1)
+    inputs = {"time": col["time_s"], "pressure": np.stack([col[f"p{j}_pa"] for j in (1, 2, 3)], axis=1)}
+    inputs |= {name: a for name, a in (("force", groups["force"]), ("moment", groups["moment"])) if a is not None}
+    tracker = {"tip position": tip} | ({} if groups["quat"] is None else {"quaternion": groups["quat"]})
+    seen = _tracked_rows(path, inputs, tracker, "line", 2) if M.shape[0] else np.zeros(0, dtype=bool)
+
+    def kept(a: Array | None) -> Array | None:
+        return None if a is None else a[seen]
+
+    return Recording(name=str(path), time_s=col["time_s"][seen], pressures_pa=inputs["pressure"][seen],
+                     tip_m=tip[seen], tip_quat=kept(groups["quat"]), force_n=kept(groups["force"]),
+                     moment_nm=kept(groups["moment"]), untracked_samples=int((~seen).sum()))
 
 
 def read_recording(path: str | Path) -> Recording:

@@ -48,6 +48,7 @@ def validate(rec: Recording, module: ModuleParams) -> tuple[dict[str, Any], dict
     report = {
         "recording": rec.name,
         "samples": rec.samples,
+        "untracked_samples": rec.untracked_samples,
         "module_length_m": L,
         "tip_error_mm": ours["mm"],
         "tip_error_pct": ours["pct"],

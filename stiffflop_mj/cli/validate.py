@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     report["wall_time_s"] = time.perf_counter() - start
     e, b = report["tip_error_pct"], report["baseline_tip_error_pct"]
     mm = report["tip_error_mm"]
-    print(f"validate {rec.name} ({rec.samples} samples, inputs delayed {delay} samples to the tracker, "
+    untracked = f", {rec.untracked_samples} more without a tracked tip left out" if rec.untracked_samples else ""
+    print(f"validate {rec.name} ({rec.samples} samples{untracked}, inputs delayed {delay} samples to the tracker, "
           f"loads {'none' if report['loads_frame'] is None else 'in the ' + report['loads_frame'] + ' frame'}) with "
           f"{args.params}: tip error mean {mm['mean']:.2f} mm = {e['mean']:.2f} % (max {mm['max']:.2f} mm = "
           f"{e['max']:.2f} %) of {report['module_length_m'] * 1e3:.1f} mm | baseline mean {b['mean']:.2f} % "

@@ -61,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     L = base.total_length_m
     untracked = sum(r.untracked_samples for r in recordings)
     dropped = f" ({untracked} more without a tracked tip left out)" if untracked else ""
-    print(f"calibrate: {len(recordings)} recording(s), {sum(r.samples for r in recordings)} samples{dropped}; module l_s + l_f = {L * 1e3:.1f} mm", flush=True)
+    print(f"calibrate: {len(recordings)} recording(s), {sum(r.samples for r in recordings)} samples{dropped}; "
+          f"module l_s + l_f = {L * 1e3:.1f} mm", flush=True)
     baseline = fit_baseline(recordings, length_m=base.length_m, fixture_length_m=base.fixture_length_m)
     starts = [module_from_geometry(base, clockwise=cw) for cw in (True, False)]
     k, rms = best_start(recordings, starts)

@@ -278,7 +278,9 @@ def execute_in_simulation(sim: Simulation, controller: ShapeController, sag: Cha
                           duration_s: float, *, n_per_link: int = 10, settle_s: float = 0.6) -> Array:
     """One trial on a servo ``Simulation`` stepped from Python (its hooks run before every step: a
     scene's pulsating organ, contact recorders): the set-points of :func:`servo_plan`, the start of
-    ``ServoRollouts.run``; body points (T, K*n+1, 3) [m] in the base frame."""
+    ``ServoRollouts.run``; body points (T, K*n+1, 3) [m] in the base frame. Divergence is checked once per
+    sample interval (``Simulation.step_controls``): a ``SimulationDiverged`` may come a few steps after the
+    step that diverged."""
     if not sim.servo:
         raise ValueError("sim: its chambers must be servos (ArmParams.servo_stiffness_ratio > 0)")
     if not isinstance(n_per_link, int | np.integer) or n_per_link < 1:
@@ -296,15 +298,19 @@ def execute_in_simulation(sim: Simulation, controller: ShapeController, sag: Cha
     sim.set_chain_velocity(np.broadcast_to(plan.start_rate[:, None, :2] / N, (K, N, 2)),
                            np.broadcast_to(plan.start_rate[:, 2:3] / (N - 1), (K, N - 1)))
     poly = np.empty((len(plan.samples), K, N + 2, 3))
-    k = 0
-    for i, row in enumerate(plan.controls):
-        if k < len(plan.samples) and plan.samples[k] == i:
-            mujoco.mj_kinematics(sim.model, sim.data)  # positions of this state (mj_step leaves the last)
-            while k < len(plan.samples) and plan.samples[k] == i:
-                poly[k] = sim.chain_polylines()
-                k += 1
-        sim.data.ctrl[act] = row
-        sim.step(1)
+    samples, controls = plan.samples.tolist(), plan.controls  # samples: non-decreasing step counts in [0, n]
+    where = _as_slice(act)
+    k, done = 0, 0
+    while k < len(samples) and samples[k] < len(controls):
+        i = samples[k]
+        if i > done:  # the steps up to the sample; divergence is checked once per interval
+            sim.step_controls(where, controls[done:i])
+            done = i
+        mujoco.mj_kinematics(sim.model, sim.data)  # positions of this state (mj_step leaves the last)
+        while k < len(samples) and samples[k] == i:
+            poly[k] = sim.chain_polylines()
+            k += 1
+    sim.step_controls(where, controls[done:])
     mujoco.mj_kinematics(sim.model, sim.data)
     poly[k:] = sim.chain_polylines()
     return Simulation.backbone_from_polylines(poly, n_per_link)
@@ -315,6 +321,13 @@ def _chamber_actuators(sim: Simulation) -> NDArray[np.int64]:
     m = sim.model
     return np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{sim.prefix}seg{i}/chamber{j}")
                      for i in range(1, sim.n_segments + 1) for j in range(1, 4)])  # fmt: skip
+
+
+def _as_slice(ids: NDArray[np.int64]) -> slice | NDArray[np.int64]:
+    """Consecutive ids (n,) as the slice of the same entries (cheaper to index with), else ids."""
+    if ids.size and np.array_equal(ids, np.arange(ids[0], ids[0] + ids.size)):
+        return slice(int(ids[0]), int(ids[0]) + ids.size)
+    return ids
 
 
 def _place(addr: tuple[NDArray[np.int64], ...], state: Array, shape: Array | None, rate: Array | None) -> None:

@@ -279,6 +279,22 @@ class Simulation:
             mujoco.mj_step(m, d, nstep=int(n))
         self._check(t0 + n * m.opt.timestep)
 
+    def step_controls(self, actuators: slice | NDArray[np.int64], controls: Array) -> None:
+        """One physics step per row of controls (n, m): ``data.ctrl[actuators]`` (m entries: ids or a slice)
+        set to the row, then the hooks, then ``mj_step``, as ``data.ctrl[actuators] = row; step(1)`` row by
+        row. Divergence is checked once after the last row rather than after every step (the steps are the
+        same): a ``SimulationDiverged`` is raised at the end of the rows, up to n - 1 steps after the one
+        that diverged, with the time of then."""
+        m, d = self.model, self.data
+        t0 = d.time
+        hooks, mj_step, ctrl = self.hooks, mujoco.mj_step, d.ctrl
+        for row in controls:
+            ctrl[actuators] = row
+            for hook in hooks:
+                hook(m, d)
+            mj_step(m, d)
+        self._check(t0 + len(controls) * m.opt.timestep)
+
     def _check(self, expected_time: float) -> None:
         d = self.data
         numbers = d.warning.number

@@ -258,6 +258,25 @@ def test_pressure_forces_are_the_gradient_of_p_times_volume(scene_model: mujoco.
                                hook.nodal_forces(data, hook.pressure_pa(data.time)))
 
 
+def test_the_hook_applies_the_nodal_forces_of_its_pressure_exactly(scene_model: mujoco.MjModel) -> None:
+    """The hook's buffered cross products are ``_cross``'s, operation for operation: equal bit for bit."""
+    m = scene_model
+    data = _data(m)
+    hook = PulsatingOrgan(m, "balloon", seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        data.flexvert_xpos[hook._verts] += rng.normal(scale=1e-3, size=data.flexvert_xpos[hook._verts].shape)
+        data.time += 0.1
+        hook(m, data)
+        p = hook.pressure_pa(float(data.time))
+        expected = (p / 6.0) * (hook._node_tri @ hook._cross(data.flexvert_xpos[hook._verts]))
+        assert np.array_equal(data.xfrc_applied[hook._node_bodies, :3], expected)
+        assert not data.xfrc_applied[hook._node_bodies, 3:].any()
+    other = _data(m)  # a second MjData: the hook rebinds its views
+    hook(m, other)
+    assert np.array_equal(other.xfrc_applied[hook._node_bodies, :3], hook.nodal_forces(other, hook.pressure_pa(0.0)))
+
+
 def test_pulsation_is_seeded_smooth_and_inflates(scene_model: mujoco.MjModel) -> None:
     m = scene_model
     t = np.linspace(0.0, 20.0, 2001)

@@ -227,6 +227,8 @@ class PulsatingOrgan:
         self._outward = 1.0
         ref = self._cross(xi)
         self._outward = 1.0 if np.einsum("ij,ij->", xi[self._tris[:, 0]] - xi.mean(axis=0), ref) > 0 else -1.0
+        self._gather = _cross_gather(self._tris)
+        self._data: mujoco.MjData | None = None  # the MjData the hook's views below are of
         self._rng = np.random.default_rng(self.seed)
         self._knot_t = np.zeros(1)
         self._knot_level = self._rng.uniform(0.0, 1.0, size=1)
@@ -297,9 +299,52 @@ class PulsatingOrgan:
         cross, _ = self._cross_and_volume(data)
         return (pressure_pa / 6.0) * (self._node_tri @ cross)
 
+    def _bind(self, data: mujoco.MjData) -> None:
+        """Views of ``data`` the hook reads (its vertices, flat) and writes (its nodes' applied wrenches, a
+        slice when the node bodies are consecutive), and the hook's work buffers; once per MjData."""
+        x = data.flexvert_xpos[self._verts].reshape(-1)
+        if not np.shares_memory(x, data.flexvert_xpos):
+            raise RuntimeError("flexvert_xpos: expected contiguous rows")  # a view of rows is contiguous
+        b = self._node_bodies
+        consecutive = bool(np.array_equal(b, np.arange(b[0], b[0] + b.size)))
+        n = self._tris.shape[0]
+        self._x = x
+        self._xfrc = data.xfrc_applied[int(b[0]) : int(b[0]) + b.size] if consecutive else None
+        self._buf = (np.empty(self._gather.shape), np.empty((2, 2, 3, n)), np.empty((3, n)), np.empty((3, n)),
+                     np.empty((n, 3)), np.empty((TRILINEAR_NODES, 3)))  # fmt: skip
+        self._data = data
+
+    def _hook_cross(self) -> Array:
+        """``_cross`` of the bound data's vertices (the same operations on the same values, bit for bit), into
+        the hook's buffers: one gather of the edge coordinates, one subtraction, two products, one difference."""
+        g, e, ab, ba, cross, _ = self._buf
+        np.take(self._x, self._gather, out=g, mode="clip")  # (a, b, c) x (coordinates i, j) x (3, n)
+        np.subtract(g[1:], g[0], out=e)  # e1, e2 (b - a, c - a) at coordinates i and j
+        np.multiply(e[0, 0], e[1, 1], out=ab)  # e1_i e2_j
+        np.multiply(e[0, 1], e[1, 0], out=ba)  # e1_j e2_i
+        np.subtract(ab, ba, out=cross.T)
+        if self._outward < 0:
+            np.negative(cross, out=cross)
+        return cross
+
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         p = self._pressure_scalar(float(data.time))
-        forces = (p / 6.0) * (self._node_tri @ self._cross(data.flexvert_xpos[self._verts]))
-        data.xfrc_applied[self._node_bodies, :3] = forces
-        data.xfrc_applied[self._node_bodies, 3:] = 0.0
+        if data is not self._data:
+            self._bind(data)
+        nodes = np.matmul(self._node_tri, self._hook_cross(), out=self._buf[5])
+        if self._xfrc is None:
+            data.xfrc_applied[self._node_bodies, :3] = (p / 6.0) * nodes
+            data.xfrc_applied[self._node_bodies, 3:] = 0.0
+        else:
+            np.multiply(p / 6.0, nodes, out=self._xfrc[:, :3])
+            self._xfrc[:, 3:] = 0.0
+
+
+def _cross_gather(tris: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Flat indices (3, 2, 3, n) into vertex positions (V * 3,) of the corners a, b, c of the triangles
+    tris (n, 3), at coordinates i = (1, 2, 0) and j = (2, 0, 1): component k of (b - a) x (c - a) is
+    e1_i e2_j - e1_j e2_i with i, j the k-th entries."""
+    i, j = np.array([1, 2, 0]), np.array([2, 0, 1])
+    corners = 3 * tris.T[:, None, None, :]  # (3, 1, 1, n)
+    return corners + np.stack([i, j])[None, :, :, None]
 

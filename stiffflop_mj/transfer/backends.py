@@ -279,6 +279,10 @@ class _SceneRecorder:
         self.is_arm_geom = np.append(np.isin(model.geom_bodyid, disks), False)
         self.max_force_n: dict[str, float] = {}
         self.max_trocar_error_m = 0.0
+        self._arm_geoms = frozenset(np.flatnonzero(self.is_arm_geom).tolist())  # is_arm_geom[g] <=> g in it
+        self._home = tuple(float(v) for v in self.home_m)  # math.dist reads floats: the same values
+        self._data: Any = None  # the MjData whose base site position _base (a view) is of
+        self._base: Array = np.empty(3)
 
     def clear(self) -> None:
         self.max_force_n = {name: 0.0 for name in self.sim.organ_names()}
@@ -286,11 +290,14 @@ class _SceneRecorder:
 
     def __call__(self, model: Any, data: Any) -> None:  # noqa: ARG002 - the hook signature
         # runs before every physics step: read the contacts only when the arm touches something
-        if data.ncon and self.is_arm_geom[data.contact.geom[: data.ncon]].any():
+        ncon = data.ncon
+        if ncon and not self._arm_geoms.isdisjoint(data.contact.geom[:ncon].ravel().tolist()):
             forces = self.sim.contact_forces()
             for name in self.max_force_n:
                 self.max_force_n[name] = max(self.max_force_n[name], forces[name])
-        err = math.dist(data.site_xpos[self.base_site], self.home_m)
+        if data is not self._data:
+            self._data, self._base = data, data.site_xpos[self.base_site]
+        err = math.dist(self._base.tolist(), self._home)
         if err > self.max_trocar_error_m:
             self.max_trocar_error_m = err
 

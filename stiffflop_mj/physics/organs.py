@@ -310,19 +310,18 @@ class PulsatingOrgan:
         n = self._tris.shape[0]
         self._x = x
         self._xfrc = data.xfrc_applied[int(b[0]) : int(b[0]) + b.size] if consecutive else None
-        self._buf = (np.empty(self._gather.shape), np.empty((2, 2, 3, n)), np.empty((3, n)), np.empty((3, n)),
-                     np.empty((n, 3)), np.empty((TRILINEAR_NODES, 3)))  # fmt: skip
+        self._buf = (np.empty(self._gather.shape), np.empty((2, 2, 3, n)), np.empty((2, 3, n)), np.empty((n, 3)),
+                     np.empty((TRILINEAR_NODES, 3)))  # fmt: skip
         self._data = data
 
     def _hook_cross(self) -> Array:
         """``_cross`` of the bound data's vertices (the same operations on the same values, bit for bit), into
-        the hook's buffers: one gather of the edge coordinates, one subtraction, two products, one difference."""
-        g, e, ab, ba, cross, _ = self._buf
-        np.take(self._x, self._gather, out=g, mode="clip")  # (a, b, c) x (coordinates i, j) x (3, n)
+        the hook's buffers: one gather of the corners' coordinates, one subtraction, the products, one difference."""
+        g, e, prod, cross, _ = self._buf
+        self._x.take(self._gather, out=g, mode="clip")  # (a, b, c) x (coordinates i, j) x (3, n)
         np.subtract(g[1:], g[0], out=e)  # e1, e2 (b - a, c - a) at coordinates i and j
-        np.multiply(e[0, 0], e[1, 1], out=ab)  # e1_i e2_j
-        np.multiply(e[0, 1], e[1, 0], out=ba)  # e1_j e2_i
-        np.subtract(ab, ba, out=cross.T)
+        np.multiply(e[0], e[1, ::-1], out=prod)  # e1_i e2_j and e1_j e2_i
+        np.subtract(prod[0], prod[1], out=cross.T)
         if self._outward < 0:
             np.negative(cross, out=cross)
         return cross
@@ -331,7 +330,7 @@ class PulsatingOrgan:
         p = self._pressure_scalar(float(data.time))
         if data is not self._data:
             self._bind(data)
-        nodes = np.matmul(self._node_tri, self._hook_cross(), out=self._buf[5])
+        nodes = np.matmul(self._node_tri, self._hook_cross(), out=self._buf[4])
         if self._xfrc is None:
             data.xfrc_applied[self._node_bodies, :3] = (p / 6.0) * nodes
             data.xfrc_applied[self._node_bodies, 3:] = 0.0

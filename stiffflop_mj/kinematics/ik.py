@@ -381,13 +381,18 @@ def _limit_rows(arm: ContinuumArm, q: Array, extra: ShapeLimits | None = None) -
     differences (a link's margins depend on its own Q only, so all links are perturbed at once)."""
     off = arm.dof - 3 * arm.n_links
     h = 1e-7 * arm.rest_length_m
-    margins = _limit_values(arm, q, extra)
+    # q and, per coordinate c, q + h and q - h in that coordinate of every link: one evaluation of all seven
+    # (elementwise per sample, so each gives the numbers it gives on its own)
+    batch = np.empty((7,) + q.shape)
+    batch[...] = q
+    for c in range(3):
+        batch[1 + 2 * c][:, off + c :: 3] += h
+        batch[2 + 2 * c][:, off + c :: 3] -= h
+    values = _limit_values(arm, batch, extra)
+    margins = values[0]
     grads = np.empty(margins.shape + (3,))
     for c in range(3):
-        qp, qm = q.copy(), q.copy()
-        qp[:, off + c :: 3] += h
-        qm[:, off + c :: 3] -= h
-        grads[..., c] = (_limit_values(arm, qp, extra) - _limit_values(arm, qm, extra)) / (2 * h)
+        grads[..., c] = (values[1 + 2 * c] - values[2 + 2 * c]) / (2 * h)
     scale = np.ones(margins.shape[-1])
     scale[2] = arm.rest_length_m  # bends in meters at the link scale
     return margins * scale, grads * scale[:, None]
@@ -441,9 +446,17 @@ def _secondary_fraction(
     shape limit the primary step leaves violated may not get worse."""
     frac = np.zeros(q.shape[0])
     tol = -1e-4 * arm.rest_length_m
-    floor = np.minimum(_limit_values(arm, q + dq, limits), tol) if limits is not None else tol
-    for f in (1.0, 0.5, 0.25, 0.125):
-        ok = (frac == 0.0) & np.all(_limit_values(arm, q + dq + f * dq_sec, limits) >= floor, axis=(-1, -2))
+    fractions = (1.0, 0.5, 0.25, 0.125)
+    # the primary step's end (for the floor, with shape limits) and every candidate, in one evaluation
+    first = 0 if limits is None else 1
+    trials = np.empty((first + len(fractions),) + q.shape)
+    base = q + dq if limits is None else np.add(q, dq, out=trials[0])
+    for n, f in enumerate(fractions):
+        np.add(base, f * dq_sec, out=trials[first + n])  # q + dq + f dq_sec
+    values = _limit_values(arm, trials, limits)
+    floor = np.minimum(values[0], tol) if limits is not None else tol
+    for n, f in enumerate(fractions):
+        ok = (frac == 0.0) & np.all(values[first + n] >= floor, axis=(-1, -2))
         frac[ok] = f
     return frac
 

@@ -414,15 +414,18 @@ def _held_limits_step(
         return dq, N
     margins, grads = _limit_rows(arm, q, limits)
     buf = _LIMIT_BUFFER * arm.rest_length_m
+    # shape limits are held from a wider zone on (no step may move towards them from there, since the
+    # samples are not re-checked within an iteration), and pushed back only if crossed
+    zones = np.array([buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m for k in held])
+    actives = margins[:, :, held] < zones  # (T, K, len(held)): which samples hold each limit
+    any_active = actives.any(axis=0).tolist()
+    row = np.zeros((T, arm.dof))
     for i in range(arm.n_links):
-        for k in held:
-            # shape limits are held from a wider zone on (no step may move towards them from there,
-            # since the samples are not re-checked within an iteration), and pushed back only if crossed
-            zone = buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m
-            active = margins[:, i, k] < zone
-            if not np.any(active):
+        for h, k in enumerate(held):
+            if not any_active[i][h]:
                 continue
-            row = np.zeros((T, arm.dof))
+            active = actives[:, i, h]
+            row[:, off : off + 3 * arm.n_links] = 0.0
             row[:, off + 3 * i : off + 3 * i + 3] = grads[:, i, k] * active[:, None]
             push = buf - margins[:, i, k]
             if k >= 3:

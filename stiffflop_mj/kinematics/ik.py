@@ -419,7 +419,8 @@ def _held_limits_step(
     zones = np.array([buf if k < 3 else _SHAPE_ZONE * arm.rest_length_m for k in held])
     actives = margins[:, :, held] < zones  # (T, K, len(held)): which samples hold each limit
     any_active = actives.any(axis=0).tolist()
-    row = np.zeros((T, arm.dof))
+    row, outer = np.zeros((T, arm.dof)), np.empty_like(N)
+    add = np.add.reduce  # np.sum(x, axis) is add.reduce(x, axis)
     for i in range(arm.n_links):
         for h, k in enumerate(held):
             if not any_active[i][h]:
@@ -432,11 +433,11 @@ def _held_limits_step(
                 push = np.maximum(push, 0.0)
             e_row = np.where(active, push, 0.0)
             rN = np.einsum("tj,tjk->tk", row, N)
-            n2 = np.sum(rN * rN, axis=-1, keepdims=True)
+            n2 = add(rN * rN, axis=-1, keepdims=True)
             # a row (nearly) dependent on the rows held before it is already held by them: skip it
             pinv_row = np.where(n2 > 1e-8, rN / np.maximum(n2, 1e-300), 0.0)
-            dq = dq + pinv_row * (e_row - np.sum(row * dq, axis=-1))[:, None]
-            N = N - pinv_row[:, :, None] * rN[:, None, :]
+            dq = dq + pinv_row * (e_row - add(row * dq, axis=-1))[:, None]
+            np.subtract(N, np.multiply(pinv_row[:, :, None], rN[:, None, :], out=outer), out=N)  # N - outer
     return dq, N
 
 

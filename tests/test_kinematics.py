@@ -306,3 +306,17 @@ def test_an_empty_batch_gives_empty_results() -> None:
     assert arm.point(q, 1.0).shape == (0, 3)
     assert arm.jacobian(q, 1.0).shape == (0, 3, arm.dof)  # s given: the same as without
     assert arm.jacobian(q).shape == (0, 3, arm.dof)
+
+
+@pytest.mark.parametrize("K", [2, 3])
+@pytest.mark.parametrize("with_base", [False, True])
+def test_point_and_jacobian_are_point_and_jacobian(K: int, with_base: bool) -> None:
+    """One chain of the frames for both: the same numbers as forward/point and jacobian on their own."""
+    arm = ContinuumArm(n_links=K, with_base=with_base)
+    rng = np.random.default_rng(K)
+    q = arm.clip_to_limits(arm.rest_q() + rng.normal(0.0, 0.01, (7, arm.dof)))
+    y, J = arm.point_and_jacobian(q)
+    assert np.array_equal(y, arm.forward(q)[0]) and np.array_equal(J, arm.jacobian(q))
+    for s in (0.4, K / 2, float(K)):
+        p, Js = arm.point_and_jacobian(q, s)
+        assert np.array_equal(p, arm.point(q, s)) and np.array_equal(Js, arm.jacobian(q, s))

@@ -247,9 +247,10 @@ class ContinuumArm:
                 J[..., :, 3 * j : 3 * j + 3] = np.where(before, block, np.where(at, Ri @ JF, 0.0))
         return point, J
 
-    def _tip_jacobian_local(self, Q: Array) -> Array:
-        """Tip Jacobian in the arm frame (..., 3, 3K): block j = a_j R_j - c_j chord_j (R_j^T lever_j)^T,
-        the last block R_(K-1) (F(1) = Q, so dF/dQ = I); see chord_block for the derivation."""
+    def _tip_jacobian_local(self, Q: Array) -> tuple[Array, Array]:
+        """Tip in the arm frame (..., 3) (the numbers of ``forward``: the same chain) and its Jacobian
+        (..., 3, 3K): block j = a_j R_j - c_j chord_j (R_j^T lever_j)^T, the last block R_(K-1) (F(1) = Q,
+        so dF/dQ = I); see chord_block for the derivation."""
         K = self.n_links
         P, W = quat_chain(Q)
         R = quat_to_matrix(W[..., :K, :])  # link base frames
@@ -266,14 +267,14 @@ class ContinuumArm:
                 a[..., None, None] * Rj - (c[..., None] * chord)[..., :, None] * row[..., None, :]
             )
         J[..., :, 3 * K - 3 :] = R[..., K - 1, :, :]
-        return J
+        return y, J
 
     def jacobian(self, q: ArrayLike, s: ArrayLike | None = None) -> Array:
         """Exact Jacobian of point(q, s) (tip when s is None) w.r.t. q: (..., 3, dof)."""
         qa = as_float(q, "q")
         Q = self.links(qa)
         if s is None or (np.ndim(s) == 0 and float(s) == self.n_links):
-            J = self._tip_jacobian_local(Q)
+            J = self._tip_jacobian_local(Q)[1]
             s = float(self.n_links)
             shape = Q.shape[:-2]
             point = None
@@ -297,6 +298,20 @@ class ContinuumArm:
         out[..., :, 3:6] = np.eye(3)
         out[..., :, 6:] = R0 @ J
         return out
+
+    def point_and_jacobian(self, q: ArrayLike, s: ArrayLike | None = None) -> tuple[Array, Array]:
+        """``point(q, s)`` (the tip ``forward(q)[0]`` when s is None) and ``jacobian(q, s)``: (..., 3) [m],
+        (..., 3, dof), from one chain of the link frames (the same numbers as the two calls)."""
+        qa = as_float(q, "q")
+        if self.with_base or (s is not None and np.ndim(s) == 0 and float(s) == self.n_links):
+            return (self.forward(qa)[0] if s is None else self.point(qa, s)), self.jacobian(qa, s)
+        Q = self.links(qa)
+        if s is None:
+            return self._tip_jacobian_local(Q)
+        idx, gamma = self._split_s(s)
+        shape = np.broadcast_shapes(Q.shape[:-2], idx.shape)
+        return self._jacobian_local(np.broadcast_to(Q, shape + Q.shape[-2:]), np.broadcast_to(idx, shape),
+                                    np.broadcast_to(gamma, shape))  # fmt: skip
 
     def _angular_jacobian(self, Q: Array, R: Array) -> Array:
         """Angular velocity of the tip frame per unit change of each link variable, in the arm frame:

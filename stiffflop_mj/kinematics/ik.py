@@ -510,8 +510,8 @@ def solve_trajectory(
         # limits first, then the tip in their nullspace, then the points in the tip's
         dq, N = _held_limits_step(arm, q, held, limits)
         dq_limits = _cap(dq, step_cap)  # the held limits get the step budget first
-        e = tip - arm.forward(q)[0]
-        J = arm.jacobian(q)
+        y, J = arm.point_and_jacobian(q)
+        e = tip - y
         JN = J @ N
         pinv = _batched_pinv(JN, lam)
         dq_tip = np.einsum("tij,tj->ti", pinv, e - np.einsum("tij,tj->ti", J, dq))
@@ -519,8 +519,8 @@ def solve_trajectory(
         N = N - pinv @ JN
         dq_sec = np.zeros_like(dq)
         for s, p in pts:
-            e2 = p - arm.point(q, s)
-            J2 = arm.jacobian(q, s)
+            ps, J2 = arm.point_and_jacobian(q, s)
+            e2 = p - ps
             J2N = J2 @ N
             pinv2 = _batched_pinv(J2N, lam)
             dq_sec = dq_sec + np.einsum("tij,tj->ti", pinv2, e2 - np.einsum("tij,tj->ti", J2, dq + dq_sec))

@@ -5,7 +5,9 @@ and moment arms, the quadratic coefficient of the pressure-to-force map, the ang
 (chamber 1 fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
 direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3), the share
 of the chambers' load that builds up slowly and its time constant (creep: after every pressure step the
-residual of a module without it decays over seconds, in both recordings) and, optionally, the pressure lag;
+residual of a module without it decays over seconds, in both recordings), the dry friction of the bending
+hinges and of the slides (from none: in mN m and N, so that the finite-difference step at 0 moves the tip by
+micrometres) and, optionally, the pressure lag;
 ``identify(fixed=...)`` holds named ones at the start's values. Per recording, the tracker registration (a
 rigid transform, 6 parameters) is solved in closed form (Kabsch) for every candidate ``x``, so the residual is
 the registered tip error of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
@@ -45,7 +47,7 @@ PARAMETERS: tuple[tuple[str, str], ...] = (
     ("gravity_azimuth_rad", "lin"), ("tip_point_x_m", "lin"), ("tip_point_y_m", "lin"),
     ("tip_point_z_m", "lin"), ("chamber_radius_1_m", "log"), ("chamber_radius_2_m", "log"),
     ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"), ("creep_fraction", "lin"),
-    ("creep_time_s", "log"),
+    ("creep_time_s", "log"), ("bend_friction_mnm", "lin"), ("axial_friction_n", "lin"),
 )
 # bounds of each value (physical ranges: the tracked point within 40 mm of the fixture; chambers 2 and 3 at
 # least 0.3 rad from chamber 1, either way round)
@@ -54,7 +56,7 @@ BOUNDS: tuple[tuple[float, float], ...] = (
     (0.3, 2.0 * math.pi - 0.3), (0.3, 2.0 * math.pi - 0.3),
     (0.005, 0.06), (1e-4, 0.1), (0.005, 2.0), (0.0, math.pi), (-2.0 * math.pi, 2.0 * math.pi),
     (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
-    (-0.5, 0.9), (0.1, 20.0),
+    (-0.5, 0.9), (0.1, 20.0), (0.0, 5.0), (0.0, 2.0),
 )
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
@@ -81,7 +83,7 @@ def vector_from_module(module: ModuleParams) -> Array:
               module.pressure_quadratic_per_pa * BAR_PA, module.chamber_angles_rad[1],
               module.chamber_angles_rad[2], module.mass_kg, max(module.fixture_mass_kg, 1e-4),
               module.relaxation_time_s, polar, azimuth, *module.tip_point_m, *module.chamber_radius_m, tau_p,
-              module.creep_fraction, module.creep_time_s]
+              module.creep_fraction, module.creep_time_s, module.bend_friction_nm * 1e3, module.axial_friction_n]
     return np.array([math.log(v) if kind == "log" else v for v, (_, kind) in zip(values, PARAMETERS, strict=True)])
 
 
@@ -93,7 +95,8 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    chamber_angles_rad=(base.chamber_angles_rad[0], v[6], v[7]), mass_kg=v[8],
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
                    tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
-                   pressure_timeconst_s=v[19] if with_lag else None, creep_fraction=v[20], creep_time_s=v[21])
+                   pressure_timeconst_s=v[19] if with_lag else None, creep_fraction=v[20], creep_time_s=v[21],
+                   bend_friction_nm=max(v[22], 0.0) * 1e-3, axial_friction_n=max(v[23], 0.0))
 
 
 # the module's cross-section and material as the data README gives them (TMTDyn's model of it, exp1_SRL.m)

@@ -3,7 +3,11 @@ built with ``mujoco.MjSpec`` from a ``physics.module.ModuleParams``, and the rep
 
 The deformable section is the arm's chain (``physics.arm_model``): N disks, per link an axial slide and
 two bending hinges (order alternating), springs of N K_b per hinge and (N-1) K_a per slide, Kelvin-Voigt
-damping ``k relaxation_time_s`` and an armature ``k (4 ms)^2``. Body ``fixture`` is welded to the last disk
+damping ``k relaxation_time_s``, an armature ``k (4 ms)^2`` and dry friction (``frictionloss``)
+``bend_friction_nm`` per hinge and ``axial_friction_n`` per slide (each joint of the chain carries the
+whole chamber moment and force, so the per-joint value is the module's; ``ModuleParams``), made a stiff
+stick (impedance ``FRICTION_IMPEDANCE``, time constant two steps: MuJoCo's default soft friction lets a
+light joint slip under a moment below it, as a damper would). Body ``fixture`` is welded to the last disk
 (mass ``fixture_mass_kg`` at its middle) and carries site ``tip`` at ``tip_point_m`` in its frame (origin at
 the deformable end; the tracked point) and site ``load`` on its axis at ``fixture_length_m`` (where the
 measured tip force and moment act: the sensor mount's end). Chamber j is a fixed tendon (coefficients
@@ -33,6 +37,10 @@ __all__ = ["ModuleModel", "build_module_spec"]
 Array = NDArray[np.float64]
 ARMATURE_TIMECONST_S = 0.004
 GRAVITY_M_PER_S2 = 9.81
+# solimp of the joints' dry friction, MuJoCo's highest: a stuck joint slips at 1e-4 of its unresisted
+# acceleration, so a bend held by friction creeps back over about a minute (the default, 0.9, slips at 0.1
+# of it, which caps the hysteresis of a light chain at a fraction of friction / K)
+FRICTION_IMPEDANCE = 0.9999
 
 
 def build_module_spec(module: ModuleParams, *, n_bodies: int = 5, timestep_s: float = 0.005) -> mujoco.MjSpec:
@@ -54,17 +62,21 @@ def build_module_spec(module: ModuleParams, *, n_bodies: int = 5, timestep_s: fl
     inertia = [m_disk * (3 * rad**2 + ds**2) / 12.0] * 2 + [0.5 * m_disk * rad**2]
     parent, offset = spec.worldbody, 0.5 * ds
     names: list[tuple[str, str]] = []
+    stick = {"solimp_friction": [FRICTION_IMPEDANCE, FRICTION_IMPEDANCE, 0.001, 0.5, 2.0],
+             "solref_friction": [2.0 * timestep_s, 1.0]}
     for k in range(1, N + 1):
         body = parent.add_body(name=f"disk{k}", pos=[0.0, 0.0, offset], mass=m_disk, inertia=inertia,
                                ipos=[0.0, 0.0, 0.0], explicitinertial=True)
         if k >= 2:
             body.add_joint(name=f"slide{k}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
-                           stiffness=k_s, damping=k_s * tau_r, armature=k_s * tau_a**2)
+                           stiffness=k_s, damping=k_s * tau_r, armature=k_s * tau_a**2,
+                           frictionloss=module.axial_friction_n, **stick)
             names.append((f"slide{k}", "slide"))
         axes = [("x", [1.0, 0.0, 0.0]), ("y", [0.0, 1.0, 0.0])]
         for ax, axis in axes if k % 2 == 1 else axes[::-1]:
             body.add_joint(name=f"hinge_{ax}{k}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis, stiffness=k_h,
-                           damping=k_h * tau_r, armature=k_h * tau_a**2)
+                           damping=k_h * tau_r, armature=k_h * tau_a**2, frictionloss=module.bend_friction_nm,
+                           **stick)
             names.append((f"hinge_{ax}{k}", ax))
         body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[rad, 0.3 * ds, 0.0], contype=0,
                       conaffinity=0, density=0.0)

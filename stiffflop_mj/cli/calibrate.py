@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
               **{f"tip_point_{a}_m": v for a, v in zip("xyz", module.tip_point_m, strict=True)},
               **{f"chamber_radius_{j + 1}_m": r for j, r in enumerate(module.chamber_radius_m)},
               "pressure_timeconst_s": module.pressure_timeconst_s, "creep_fraction": module.creep_fraction,
-              "creep_time_s": module.creep_time_s}
+              "creep_time_s": module.creep_time_s, "bend_friction_mnm": module.bend_friction_nm * 1e3,
+              "axial_friction_n": module.axial_friction_n}
     for name, _ in PARAMETERS:
         if name in values and values[name] is not None:
             sd = fit.std.get(name)

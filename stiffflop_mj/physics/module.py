@@ -5,7 +5,7 @@ deformable section (length, bending and axial stiffness, mass, Kelvin-Voigt rela
 chambers (angle, moment arm ``chamber_radius_m``, effective area and a quadratic pressure-to-force map
 ``F_j = A_j p (1 + c p)``), the rigid
 tip fixture beyond it, the direction of gravity in the module's base frame on its rig, the pressure lag and
-the share of the chambers' load that builds up slowly (creep).
+the share of the chambers' load that builds up slowly (creep) and dry (Coulomb) friction on its joints.
 ``read_module_json`` / ``write_module_json`` read and write it; ``arm_params_from_module`` builds the
 arm's ``ArmParams`` from it.
 
@@ -37,6 +37,8 @@ __all__ = ["MODULE_SCHEMA", "ModuleParams", "arm_params_from_module", "read_modu
 MODULE_SCHEMA = "stiffflop-module/1"
 _VECTORS = ("chamber_radius_m", "chamber_area_m2", "chamber_angles_rad", "gravity_dir", "tip_point_m")
 _OPTIONAL_KEYS = frozenset({"uncertainty", "baseline", "fit"})  # what calibration reports beside the parameters
+# parameters added after the schema's first files, which leave them out: absent means their default (none)
+_ADDED_KEYS = frozenset({"bend_friction_nm", "axial_friction_n"})
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,11 @@ class ModuleParams:
     x towards chamber 1 at angle 0). ``creep_fraction`` of each chamber's load builds up with the time
     constant ``creep_time_s`` [s] after a change of pressure (the elastomer's slow relaxation; the rest acts
     at once; negative: the load overshoots at once and relaxes back), the same steady state as without it.
+    ``bend_friction_nm`` [N m] and ``axial_friction_n`` [N] are dry (Coulomb) friction: the moment that
+    slips each bending hinge and the force that slips each slide of the chain (MuJoCo ``frictionloss``).
+    Every joint of the series chain carries the same chamber moment (force), so these are the module's
+    own: a bend changes only when the moment changes by more than ``bend_friction_nm`` (a dead band of
+    ``bend_friction_nm / bend_stiffness_nm_per_rad`` rad, whatever the number of disks); 0: none.
     ``uncertainty`` maps a parameter name to its standard error (identification); ``baseline`` and
     ``fit`` hold what calibration reports beside the parameters.
     """
@@ -69,6 +76,8 @@ class ModuleParams:
     pressure_timeconst_s: float | None = None
     creep_fraction: float = 0.0
     creep_time_s: float = 1.0
+    bend_friction_nm: float = 0.0
+    axial_friction_n: float = 0.0
     p_max_pa: float = 1.2e5
     uncertainty: dict[str, float] = field(default_factory=dict)
     baseline: dict[str, Any] = field(default_factory=dict)
@@ -101,6 +110,10 @@ class ModuleParams:
         f = self.creep_fraction
         if not (isinstance(f, int | float) and not isinstance(f, bool) and math.isfinite(f) and -1.0 < f < 1.0):
             raise ValueError(f"creep_fraction must lie in (-1, 1), got {f!r}")
+        for name in ("bend_friction_nm", "axial_friction_n"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if self.pressure_timeconst_s is not None and not (
                 math.isfinite(self.pressure_timeconst_s) and self.pressure_timeconst_s > 0):
             raise ValueError(f"pressure_timeconst_s must be None or > 0, got {self.pressure_timeconst_s!r}")
@@ -138,7 +151,7 @@ def read_module_json(path: str | Path) -> ModuleParams:
     unknown = sorted(set(raw) - names - {"schema"})
     if unknown:
         raise ValueError(f"{p}: unknown keys {unknown}")
-    missing = sorted(names - set(raw) - _OPTIONAL_KEYS)
+    missing = sorted(names - set(raw) - _OPTIONAL_KEYS - _ADDED_KEYS)
     if missing:  # a parameter left out must not silently take a default
         raise ValueError(f"{p}: missing keys {missing}")
     kwargs: dict[str, Any] = {}

@@ -486,6 +486,64 @@ def test_creep_builds_up_the_share_of_the_load_it_is_given() -> None:
         ModuleParams(creep_fraction=1.0)
 
 
+def test_dry_friction_leaves_a_hysteresis_of_friction_over_stiffness() -> None:
+    """A slow pressure ramp up and down on a module with dry friction: at the same pressure the bend on the
+    way down exceeds the bend on the way up by the dead band 2 M_f / K_b (each hinge of the chain carries
+    the whole moment, so the module's dead band does not depend on N) and the elongation by 2 F_f / K_a;
+    without friction the two branches agree, and the module with friction stays bent, by at most M_f / K_b
+    (each hinge stuck somewhere in its own band), when the pressure is off again."""
+    plain = ModuleParams(mass_kg=1e-3, fixture_mass_kg=0.0, bend_stiffness_nm_per_rad=0.0144)
+    m_f, f_f = 3e-4, 0.3  # N m, N
+    rough = replace(plain, bend_friction_nm=m_f, axial_friction_n=f_f)
+    t = np.arange(260) * 0.05
+    ramp = np.concatenate([np.linspace(0.0, 0.5e5, 100), np.linspace(0.5e5, 0.0, 100), np.zeros(60)])
+
+    def branches(module: ModuleParams, p: np.ndarray, n_bodies: int = 5) -> tuple[np.ndarray, np.ndarray]:
+        tips, rots = ModuleModel(module, n_bodies=n_bodies).replay(t, p)
+        return np.arccos(np.clip(rots[:, 2, 2], -1.0, 1.0)), tips[:, 2]  # bend [rad], tip height [m]
+
+    one = np.column_stack([ramp, 0 * ramp, 0 * ramp])
+    smooth, bend = branches(plain, one)[0], branches(rough, one)[0]
+    up, down = 50, 150  # both at 25 kPa
+    band = 2.0 * m_f / plain.bend_stiffness_nm_per_rad
+    assert bend[down] - bend[up] == pytest.approx(band, rel=0.2)
+    assert abs(smooth[down] - smooth[up]) < 0.1 * band
+    assert 0.1 * band < bend[-1] < 0.55 * band and smooth[-1] < 0.01 * band
+    ten = branches(rough, one, n_bodies=10)[0]
+    assert ten[down] - ten[up] == pytest.approx(bend[down] - bend[up], rel=0.15)
+    three = np.column_stack([ramp] * 3)  # all chambers: elongation only
+    z_smooth, z = branches(plain, three)[1], branches(rough, three)[1]
+    axial_band = 2.0 * f_f / plain.axial_stiffness_n_per_m
+    assert z[down] - z[up] == pytest.approx(axial_band, rel=0.2)
+    assert abs(z_smooth[down] - z_smooth[up]) < 0.1 * axial_band
+
+
+@pytest.mark.parametrize("name", ["bend_friction_nm", "axial_friction_n"])
+@pytest.mark.parametrize("value", [-1e-4, float("nan"), float("inf"), True, "0.1"])
+def test_dry_friction_refuses_bad_values(name: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"{name} must be a finite number >= 0"):
+        ModuleParams(**{name: value})  # type: ignore[arg-type]
+
+
+def test_dry_friction_round_trips_through_module_json_and_stays_out_of_the_arm(tmp_path: Path) -> None:
+    """module.json keeps the friction; a file written before it existed (no friction keys) reads as none;
+    the arm built from a module has no friction term (the same ArmParams with and without it)."""
+    module = ModuleParams(bend_friction_nm=2.5e-4, axial_friction_n=0.12, uncertainty={"bend_friction_mnm": 0.01})
+    path = write_module_json(module, tmp_path / "m.json")
+    assert read_module_json(path) == module
+    raw = json.loads(path.read_text())
+    assert raw["bend_friction_nm"] == 2.5e-4 and raw["axial_friction_n"] == 0.12
+    older = tmp_path / "older.json"
+    older.write_text(json.dumps({k: v for k, v in raw.items() if "friction" not in k}))
+    old = read_module_json(older)
+    assert old.bend_friction_nm == 0.0 and old.axial_friction_n == 0.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**raw, "axial_friction_n": -0.1}))
+    with pytest.raises(ValueError, match=r"bad\.json: axial_friction_n must be a finite number >= 0"):
+        read_module_json(bad)
+    assert arm_params_from_module(module) == arm_params_from_module(old)
+
+
 def test_identify_holds_the_fixed_parameters_and_refuses_unknown_names(noload: Recording) -> None:
     from stiffflop_mj.calibration import identify
 

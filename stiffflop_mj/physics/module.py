@@ -17,7 +17,8 @@ diameter and p_max are the module's, its (linear) chamber area the mean secant a
 ``A = mean_j A_j (1 + c p_max)``, and its chamber radius ``mean_j (A_j r_j) (1 + c p_max) / A``, so one
 chamber at p_max bends and elongates the segment as much as the module's average chamber. ``max_bend_rad`` and
 ``max_elongation`` follow from these (``ArmParams`` derives its stiffnesses from them); a bend beyond
-pi at p_max is refused.
+pi at p_max is refused. The creep and the dry friction are left out of the arm (``ArmParams`` has no term
+for them, and the arm's controller no model of them).
 """
 
 from __future__ import annotations

@@ -554,8 +554,36 @@ def test_identify_holds_the_fixed_parameters_and_refuses_unknown_names(noload: R
     assert fit.module.mass_kg == pytest.approx(0.0168, rel=1e-12)
     assert fit.module.creep_fraction == pytest.approx(0.05, rel=1e-12)
     assert "mass_kg" not in fit.std and "bend_stiffness_nm_per_rad" in fit.std
+    assert "bend_friction_mnm" not in fit.std and fit.module.bend_friction_nm == 0.0  # not identified by default
     with pytest.raises(ValueError, match=r"unknown parameters \['mass'\]"):
         identify([rec], start=start, fixed=("mass",), max_evals=1)
+
+
+def test_friction_from_none_has_a_finite_difference_that_points_to_it(noload: Recording) -> None:
+    """identify starts the friction from none (mN m and N, lower bound 0): on the replay of a module with
+    dry friction, the finite-difference step of identify at 0 (1e-3 in each) moves the registered tip by
+    micrometres and lowers the error, for both values; identify(with_friction=True) frees them."""
+    from stiffflop_mj.calibration import identify
+    from stiffflop_mj.calibration.identify import FRICTION, PARAMETERS
+
+    truth = ModuleParams(bend_stiffness_nm_per_rad=0.02, bend_friction_nm=3e-4, axial_friction_n=0.1)
+    t, p = noload.time_s[:300], noload.pressures_pa[:300]
+    measured = ModuleModel(truth).replay(t, p)[0]
+
+    def residual(bend_mnm: float, axial_n: float) -> np.ndarray:
+        tips = ModuleModel(replace(truth, bend_friction_nm=bend_mnm * 1e-3, axial_friction_n=axial_n)).replay(t, p)[0]
+        return fit_registration(tips, measured).apply(tips) - measured
+
+    r0 = residual(0.0, 0.0)
+    for step in ((1e-3, 0.0), (0.0, 1e-3)):
+        r = residual(*step)
+        assert 1e-7 < np.abs(r - r0).max() < 1e-4  # m
+        assert (r**2).sum() < (r0**2).sum()
+    rec = replace(noload, time_s=t, pressures_pa=p, tip_m=measured, tip_quat=None)
+    others = [name for name, _ in PARAMETERS if name not in FRICTION and name != "bend_stiffness_nm_per_rad"]
+    fit = identify([rec], start=replace(truth, bend_friction_nm=0.0, axial_friction_n=0.0), with_friction=True,
+                   fixed=others, max_evals=1)
+    assert set(fit.std) == {*FRICTION, "bend_stiffness_nm_per_rad"}
 
 
 @pytest.mark.slow

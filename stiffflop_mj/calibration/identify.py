@@ -7,7 +7,8 @@ direction of gravity in the base frame (two angles), the tracked tip point in th
 of the chambers' load that builds up slowly and its time constant (creep: after every pressure step the
 residual of a module without it decays over seconds, in both recordings), the dry friction of the bending
 hinges and of the slides (from none: in mN m and N, so that the finite-difference step at 0 moves the tip by
-micrometres) and, optionally, the pressure lag;
+micrometres; optional, ``with_friction``: fitted on Load1 it leaves the tip error where it was,
+``docs/calibration.md``) and, optionally, the pressure lag;
 ``identify(fixed=...)`` holds named ones at the start's values. Per recording, the tracker registration (a
 rigid transform, 6 parameters) is solved in closed form (Kabsch) for every candidate ``x``, so the residual is
 the registered tip error of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
@@ -33,8 +34,8 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model", "module_from_geometry",
-           "module_from_vector", "registered", "simulate_tips"]
+__all__ = ["FRICTION", "PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model",
+           "module_from_geometry", "module_from_vector", "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
 
@@ -58,6 +59,8 @@ BOUNDS: tuple[tuple[float, float], ...] = (
     (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
     (-0.5, 0.9), (0.1, 20.0), (0.0, 5.0), (0.0, 2.0),
 )
+# the dry friction's parameters, identified only when asked (identify's with_friction)
+FRICTION = ("bend_friction_mnm", "axial_friction_n")
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
 # the load on the tip is the reading itself, a follower load fixed in the tip's frame
@@ -128,13 +131,14 @@ def module_from_geometry(base: ModuleParams, *, clockwise: bool) -> ModuleParams
 
 
 def best_start(recordings: Sequence[Recording], starts: Sequence[ModuleParams], *, max_evals: int = 5,
-               **model_kw: Any) -> tuple[int, list[float]]:
+               with_friction: bool = False, **model_kw: Any) -> tuple[int, list[float]]:
     """Index of the start whose short fit (one optimizer pass of ``max_evals``) leaves the least squared
     tip error over all recordings, and each start's rms error [m] after it (e.g. the two orders in which
     the chambers may be numbered: a fit started in the wrong one stays in a poor local minimum)."""
     rms = []
     for start in starts:
-        fit = identify(recordings, start=start, outer=1, max_evals=max_evals, **model_kw)
+        fit = identify(recordings, start=start, outer=1, max_evals=max_evals, with_friction=with_friction,
+                       **model_kw)
         e = np.concatenate(fit.errors_m)
         rms.append(float(np.sqrt(np.mean(e**2))))
     return int(np.argmin(rms)), rms
@@ -220,9 +224,10 @@ def _std(result: Any, x: Array, n_free: Sequence[int]) -> dict[str, float]:
 
 
 def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = None, with_lag: bool = False,
-             fixed: Sequence[str] = (), outer: int = 2, max_evals: int = 400,
+             with_friction: bool = False, fixed: Sequence[str] = (), outer: int = 2, max_evals: int = 400,
              progress: Callable[[str], None] | None = None, **model_kw: Any) -> Fit:
-    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag;
+    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag,
+    ``with_friction`` the dry friction (:data:`FRICTION`; without, it keeps the start's, by default none);
     the parameters named in ``fixed`` (:data:`PARAMETERS`) keep the start's values.
     ``outer`` optimizer passes (registrations updated in between) with loads, one without."""
     if isinstance(recordings, Recording) or not recordings or not all(isinstance(r, Recording) for r in recordings):
@@ -234,8 +239,9 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
     unknown = sorted(set(fixed) - set(names))
     if unknown:
         raise ValueError(f"fixed: unknown parameters {unknown}; known: {', '.join(names)}")
-    free = [i for i, name in enumerate(names)
-            if (with_lag or name != "pressure_timeconst_s") and name not in fixed]  # fmt: skip
+    held = set(fixed) | ({"pressure_timeconst_s"} if not with_lag else set()) | (
+        set(FRICTION) if not with_friction else set())
+    free = [i for i, name in enumerate(names) if name not in held]
     regs = [registered(base, rec, outer=1, **model_kw)[1] for rec in recordings]
     evals = 0
 

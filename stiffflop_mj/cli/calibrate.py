@@ -1,6 +1,6 @@
 """`stiffflop calibrate`: identify a one-segment MuJoCo module from recordings of a real one.
 
-``stiffflop calibrate --data FILE [FILE ...] --out module.json [--lag] [--max-evals N]``: reads the
+``stiffflop calibrate --data FILE [FILE ...] --out module.json [--lag] [--friction] [--max-evals N]``: reads the
 recordings (.mat in the STIFF-FLOP module layouts, or .csv, see ``calibration.recordings``), fits the
 baseline (``calibration.baseline``) and, starting from the section's geometry with the chambers in
 the order a short fit prefers (``identify.module_from_geometry``, ``identify.best_start``), the module
@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="module.json to write; required")
     parser.add_argument("--lag", action="store_true",
                         help="also identify a first-order pressure lag (default: pressures act at once)")
+    parser.add_argument("--friction", action="store_true",
+                        help="also identify dry friction of the bending hinges and slides (default: none)")
     parser.add_argument("--max-evals", type=int, default=30,
                         help="cost evaluations per optimizer pass, not counting those of its finite-difference "
                              "Jacobians (scipy's max_nfev; the printed count includes them); two passes when a "
@@ -65,10 +67,10 @@ def run(args: argparse.Namespace) -> int:
           f"module l_s + l_f = {L * 1e3:.1f} mm", flush=True)
     baseline = fit_baseline(recordings, length_m=base.length_m, fixture_length_m=base.fixture_length_m)
     starts = [module_from_geometry(base, clockwise=cw) for cw in (True, False)]
-    k, rms = best_start(recordings, starts)
+    k, rms = best_start(recordings, starts, with_friction=args.friction)
     print(f"  start: chambers numbered clockwise / counterclockwise, rms {rms[0] * 1e3:.2f} / "
           f"{rms[1] * 1e3:.2f} mm after a short fit: {('clockwise', 'counterclockwise')[k]}", flush=True)
-    fit = identify(recordings, start=starts[k], with_lag=args.lag,
+    fit = identify(recordings, start=starts[k], with_lag=args.lag, with_friction=args.friction,
                    max_evals=args.max_evals, progress=lambda msg: print(f"  {msg}", flush=True))
     per_recording = []
     for rec, err, delay in zip(recordings, fit.errors_m, delays, strict=True):
@@ -105,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
 
     module = replace(module, uncertainty={k: v for k, v in fit.std.items() if k in values}, baseline=baseline,
                      fit={"recordings": per_recording, "evaluations": fit.evaluations,
-                          "pressure_lag_identified": bool(args.lag)})
+                          "pressure_lag_identified": bool(args.lag), "friction_identified": bool(args.friction)})
     write_module_json(module, args.out)
     print(f"wrote {args.out} ({fit.evaluations} evaluations, {time.perf_counter() - start:.0f} s)")
     return 0

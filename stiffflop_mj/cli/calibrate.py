@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from stiffflop_mj.calibration.baseline import fit_baseline, registered_baseline
-from stiffflop_mj.calibration.identify import PARAMETERS, best_start, identify, module_from_geometry
+from stiffflop_mj.calibration.identify import FRICTION, PARAMETERS, best_start, identify, module_from_geometry
 from stiffflop_mj.calibration.recordings import align_inputs, read_recording
 from stiffflop_mj.calibration.validate import error_stats
 from stiffflop_mj.physics.module import ModuleParams, write_module_json
@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
               "pressure_timeconst_s": module.pressure_timeconst_s, "creep_fraction": module.creep_fraction,
               "creep_time_s": module.creep_time_s, "bend_friction_mnm": module.bend_friction_nm * 1e3,
               "axial_friction_n": module.axial_friction_n}
-    for name, _ in PARAMETERS:
+    shown = [name for name, _ in PARAMETERS if args.friction or name not in FRICTION]
+    for name in shown:
         if name in values and values[name] is not None:
             sd = fit.std.get(name)
             print(f"  {name:<28} {values[name]:>12.5g}" + ("" if sd is None else f" +- {sd:.2g}"))

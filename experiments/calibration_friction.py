@@ -14,6 +14,7 @@ in both modules: friction that explains the pulses' after-effect would follow th
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -56,10 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", type=Path, required=True, help="module.json of the default Load1 fit")
     parser.add_argument("--max-evals", type=int, default=30, help="as stiffflop calibrate's (default 30)")
     args = parser.parse_args(argv)
+    if args.max_evals < 1:
+        parser.error(f"--max-evals must be >= 1, got {args.max_evals}")
     folder = data_path("stiff-flop-module")
-    load1 = align_inputs(read_recording(folder / "Load1.mat"))[0]
-    noload = align_inputs(read_recording(folder / "NoLoad.mat"))[0]
-    plain = replace(read_module_json(args.params), uncertainty={}, baseline={}, fit={})
+    try:
+        plain = replace(read_module_json(args.params), uncertainty={}, baseline={}, fit={})
+        load1 = align_inputs(read_recording(folder / "Load1.mat"))[0]
+        noload = align_inputs(read_recording(folder / "NoLoad.mat"))[0]
+    except ValueError as err:
+        print(f"calibration_friction: error: {err}", file=sys.stderr)
+        return 2
     start = time.perf_counter()
     fit = identify([load1], start=plain, with_friction=True, max_evals=args.max_evals)
     rough = fit.module

@@ -70,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     fit = identify([load1], start=plain, with_friction=True, max_evals=args.max_evals)
     rough = fit.module
-    print(f"friction from {args.params} (warm start): bend {rough.bend_friction_nm * 1e3:.3g} +- "
-          f"{fit.std['bend_friction_mnm']:.2g} mN m, axial {rough.axial_friction_n:.3g} +- "
-          f"{fit.std['axial_friction_n']:.2g} N ({fit.evaluations} evaluations, {time.perf_counter() - start:.0f} s)")
+    print(
+        f"friction from {args.params} (warm start): bend {rough.bend_friction_nm * 1e3:.3g} +- "
+        f"{fit.std['bend_friction_mnm']:.2g} mN m, axial {rough.axial_friction_n:.3g} +- "
+        f"{fit.std['axial_friction_n']:.2g} N ({fit.evaluations} evaluations, {time.perf_counter() - start:.0f} s)"
+    )
     measured = pulse_moves_mm(load1, load1.tip_m)
     print("tip moved over each Load1 force pulse [mm]: measured " + ", ".join(f"{m:.2f}" for m in measured))
     for name, module in (("without friction", plain), ("with friction", rough)):

@@ -5,7 +5,10 @@ and moment arms, the quadratic coefficient of the pressure-to-force map, the ang
 (chamber 1 fixes the frame), the deformable mass and the fixture mass, the Kelvin-Voigt relaxation time, the
 direction of gravity in the base frame (two angles), the tracked tip point in the fixture frame (3), the share
 of the chambers' load that builds up slowly and its time constant (creep: after every pressure step the
-residual of a module without it decays over seconds, in both recordings) and, optionally, the pressure lag;
+residual of a module without it decays over seconds, in both recordings), the dry friction of the bending
+hinges and of the slides (from none: in mN m and N, so that the finite-difference step at 0 moves the tip by
+micrometres; optional, ``with_friction``: fitted on Load1 it leaves the tip error where it was,
+``docs/calibration.md``) and, optionally, the pressure lag;
 ``identify(fixed=...)`` holds named ones at the start's values. Per recording, the tracker registration (a
 rigid transform, 6 parameters) is solved in closed form (Kabsch) for every candidate ``x``, so the residual is
 the registered tip error of every sample; ``scipy.optimize.least_squares`` minimizes it. The measured tip
@@ -31,8 +34,8 @@ from stiffflop_mj.calibration.recordings import Recording
 from stiffflop_mj.calibration.registration import Registration, fit_registration
 from stiffflop_mj.physics.module import ModuleParams
 
-__all__ = ["PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model", "module_from_geometry",
-           "module_from_vector", "registered", "simulate_tips"]
+__all__ = ["FRICTION", "PARAMETERS", "Fit", "best_start", "follower_loads", "identify", "loads_in_model",
+           "module_from_geometry", "module_from_vector", "registered", "simulate_tips"]
 
 Array = NDArray[np.float64]
 
@@ -45,7 +48,7 @@ PARAMETERS: tuple[tuple[str, str], ...] = (
     ("gravity_azimuth_rad", "lin"), ("tip_point_x_m", "lin"), ("tip_point_y_m", "lin"),
     ("tip_point_z_m", "lin"), ("chamber_radius_1_m", "log"), ("chamber_radius_2_m", "log"),
     ("chamber_radius_3_m", "log"), ("pressure_timeconst_s", "log"), ("creep_fraction", "lin"),
-    ("creep_time_s", "log"),
+    ("creep_time_s", "log"), ("bend_friction_mnm", "lin"), ("axial_friction_n", "lin"),
 )
 # bounds of each value (physical ranges: the tracked point within 40 mm of the fixture; chambers 2 and 3 at
 # least 0.3 rad from chamber 1, either way round)
@@ -54,8 +57,10 @@ BOUNDS: tuple[tuple[float, float], ...] = (
     (0.3, 2.0 * math.pi - 0.3), (0.3, 2.0 * math.pi - 0.3),
     (0.005, 0.06), (1e-4, 0.1), (0.005, 2.0), (0.0, math.pi), (-2.0 * math.pi, 2.0 * math.pi),
     (-0.04, 0.04), (-0.04, 0.04), (-0.01, 0.04), (0.002, 0.012), (0.002, 0.012), (0.002, 0.012), (0.005, 1.0),
-    (-0.5, 0.9), (0.1, 20.0),
+    (-0.5, 0.9), (0.1, 20.0), (0.0, 5.0), (0.0, 2.0),
 )
+# the dry friction's parameters, identified only when asked (identify's with_friction)
+FRICTION = ("bend_friction_mnm", "axial_friction_n")
 BAR_PA = 1.0e5
 APPLY_MOMENT = True
 # the load on the tip is the reading itself, a follower load fixed in the tip's frame
@@ -81,7 +86,7 @@ def vector_from_module(module: ModuleParams) -> Array:
               module.pressure_quadratic_per_pa * BAR_PA, module.chamber_angles_rad[1],
               module.chamber_angles_rad[2], module.mass_kg, max(module.fixture_mass_kg, 1e-4),
               module.relaxation_time_s, polar, azimuth, *module.tip_point_m, *module.chamber_radius_m, tau_p,
-              module.creep_fraction, module.creep_time_s]
+              module.creep_fraction, module.creep_time_s, module.bend_friction_nm * 1e3, module.axial_friction_n]
     return np.array([math.log(v) if kind == "log" else v for v, (_, kind) in zip(values, PARAMETERS, strict=True)])
 
 
@@ -93,7 +98,8 @@ def module_from_vector(x: Array, base: ModuleParams, *, with_lag: bool) -> Modul
                    chamber_angles_rad=(base.chamber_angles_rad[0], v[6], v[7]), mass_kg=v[8],
                    fixture_mass_kg=v[9], relaxation_time_s=v[10], gravity_dir=_gravity(v[11], v[12]),
                    tip_point_m=(v[13], v[14], v[15]), chamber_radius_m=(v[16], v[17], v[18]),
-                   pressure_timeconst_s=v[19] if with_lag else None, creep_fraction=v[20], creep_time_s=v[21])
+                   pressure_timeconst_s=v[19] if with_lag else None, creep_fraction=v[20], creep_time_s=v[21],
+                   bend_friction_nm=max(v[22], 0.0) * 1e-3, axial_friction_n=max(v[23], 0.0))
 
 
 # the module's cross-section and material as the data README gives them (TMTDyn's model of it, exp1_SRL.m)
@@ -125,13 +131,14 @@ def module_from_geometry(base: ModuleParams, *, clockwise: bool) -> ModuleParams
 
 
 def best_start(recordings: Sequence[Recording], starts: Sequence[ModuleParams], *, max_evals: int = 5,
-               **model_kw: Any) -> tuple[int, list[float]]:
+               with_friction: bool = False, **model_kw: Any) -> tuple[int, list[float]]:
     """Index of the start whose short fit (one optimizer pass of ``max_evals``) leaves the least squared
     tip error over all recordings, and each start's rms error [m] after it (e.g. the two orders in which
     the chambers may be numbered: a fit started in the wrong one stays in a poor local minimum)."""
     rms = []
     for start in starts:
-        fit = identify(recordings, start=start, outer=1, max_evals=max_evals, **model_kw)
+        fit = identify(recordings, start=start, outer=1, max_evals=max_evals, with_friction=with_friction,
+                       **model_kw)
         e = np.concatenate(fit.errors_m)
         rms.append(float(np.sqrt(np.mean(e**2))))
     return int(np.argmin(rms)), rms
@@ -217,9 +224,10 @@ def _std(result: Any, x: Array, n_free: Sequence[int]) -> dict[str, float]:
 
 
 def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = None, with_lag: bool = False,
-             fixed: Sequence[str] = (), outer: int = 2, max_evals: int = 400,
+             with_friction: bool = False, fixed: Sequence[str] = (), outer: int = 2, max_evals: int = 400,
              progress: Callable[[str], None] | None = None, **model_kw: Any) -> Fit:
-    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag;
+    """Fit the module to the recordings (module docstring); ``with_lag`` identifies a pressure lag,
+    ``with_friction`` the dry friction (:data:`FRICTION`; without, it keeps the start's, by default none);
     the parameters named in ``fixed`` (:data:`PARAMETERS`) keep the start's values.
     ``outer`` optimizer passes (registrations updated in between) with loads, one without."""
     if isinstance(recordings, Recording) or not recordings or not all(isinstance(r, Recording) for r in recordings):
@@ -231,8 +239,9 @@ def identify(recordings: Sequence[Recording], *, start: ModuleParams | None = No
     unknown = sorted(set(fixed) - set(names))
     if unknown:
         raise ValueError(f"fixed: unknown parameters {unknown}; known: {', '.join(names)}")
-    free = [i for i, name in enumerate(names)
-            if (with_lag or name != "pressure_timeconst_s") and name not in fixed]  # fmt: skip
+    held = set(fixed) | ({"pressure_timeconst_s"} if not with_lag else set()) | (
+        set(FRICTION) if not with_friction else set())
+    free = [i for i, name in enumerate(names) if name not in held]
     regs = [registered(base, rec, outer=1, **model_kw)[1] for rec in recordings]
     evals = 0
 

@@ -54,8 +54,9 @@ class ModuleParams:
     ``bend_friction_nm`` [N m] and ``axial_friction_n`` [N] are dry (Coulomb) friction: the moment that
     slips each bending hinge and the force that slips each slide of the chain (MuJoCo ``frictionloss``).
     Every joint of the series chain carries the same chamber moment (force), so these are the module's
-    own: a bend changes only when the moment changes by more than ``bend_friction_nm`` (a dead band of
-    ``bend_friction_nm / bend_stiffness_nm_per_rad`` rad, whatever the number of disks); 0: none.
+    own: a bend that was loading reverses only once the moment has fallen by ``2 bend_friction_nm`` (a
+    dead band ``2 bend_friction_nm / bend_stiffness_nm_per_rad`` rad wide, whatever the number of disks);
+    0: none.
     ``uncertainty`` maps a parameter name to its standard error (identification); ``baseline`` and
     ``fit`` hold what calibration reports beside the parameters.
     """

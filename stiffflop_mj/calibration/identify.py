@@ -66,7 +66,7 @@ APPLY_MOMENT = True
 # the load on the tip is the reading itself, a follower load fixed in the tip's frame
 # (:func:`follower_loads`): in Load1's four force pulses the reading lies along the tip's axis, pointing to
 # the base, and the tip moves with the reading's lateral part and straightens, as a compressive load along
-# the tip's axis makes a bent arc do (``tests/test_calibration.py``, the pulse test)
+# the tip's axis makes a bent arc do (``tests/test_calibration_dynamics.py``, the pulse test)
 LOAD_SIGN = 1.0
 
 

@@ -9,8 +9,12 @@ import importlib.util  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
 import pytest  # noqa: E402
+
+if TYPE_CHECKING:
+    from stiffflop_mj.calibration import Recording
 
 _EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 
@@ -49,3 +53,21 @@ def quick_tip(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def noload() -> "Recording":
+    """The NoLoad recording of the real module, read once per test module."""
+    from stiffflop_mj import data_path
+    from stiffflop_mj.calibration import read_recording
+
+    return read_recording(data_path("stiff-flop-module") / "NoLoad.mat")
+
+
+@pytest.fixture(scope="module")
+def load1() -> "Recording":
+    """The Load1 recording of the real module (tip force and moment), read once per test module."""
+    from stiffflop_mj import data_path
+    from stiffflop_mj.calibration import read_recording
+
+    return read_recording(data_path("stiff-flop-module") / "Load1.mat")

@@ -36,16 +36,6 @@ DATA = data_path("stiff-flop-module")
 identify_module = importlib.import_module("stiffflop_mj.calibration.identify")  # the module, not the function
 
 
-@pytest.fixture(scope="module")
-def noload() -> Recording:
-    return read_recording(DATA / "NoLoad.mat")
-
-
-@pytest.fixture(scope="module")
-def load1() -> Recording:
-    return read_recording(DATA / "Load1.mat")
-
-
 def _module_json(tmp_path: Path, recording: Recording) -> Path:
     """A module.json with a baseline fitted to the recording (parameters: the defaults)."""
     module = ModuleParams()

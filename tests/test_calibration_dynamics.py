@@ -10,21 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stiffflop_mj import data_path
-from stiffflop_mj.calibration import ModuleModel, Recording, fit_registration, read_recording
+from stiffflop_mj.calibration import ModuleModel, Recording, fit_registration
 from stiffflop_mj.physics.module import ModuleParams, arm_params_from_module, read_module_json, write_module_json
-
-DATA = data_path("stiff-flop-module")
-
-
-@pytest.fixture(scope="module")
-def noload() -> Recording:
-    return read_recording(DATA / "NoLoad.mat")
-
-
-@pytest.fixture(scope="module")
-def load1() -> Recording:
-    return read_recording(DATA / "Load1.mat")
 
 
 def test_follower_load_turns_with_the_fixture() -> None:

@@ -166,6 +166,37 @@ def test_a_midpoint_via_point_out_of_reach_is_refused_before_anything_runs(tmp_p
     assert not out.exists()
 
 
+def test_a_midpoint_via_point_only_an_unsmoothed_solve_holds_is_refused():
+    """The reach check asks the experiment's own planner (smoothed, within the chambers' range), not a bare
+    solve: a first via-point 3.4 mm from where that planner holds the mid-point while its mask is active,
+    though an unsmoothed solve puts the mid-point on it then, is refused on the physics arm, and the
+    simulated arm executing the planner's motion does not come within the tolerance of it either."""
+    from stiffflop_mj.kinematics.ik import solve_within_limits
+    from stiffflop_mj.transfer.adapt import mask_phases
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+    from stiffflop_mj.transfer.midpoint import check_midpoint_reach, midpoint_reach
+
+    arm = ContinuumArm()
+    shipped = load_task(default_task_path("midpoint"))
+    task = dataclasses.replace(shipped, via_points_m=np.array([[0.029, 0.0176, 0.0776], shipped.via_points_m[1]]))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5, floor_shape="policy"))
+    backend = PhysicsBackend(arm, duration_s=task.duration_s)
+    peaks, widths = mask_phases(prep.mask, prep.t_norm, 2)
+    active = np.abs(prep.t_norm - peaks[0]) <= widths[0] * np.sqrt(2.0 * np.log(2.0))
+    target = np.tile(task.via_points_m[0], (len(prep.t_norm), 1))
+    bare = solve_within_limits(arm, q_ref, tip, backend.limits, points=[(1.5, target)], iters=10, rounds=1)
+    tol = 0.02 * arm.length_m
+    assert np.linalg.norm(arm.point(bare[active], 1.5) - target[active], axis=1).min() < 0.5e-3
+    reach = midpoint_reach(prep, tip, q_ref, backend, 1.5)
+    assert reach.distance_m[0] > tol and reach.distance_m[1] <= tol
+    with pytest.raises(ValueError, match=r"via_points\[0\] \[0.029, 0.0176, 0.0776\].*no closer than 3\.\d mm"):
+        check_midpoint_reach(reach, task, arm, backend.name)
+    measured = backend.execute(MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s).plan(target))
+    index = measured.shape[1] // 2  # the backbone sample at s = K/2
+    assert np.linalg.norm(measured[active, index] - target[active], axis=1).min() > tol
+
+
 def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
     """Against the capsule's closed form: a straight backbone on the z axis from 0 to 0.1 m and a body of
     radius R. A centre beside the shaft at (x, 0, z) grazes at x = r + R; a centre beyond the end cap moves

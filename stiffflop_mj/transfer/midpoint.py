@@ -177,9 +177,10 @@ class MidpointReach:
 
 def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Backend, s: float) -> MidpointReach:
     """How close the backbone point at ``s`` comes to each via-point of ``prepared.task`` with the tip on the
-    surgeon's cut ``tip_m`` (T, 3), within what ``backend`` can hold (``solve_within_limits`` asked to put
-    the point on the via-point throughout) and with the body's surface clear of the sphere, over the samples
-    where the via-point's mask is active (the half-maximum phase of its column, ``adapt.mask_phases``)."""
+    surgeon's cut ``tip_m`` (T, 3), in the plan the experiment's own ``MidpointPlanner`` makes for ``backend``
+    when asked to hold the point on the via-point throughout (within what the backend holds, smoothed as
+    the experiment's plans are), with the body's surface clear of the sphere, over the samples where the
+    via-point's mask is active (the half-maximum phase of its column, ``adapt.mask_phases``)."""
     task, arm = prepared.task, prepared.arm
     peaks, widths = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
     half = widths * np.sqrt(2.0 * np.log(2.0))  # the half-maximum half-width
@@ -187,9 +188,10 @@ def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Back
     J = len(peaks)
     closest, dist, when = np.full((J, 3), np.nan), np.full(J, np.inf), np.full(J, np.nan)
     touching = np.zeros(J, dtype=int)
+    planner = MidpointPlanner(backend, tip_m, q_ref, s, task.duration_s)
     for j, v in enumerate(task.via_points_m):
         target = np.tile(v, (len(prepared.t_norm), 1))
-        q = solve_within_limits(arm, q_ref, tip_m, backend.limits, points=[(s, target)], iters=10, rounds=1)
+        q = planner.plan(target)
         active = np.flatnonzero(np.abs(prepared.t_norm - peaks[j]) <= max(half[j], 1e-9))
         pts = arm.point(q[active], s)
         d = np.linalg.norm(pts - v, axis=1)

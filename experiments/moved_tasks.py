@@ -1,0 +1,95 @@
+"""Variants of a task with its via-points moved at random, each put through the experiment's own task checks.
+
+Run: .venv/bin/python experiments/moved_tasks.py [--task FILE] [--n 10] [--move-mm 6 12] [--seed 3000] [--out DIR]
+
+Each variant moves every via-point of the task by a distance drawn uniformly in ``--move-mm`` [mm] in a
+uniformly drawn direction (numpy ``default_rng(seed + k)`` for draw k); a draw that puts a via-point nearer
+the sphere's surface than the via-point rule allows (the body's radius plus the success tolerance,
+docs/tasks.md) is drawn again with the next k. Every kept variant is written to ``DIR/mv_K.json`` and
+checked as ``stiffflop experiment`` would check it before anything runs: the settings' rules, and for a
+mid-point task (one with a ``cut``) the physics arm's reach (``transfer.midpoint.midpoint_reach``, the
+experiment's own planner asked to hold the mid-point on each via-point while its mask is active, tip on the
+cut, body clear of the sphere). Prints per variant how far each via-point moved, the reach [mm] (mid-point
+tasks), and whether the experiment accepts it or why it refuses it; the last line counts them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stiffflop_mj.experiments.plan import load_demonstration
+from stiffflop_mj.experiments.settings import build_settings
+from stiffflop_mj.transfer.backends import PhysicsBackend
+from stiffflop_mj.transfer.midpoint import check_midpoint_reach, midpoint_reach, prepare_midpoint
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE
+from stiffflop_mj.transfer.task import default_task_path, load_task
+
+
+def draw(raw: dict, rng: np.random.Generator, move_m: tuple[float, float]) -> np.ndarray:
+    """The task's via-points (J, 3) [m], each moved by a uniform distance in ``move_m`` along a uniform direction."""
+    out = []
+    for v in np.asarray(raw["via_points"], dtype=float):
+        d = rng.normal(size=3)
+        out.append(v + rng.uniform(*move_m) * d / np.linalg.norm(d))
+    return np.array(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", type=Path, default=default_task_path("midpoint"), help="task JSON (default midpoint)")
+    parser.add_argument("--n", type=int, default=10, help="variants to keep (default 10)")
+    parser.add_argument("--move-mm", type=float, nargs=2, default=[6.0, 12.0], metavar=("MIN", "MAX"),
+                        help="range of each via-point's move [mm] (default 6 12)")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=3000, help="seed of the first draw (default 3000)")
+    parser.add_argument("--out", type=Path, default=Path("out/moved_tasks"), help="folder for the variants' JSON")
+    args = parser.parse_args(argv)
+    low, high = args.move_mm
+    if args.n < 1:
+        parser.error("--n: must be >= 1")
+    if not (np.isfinite(low) and np.isfinite(high) and 0.0 <= low <= high):
+        parser.error("--move-mm: expected 0 <= MIN <= MAX millimetres")
+    try:
+        base = load_task(args.task)
+        raw = json.loads(args.task.read_text())
+    except (OSError, ValueError) as exc:
+        parser.error(str(exc))
+    midpoint = base.cut_m is not None
+    settings = build_settings("midpoint" if midpoint else "tip", task_paths=(str(args.task),))
+    arm = settings.arm()
+    room = arm.radius_m + SUCCESS_TOLERANCE * arm.length_m
+    demo = load_demonstration(settings, settings.demo_task)  # as the experiment records it (master seed 0)
+    args.out.mkdir(parents=True, exist_ok=True)
+    accepted, k, kept = 0, 0, 0
+    while kept < args.n:
+        moved = draw(raw, np.random.default_rng(args.seed + k), (low * 1e-3, high * 1e-3))
+        k += 1
+        if np.min(np.linalg.norm(moved - base.sphere_center_m, axis=1) - base.sphere_radius_m) < room:
+            continue
+        kept += 1
+        path = args.out / f"mv_{k - 1}.json"
+        path.write_text(json.dumps(dict(raw, via_points=np.round(moved, 4).tolist()), indent=2))
+        line = f"{path.stem}: moved {np.round(np.linalg.norm(moved - base.via_points_m, axis=1) * 1e3, 1).tolist()} mm"
+        try:
+            build_settings(settings.experiment, task_paths=(str(path),))
+            if midpoint:
+                task = load_task(path)
+                config = settings.refinement()
+                prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True)
+                backend = PhysicsBackend(arm, duration_s=task.duration_s)
+                reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0))
+                line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
+                check_midpoint_reach(reach, task, arm, "physics")
+            accepted += 1
+            print(f"{line}: accepted", flush=True)
+        except ValueError as err:
+            print(f"{line}: refused: {err}", flush=True)
+    print(f"{accepted} of {kept} variants accepted ({k - kept} draws too near the sphere drawn again)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,49 @@
+"""experiments/moved_tasks.py: variants drawn as stated and judged by the experiment's own checks."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stiffflop_mj.transfer.task import default_task_path, load_task
+
+
+def test_tip_variants_move_each_via_point_within_the_range_and_keep_the_via_point_rule(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], experiment_script
+) -> None:
+    base = load_task(default_task_path("tip"))
+    out = tmp_path / "v"
+    args = ["--task", str(default_task_path("tip")), "--n", "4", "--move-mm", "17", "51", "--out", str(out)]
+    assert experiment_script("moved_tasks").main(args) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    files = sorted(out.glob("mv_*.json"))
+    assert len(files) == 4 and len(lines) == 5 and re.fullmatch(r"\d of 4 variants accepted .*", lines[-1])
+    for path in files:
+        task = load_task(path)
+        moved = np.linalg.norm(task.via_points_m - base.via_points_m, axis=1)
+        assert np.all((moved >= 0.017 - 1e-4) & (moved <= 0.051 + 1e-4)), moved  # rounded to 0.1 mm
+        gap = np.linalg.norm(task.via_points_m - task.sphere_center_m, axis=1) - task.sphere_radius_m
+        assert np.all(gap >= 0.019 - 1e-4), gap  # the body's 16 mm and the 3 mm tolerance
+        line = next(x for x in lines if x.startswith(path.stem + ":"))
+        assert line.endswith(": accepted") or ": refused: " in line
+        assert json.loads(path.read_text())["sphere"] == json.loads(default_task_path("tip").read_text())["sphere"]
+
+
+def test_midpoint_variant_is_judged_by_the_reach_check_and_bad_options_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], experiment_script
+) -> None:
+    """A mid-point variant prints the reach the experiment checks and its verdict follows the tolerance."""
+    script = experiment_script("moved_tasks")
+    assert script.main(["--n", "1", "--out", str(tmp_path)]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[0]
+    reach = [float(x) for x in re.search(r"reach \[([^\]]+)\] mm", line).group(1).split(",")]
+    assert line.endswith(": accepted") == (max(reach) <= 3.0)
+    if max(reach) > 3.0:  # the refusal names the first via-point beyond the tolerance
+        assert f"no closer than {next(d for d in reach if d > 3.0):.1f} mm" in line
+    for bad in (["--move-mm", "5", "2"], ["--n", "0"], ["--task", str(tmp_path / "none.json")]):
+        with pytest.raises(SystemExit):
+            script.main(bad + ["--out", str(tmp_path)])

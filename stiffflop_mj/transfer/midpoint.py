@@ -72,10 +72,10 @@ class MidpointPlanner:
     ``iters`` Gauss-Newton iterations of the tip-and-mid-point solve: enough that doubling them moves the
     mid-point's closest approach to a via-point it is asked to hold by less than 0.5 mm
     (``experiments/reach.py --iters``; with 6 it stopped short of a via-point at the edge of the
-    mid-point's reach by up to 3 mm, docs/results-0.2.0.md). ``rounds`` smoothing rounds at least and ``max_rounds`` at most (``ik.solve_within_limits``):
-    more while the backend would not command the plan as planned (its ``project`` moves q by more than
-    ``PLAN_TOLERANCE_M``: the plan leaves the chambers' range under its own loads, and the arm, clipped,
-    leaves the cut)."""
+    mid-point's reach by up to 3 mm, docs/results-0.2.0.md). ``rounds`` smoothing rounds at least and
+    ``max_rounds`` at most (``ik.solve_within_limits``): more while the backend would not command the plan
+    as planned (its ``project`` moves q by more than ``PLAN_TOLERANCE_M``: the plan leaves the chambers'
+    range under its own loads, and the arm, clipped, leaves the cut)."""
 
     backend: Backend
     tip_m: Array

@@ -55,10 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         base = load_task(args.task)
         raw = json.loads(args.task.read_text())
+        midpoint = base.cut_m is not None
+        settings = build_settings("midpoint" if midpoint else "tip", task_paths=(str(args.task),))
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
-    midpoint = base.cut_m is not None
-    settings = build_settings("midpoint" if midpoint else "tip", task_paths=(str(args.task),))
     arm = settings.arm()
     room = arm.radius_m + SUCCESS_TOLERANCE * arm.length_m
     demo = load_demonstration(settings, settings.demo_task)  # as the experiment records it (master seed 0)

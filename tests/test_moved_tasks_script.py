@@ -47,3 +47,20 @@ def test_midpoint_variant_is_judged_by_the_reach_check_and_bad_options_are_refus
     for bad in (["--move-mm", "5", "2"], ["--n", "0"], ["--task", str(tmp_path / "none.json")]):
         with pytest.raises(SystemExit):
             script.main(bad + ["--out", str(tmp_path)])
+    capsys.readouterr()
+
+
+def test_a_task_the_experiment_refuses_is_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], experiment_script
+) -> None:
+    """A task whose own via-point breaks the via-point rule is refused before any variant is drawn."""
+    task = json.loads(default_task_path("tip").read_text())
+    c = np.array(task["sphere"]["center"])
+    task["via_points"][0] = (c + [0.0, 0.0, task["sphere"]["radius"] + 0.005]).tolist()  # 5 mm off its surface
+    (tmp_path / "t.json").write_text(json.dumps(task))
+    with pytest.raises(SystemExit) as exc:
+        experiment_script("moved_tasks").main(["--task", str(tmp_path / "t.json"), "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "via_points[0]" in err[-1] and "5.0 mm from the sphere's surface" in err[-1]
+    assert not (tmp_path / "o").exists()

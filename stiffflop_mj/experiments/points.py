@@ -247,13 +247,15 @@ class MidpointPoint:
                 config: RefinementConfig, seed: int, backend: Backend,
                 init: str) -> dict[str, tuple[Prepared, PointControl]]:  # fmt: skip
         """Per task, the policy learned on its own cut (with ``init`` "adapt", its start moved onto the
-        task's via-points while their masks are active, ``midpoint.prepare_midpoint``); a task with a
+        task's via-points while their masks are active, onto the subset of them that ``backend``'s execution
+        scores highest, ``midpoint.displaced_start``); a task with a
         via-point the mid-point cannot come within the success tolerance of while its mask is active, with
         the tip on the cut and within what ``backend`` holds, is refused
         (``midpoint.check_midpoint_reach``)."""
         out: dict[str, tuple[Prepared, PointControl]] = {}
         for name, task in tasks.items():
-            prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed, adapt=init == "adapt")
+            prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed, adapt=init == "adapt",
+                                                   backend=backend)
             try:
                 reach = midpoint_reach(prepared, tip, q_ref, backend, float(config.point_s or 0.0))
                 check_midpoint_reach(reach, task, arm, backend.name)

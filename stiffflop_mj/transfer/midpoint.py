@@ -27,11 +27,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.kinematics.ik import PointTask, TipTask, solve_position, solve_within_limits, track
-from stiffflop_mj.transfer.adapt import displaced_onto, mask_phases
+from stiffflop_mj.learning.policy import GMMPolicy
+from stiffflop_mj.transfer.adapt import mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import COMMAND_TOLERANCE_M, Backend, commanded_as_planned
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
-from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, demo_path, fit_policy, learn_mask
+from stiffflop_mj.transfer.refinement import (
+    Prepared,
+    RefinementConfig,
+    demo_path,
+    evaluate_policy,
+    fit_policy,
+    learn_mask,
+)
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
@@ -39,7 +47,7 @@ PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlann
 PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
-           "midpoint_reach", "prepare_midpoint"]
+           "displaced_start", "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -114,15 +122,16 @@ def check_midpoint_config(config: RefinementConfig) -> None:
 
 def prepare_midpoint(
     arm: ContinuumArm, task: Task, demo: Demonstration, config: RefinementConfig, *, seed: int = 0,
-    adapt: bool = False,
+    adapt: bool = False, backend: Backend | None = None,
 ) -> tuple[Prepared, Array, Array]:
     """Mask, initial mid-point policy and the tip command from one demonstration.
 
     Returns (prepared, tip path (T, 3), q_ref (T, 3K)); ``prepared.q_retarget`` is q_ref and
     ``prepared.policy0`` is a GMM over [t / duration, P_mid / L0]: fitted to the mapped demonstration, or
-    with ``adapt`` to it moved onto each via-point at the peak of its mask, from where it was then (the
+    with ``adapt`` to it moved onto the via-points at the peaks of their masks, from where it was then (the
     adapted start of ``transfer.adapt``, on the mid-point's path; ``prepared.paper_start`` then holds the
-    former).
+    former). Without a ``backend`` it is moved onto every via-point; with one, onto the subset of them
+    whose start the backend's execution scores highest (:func:`displaced_start`).
     """
     check_midpoint_config(config)
     times = task.times_s
@@ -140,9 +149,9 @@ def prepare_midpoint(
     rewards, mask_gmm, mask = learn_mask(task, mid_demo, config, rng)
     # smooth reference: sequential nullspace tracking of the demonstrated mid-point path
     ref = track(arm, q0, [TipTask(tip), PointTask(config.point_s, mid_demo)], iters_per_step=2)
-    paper_rng = copy.deepcopy(rng)  # the paper's start is fitted from the same draws as without ``adapt``
-    start = displaced_onto(mid_demo, mask, t_norm, task.via_points_m) if adapt else mid_demo
-    policy0 = fit_policy(t_norm, start / arm.rest_length_m, config, rng)
+    fit_rng = copy.deepcopy(rng)  # every start is fitted from the same draws (the paper's as without ``adapt``)
+    moved = np.ones(len(task.via_points_m), dtype=bool) if adapt else np.zeros(len(task.via_points_m), dtype=bool)
+    policy0 = _start_policy(mid_demo, mask, t_norm, task.via_points_m, moved, config, fit_rng, arm.rest_length_m)
     prepared = Prepared(
         arm=arm,
         task=task,
@@ -156,10 +165,67 @@ def prepare_midpoint(
         retarget_error_m=ref.errors[:, 0],
         policy0=policy0,
     )
-    if adapt:
-        paper = replace(prepared, policy0=fit_policy(t_norm, mid_demo / arm.rest_length_m, config, paper_rng))
-        prepared = replace(prepared, paper_start=paper)
+    if not adapt:
+        return prepared, tip, ref.q
+    paper = _start_policy(mid_demo, mask, t_norm, task.via_points_m, ~moved, config, fit_rng, arm.rest_length_m)
+    prepared = replace(prepared, paper_start=replace(prepared, policy0=paper))
+    if backend is not None:
+        planner = MidpointPlanner(backend, tip, ref.q, float(config.point_s or 0.0), task.duration_s)
+        policy0, _ = displaced_start(prepared, planner, config, fit_rng)
+        prepared = replace(prepared, policy0=policy0)
     return prepared, tip, ref.q
+
+
+def _start_policy(path_m: Array, mask: Array, t_norm: Array, via_points_m: Array, moved: NDArray[np.bool_],
+                  config: RefinementConfig, rng: np.random.Generator, length_m: float) -> GMMPolicy:
+    """The mid-point policy fitted (with a copy of ``rng``) to ``path_m`` (T, 3) moved onto the via-points
+    where ``moved`` (J,) is set at the peaks of their masks and held where it was at the others'."""
+    start = path_m
+    if np.any(moved):
+        peaks, widths = mask_phases(mask, t_norm, len(via_points_m))
+        at_peaks = np.stack([np.interp(peaks, t_norm, path_m[:, d]) for d in range(3)], axis=1)
+        moves = np.where(moved[:, None], via_points_m - at_peaks, 0.0)
+        start = path_m + start_displacement(t_norm, peaks, widths, moves)
+    return fit_policy(t_norm, start / length_m, config, copy.deepcopy(rng))
+
+
+def displaced_start(
+    prepared: Prepared, planner: MidpointPlanner, config: RefinementConfig, rng: np.random.Generator,
+) -> tuple[GMMPolicy, NDArray[np.bool_]]:
+    """The adapted mid-point start: (policy, which via-points (J,) its path was moved onto).
+
+    The mid-point is moved in the tip task's nullspace within what the backend holds, so the planner's
+    mid-point is not the commanded path: moving the commanded path onto one via-point can carry the
+    executed mid-point away from another that the demonstration already passed. Of the starts moved onto
+    a subset of the via-points (held where the demonstration was at the others'), this keeps the one whose
+    motion, planned and executed by ``planner.backend``, the learned objective scores highest: a local
+    search over the subsets from "all" (each step toggles the via-point that raises the return most; with
+    two via-points that visits all four). Each candidate costs one planned and executed rollout; the
+    refinement's trials are not spent on it.
+    """
+    task = prepared.task
+    length = prepared.arm.rest_length_m
+
+    def score(moved: NDArray[np.bool_]) -> tuple[float, GMMPolicy]:
+        policy = _start_policy(prepared.demo_path_m, prepared.mask, prepared.t_norm, task.via_points_m, moved,
+                               config, rng, length)  # fmt: skip
+        return evaluate_policy(prepared, task, policy, planner.backend, config, planner=planner)[0].ret, policy
+
+    moved = np.ones(len(task.via_points_m), dtype=bool)
+    best, policy = score(moved)
+    seen = {moved.tobytes()}
+    while True:
+        trials = []
+        for j in range(moved.size):
+            flip = moved.copy()
+            flip[j] = ~flip[j]
+            if flip.tobytes() not in seen:
+                seen.add(flip.tobytes())
+                trials.append((*score(flip), flip))
+        top = max(trials, key=lambda c: c[0], default=None)
+        if top is None or top[0] <= best:
+            return policy, moved
+        best, policy, moved = top
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,6 +1,7 @@
 """Mid-point control: the surgeon's cut path, the mid-point pipeline and its planner on each backend."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import pytest
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import MidpointPlanner, cut_path, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import MidpointPlanner, cut_path, displaced_start, prepare_midpoint
 from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -48,6 +49,49 @@ def test_midpoint_pipeline_keeps_the_tip_on_the_cut():
         prepare_midpoint(arm, task, demo, motion)
     with pytest.raises(ValueError, match="floor_shape 'motion': the policy must output the arm's 9"):
         motion_floor(prep, motion)
+
+
+def test_the_adapted_midpoint_start_is_the_best_scored_of_its_via_point_subsets():
+    """With a backend, the adapted start is moved onto the subset of via-points whose planned and executed
+    start the learned objective scores highest. Oracle: every subset's start built here from the public
+    pieces (the displacement, the fit) with the same draws. On the shipped task on the analytic arm moving
+    onto both via-points is not the best: the chosen start scores higher than that."""
+    from stiffflop_mj.transfer.adapt import mask_phases, start_displacement
+    from stiffflop_mj.transfer.start import fit_policy
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    config = RefinementConfig(point_s=1.5)
+    backend = KinematicBackend(arm)
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True)
+    planner = MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s)
+    policy, moved, tried = displaced_start(prep, planner, config, np.random.default_rng(5))
+    t, V, mid = prep.t_norm, task.via_points_m, prep.demo_path_m
+    peaks, widths = mask_phases(prep.mask, t, len(V))
+    at_peaks = np.stack([np.interp(peaks, t, mid[:, d]) for d in range(3)], axis=1)
+
+    def score(p):
+        return evaluate_policy(prep, task, p, backend, config, planner=planner)[0].ret
+
+    returns = {}
+    for subset in itertools.product((False, True), repeat=len(V)):
+        path = mid + start_displacement(t, peaks, widths, (V - at_peaks) * np.array(subset)[:, None])
+        candidate = fit_policy(t, path / arm.rest_length_m, config, np.random.default_rng(5))
+        returns[subset] = score(candidate)
+        if subset == tuple(moved):
+            np.testing.assert_allclose(candidate.to_theta(), policy.to_theta())
+    assert score(policy) == pytest.approx(max(returns.values()))
+    assert sorted(tried) == ["none", "via1", "via1+via2", "via2"]  # two via-points: all four subsets tried
+    assert tried["via1+via2"].ret == pytest.approx(returns[(True, True)]) and tried["none"].ret == pytest.approx(
+        returns[(False, False)])
+    assert tuple(moved) != (True, True) and score(policy) > returns[(True, True)] + 1.0
+    # through prepare_midpoint: the same choice; without a backend the start is moved onto both
+    chosen, _, _ = prepare_midpoint(arm, task, demo, config, adapt=True, backend=backend)
+    assert score(chosen.policy0) == pytest.approx(max(score(chosen.paper_start.policy0), score(prep.policy0),
+                                                      score(chosen.policy0)))
+    assert score(chosen.policy0) > score(prep.policy0) + 1.0
+    assert max(e.ret for e in chosen.start_candidates.values()) == pytest.approx(score(chosen.policy0))
 
 
 def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():

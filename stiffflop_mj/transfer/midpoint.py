@@ -31,7 +31,7 @@ from stiffflop_mj.learning.policy import GMMPolicy
 from stiffflop_mj.transfer.adapt import mask_phases, start_displacement
 from stiffflop_mj.transfer.backends import COMMAND_TOLERANCE_M, Backend, commanded_as_planned
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, candidate_names, sphere_clearance_m
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, Evaluation, candidate_names, sphere_clearance_m
 from stiffflop_mj.transfer.refinement import (
     Prepared,
     RefinementConfig,
@@ -171,8 +171,8 @@ def prepare_midpoint(
     prepared = replace(prepared, paper_start=replace(prepared, policy0=paper))
     if backend is not None:
         planner = MidpointPlanner(backend, tip, ref.q, float(config.point_s or 0.0), task.duration_s)
-        policy0, _ = displaced_start(prepared, planner, config, fit_rng)
-        prepared = replace(prepared, policy0=policy0)
+        policy0, _, tried = displaced_start(prepared, planner, config, fit_rng)
+        prepared = replace(prepared, policy0=policy0, start_candidates=tried)
     return prepared, tip, ref.q
 
 
@@ -191,8 +191,9 @@ def _start_policy(path_m: Array, mask: Array, t_norm: Array, via_points_m: Array
 
 def displaced_start(
     prepared: Prepared, planner: MidpointPlanner, config: RefinementConfig, rng: np.random.Generator,
-) -> tuple[GMMPolicy, NDArray[np.bool_]]:
-    """The adapted mid-point start: (policy, which via-points (J,) its path was moved onto).
+) -> tuple[GMMPolicy, NDArray[np.bool_], dict[str, Evaluation]]:
+    """The adapted mid-point start: (policy, which via-points (J,) its path was moved onto, the evaluation
+    of every start tried, keyed by the via-points it was moved onto: "via1+via2", "via2", ..., "none").
 
     The mid-point is moved in the tip task's nullspace within what the backend holds, so the planner's
     mid-point is not the commanded path: moving the commanded path onto one via-point can carry the
@@ -204,12 +205,15 @@ def displaced_start(
     refinement's trials are not spent on it.
     """
     task = prepared.task
-    length = prepared.arm.rest_length_m
+    names = [n for n in prepared.names if n.startswith("via")][: len(task.via_points_m)]
+    tried: dict[str, Evaluation] = {}
 
     def score(moved: NDArray[np.bool_]) -> tuple[float, GMMPolicy]:
         policy = _start_policy(prepared.demo_path_m, prepared.mask, prepared.t_norm, task.via_points_m, moved,
-                               config, rng, length)  # fmt: skip
-        return evaluate_policy(prepared, task, policy, planner.backend, config, planner=planner)[0].ret, policy
+                               config, rng, prepared.arm.rest_length_m)  # fmt: skip
+        ev = evaluate_policy(prepared, task, policy, planner.backend, config, planner=planner)[0]
+        tried["+".join(n for n, m in zip(names, moved, strict=True) if m) or "none"] = ev
+        return ev.ret, policy
 
     moved = np.ones(len(task.via_points_m), dtype=bool)
     best, policy = score(moved)
@@ -224,7 +228,7 @@ def displaced_start(
                 trials.append((*score(flip), flip))
         top = max(trials, key=lambda c: c[0], default=None)
         if top is None or top[0] <= best:
-            return policy, moved
+            return policy, moved, tried
         best, policy, moved = top
 
 

@@ -213,7 +213,9 @@ class Prepared:
     mask_gmm on [t/duration, r]; mask (T, J) = GMR mean of r given t (clipped at 0); q_retarget (T, 3K)
     the IK of the demonstration; policy0 the initial GMM policy on [t/duration, q/L0]; paper_start the
     preparation whose policy0 is the paper's start (the demonstration's own policy), where this one's
-    policy0 was adapted to the task (``transfer.adapt``), else None.
+    policy0 was adapted to the task (``transfer.adapt``), else None; start_candidates the starts the
+    adapted mid-point start was chosen among, by the via-points each was moved onto ("via1+via2", ...,
+    "none"), with their evaluations (``midpoint.displaced_start``; empty elsewhere).
     """
 
     arm: ContinuumArm
@@ -230,6 +232,7 @@ class Prepared:
     coordinates: PolicyCoordinates | None = None
     paper_start: Prepared | None = field(default=None, repr=False)
     floors: dict[tuple[Any, ...], Array] = field(default_factory=dict, repr=False)  # motion_floor's cache
+    start_candidates: dict[str, Evaluation] = field(default_factory=dict, repr=False)
 
     @property
     def t_norm(self) -> Array:

@@ -68,7 +68,8 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                 "default: the refinements documented in docs/method_notes.md"}, "method"),  # fmt: skip
     Option("--init", {"choices": INITS,
                       "help": "the initial policy: adapt, the demonstration moved onto each via-point while "
-                              "its mask is active, its body held off the sphere; demo, the "
+                              "its mask is active, its body held off the sphere (midpoint: onto the via-points "
+                              "whose executed start scores highest); demo, the "
                               "retargeted demonstration as it is (default: adapt; demo with --method paper)"},
            "init"),  # fmt: skip
     Option("--credit", {"choices": CREDITS,

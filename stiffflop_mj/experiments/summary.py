@@ -57,7 +57,9 @@ def summarize(settings: ExperimentSettings, task: Task, prepared: Prepared, init
               wall_s: float, *, reference: Evaluation | None = None) -> dict[str, Any]:  # fmt: skip
     """The summary of one (sub-)experiment: settings, the mask and policy learned, the initial policy's
     ("demo") and the final policies' figures, failures and time; where the initial policy was adapted to
-    the task, the paper's start's figures (``reference``, "paper_start") and how many runs end above it."""
+    the task, the paper's start's figures (``reference``, "paper_start") and how many runs end above it;
+    where the start was chosen among candidates (the mid-point's, ``midpoint.displaced_start``), theirs
+    ("start_candidates", each as the task checks executed it)."""
     arm = prepared.arm
     nv, ni = len(task.via_points_m), len(task.irrelevant_m)
     mask_irr = prepared.mask[:, nv : nv + ni]
@@ -80,6 +82,8 @@ def summarize(settings: ExperimentSettings, task: Task, prepared: Prepared, init
         "policy": {"n_components": prepared.policy0.n_components, "n_params": prepared.policy0.n_params},
         "demo": {**_evaluation(initial), "retarget_error_m_max": float(prepared.retarget_error_m.max())},
         **_paper_start(runs, initial, reference),
+        **({"start_candidates": {k: _evaluation(v) for k, v in prepared.start_candidates.items()}}
+           if prepared.start_candidates else {}),
         "final": _final(runs, task, arm.length_m, initial.ret),
         "failed_runs": {str(k): v for k, v in runs.failures.items()},
         "time": {

@@ -10,7 +10,10 @@ checked as ``stiffflop experiment`` would check it before anything runs: the set
 mid-point task (one with a ``cut``) the physics arm's reach (``transfer.midpoint.midpoint_reach``, the
 experiment's own planner asked to hold the mid-point on each via-point while its mask is active, tip on the
 cut, body clear of the sphere). Prints per variant how far each via-point moved, the reach [mm] (mid-point
-tasks), and whether the experiment accepts it or why it refuses it; the last line counts them.
+tasks), and whether the experiment accepts it or why it refuses it; for an accepted mid-point variant also
+the adapted start the experiment would choose (``midpoint.displaced_start``: the via-points it is moved
+onto, its executed via-point distances and return) beside the start moved onto every via-point and the
+paper's ("none"). The last line counts them.
 """
 
 from __future__ import annotations
@@ -36,6 +39,16 @@ def draw(raw: dict, rng: np.random.Generator, move_m: tuple[float, float]) -> np
         d = rng.normal(size=3)
         out.append(v + rng.uniform(*move_m) * d / np.linalg.norm(d))
     return np.array(out)
+
+
+def start_line(candidates: dict) -> str:
+    """The adapted start chosen (the highest return of the candidates) and, beside it, the start moved onto
+    every via-point and the paper's: their executed via-point distances [mm] and returns."""
+    best = max(candidates, key=lambda k: candidates[k].ret)
+    shown = [best] + [k for k in (max(candidates, key=len), "none") if k != best and k in candidates]
+    parts = [f"{k} via {np.round(candidates[k].via_point_distance_m * 1e3, 1).tolist()} mm, return "
+             f"{candidates[k].ret:.2f}" for k in shown]  # fmt: skip
+    return f", start moved onto {parts[0]} (" + "; ".join(parts[1:]) + ")" if len(parts) > 1 else f", start {parts[0]}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,11 +91,12 @@ def main(argv: list[str] | None = None) -> int:
             if midpoint:
                 task = load_task(path)
                 config = settings.refinement()
-                prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True)
                 backend = PhysicsBackend(arm, duration_s=task.duration_s)
+                prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True, backend=backend)
                 reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0))
                 line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
                 check_midpoint_reach(reach, task, arm, "physics")
+                line += start_line(prep.start_candidates)
             accepted += 1
             print(f"{line}: accepted", flush=True)
         except ValueError as err:

@@ -9,7 +9,7 @@ import pytest
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import MidpointPlanner, cut_path, displaced_start, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import MidpointPlanner, best_subset, cut_path, displaced_start, prepare_midpoint
 from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -82,7 +82,7 @@ def test_the_adapted_midpoint_start_is_the_best_scored_of_its_via_point_subsets(
         if subset == tuple(moved):
             np.testing.assert_allclose(candidate.to_theta(), policy.to_theta())
     assert score(policy) == pytest.approx(max(returns.values()))
-    assert sorted(tried) == ["none", "via1", "via1+via2", "via2"]  # two via-points: all four subsets tried
+    assert sorted(tried) == ["none", "via1", "via1+via2", "via2"]  # every subset tried
     assert tried["via1+via2"].ret == pytest.approx(returns[(True, True)]) and tried["none"].ret == pytest.approx(
         returns[(False, False)])
     assert tuple(moved) != (True, True) and score(policy) > returns[(True, True)] + 1.0
@@ -92,6 +92,29 @@ def test_the_adapted_midpoint_start_is_the_best_scored_of_its_via_point_subsets(
                                                       score(chosen.policy0)))
     assert score(chosen.policy0) > score(prep.policy0) + 1.0
     assert max(e.ret for e in chosen.start_candidates.values()) == pytest.approx(score(chosen.policy0))
+
+
+def test_best_subset_tries_every_subset_up_to_the_limit_and_climbs_beyond():
+    """Exhaustive: the argmax of an arbitrary score, "all" on a tie; beyond the limit, a local search that
+    finds the maximum of a score additive over the items and stops at a local maximum otherwise."""
+    rng = np.random.default_rng(0)
+    table = {c: float(rng.normal()) for c in itertools.product((True, False), repeat=3)}
+    calls = []
+
+    def score(m):
+        calls.append(tuple(m))
+        return table[tuple(m)]
+
+    assert tuple(best_subset(3, score)) == max(table, key=table.get) and len(calls) == 8
+    assert best_subset(2, lambda m: 1.0).all()  # a tie keeps the start moved onto every via-point
+    gains = np.array([0.5, -1.0, 2.0, -0.2, 0.1, -3.0])
+    calls.clear()
+    chosen = best_subset(6, lambda m: calls.append(1) or float(gains[m].sum()), exhaustive_up_to=4)
+    np.testing.assert_array_equal(chosen, gains > 0)
+    assert len(calls) < 2**6  # not exhaustive
+    # a local maximum: from "all", dropping either item alone lowers the score, though "none" is best
+    trap = lambda m: 1.0 if m.all() else (5.0 if not m.any() else 0.0)  # noqa: E731
+    assert best_subset(5, trap, exhaustive_up_to=4).all() and not best_subset(4, trap).any()
 
 
 def test_physics_plan_stays_within_the_chambers_and_the_tip_follows_the_cut():

@@ -7,7 +7,8 @@ paper's q0(t) = integral of (I - J^+ J) J^+(s) dP/dt; what is learned and refine
 * The policy Omega over [t, P_mid] (P in units of L0) is initialized from the same demonstration as the
   tip experiment, mapped onto the mid-point: the demonstration is rescaled to the soft arm (ratio of arm
   lengths), then by the ratio of the mid-point's and the demonstration's distance from the base at the
-  start (the arm holding the first cut command with its nullspace at rest).
+  start (the arm holding the first cut command with its nullspace at rest). The adapted start (the
+  default) moves it onto the via-points it needs to be moved onto (``displaced_start``).
 * The mask is learned from the demonstration's candidates at that scale (mid-point via-point distances
   and sphere avoidance; no irrelevant candidate, as in the paper).
 * A trial's mid-point path is read out by GMR, turned into q(t) by the ``MidpointPlanner`` (the batched
@@ -20,6 +21,8 @@ the trocar error reported is the distance of the measured backbone from that por
 from __future__ import annotations
 
 import copy
+import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -47,7 +50,7 @@ PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlann
 PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
 __all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
-           "displaced_start", "midpoint_reach", "prepare_midpoint"]
+           "best_subset", "displaced_start", "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -189,6 +192,38 @@ def _start_policy(path_m: Array, mask: Array, t_norm: Array, via_points_m: Array
     return fit_policy(t_norm, start / length_m, config, copy.deepcopy(rng))
 
 
+EXHAUSTIVE_VIA_POINTS = 4  # up to this many via-points every subset is tried for the mid-point's start
+
+
+def best_subset(n: int, score: Callable[[NDArray[np.bool_]], float], *,
+                exhaustive_up_to: int = EXHAUSTIVE_VIA_POINTS) -> NDArray[np.bool_]:
+    """The subset (n,) of n items with the highest ``score``, ties going to the larger subset tried first.
+
+    Up to ``exhaustive_up_to`` items every subset is scored ("all" first, "none" last); beyond, a local
+    search from "all": each step toggles the item whose toggle raises the score most, until none does.
+    """
+    if n <= exhaustive_up_to:
+        subsets = [np.array(c, dtype=bool) for c in itertools.product((True, False), repeat=n)]
+        scores = [score(c) for c in subsets]
+        return subsets[int(np.argmax(scores))]  # argmax: the first of equal scores
+    moved = np.ones(n, dtype=bool)
+    best, seen = score(moved), {moved.tobytes()}
+    while True:
+        step = None
+        for j in range(n):
+            flip = moved.copy()
+            flip[j] = ~flip[j]
+            if flip.tobytes() in seen:
+                continue
+            seen.add(flip.tobytes())
+            value = score(flip)
+            if value > best:
+                best, step = value, flip
+        if step is None:
+            return moved
+        moved = step
+
+
 def displaced_start(
     prepared: Prepared, planner: MidpointPlanner, config: RefinementConfig, rng: np.random.Generator,
 ) -> tuple[GMMPolicy, NDArray[np.bool_], dict[str, Evaluation]]:
@@ -198,38 +233,27 @@ def displaced_start(
     The mid-point is moved in the tip task's nullspace within what the backend holds, so the planner's
     mid-point is not the commanded path: moving the commanded path onto one via-point can carry the
     executed mid-point away from another that the demonstration already passed. Of the starts moved onto
-    a subset of the via-points (held where the demonstration was at the others'), this keeps the one whose
-    motion, planned and executed by ``planner.backend``, the learned objective scores highest: a local
-    search over the subsets from "all" (each step toggles the via-point that raises the return most; with
-    two via-points that visits all four). Each candidate costs one planned and executed rollout; the
-    refinement's trials are not spent on it.
+    a subset of the via-points (held where the demonstration was at the others'; "none" is the paper's
+    start), this keeps the one whose motion, planned and executed by ``planner.backend``, the learned
+    objective scores highest (:func:`best_subset`: every subset up to ``EXHAUSTIVE_VIA_POINTS``
+    via-points). Each candidate costs one planned and executed rollout; the refinement's trials are not
+    spent on it.
     """
     task = prepared.task
     names = [n for n in prepared.names if n.startswith("via")][: len(task.via_points_m)]
     tried: dict[str, Evaluation] = {}
+    policies: dict[bytes, GMMPolicy] = {}
 
-    def score(moved: NDArray[np.bool_]) -> tuple[float, GMMPolicy]:
+    def score(moved: NDArray[np.bool_]) -> float:
         policy = _start_policy(prepared.demo_path_m, prepared.mask, prepared.t_norm, task.via_points_m, moved,
                                config, rng, prepared.arm.rest_length_m)  # fmt: skip
         ev = evaluate_policy(prepared, task, policy, planner.backend, config, planner=planner)[0]
         tried["+".join(n for n, m in zip(names, moved, strict=True) if m) or "none"] = ev
-        return ev.ret, policy
+        policies[moved.tobytes()] = policy
+        return ev.ret
 
-    moved = np.ones(len(task.via_points_m), dtype=bool)
-    best, policy = score(moved)
-    seen = {moved.tobytes()}
-    while True:
-        trials = []
-        for j in range(moved.size):
-            flip = moved.copy()
-            flip[j] = ~flip[j]
-            if flip.tobytes() not in seen:
-                seen.add(flip.tobytes())
-                trials.append((*score(flip), flip))
-        top = max(trials, key=lambda c: c[0], default=None)
-        if top is None or top[0] <= best:
-            return policy, moved, tried
-        best, policy, moved = top
+    moved = best_subset(len(task.via_points_m), score)
+    return policies[moved.tobytes()], moved, tried
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ cut, body clear of the sphere). Prints per variant how far each via-point moved,
 tasks), and whether the experiment accepts it or why it refuses it; for an accepted mid-point variant also
 the adapted start the experiment would choose (``midpoint.displaced_start``: the via-points it is moved
 onto, its executed via-point distances and return) beside the start moved onto every via-point and the
-paper's ("none"). The last line counts them.
+paper's ("none"). The first line judges the task itself the same way; the last counts the variants accepted.
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from stiffflop_mj.experiments.plan import load_demonstration
-from stiffflop_mj.experiments.settings import build_settings
+from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.backends import PhysicsBackend
+from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import check_midpoint_reach, midpoint_reach, prepare_midpoint
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE
 from stiffflop_mj.transfer.task import default_task_path, load_task
@@ -49,6 +50,26 @@ def start_line(candidates: dict) -> str:
     parts = [f"{k} via {np.round(candidates[k].via_point_distance_m * 1e3, 1).tolist()} mm, return "
              f"{candidates[k].ret:.2f}" for k in shown]  # fmt: skip
     return f", start moved onto {parts[0]} (" + "; ".join(parts[1:]) + ")" if len(parts) > 1 else f", start {parts[0]}"
+
+
+def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tuple[str, bool]:
+    """(", reach [...] mm, start ...: accepted" or ": refused: why", accepted) for the task at ``path``, as
+    ``stiffflop experiment`` checks it (the reach and the start: mid-point tasks only)."""
+    line = ""
+    try:
+        build_settings(settings.experiment, task_paths=(str(path),))
+        task = load_task(path)
+        if task.cut_m is not None:
+            arm, config = settings.arm(), settings.refinement()
+            backend = PhysicsBackend(arm, duration_s=task.duration_s)
+            prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True, backend=backend)
+            reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0))
+            line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
+            check_midpoint_reach(reach, task, arm, "physics")
+            line += start_line(prep.start_candidates)
+    except ValueError as err:
+        return f"{line}: refused: {err}", False
+    return f"{line}: accepted", True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     room = arm.radius_m + SUCCESS_TOLERANCE * arm.length_m
     demo = load_demonstration(settings, settings.demo_task)  # as the experiment records it (master seed 0)
     args.out.mkdir(parents=True, exist_ok=True)
+    print(f"{args.task.name} (the task itself)" + judge(args.task, settings, demo)[0], flush=True)
     accepted, k, kept = 0, 0, 0
     while kept < args.n:
         moved = draw(raw, np.random.default_rng(args.seed + k), (low * 1e-3, high * 1e-3))
@@ -86,21 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         path = args.out / f"mv_{k - 1}.json"
         path.write_text(json.dumps(dict(raw, via_points=np.round(moved, 4).tolist()), indent=2))
         line = f"{path.stem}: moved {np.round(np.linalg.norm(moved - base.via_points_m, axis=1) * 1e3, 1).tolist()} mm"
-        try:
-            build_settings(settings.experiment, task_paths=(str(path),))
-            if midpoint:
-                task = load_task(path)
-                config = settings.refinement()
-                backend = PhysicsBackend(arm, duration_s=task.duration_s)
-                prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True, backend=backend)
-                reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0))
-                line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
-                check_midpoint_reach(reach, task, arm, "physics")
-                line += start_line(prep.start_candidates)
-            accepted += 1
-            print(f"{line}: accepted", flush=True)
-        except ValueError as err:
-            print(f"{line}: refused: {err}", flush=True)
+        verdict, ok = judge(path, settings, demo)
+        accepted += ok
+        print(line + verdict, flush=True)
     print(f"{accepted} of {kept} variants accepted ({k - kept} draws too near the sphere drawn again)")
     return 0
 

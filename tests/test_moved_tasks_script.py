@@ -21,7 +21,8 @@ def test_tip_variants_move_each_via_point_within_the_range_and_keep_the_via_poin
     assert experiment_script("moved_tasks").main(args) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     files = sorted(out.glob("mv_*.json"))
-    assert len(files) == 4 and len(lines) == 5 and re.fullmatch(r"\d of 4 variants accepted .*", lines[-1])
+    assert lines[0] == "tip.json (the task itself): accepted"
+    assert len(files) == 4 and len(lines) == 6 and re.fullmatch(r"\d of 4 variants accepted .*", lines[-1])
     for path in files:
         task = load_task(path)
         moved = np.linalg.norm(task.via_points_m - base.via_points_m, axis=1)
@@ -39,7 +40,10 @@ def test_midpoint_variant_is_judged_by_the_reach_check_and_bad_options_are_refus
     """A mid-point variant prints the reach the experiment checks and its verdict follows the tolerance."""
     script = experiment_script("moved_tasks")
     assert script.main(["--n", "1", "--out", str(tmp_path)]) == 0
-    line = capsys.readouterr().out.strip().splitlines()[0]
+    first, line = capsys.readouterr().out.strip().splitlines()[:2]
+    # the shipped task itself: accepted, its start chosen among the subsets of its via-points
+    assert first.startswith("midpoint.json (the task itself), reach [") and first.endswith(": accepted")
+    assert re.search(r"start (moved onto )?(via1\+via2|via1|via2|none) via \[", first), first
     reach = [float(x) for x in re.search(r"reach \[([^\]]+)\] mm", line).group(1).split(",")]
     assert line.endswith(": accepted") == (max(reach) <= 3.0)
     if max(reach) > 3.0:  # the refusal names the first via-point beyond the tolerance

@@ -47,8 +47,12 @@ def start_line(candidates: dict) -> str:
     every via-point and the paper's: their executed via-point distances [mm] and returns."""
     best = max(candidates, key=lambda k: candidates[k].ret)
     shown = [best] + [k for k in (max(candidates, key=len), "none") if k != best and k in candidates]
-    parts = [f"{k} via {np.round(candidates[k].via_point_distance_m * 1e3, 1).tolist()} mm, return "
-             f"{candidates[k].ret:.2f}" for k in shown]  # fmt: skip
+    def part(k: str) -> str:
+        ev = candidates[k]
+        on = f", {ev.violation_steps} steps on the sphere" if ev.violation_steps else ""
+        return f"{k} via {np.round(ev.via_point_distance_m * 1e3, 1).tolist()} mm{on}, return {ev.ret:.2f}"
+
+    parts = [part(k) for k in shown]
     return f", start moved onto {parts[0]} (" + "; ".join(parts[1:]) + ")" if len(parts) > 1 else f", start {parts[0]}"
 
 

@@ -196,6 +196,12 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     limit = np.maximum(np.array(paper["via_point_distance_m"]) / 2, 0.01 * summary["arm_length_m"])
     assert summary["criteria"]["limits_m"]["via"] == pytest.approx(limit.tolist())
     assert f"above the paper's start ({paper['return']:.2f})" in one_line_summary(summary)
+    # the start chosen among the subsets of the via-points: every one listed, the start's the highest return
+    tried = summary["start_candidates"]
+    assert sorted(tried) == ["none", "via1", "via1+via2", "via2"]
+    assert tried["none"]["via_point_distance_m"] == pytest.approx(paper["via_point_distance_m"], abs=2e-4)
+    best = max(tried.values(), key=lambda e: e["return"])  # on the arm alone; the start's figures in the scene
+    assert best["via_point_distance_m"] == pytest.approx(start["via_point_distance_m"], abs=2e-4)
     config = (tmp_path / "scene" / "config.json").read_text()
     assert '"scene": true' in config
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")

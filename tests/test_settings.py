@@ -117,7 +117,7 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
 
     from stiffflop_mj.experiments.plan import RERUN_KEYS
     optional = ("plan_smoothing_s", "planner_iters", "planner_rounds", "init_keep_out", "init_anchored",
-                "init_keep_out_search", "init_midpoint_adapt")
+                "init_keep_out_search", "init_midpoint_adapt", "init_midpoint_subsets")
     paper_start = config_dict(ExperimentSettings("tip", workers=1, init="demo"))
     before = {k: paper_start.get(k) for k in RERUN_KEYS if k not in optional}
     expected = hashlib.sha256(json.dumps(before, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -139,6 +139,10 @@ def test_plan_smoothing_reaches_the_physics_backend_and_keeps_a_default_run_s_ha
     gen = config_dict(ExperimentSettings("generalize", workers=1))
     assert gen["init_keep_out"] is True and default["init_keep_out"] is True and "init_keep_out" not in mid
     assert mid["init_midpoint_adapt"] is True and "init_midpoint_adapt" not in gen
+    # the mid-point's start chosen among the subsets of its via-points: a folder from before does not resume
+    assert mid["init_midpoint_subsets"] is True and "init_midpoint_subsets" not in gen
+    assert config_hash({k: v for k, v in mid.items() if k != "init_midpoint_subsets"}) != mid["config_hash"]
+    assert "init_midpoint_subsets" not in config_dict(ExperimentSettings("midpoint", workers=1, init="demo"))
     assert "init_keep_out" not in config_dict(ExperimentSettings("generalize", workers=1, init="demo"))
     assert config_hash({k: v for k, v in gen.items() if k != "init_keep_out"}) != gen["config_hash"]
     s = ExperimentSettings("midpoint", workers=1, plan_smoothing_s=0.05)

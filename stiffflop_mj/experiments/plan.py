@@ -34,7 +34,7 @@ __all__ = ["RERUN_KEYS", "Plan", "SubPlan", "config_dict", "config_hash", "load_
 RERUN_KEYS = ("experiment", "backend", "runs", "iterations", "seed", "n_links", "rest_length_m", "point",
               "scene", "tasks", "demo_path", "method", "init", "refinement", "plan_smoothing_s",
               "planner_iters", "planner_rounds", "init_keep_out", "init_anchored", "init_keep_out_search",
-              "init_midpoint_adapt")  # fmt: skip
+              "init_midpoint_adapt", "init_midpoint_subsets")  # fmt: skip
 
 
 def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
@@ -72,6 +72,7 @@ def config_dict(settings: ExperimentSettings) -> dict[str, Any]:
         config["init_keep_out_search"] = True  # ... its keep-out's margin searched (transfer.start)
     if settings.init == "adapt" and settings.spec.point == "midpoint":
         config["init_midpoint_adapt"] = True  # the mid-point's start moved onto the via-points (prepare_midpoint)
+        config["init_midpoint_subsets"] = True  # ... onto the best-scored subset of them (midpoint.displaced_start)
     config["config_hash"] = config_hash(config)
     return config
 

@@ -28,7 +28,7 @@ from stiffflop_mj.experiments.plan import load_demonstration
 from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstration import Demonstration
-from stiffflop_mj.transfer.midpoint import check_midpoint_reach, midpoint_reach, prepare_midpoint
+from stiffflop_mj.transfer.midpoint import REACH_CORRECTIONS, check_midpoint_reach, midpoint_reach, prepare_midpoint
 from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
@@ -67,7 +67,8 @@ def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tupl
             arm, config = settings.arm(), settings.refinement()
             backend = PhysicsBackend(arm, duration_s=task.duration_s)
             prep, tip, q_ref = prepare_midpoint(arm, task, demo, config, adapt=True, backend=backend)
-            reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0))
+            reach = midpoint_reach(prep, tip, q_ref, backend, float(config.point_s or 0.0),
+                                   corrections=REACH_CORRECTIONS)
             line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
             check_midpoint_reach(reach, task, arm, "physics")
             line += start_line(prep.start_candidates)

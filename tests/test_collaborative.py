@@ -270,6 +270,37 @@ def test_a_midpoint_via_point_only_an_unsmoothed_solve_holds_is_refused():
     assert np.linalg.norm(measured[active, index] - target[active], axis=1).min() > tol
 
 
+def test_a_midpoint_via_point_the_planner_brings_but_does_not_hold_the_point_to_is_accepted():
+    """A first via-point 4.2 mm from where the planner holds the mid-point while its mask is active: with
+    the experiment's corrections (the target moved by the plan's miss) the planner brings it within the
+    tolerance, the experiment's check accepts it, and MuJoCo executing that plan confirms the distance."""
+    from stiffflop_mj.transfer.adapt import mask_phases
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+    from stiffflop_mj.transfer.midpoint import REACH_CORRECTIONS, check_midpoint_reach, midpoint_reach
+
+    arm = ContinuumArm()
+    shipped = load_task(default_task_path("midpoint"))
+    via = np.array([0.0174, 0.0204, 0.0796])  # moved 10.3 mm from the shipped first via-point
+    task = dataclasses.replace(shipped, via_points_m=np.array([via, shipped.via_points_m[1]]))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, RefinementConfig(point_s=1.5, floor_shape="policy"))
+    backend = PhysicsBackend(arm, duration_s=task.duration_s)
+    tol = 0.02 * arm.length_m
+    held = midpoint_reach(prep, tip, q_ref, backend, 1.5)
+    with pytest.raises(ValueError, match=r"via_points\[0\].*no closer than 4\.\d mm"):
+        check_midpoint_reach(held, task, arm, backend.name)
+    brought = midpoint_reach(prep, tip, q_ref, backend, 1.5, corrections=REACH_CORRECTIONS)
+    assert brought.distance_m[0] < 0.5 * tol and np.all(brought.distance_m <= held.distance_m)
+    check_midpoint_reach(brought, task, arm, backend.name)  # accepted
+    np.testing.assert_allclose(arm.point(brought.plans_q[0], 1.5)[np.argmin(np.abs(task.times_s - brought.time_s[0]))],
+                               brought.closest_m[0], atol=1e-12)  # fmt: skip
+    peaks, widths = mask_phases(prep.mask, prep.t_norm, 2)
+    active = np.abs(prep.t_norm - peaks[0]) <= widths[0] * np.sqrt(2.0 * np.log(2.0))
+    measured = backend.execute(brought.plans_q[0])
+    index = measured.shape[1] // 2  # the backbone sample at s = K/2
+    assert np.linalg.norm(measured[active, index] - via, axis=1).min() < 0.5 * tol + 0.5e-3
+
+
 def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
     """Against the capsule's closed form: a straight backbone on the z axis from 0 to 0.1 m and a body of
     radius R. A centre beside the shaft at (x, 0, z) grazes at x = r + R; a centre beyond the end cap moves

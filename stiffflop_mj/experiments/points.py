@@ -21,6 +21,7 @@ from stiffflop_mj.transfer.backends import Backend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import (
     PLANNER_ITERS,
+    REACH_CORRECTIONS,
     MidpointPlanner,
     check_midpoint_config,
     check_midpoint_reach,
@@ -257,7 +258,8 @@ class MidpointPoint:
             prepared, tip, q_ref = prepare_midpoint(arm, task, demo, config, seed=seed, adapt=init == "adapt",
                                                    backend=backend)
             try:
-                reach = midpoint_reach(prepared, tip, q_ref, backend, float(config.point_s or 0.0))
+                reach = midpoint_reach(prepared, tip, q_ref, backend, float(config.point_s or 0.0),
+                                       corrections=REACH_CORRECTIONS)
                 check_midpoint_reach(reach, task, arm, backend.name)
             except ValueError as err:
                 raise ValueError(f"{name}: {err}") from None

@@ -49,8 +49,8 @@ Array = NDArray[np.float64]
 PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
 PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
-__all__ = ["MidpointPlanner", "MidpointReach", "check_midpoint_config", "check_midpoint_reach", "cut_path",
-           "best_subset", "displaced_start", "midpoint_reach", "prepare_midpoint"]
+__all__ = ["REACH_CORRECTIONS", "MidpointPlanner", "MidpointReach", "best_subset", "check_midpoint_config",
+           "check_midpoint_reach", "cut_path", "displaced_start", "midpoint_reach", "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -261,20 +261,33 @@ class MidpointReach:
     """Where the controlled point can be, per relevant via-point, while its mask is active and the body's
     surface is clear of the sphere: ``closest_m`` (J, 3) the held point nearest it (NaN where no held
     shape is clear), ``distance_m`` (J,) [m] (inf there), ``time_s`` (J,) when, and ``touching`` (J,) how
-    many of the active samples put the point within the success tolerance only with the body on the sphere."""
+    many of the active samples put the point within the success tolerance only with the body on the sphere;
+    ``plans_q`` (J, T, 3K) [m] the plan in which each closest point was found (NaN where none was)."""
 
     closest_m: Array
     distance_m: Array
     time_s: Array
     touching: NDArray[np.int_]
+    plans_q: Array
 
 
-def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Backend, s: float) -> MidpointReach:
+REACH_CORRECTIONS = 8  # re-plans of the experiment's reach check, each with the target moved by the last miss
+
+
+def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Backend, s: float, *,
+                   corrections: int = 0) -> MidpointReach:
     """How close the backbone point at ``s`` comes to each via-point of ``prepared.task`` with the tip on the
     surgeon's cut ``tip_m`` (T, 3), in the plan the experiment's own ``MidpointPlanner`` makes for ``backend``
     when asked to hold the point on the via-point throughout (within what the backend holds, smoothed as
     the experiment's plans are), with the body's surface clear of the sphere, over the samples where the
-    via-point's mask is active (the half-maximum phase of its column, ``adapt.mask_phases``)."""
+    via-point's mask is active (the half-maximum phase of its column, ``adapt.mask_phases``).
+
+    The planner moves the point only in the tip task's nullspace and within the chambers' range, so it
+    falls short of a target it cannot hold. With ``corrections`` > 0 it is asked that many times more,
+    each time for the last target moved by the planned point's miss, weighted in time by the via-point's
+    mask (a Gaussian as wide as its active phase): the closest approach of any of these plans counts. That
+    is where the planner can bring the point, not only where it holds it (the experiment's check:
+    ``REACH_CORRECTIONS``; the shipped task's rule 1 places via-points where it holds it, 0)."""
     task, arm = prepared.task, prepared.arm
     peaks, widths = mask_phases(prepared.mask, prepared.t_norm, len(task.via_points_m))
     half = widths * np.sqrt(2.0 * np.log(2.0))  # the half-maximum half-width
@@ -282,20 +295,25 @@ def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Back
     J = len(peaks)
     closest, dist, when = np.full((J, 3), np.nan), np.full(J, np.inf), np.full(J, np.nan)
     touching = np.zeros(J, dtype=int)
+    plans = np.full((J, *q_ref.shape), np.nan)
     planner = MidpointPlanner(backend, tip_m, q_ref, s, task.duration_s)
     for j, v in enumerate(task.via_points_m):
-        target = np.tile(v, (len(prepared.t_norm), 1))
-        q = planner.plan(target)
         active = np.flatnonzero(np.abs(prepared.t_norm - peaks[j]) <= max(half[j], 1e-9))
-        pts = arm.point(q[active], s)
-        d = np.linalg.norm(pts - v, axis=1)
-        clear = sphere_clearance_m(arm.backbone(q[active]), task.sphere_center_m, task.sphere_radius_m,
-                                   body_radius_m=arm.radius_m) >= 0.0  # fmt: skip
-        touching[j] = int(np.sum((d <= tol) & ~clear))
-        if np.any(clear):
-            k = int(np.flatnonzero(clear)[np.argmin(d[clear])])
-            closest[j], dist[j], when[j] = pts[k], d[k], prepared.times_s[active[k]]
-    return MidpointReach(closest, dist, when, touching)
+        weight = np.exp(-0.5 * ((prepared.t_norm - peaks[j]) / max(widths[j], 1e-9)) ** 2)[:, None]
+        target = np.tile(v, (len(prepared.t_norm), 1))
+        for _ in range(corrections + 1):
+            q = planner.plan(target)
+            points = arm.point(q, s)
+            d = np.linalg.norm(points[active] - v, axis=1)
+            clear = sphere_clearance_m(arm.backbone(q[active]), task.sphere_center_m, task.sphere_radius_m,
+                                       body_radius_m=arm.radius_m) >= 0.0  # fmt: skip
+            touching[j] = max(touching[j], int(np.sum((d <= tol) & ~clear)))
+            if np.any(clear) and np.min(d[clear]) < dist[j]:
+                k = int(np.flatnonzero(clear)[np.argmin(d[clear])])
+                closest[j], dist[j], when[j] = points[active[k]], d[k], prepared.times_s[active[k]]
+                plans[j] = q
+            target = target + weight * (v - points)
+    return MidpointReach(closest, dist, when, touching, plans)
 
 
 def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, backend_name: str) -> None:

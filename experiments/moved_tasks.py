@@ -44,9 +44,11 @@ def draw(raw: dict, rng: np.random.Generator, move_m: tuple[float, float]) -> np
 
 def start_line(candidates: dict) -> str:
     """The adapted start chosen (the highest return of the candidates) and, beside it, the start moved onto
-    every via-point and the paper's: their executed via-point distances [mm] and returns."""
+    every via-point (the first tried, ``midpoint.best_subset``) and the paper's ("none"): their executed
+    via-point distances [mm] and returns."""
     best = max(candidates, key=lambda k: candidates[k].ret)
-    shown = [best] + [k for k in (max(candidates, key=len), "none") if k != best and k in candidates]
+    shown = [best] + [k for k in (next(iter(candidates)), "none") if k != best and k in candidates]
+
     def part(k: str) -> str:
         ev = candidates[k]
         on = f", {ev.violation_steps} steps on the sphere" if ev.violation_steps else ""

@@ -78,3 +78,25 @@ def test_a_swapped_checkpoint_stops_the_resume_with_one_line(
     (runs / "run_000" / "checkpoint.npz").write_bytes(b"PK\x03\x04 truncated")
     assert main([*argv, "--resume"]) == 2
     assert "checkpoint.npz: not a readable checkpoint" in capsys.readouterr().err
+
+
+def test_a_run_result_round_trips_its_finish_and_one_from_before_the_finish_loads(tmp_path: Path) -> None:
+    from stiffflop_mj.experiments.checkpoints import load_result, save_result
+    from stiffflop_mj.experiments.results import RunRecord
+    from stiffflop_mj.transfer.objectives import Evaluation
+
+    ev = Evaluation(point_path=np.zeros((4, 3)), rewards=np.ones((4, 2)), ret=7.5,
+                    via_point_distance_m=np.array([1e-3]), irrelevant_distance_m=np.zeros(0), violation_steps=0)
+    record = RunRecord(run=0, seed=11, returns=np.arange(3.0), final_theta=np.ones(4), final=ev,
+                       final_q=np.zeros((4, 3)), final_body=np.zeros((4, 2, 3)), policy_priors=np.ones(1),
+                       policy_means=np.zeros((1, 4)), policy_covariances=np.eye(4)[None],
+                       snapshot_iters=np.zeros(0, dtype=int), snapshot_rewards=np.zeros((0, 4, 2)),
+                       time_s=np.array([1.0, 2.0]), finish_returns=np.array([7.0, 7.5, 7.2]))  # fmt: skip
+    save_result(tmp_path / "result.npz", ME, record)
+    back = load_result(tmp_path / "result.npz", ME)
+    np.testing.assert_array_equal(back.finish_returns, [7.0, 7.5, 7.2])
+    assert back.final_return == 7.5
+    data = dict(np.load(tmp_path / "result.npz"))
+    del data["finish_returns"]  # a run finished before the finish existed
+    np.savez(tmp_path / "old.npz", **data)
+    assert load_result(tmp_path / "old.npz", ME).finish_returns.size == 0

@@ -9,8 +9,15 @@ import pytest
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.transfer.backends import KinematicBackend
 from stiffflop_mj.transfer.demonstrator import record_demonstration
-from stiffflop_mj.transfer.midpoint import MidpointPlanner, best_subset, cut_path, displaced_start, prepare_midpoint
-from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor
+from stiffflop_mj.transfer.midpoint import (
+    MidpointFinish,
+    MidpointPlanner,
+    best_subset,
+    cut_path,
+    displaced_start,
+    prepare_midpoint,
+)
+from stiffflop_mj.transfer.refinement import RefinementConfig, evaluate_policy, motion_floor, run_refinement
 from stiffflop_mj.transfer.task import default_task_path, load_task
 
 
@@ -204,6 +211,14 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert best["via_point_distance_m"] == pytest.approx(start["via_point_distance_m"], abs=2e-4)
     config = (tmp_path / "scene" / "config.json").read_text()
     assert '"scene": true' in config
+    # the finish: its corrections in the run's result, their gain in the summary and its line
+    saved = np.load(tmp_path / "scene" / "runs" / "run_000" / "result.npz")
+    assert saved["finish_returns"].shape == (9,)
+    assert float(saved["final_return"]) == pytest.approx(saved["finish_returns"].max())
+    finish = summary["finish"]
+    assert finish["corrections"] == 8 and finish["return_gain_mean"] == pytest.approx(
+        saved["finish_returns"].max() - saved["finish_returns"][0])
+    assert f"finish (8 corrections) raised {finish['runs_raised']}/1 runs" in one_line_summary(summary)
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
     assert "organ_contact_n_max" not in alone and alone["trocar_error_m_max"] == 0.0
 
@@ -428,3 +443,66 @@ def test_physics_plan_is_commanded_as_planned_at_the_edge_of_the_chambers_range(
     assert tip_error(physics.execute(two)) > 0.01 * arm.length_m
     assert tip_error(physics.execute(q)) < 0.005 * arm.length_m
     assert np.linalg.norm(arm.forward(q)[0] - tip, axis=1).max() < 1e-4
+
+
+def test_the_midpoint_finish_brings_the_executed_midpoint_onto_the_via_points_and_never_lowers_the_return():
+    """The finish on the paper's start, which passes the shipped task's via-points 1.8 and 9.4 mm away on the
+    analytic arm. There the executed mid-point is the planned one, so the corrections converge onto both.
+    Oracles: the returns of the corrections executed here one by one from the public pieces; the kept
+    policy executed again; its priors, time coordinates and covariances are the given policy's."""
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    config = RefinementConfig(point_s=1.5)
+    assert config.finish == 8  # the default method's mid-point runs are finished
+    backend = KinematicBackend(arm)
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
+    planner = MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s)
+    ev, motion, body = evaluate_policy(prep, task, prep.policy0, backend, config, planner=planner)
+    assert ev.via_point_distance_m.max() > 5e-3
+    policy, kept, kept_motion, kept_body, returns = MidpointFinish(planner).finish(prep, prep.policy0, ev, motion,
+                                                                                   body, config)
+    assert returns.shape == (9,) and returns[0] == ev.ret
+    assert kept.ret == pytest.approx(returns.max()) and kept.ret > ev.ret
+    assert kept.via_point_distance_m.max() < 1e-4  # onto both via-points, within 0.1 mm
+    again, m, b = evaluate_policy(prep, task, policy, backend, config, planner=planner)
+    assert again.ret == pytest.approx(kept.ret) and np.allclose(b, kept_body) and np.allclose(m, kept_motion)
+    np.testing.assert_array_equal(policy.priors, prep.policy0.priors)
+    np.testing.assert_array_equal(policy.means[:, 0], prep.policy0.means[:, 0])
+    np.testing.assert_array_equal(policy.covariances, prep.policy0.covariances)
+    # the first correction by hand: the path moved onto each via-point around its closest executed pass
+    from stiffflop_mj.transfer.adapt import mask_phases
+
+    t, path = prep.t_norm, motion
+    peaks, widths = mask_phases(prep.mask, t, 2)
+    shift = np.zeros_like(path)
+    for j, v in enumerate(task.via_points_m):
+        active = np.abs(t - peaks[j]) <= widths[j] * np.sqrt(2 * np.log(2))
+        n = np.flatnonzero(active)[np.argmin(np.linalg.norm(ev.point_path[active] - v, axis=1))]
+        shift += np.exp(-0.5 * ((t - t[n]) / widths[j]) ** 2)[:, None] * (v - path[n])
+    first = prep.policy0.with_readout_fit(t, (path + shift) / arm.rest_length_m)
+    assert evaluate_policy(prep, task, first, backend, config, planner=planner)[0].ret == pytest.approx(returns[1])
+
+
+def test_the_finish_is_the_default_methods_and_the_midpoints_only():
+    assert RefinementConfig(point_s=1.5).finish == 8
+    assert RefinementConfig(point_s=1.5, credit="episode").finish == 0  # the paper's Eq. 3 has none
+    assert RefinementConfig().finish == 0 and "finish" not in RefinementConfig().to_dict()
+    assert RefinementConfig(point_s=1.5).to_dict()["finish"] == 8
+    with pytest.raises(ValueError, match="finish: only a policy over a backbone point's path"):
+        RefinementConfig(finish=2)
+    with pytest.raises(ValueError, match="finish: a number of corrections >= 0"):
+        RefinementConfig(point_s=1.5, finish=-1)
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    config = RefinementConfig(point_s=1.5, iterations=2)
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
+    planner = MidpointPlanner(KinematicBackend(arm), tip, q_ref, 1.5, task.duration_s)
+    with pytest.raises(ValueError, match="finish: 8 corrections need a finisher"):
+        run_refinement(prep, task, config, 0, planner.backend, planner=planner)
+    res = run_refinement(prep, task, config, 0, planner.backend, planner=planner, finisher=MidpointFinish(planner))
+    assert res.finish_returns.shape == (9,) and res.final.ret == pytest.approx(res.finish_returns.max())
+    assert res.finish_returns[0] == pytest.approx(evaluate_policy(prep, task, prep.policy0.with_theta(
+        run_refinement(prep, task, dataclasses.replace(config, finish=0), 0, planner.backend,
+                       planner=planner).final_theta), planner.backend, config, planner=planner)[0].ret)

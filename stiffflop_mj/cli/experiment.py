@@ -19,7 +19,14 @@ from stiffflop_mj.experiments.settings import METHODS, ExperimentSettings, build
 from stiffflop_mj.experiments.summary import one_line_summary
 from stiffflop_mj.transfer.adapt import INITS
 from stiffflop_mj.transfer.backends import BACKENDS, PhysicsBackend
-from stiffflop_mj.transfer.refinement import CREDITS, FINALS, FLOOR_RULES, FLOOR_SHAPES, POLICY_SPACES
+from stiffflop_mj.transfer.refinement import (
+    CREDITS,
+    FINALS,
+    FINISH_CORRECTIONS,
+    FLOOR_RULES,
+    FLOOR_SHAPES,
+    POLICY_SPACES,
+)
 
 __all__ = ["RUN_OPTIONS", "SETTING_OPTIONS", "HelpFormatter", "Option", "add_options", "add_arguments",
            "check_executor", "run", "setting_values", "settings_from_args"]  # fmt: skip
@@ -63,8 +70,8 @@ SETTING_OPTIONS: tuple[Option, ...] = (
            "demo_path"),
     Option("--method", {"choices": METHODS, "default": "default",
                         "help": "paper: the paper's Eq. 3 as written (--credit episode --floor fixed --floor-shape "
-                                "isotropic --policy-space q --init demo --final mean, Theta's time coordinates "
-                                "searched too); "
+                                "isotropic --policy-space q --init demo --final mean --finish 0, Theta's time "
+                                "coordinates searched too); "
                                 "default: the refinements documented in docs/method_notes.md"}, "method"),  # fmt: skip
     Option("--init", {"choices": INITS,
                       "help": "the initial policy: adapt, the demonstration moved onto each via-point while "
@@ -89,6 +96,10 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                "best, the highest-return policy the run executed, that mean included "
                                "(default: best for tip and generalize, mean for midpoint and with --method "
                                "paper)"}, "final"),  # fmt: skip
+    Option("--finish", {"type": int, "metavar": "N",
+                        "help": "midpoint: N corrections of each run's returned policy toward the via-points, "
+                                "each executed, the highest-return policy kept; 0: none (default: "
+                                f"{FINISH_CORRECTIONS}; 0 with --method paper)"}, "finish"),  # fmt: skip
     Option("--policy-space", {"choices": POLICY_SPACES,
                               "help": "pressure: the policy over the chambers' pressures, where their range is a "
                                       "box; q: over the segment tips Q_i, the paper's (default: pressure for tip "

@@ -139,9 +139,10 @@ def run_job(job: RunJob) -> RunOutcome:
     backend = _TimedBackend(inner, sim_s)
     t_run = time.perf_counter() - total_s
     try:
+        planner = job.planner(backend)
         res = run_refinement(job.prepared, job.task, job.config, job.seed, backend, state=state,
-                             on_iteration=_checkpointer(job, ckpt, backend, t_run),
-                             planner=job.planner(backend))  # fmt: skip
+                             on_iteration=_checkpointer(job, ckpt, backend, t_run), planner=planner,
+                             finisher=job.control.finisher(planner) if job.config.finish else None)  # fmt: skip
     except SimulationDiverged as err:
         return RunOutcome(job.key, error=str(err))
     timing = np.array([backend.seconds, time.perf_counter() - t_run])

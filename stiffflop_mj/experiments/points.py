@@ -22,6 +22,7 @@ from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import (
     PLANNER_ITERS,
     REACH_CORRECTIONS,
+    MidpointFinish,
     MidpointPlanner,
     check_midpoint_config,
     check_midpoint_reach,
@@ -30,7 +31,7 @@ from stiffflop_mj.transfer.midpoint import (
     prepare_midpoint,
 )
 from stiffflop_mj.transfer.objectives import Evaluation
-from stiffflop_mj.transfer.refinement import Planner, Prepared, RefinementConfig, prepare
+from stiffflop_mj.transfer.refinement import Finisher, Planner, Prepared, RefinementConfig, prepare
 from stiffflop_mj.transfer.task import Task
 
 Array = NDArray[np.float64]
@@ -47,6 +48,8 @@ class PointControl(Protocol):
 
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None: ...
 
+    def finisher(self, planner: Planner | None) -> Finisher | None: ...
+
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]: ...
 
 
@@ -57,6 +60,9 @@ class TipControl:
     tip_command: None = None
 
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
+        return None
+
+    def finisher(self, planner: Planner | None) -> Finisher | None:
         return None
 
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
@@ -75,6 +81,12 @@ class MidpointControl:
         if config.point_s is None:
             raise ValueError("config.point_s: the mid-point experiment controls a backbone point (K/2)")
         return MidpointPlanner(backend, self.tip_command, self.q_ref, config.point_s, task.duration_s)
+
+    def finisher(self, planner: Planner | None) -> Finisher | None:
+        """The default method's finish on the run's planner (``midpoint.MidpointFinish``)."""
+        if not isinstance(planner, MidpointPlanner):
+            raise ValueError("the mid-point finish needs the mid-point planner (MidpointControl.planner)")
+        return MidpointFinish(planner)
 
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
         """How far the measured tip strayed from the surgeon's command, and the distance of the measured
@@ -96,6 +108,11 @@ class MidpointControl:
             trocar = np.array([np.linalg.norm(r.final_body[:, 0, :], axis=-1).max() for r in records.values()])
         out["trocar_error_m_max"] = float(trocar.max())
         finals = list(records.values())
+        finished = [r.finish_returns for r in finals if r.finish_returns.size > 1]
+        if finished:  # the finish (midpoint.MidpointFinish): how many runs it raised, and by how much
+            gains = np.array([f.max() - f[0] for f in finished])
+            out["finish"] = {"corrections": int(finished[0].size - 1), "runs_raised": int(np.sum(gains > 0)),
+                             "return_gain_mean": float(gains.mean()), "return_gain_max": float(gains.max())}
         out["criteria"] = midpoint_criteria(np.array([r.final.via_point_distance_m for r in finals]),
                                             np.array([r.final.violation_steps for r in finals]),
                                             tip_err.max(axis=1), trocar, demo.via_point_distance_m,

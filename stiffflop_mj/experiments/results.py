@@ -47,6 +47,7 @@ class RunRecord:
     snapshot_rewards: Array
     time_s: Array
     scene: SceneMeasures | None = None
+    finish_returns: Array = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def from_result(cls, run: int, res: RunResult, time_s: Array, scene: SceneMeasures | None) -> RunRecord:
@@ -54,7 +55,8 @@ class RunRecord:
                    final_q=res.final_q, final_body=res.final_body, policy_priors=res.final_policy.priors,
                    policy_means=res.final_policy.means, policy_covariances=res.final_policy.covariances,
                    snapshot_iters=res.snapshot_iters, snapshot_rewards=res.snapshot_rewards,
-                   time_s=np.asarray(time_s, dtype=float), scene=scene)  # fmt: skip
+                   time_s=np.asarray(time_s, dtype=float), scene=scene,
+                   finish_returns=res.finish_returns)  # fmt: skip
 
     @property
     def final_return(self) -> float:
@@ -91,8 +93,10 @@ class RunRecord:
         if "final_contact_organs" in data:
             scene = SceneMeasures(tuple(str(k) for k in data["final_contact_organs"]), data["final_contact_n"],
                                   float(data["final_trocar_error_m"]))  # fmt: skip
-        names = [f.name for f in fields(cls) if f.name not in ("run", "seed", "final", "scene")]
-        return cls(run=run, seed=int(data["seed"]), final=final, scene=scene, **{k: data[k] for k in names})
+        names = [f.name for f in fields(cls) if f.name not in ("run", "seed", "final", "scene", "finish_returns")]
+        finish = np.asarray(data["finish_returns"]) if "finish_returns" in data else np.zeros(0)  # none before it
+        return cls(run=run, seed=int(data["seed"]), final=final, scene=scene, finish_returns=finish,
+                   **{k: data[k] for k in names})
 
 
 @dataclass(frozen=True)

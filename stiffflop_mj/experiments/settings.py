@@ -29,8 +29,8 @@ __all__ = ["MAX_LINKS", "METHODS", "PAPER_METHOD", "ExperimentSettings", "build_
 METHODS = ("default", "paper")
 # the paper's method (Eq. 3 as written): the whole return, the constant Sigma_0 = min_std^2 I, the policy
 # over q and the paper's start, the demonstration retargeted as it is (with Theta's time coordinates)
-PAPER_METHOD: dict[str, str] = {"credit": "episode", "floor": "fixed", "floor_shape": "isotropic",
-                                "policy_space": "q", "init": "demo", "final": "mean"}  # fmt: skip
+PAPER_METHOD: dict[str, str | int] = {"credit": "episode", "floor": "fixed", "floor_shape": "isotropic",
+                                      "policy_space": "q", "init": "demo", "final": "mean", "finish": 0}  # fmt: skip
 MAX_LINKS = 10  # the STIFF-FLOP arm has 2-3 segments; beyond 10 the model (and its IK) is not meant to go
 
 
@@ -65,7 +65,8 @@ class ExperimentSettings:
     "adapt" (``transfer.adapt``: moved with the task's via-points; the default method's) or "demo" (the
     retargeted demonstration, the paper's); plan_smoothing_s: over what time [s] the planner smooths the
     motions it sends to the physics arm (None: the backend's ``PhysicsBackend.smoothing_s``); final: the
-    policy each run returns (``RefinementConfig.final``; None: its default).
+    policy each run returns (``RefinementConfig.final``; None: its default); finish: corrections of the
+    mid-point's returned policy (``RefinementConfig.finish``; None: its default).
     """
 
     experiment: str
@@ -79,6 +80,7 @@ class ExperimentSettings:
     floor: str | None = None
     floor_scale_min: float | None = None
     final: str | None = None
+    finish: int | None = None
     policy_space: str | None = None
     floor_shape: str | None = None
     rest_length_m: float = 0.05
@@ -125,6 +127,8 @@ class ExperimentSettings:
                 raise ValueError(f"--plan-smoothing applies to the physics backend (the {self.backend} backend "
                                  "plans without smoothing or with its own)")
         _choice("--method", self.method, METHODS)
+        if self.finish is not None:
+            _int_at_least("--finish", self.finish, 0)
         _choice("--init", self.init, INITS, optional=True)
         self._resolve_method()
         _choice("--credit", self.credit, CREDITS)
@@ -223,6 +227,8 @@ class ExperimentSettings:
         extra: dict[str, Any] = {} if self.floor_scale_min is None else {"floor_scale_min": self.floor_scale_min}
         if self.final is not None:
             extra["final"] = self.final
+        if self.finish is not None:
+            extra["finish"] = self.finish
         if self.method == "paper":  # Theta = {mu_i, a_i1} with their time coordinates; Sigma_0 = min_std^2 I
             extra.update(explore_time=True, exploration="isotropic")
         try:
@@ -242,7 +248,7 @@ class ExperimentSettings:
 
 
 # refinement settings given on the command line under their own name (field -> --field)
-_OPTION_FIELDS = ("credit", "floor", "floor_shape", "floor_scale_min", "policy_space", "final")
+_OPTION_FIELDS = ("credit", "floor", "floor_shape", "floor_scale_min", "policy_space", "final", "finish")
 
 
 def _option_named(err: ValueError) -> ValueError:

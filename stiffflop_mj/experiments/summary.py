@@ -154,6 +154,10 @@ def _point_line(summary: dict[str, Any]) -> str:
     if crit:
         met = ", ".join(f"{k} {v}" for k, v in crit["met"].items())
         line += f"; §5.2 criteria met by {crit['all']}/{crit['runs']} runs ({met})"
+    finish = summary.get("finish")
+    if finish and crit:  # both come from the finished runs' records
+        line += (f"; finish ({finish['corrections']} corrections) raised {finish['runs_raised']}/{crit['runs']} runs "
+                 f"by {finish['return_gain_mean']:.2f} on average")
     return line
 
 

@@ -41,6 +41,7 @@ from stiffflop_mj.transfer.demonstrator_arm import (
     build_demonstrator_spec,
 )
 from stiffflop_mj.transfer.midpoint import (
+    MidpointFinish,
     MidpointPlanner,
     MidpointReach,
     check_midpoint_config,
@@ -128,6 +129,7 @@ __all__ = [
     "MAX_REACH_RATIO",
     "MIN_ROWS",
     "INITS",
+    "MidpointFinish",
     "MidpointPlanner",
     "MidpointReach",
     "NOMINAL_Q_RAD",

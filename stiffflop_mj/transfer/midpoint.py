@@ -42,6 +42,7 @@ from stiffflop_mj.transfer.refinement import (
     evaluate_policy,
     fit_policy,
     learn_mask,
+    policy_trajectory,
 )
 from stiffflop_mj.transfer.task import Task
 
@@ -49,8 +50,9 @@ Array = NDArray[np.float64]
 PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
 PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
-__all__ = ["REACH_CORRECTIONS", "MidpointPlanner", "MidpointReach", "best_subset", "check_midpoint_config",
-           "check_midpoint_reach", "cut_path", "displaced_start", "midpoint_reach", "prepare_midpoint"]
+__all__ = ["REACH_CORRECTIONS", "MidpointFinish", "MidpointPlanner", "MidpointReach", "best_subset",
+           "check_midpoint_config", "check_midpoint_reach", "cut_path", "displaced_start", "midpoint_reach",
+           "prepare_midpoint"]
 
 
 def cut_path(task: Task) -> Array:
@@ -110,6 +112,52 @@ class MidpointPlanner:
     def commanded_as_planned(self, q: Array) -> bool:
         """True if the backend commands q (T, 3K) [m] as it is (``backends.commanded_as_planned``)."""
         return commanded_as_planned(self.backend, q)
+
+
+@dataclass(frozen=True, eq=False)
+class MidpointFinish:
+    """The default method's finish of a mid-point run (``RefinementConfig.finish`` corrections).
+
+    The search's return sums the via-points' rewards over their masks, and near a via-point it hardly
+    separates a pass 0.3 mm from it from one 3 mm away (exp(-alpha d) of 0.98 and 0.83 at the paper's
+    alpha), so a run can end trading one via-point for another. Each correction moves the policy's
+    mid-point path toward every relevant via-point around the time the executed mid-point passes it
+    closest (within the half-maximum phase of its mask, ``adapt.mask_phases``), by a Gaussian in time as
+    wide as that phase: the first onto the via-point (the path's point there moved by v - P_cmd(t*)), the
+    next ones by the executed miss v - P(t*), as the reach check's corrections do. The shifted path is
+    read back into the policy's means (``GMMPolicy.with_readout_fit``: priors, time coordinates and
+    covariances kept), planned and executed by ``planner``; the highest-return policy of the given one
+    and its corrections is kept, so the finish never lowers the learned return."""
+
+    planner: MidpointPlanner
+
+    def finish(self, prepared: Prepared, policy: GMMPolicy, evaluation: Evaluation, motion: Array, body: Array,
+               config: RefinementConfig) -> tuple[GMMPolicy, Evaluation, Array, Array, Array]:
+        """(policy, evaluation, motion (T, 3), body (T, P, 3), returns (1 + config.finish,)): see the class."""
+        task, t = prepared.task, prepared.t_norm
+        peaks, widths = mask_phases(prepared.mask, t, len(task.via_points_m))
+        half = widths * np.sqrt(2.0 * np.log(2.0))
+        best = (policy, evaluation, motion, body)
+        current, executed = policy, evaluation.point_path
+        returns = [evaluation.ret]
+        for k in range(int(config.finish or 0)):
+            path = policy_trajectory(prepared, current)
+            shift = np.zeros_like(path)
+            for j, v in enumerate(task.via_points_m):
+                active = np.flatnonzero(np.abs(t - peaks[j]) <= max(half[j], 1e-9))
+                n = int(active[np.argmin(np.linalg.norm(executed[active] - v, axis=1))])
+                weight = np.exp(-0.5 * ((t - t[n]) / max(widths[j], 1e-9)) ** 2)[:, None]
+                shift += weight * (v - (path[n] if k == 0 else executed[n]))
+            current = current.with_readout_fit(t, prepared.coords.from_q(path + shift))
+            ev, m, b = evaluate_policy(prepared, task, current, self.planner.backend, config, planner=self.planner)
+            returns.append(ev.ret)
+            executed = ev.point_path
+            if ev.ret > best[1].ret:
+                best = (current, ev, m, b)
+        if best[0] is not current:  # the backend's last measurements (e.g. the scene's) are the kept policy's
+            ev, m, b = evaluate_policy(prepared, task, best[0], self.planner.backend, config, planner=self.planner)
+            best = (best[0], ev, m, b)
+        return (*best, np.asarray(returns))
 
 
 def check_midpoint_config(config: RefinementConfig) -> None:

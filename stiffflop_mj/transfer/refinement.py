@@ -44,8 +44,10 @@ __all__ = [
     "DEMO_TOOL_RADIUS_M",
     "CREDITS",
     "FINALS",
+    "FINISH_CORRECTIONS",
     "FLOOR_RULES",
     "FLOOR_SHAPES",
+    "Finisher",
     "KEEP_OUT_FITS",
     "POLICY_SPACES",
     "Planner",
@@ -72,6 +74,7 @@ __all__ = [
 
 CREDITS = ("phase", "episode")
 FINALS = ("mean", "best")
+FINISH_CORRECTIONS = 8  # the default method's corrections of the final mid-point motion (RefinementConfig.finish)
 FLOOR_SHAPES = ("policy", "isotropic", "motion")
 DEMO_TOOL_RADIUS_M = 0.0  # the demonstrator's tool tip touches the sphere as a point (it grazes it from outside)
 
@@ -126,6 +129,10 @@ class RefinementConfig:
     best can score below them, e.g. a body grazing the sphere between trials that pass beside it;
     docs/method_notes.md). The search itself is the same. None resolves to "best" where the tip is
     controlled with the phase credit (as the motion floor) and to "mean" otherwise.
+    finish: corrections of the returned policy after the last trial, each executed and scored, the
+    highest-return policy kept (``Finisher``; the mid-point's: ``midpoint.MidpointFinish``). Only a policy
+    over the controlled point's path has them (the mid-point experiment's). None resolves to
+    ``FINISH_CORRECTIONS`` there with the phase credit and to 0 otherwise (Eq. 3 has none).
     """
 
     iterations: int = 300
@@ -148,6 +155,7 @@ class RefinementConfig:
     policy_space: str = "q"
     floor_scale_min: float = 1.0
     final: str | None = None
+    finish: int | None = None
 
     def __post_init__(self) -> None:
         if self.n_best is None:
@@ -169,6 +177,14 @@ class RefinementConfig:
             object.__setattr__(self, "floor_shape", "motion" if tip_phase else self.exploration)
         if self.final is None:
             object.__setattr__(self, "final", "best" if tip_phase else "mean")
+        if self.finish is None:
+            midpoint_phase = self.point_s is not None and self.credit == "phase"
+            object.__setattr__(self, "finish", FINISH_CORRECTIONS if midpoint_phase else 0)
+        if isinstance(self.finish, bool) or not isinstance(self.finish, int | np.integer) or self.finish < 0:
+            raise ValueError(f"finish: a number of corrections >= 0, got {self.finish!r}")
+        if self.finish and self.point_s is None:
+            raise ValueError(f"finish: only a policy over a backbone point's path (the mid-point experiment's) is "
+                             f"finished, the tip's is over the arm's shapes; got {self.finish}")  # fmt: skip
         if self.floor_shape not in FLOOR_SHAPES:
             raise ValueError(f"floor_shape: one of {', '.join(map(repr, FLOOR_SHAPES))} or None, "
                              f"got {self.floor_shape!r}")  # fmt: skip
@@ -195,13 +211,15 @@ class RefinementConfig:
             raise ValueError(f"final: one of {', '.join(map(repr, FINALS))}, got {self.final!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings as JSON values; ``final`` only when it is "best" (a run that returns the search
-        mean keeps the configuration hash it had before the setting existed)."""
+        """The settings as JSON values; ``final`` only when it is "best" and ``finish`` only when it is not 0 (a
+        run without them keeps the configuration hash it had before the settings existed)."""
         d = asdict(self)
         d["mask_components"] = list(self.mask_components)
         d["policy_components"] = list(self.policy_components)
         if d["final"] == "mean":
             del d["final"]
+        if d["finish"] == 0:
+            del d["finish"]
         return d
 
 
@@ -324,6 +342,15 @@ class Planner(Protocol):
     def plan(self, motion_m: ArrayLike) -> Array: ...
 
 
+class Finisher(Protocol):
+    """Corrects a run's returned policy (``RefinementConfig.finish`` corrections, each executed): returns the
+    highest-return policy of it and its corrections with its evaluation, motion (T, D), body (T, P, 3) as the
+    backend executed it last, and the returns (1 + corrections,), the given policy's first."""
+
+    def finish(self, prepared: Prepared, policy: GMMPolicy, evaluation: Evaluation, motion: Array, body: Array,
+               config: RefinementConfig) -> tuple[GMMPolicy, Evaluation, Array, Array, Array]: ...
+
+
 def evaluate_policy(
     prepared: Prepared,
     task: Task,
@@ -362,7 +389,8 @@ class RunState:
 class RunResult:
     """Outcome of one run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
     policy (``RefinementConfig.final``: the search mean, or the best trial where it scored higher) with its
-    evaluation, q (T, 3K) and body (T, P, 3), and the snapshots."""
+    evaluation, q (T, 3K) and body (T, P, 3), and the snapshots; ``finish_returns`` (1 + corrections,) the
+    returns of that policy before the finish and of its corrections (empty without a finish)."""
 
     seed: int
     returns: Array
@@ -373,6 +401,7 @@ class RunResult:
     final_policy: GMMPolicy
     snapshot_iters: Array
     snapshot_rewards: Array
+    finish_returns: Array = field(default_factory=lambda: np.zeros(0))
 
 
 def _snapshot_schedule(config: RefinementConfig) -> set[int]:
@@ -475,11 +504,15 @@ def run_refinement(
     state: RunState | None = None,
     on_iteration: Callable[[RunState], None] | None = None,
     planner: Planner | None = None,
+    finisher: Finisher | None = None,
 ) -> RunResult:
     """One refinement run (paper Eq. 3): trial 0 is the initial policy, then ``config.iterations`` trials
     sampled by reward-weighted EM. ``state`` resumes a checkpoint; ``on_iteration(state)`` is called
     after every trial (the experiment layer checkpoints and reports progress there); ``planner`` maps the
-    policy's motion to q(t) (``evaluate_policy``)."""
+    policy's motion to q(t) (``evaluate_policy``); ``finisher`` corrects the returned policy (``config.finish``)."""
+    if config.finish and finisher is None:
+        raise ValueError(f"finish: {config.finish} corrections need a finisher (the mid-point's: "
+                         "midpoint.MidpointFinish); give one, or set finish=0")  # fmt: skip
     state = new_run_state(prepared, config, seed) if state is None else state
     opt = RewardWeightedEM.from_state_dict(state.optimizer)
     schedule = _snapshot_schedule(config)
@@ -505,7 +538,12 @@ def run_refinement(
         final_theta = opt.thetas[int(np.argmax(returns))]
         final_policy = base.with_theta(final_theta)
         final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
+    finish_returns = np.zeros(0)
+    if config.finish and finisher is not None:
+        final_policy, final, q, body, finish_returns = finisher.finish(prepared, final_policy, final, q, body, config)
+        final_theta = final_policy.to_theta()
     snaps = np.stack(state.snapshot_rewards) if state.snapshot_rewards else np.zeros((0,) + prepared.mask.shape)
     return RunResult(seed=seed, returns=np.asarray(state.returns), final_theta=final_theta, final=final, final_q=q,
                      final_body=body, final_policy=final_policy,
-                     snapshot_iters=np.asarray(state.snapshot_iters, dtype=int), snapshot_rewards=snaps)
+                     snapshot_iters=np.asarray(state.snapshot_iters, dtype=int), snapshot_rewards=snaps,
+                     finish_returns=finish_returns)

@@ -18,34 +18,47 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import local_search  # noqa: E402  (experiments/ is not a package)
 
-from stiffflop_mj.transfer.refinement import policy_trajectory  # noqa: E402
+from stiffflop_mj.transfer.refinement import evaluate_policy  # noqa: E402
 from stiffflop_mj.transfer.task import Task  # noqa: E402
 
 Array = np.ndarray
 
 
+class _KeptPlan:
+    """The run's planner, keeping the last plan it made (so a policy is planned once, not twice)."""
+
+    def __init__(self, planner: Any) -> None:
+        self.planner = planner
+        self.q: Array | None = None
+
+    def plan(self, motion_m: Array) -> Array:
+        self.q = self.planner.plan(motion_m)
+        return self.q
+
+
 def misses(theta: Array) -> dict[str, Array | float]:
     """Closest distances [mm] (J,) of the via-points to the commanded, planned and executed mid-point of the
-    policy with search parameters theta, and its return."""
+    policy with search parameters theta, and its return (planned and executed once, as the run did)."""
     state = local_search._STATE
-    prepared, planner, config = state["prepared"], state["planner"], state["config"]
+    prepared, config = state["prepared"], state["config"]
     policy = prepared.policy0.with_theta(theta)
-    commanded = policy_trajectory(prepared, policy)
-    q = planner.plan(commanded)
-    planned = prepared.arm.point(q, float(config.point_s))
-    ret, executed_mm, _ = local_search._evaluate(theta)  # planned and executed by the run's backend
+    kept = _KeptPlan(state["planner"])
+    ev, commanded, _ = evaluate_policy(prepared, prepared.task, policy, state["backend"], config, planner=kept)
+    planned = prepared.arm.point(kept.q, float(config.point_s))
     via = prepared.task.via_points_m
 
     def closest(path: Array) -> Array:
         return 1e3 * np.linalg.norm(path[:, None, :] - via[None], axis=-1).min(axis=0)
 
-    return {"commanded": closest(commanded), "planned": closest(planned), "executed": executed_mm, "return": ret}
+    return {"commanded": closest(commanded), "planned": closest(planned),
+            "executed": 1e3 * ev.via_point_distance_m, "return": float(ev.ret)}  # fmt: skip
 
 
 def _text(label: str, m: dict[str, Array | float]) -> str:
@@ -61,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         config, label = local_search._config_for(args.out)
         if config["experiment"] != "midpoint":
             raise ValueError(f"{args.out}: a {config['experiment']} experiment; this looks at mid-point runs")
+        if config.get("method", "default") != "default" or config.get("init", "adapt") != "adapt":
+            raise ValueError(f"{args.out}: made with --method {config.get('method')} --init {config.get('init')}; "
+                             "this script rebuilds the default method's experiments only")  # fmt: skip
         task = Task.from_dict(config["tasks"][label])
         runs = [p for p in local_search._chosen_runs(args.out, "all", config) if (p / "result.npz").exists()]
     except (ValueError, KeyError, OSError, json.JSONDecodeError) as exc:
@@ -70,8 +86,13 @@ def main(argv: list[str] | None = None) -> int:
         with np.load(p / "checkpoint.npz") as c:
             mean = c["opt_mean"]
         with np.load(p / "result.npz") as r:
-            final = r["final_theta"]
-        print(f"{p.name}: {_text('search mean', misses(mean))} | {_text('returned', misses(final))}", flush=True)
+            final, final_return = r["final_theta"], float(r["final_return"])
+        returned = misses(final)
+        if not np.isclose(returned["return"], final_return, rtol=0, atol=1e-6):
+            parser.error(f"{p}: the returned policy scored {final_return:.6f} in the run and "
+                         f"{returned['return']:.6f} now: the experiment is not rebuilt as it ran (another code "
+                         "version, or --method / --init this script does not rebuild?)")  # fmt: skip
+        print(f"{p.name}: {_text('search mean', misses(mean))} | {_text('returned', returned)}", flush=True)
     return 0
 
 

@@ -3,6 +3,7 @@ commanded, planned and executed mid-point pass the via-points."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,12 @@ def test_the_returned_and_the_searched_policy_are_scored_as_the_run_scored_them(
     assert float(mean_part.split("search mean return ")[1].split(":")[0]) == pytest.approx(before, abs=0.005)
     executed = [float(x) for x in returned_part.split("executed [")[1].split("]")[0].split(",")]
     np.testing.assert_allclose(executed, 1e3 * via, atol=0.005)
+    # a folder of the paper's method (another policy layout) is refused with one line, not rebuilt wrongly
+    config = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**config, "method": "paper", "init": "demo"}))
+    with pytest.raises(SystemExit) as err:
+        experiment_script("midpoint_misses").main([str(out)])
+    assert err.value.code == 2 and "--method paper --init demo" in capsys.readouterr().err
 
 
 def test_a_folder_that_is_not_a_midpoint_experiment_is_refused(quick_tip: Path, experiment_script) -> None:

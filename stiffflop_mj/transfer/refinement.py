@@ -539,7 +539,8 @@ def run_refinement(
         final_policy = base.with_theta(final_theta)
         final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
     finish_returns = np.zeros(0)
-    if config.finish and finisher is not None:
+    if config.finish:  # a finisher is given (checked above)
+        assert finisher is not None
         final_policy, final, q, body, finish_returns = finisher.finish(prepared, final_policy, final, q, body, config)
         final_theta = final_policy.to_theta()
     snaps = np.stack(state.snapshot_rewards) if state.snapshot_rewards else np.zeros((0,) + prepared.mask.shape)

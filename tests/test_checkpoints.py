@@ -91,12 +91,17 @@ def test_a_run_result_round_trips_its_finish_and_one_from_before_the_finish_load
                        final_q=np.zeros((4, 3)), final_body=np.zeros((4, 2, 3)), policy_priors=np.ones(1),
                        policy_means=np.zeros((1, 4)), policy_covariances=np.eye(4)[None],
                        snapshot_iters=np.zeros(0, dtype=int), snapshot_rewards=np.zeros((0, 4, 2)),
-                       time_s=np.array([1.0, 2.0]), finish_returns=np.array([7.0, 7.5, 7.2]))  # fmt: skip
+                       time_s=np.array([1.0, 2.0]), finish_returns=np.array([7.0, 7.5, 7.2]),
+                       finish_misses_m=np.array([3e-3, 1e-3, 2e-3]))  # fmt: skip
     save_result(tmp_path / "result.npz", ME, record)
     back = load_result(tmp_path / "result.npz", ME)
     np.testing.assert_array_equal(back.finish_returns, [7.0, 7.5, 7.2])
+    np.testing.assert_array_equal(back.finish_misses_m, [3e-3, 1e-3, 2e-3])
     assert back.final_return == 7.5
     data = dict(np.load(tmp_path / "result.npz"))
+    del data["finish_misses_m"]  # a run finished before the finish kept its misses
+    np.savez(tmp_path / "older.npz", **data)
+    assert load_result(tmp_path / "older.npz", ME).finish_misses_m.size == 0
     del data["finish_returns"]  # a run finished before the finish existed
     np.savez(tmp_path / "old.npz", **data)
     assert load_result(tmp_path / "old.npz", ME).finish_returns.size == 0

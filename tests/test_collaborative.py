@@ -213,12 +213,17 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert '"scene": true' in config
     # the finish: its corrections in the run's result, their gain in the summary and its line
     saved = np.load(tmp_path / "scene" / "runs" / "run_000" / "result.npz")
-    assert saved["finish_returns"].shape == (9,)
-    assert float(saved["final_return"]) == pytest.approx(saved["finish_returns"].max())
+    assert saved["finish_returns"].shape == saved["finish_misses_m"].shape == (9,)
+    kept = int(np.argmin(saved["finish_misses_m"]))  # no step on the sphere in this scene's corrections
+    assert saved["final_via_m"].max() == pytest.approx(saved["finish_misses_m"][kept])
+    assert float(saved["final_return"]) == pytest.approx(saved["finish_returns"][kept])
     finish = summary["finish"]
-    assert finish["corrections"] == 8 and finish["return_gain_mean"] == pytest.approx(
-        saved["finish_returns"].max() - saved["finish_returns"][0])
-    assert f"finish (8 corrections) raised {finish['runs_raised']}/1 runs" in one_line_summary(summary)
+    assert finish["corrections"] == 8 and finish["return_change_mean"] == pytest.approx(
+        saved["finish_returns"][kept] - saved["finish_returns"][0])
+    assert finish["farthest_via_m"]["before"] == pytest.approx(saved["finish_misses_m"][0])
+    assert finish["farthest_via_m"]["after"] == pytest.approx(saved["finish_misses_m"][kept])
+    assert f"finish (8 corrections) changed {finish['runs_changed']}/1 runs: farthest via-point " in (
+        one_line_summary(summary))
     alone = execute_experiment(dataclasses.replace(settings, scene=False), tmp_path / "alone")
     assert "organ_contact_n_max" not in alone and alone["trocar_error_m_max"] == 0.0
 
@@ -314,6 +319,9 @@ def test_a_midpoint_via_point_the_planner_brings_but_does_not_hold_the_point_to_
     measured = backend.execute(brought.plans_q[0])
     index = measured.shape[1] // 2  # the backbone sample at s = K/2
     assert np.linalg.norm(measured[active, index] - via, axis=1).min() < 0.5 * tol + 0.5e-3
+    # the profile over time is that plan's point's distance from the via-point, its active minimum the reach
+    np.testing.assert_allclose(brought.profile_m[0], np.linalg.norm(arm.point(brought.plans_q[0], 1.5) - via, axis=1))
+    assert brought.profile_m[0, active].min() == pytest.approx(brought.distance_m[0])
 
 
 def test_graze_sphere_pushes_the_centre_off_the_body_to_the_capsule_distance():
@@ -445,11 +453,11 @@ def test_physics_plan_is_commanded_as_planned_at_the_edge_of_the_chambers_range(
     assert np.linalg.norm(arm.forward(q)[0] - tip, axis=1).max() < 1e-4
 
 
-def test_the_midpoint_finish_brings_the_executed_midpoint_onto_the_via_points_and_never_lowers_the_return():
+def test_the_midpoint_finish_brings_the_executed_midpoint_onto_the_via_points():
     """The finish on the paper's start, which passes the shipped task's via-points 1.8 and 9.4 mm away on the
     analytic arm. There the executed mid-point is the planned one, so the corrections converge onto both.
-    Oracles: the returns of the corrections executed here one by one from the public pieces; the kept
-    policy executed again; its priors, time coordinates and covariances are the given policy's."""
+    Oracles: the first correction made here by hand from the public pieces; the kept policy executed again;
+    its priors, time coordinates and covariances are the given policy's."""
     arm = ContinuumArm()
     task = load_task(default_task_path("midpoint"))
     demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
@@ -460,28 +468,64 @@ def test_the_midpoint_finish_brings_the_executed_midpoint_onto_the_via_points_an
     planner = MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s)
     ev, motion, body = evaluate_policy(prep, task, prep.policy0, backend, config, planner=planner)
     assert ev.via_point_distance_m.max() > 5e-3
-    policy, kept, kept_motion, kept_body, returns = MidpointFinish(planner).finish(prep, prep.policy0, ev, motion,
-                                                                                   body, config)
-    assert returns.shape == (9,) and returns[0] == ev.ret
-    assert kept.ret == pytest.approx(returns.max()) and kept.ret > ev.ret
+    policy, kept, kept_motion, kept_body, scores = MidpointFinish(planner).finish(prep, prep.policy0, ev, motion,
+                                                                                  body, config)
+    assert scores.shape == (9, 2) and scores[0, 0] == ev.ret and scores[0, 1] == ev.via_point_distance_m.max()
+    assert kept.via_point_distance_m.max() == pytest.approx(scores[:, 1].min())
+    assert kept.ret == pytest.approx(scores[np.argmin(scores[:, 1]), 0]) and kept.ret > ev.ret
     assert kept.via_point_distance_m.max() < 1e-4  # onto both via-points, within 0.1 mm
     again, m, b = evaluate_policy(prep, task, policy, backend, config, planner=planner)
     assert again.ret == pytest.approx(kept.ret) and np.allclose(b, kept_body) and np.allclose(m, kept_motion)
     np.testing.assert_array_equal(policy.priors, prep.policy0.priors)
     np.testing.assert_array_equal(policy.means[:, 0], prep.policy0.means[:, 0])
     np.testing.assert_array_equal(policy.covariances, prep.policy0.covariances)
-    # the first correction by hand: the path moved onto each via-point around its closest executed pass
+    # the first correction by hand: the path moved by the planned mid-point's miss of each via-point around
+    # its closest planned pass (on this arm the planned mid-point is the executed one)
     from stiffflop_mj.transfer.adapt import mask_phases
 
     t, path = prep.t_norm, motion
+    planned = arm.point(planner.plan(motion), 1.5)
+    np.testing.assert_allclose(planned, ev.point_path, atol=1e-9)
     peaks, widths = mask_phases(prep.mask, t, 2)
     shift = np.zeros_like(path)
     for j, v in enumerate(task.via_points_m):
         active = np.abs(t - peaks[j]) <= widths[j] * np.sqrt(2 * np.log(2))
-        n = np.flatnonzero(active)[np.argmin(np.linalg.norm(ev.point_path[active] - v, axis=1))]
-        shift += np.exp(-0.5 * ((t - t[n]) / widths[j]) ** 2)[:, None] * (v - path[n])
+        n = np.flatnonzero(active)[np.argmin(np.linalg.norm(planned[active] - v, axis=1))]
+        shift += np.exp(-0.5 * ((t - t[n]) / widths[j]) ** 2)[:, None] * (v - planned[n])
     first = prep.policy0.with_readout_fit(t, (path + shift) / arm.rest_length_m)
-    assert evaluate_policy(prep, task, first, backend, config, planner=planner)[0].ret == pytest.approx(returns[1])
+    first_ev = evaluate_policy(prep, task, first, backend, config, planner=planner)[0]
+    assert first_ev.ret == pytest.approx(scores[1, 0])
+    assert first_ev.via_point_distance_m.max() == pytest.approx(scores[1, 1])
+
+
+def test_the_finish_aims_where_the_reach_profile_lets_the_planner_bring_the_point():
+    """With a reach profile that is far (1 m) everywhere but at the last active sample of each via-point's
+    phase, the first correction is made there, whatever the planned pass: the hand-made correction's
+    return is the finish's."""
+    from stiffflop_mj.transfer.adapt import mask_phases
+
+    arm = ContinuumArm()
+    task = load_task(default_task_path("midpoint"))
+    demo = record_demonstration(load_task(default_task_path("tip")), seed=0).demonstration
+    config = RefinementConfig(point_s=1.5, finish=1)
+    backend = KinematicBackend(arm)
+    prep, tip, q_ref = prepare_midpoint(arm, task, demo, config)
+    planner = MidpointPlanner(backend, tip, q_ref, 1.5, task.duration_s)
+    ev, motion, body = evaluate_policy(prep, task, prep.policy0, backend, config, planner=planner)
+    t = prep.t_norm
+    peaks, widths = mask_phases(prep.mask, t, 2)
+    reach = np.ones((2, t.size))
+    shift = np.zeros_like(motion)
+    for j, v in enumerate(task.via_points_m):
+        n = np.flatnonzero(np.abs(t - peaks[j]) <= widths[j] * np.sqrt(2 * np.log(2)))[-1]
+        reach[j, n] = 0.0
+        shift += np.exp(-0.5 * ((t - t[n]) / widths[j]) ** 2)[:, None] * (v - ev.point_path[n])
+    scores = MidpointFinish(planner, reach).finish(prep, prep.policy0, ev, motion, body, config)[-1]
+    by_hand = prep.policy0.with_readout_fit(t, (motion + shift) / arm.rest_length_m)
+    first = evaluate_policy(prep, task, by_hand, backend, config, planner=planner)[0]
+    assert scores[1, 0] == pytest.approx(first.ret) and scores[1, 1] == pytest.approx(first.via_point_distance_m.max())
+    unaimed = MidpointFinish(planner).finish(prep, prep.policy0, ev, motion, body, config)[-1]
+    assert abs(unaimed[1, 0] - scores[1, 0]) > 1e-3  # the profile moved the correction
 
 
 def test_the_finish_is_the_default_methods_and_the_midpoints_only():
@@ -502,7 +546,8 @@ def test_the_finish_is_the_default_methods_and_the_midpoints_only():
     with pytest.raises(ValueError, match="finish: 8 corrections need a finisher"):
         run_refinement(prep, task, config, 0, planner.backend, planner=planner)
     res = run_refinement(prep, task, config, 0, planner.backend, planner=planner, finisher=MidpointFinish(planner))
-    assert res.finish_returns.shape == (9,) and res.final.ret == pytest.approx(res.finish_returns.max())
+    assert res.finish_returns.shape == res.finish_misses_m.shape == (9,)
+    assert res.final.via_point_distance_m.max() == pytest.approx(res.finish_misses_m.min())
     assert res.finish_returns[0] == pytest.approx(evaluate_policy(prep, task, prep.policy0.with_theta(
         run_refinement(prep, task, dataclasses.replace(config, finish=0), 0, planner.backend,
                        planner=planner).final_theta), planner.backend, config, planner=planner)[0].ret)

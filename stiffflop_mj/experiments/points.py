@@ -72,10 +72,13 @@ class TipControl:
 @dataclass(frozen=True, eq=False)
 class MidpointControl:
     """The mid-point is the controlled point: ``tip_command`` (T, 3) [m] the surgeon's cut at the tip,
-    ``q_ref`` (T, 3K) [m] the reference solution the nullspace planner starts from."""
+    ``q_ref`` (T, 3K) [m] the reference solution the nullspace planner starts from, ``reach_m`` (J, T) [m]
+    how near the planner brings the point to each via-point over time (``MidpointReach.profile_m``; the
+    finish aims where it can, None: where the planned point passes)."""
 
     tip_command: Array
     q_ref: Array
+    reach_m: Array | None = None
 
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
         if config.point_s is None:
@@ -86,7 +89,7 @@ class MidpointControl:
         """The default method's finish on the run's planner (``midpoint.MidpointFinish``)."""
         if not isinstance(planner, MidpointPlanner):
             raise ValueError("the mid-point finish needs the mid-point planner (MidpointControl.planner)")
-        return MidpointFinish(planner)
+        return MidpointFinish(planner, self.reach_m)
 
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
         """How far the measured tip strayed from the surgeon's command, and the distance of the measured
@@ -108,16 +111,28 @@ class MidpointControl:
             trocar = np.array([np.linalg.norm(r.final_body[:, 0, :], axis=-1).max() for r in records.values()])
         out["trocar_error_m_max"] = float(trocar.max())
         finals = list(records.values())
-        finished = [r.finish_returns for r in finals if r.finish_returns.size > 1]
-        if finished:  # the finish (midpoint.MidpointFinish): how many runs it raised, and by how much
-            gains = np.array([f.max() - f[0] for f in finished])
-            out["finish"] = {"corrections": int(finished[0].size - 1), "runs_raised": int(np.sum(gains > 0)),
-                             "return_gain_mean": float(gains.mean()), "return_gain_max": float(gains.max())}
+        finished = [r for r in finals if r.finish_returns.size > 1]
+        if finished:
+            out["finish"] = _finish_summary(finished)
         out["criteria"] = midpoint_criteria(np.array([r.final.via_point_distance_m for r in finals]),
                                             np.array([r.final.violation_steps for r in finals]),
                                             tip_err.max(axis=1), trocar, demo.via_point_distance_m,
                                             arm_length_m)  # fmt: skip
         return out
+
+
+def _finish_summary(records: list[RunRecord]) -> dict[str, Any]:
+    """What the finish (``midpoint.MidpointFinish``) changed over the finished runs: how many it changed, their
+    farthest via-point's distance [m] before and after (mean; None for results written without it) and the
+    return's change (mean, min)."""
+    change = np.array([r.final_return - r.finish_returns[0] for r in records])
+    out: dict[str, Any] = {"corrections": int(records[0].finish_returns.size - 1),
+                           "runs_changed": int(np.sum(change != 0.0)), "return_change_mean": float(change.mean()),
+                           "return_change_min": float(change.min()), "farthest_via_m": None}  # fmt: skip
+    if all(r.finish_misses_m.size for r in records):
+        out["farthest_via_m"] = {"before": float(np.mean([r.finish_misses_m[0] for r in records])),
+                                 "after": float(np.mean([r.final.via_point_distance_m.max() for r in records]))}
+    return out
 
 
 TIP_TRACKING_LIMIT = 0.01  # the tip's largest distance from the surgeon's cut, as a fraction of the arm length
@@ -280,7 +295,7 @@ class MidpointPoint:
                 check_midpoint_reach(reach, task, arm, backend.name)
             except ValueError as err:
                 raise ValueError(f"{name}: {err}") from None
-            out[name] = (prepared, MidpointControl(tip, q_ref))
+            out[name] = (prepared, MidpointControl(tip, q_ref, reach.profile_m))
         return out
 
 

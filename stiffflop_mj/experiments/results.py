@@ -31,7 +31,8 @@ class RunRecord:
     """One finished run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
     policy (its theta, as ``RefinementConfig.final`` chose it, and its GMM) with its evaluation, motion
     (T, D) and body (T, P, 3) [m], the intermediate trials' rewards (snapshots), the scene's measures (None
-    without a scene) and the [simulation, total] seconds the run took."""
+    without a scene), the [simulation, total] seconds the run took and, for a finished run, the returns and
+    farthest via-point distances [m] of its policy before the finish and of the finish's corrections."""
 
     run: int
     seed: int
@@ -48,6 +49,7 @@ class RunRecord:
     time_s: Array
     scene: SceneMeasures | None = None
     finish_returns: Array = field(default_factory=lambda: np.zeros(0))
+    finish_misses_m: Array = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def from_result(cls, run: int, res: RunResult, time_s: Array, scene: SceneMeasures | None) -> RunRecord:
@@ -56,7 +58,7 @@ class RunRecord:
                    policy_means=res.final_policy.means, policy_covariances=res.final_policy.covariances,
                    snapshot_iters=res.snapshot_iters, snapshot_rewards=res.snapshot_rewards,
                    time_s=np.asarray(time_s, dtype=float), scene=scene,
-                   finish_returns=res.finish_returns)  # fmt: skip
+                   finish_returns=res.finish_returns, finish_misses_m=res.finish_misses_m)  # fmt: skip
 
     @property
     def final_return(self) -> float:
@@ -93,9 +95,10 @@ class RunRecord:
         if "final_contact_organs" in data:
             scene = SceneMeasures(tuple(str(k) for k in data["final_contact_organs"]), data["final_contact_n"],
                                   float(data["final_trocar_error_m"]))  # fmt: skip
-        names = [f.name for f in fields(cls) if f.name not in ("run", "seed", "final", "scene", "finish_returns")]
-        finish = np.asarray(data["finish_returns"]) if "finish_returns" in data else np.zeros(0)  # none before it
-        return cls(run=run, seed=int(data["seed"]), final=final, scene=scene, finish_returns=finish,
+        optional = ("finish_returns", "finish_misses_m")  # results written before the finish (or its misses)
+        names = [f.name for f in fields(cls) if f.name not in ("run", "seed", "final", "scene", *optional)]
+        finish = {k: np.asarray(data[k]) if k in data else np.zeros(0) for k in optional}
+        return cls(run=run, seed=int(data["seed"]), final=final, scene=scene, **finish,
                    **{k: data[k] for k in names})
 
 

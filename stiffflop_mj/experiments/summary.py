@@ -156,8 +156,11 @@ def _point_line(summary: dict[str, Any]) -> str:
         line += f"; §5.2 criteria met by {crit['all']}/{crit['runs']} runs ({met})"
     finish = summary.get("finish")
     if finish and crit:  # both come from the finished runs' records
-        line += (f"; finish ({finish['corrections']} corrections) raised {finish['runs_raised']}/{crit['runs']} runs "
-                 f"by {finish['return_gain_mean']:.2f} on average")
+        line += f"; finish ({finish['corrections']} corrections) changed {finish['runs_changed']}/{crit['runs']} runs"
+        if finish.get("farthest_via_m"):
+            far = finish["farthest_via_m"]
+            line += f": farthest via-point {far['before'] * 1e3:.2f} -> {far['after'] * 1e3:.2f} mm"
+        line += f", return {finish['return_change_mean']:+.2f} on average"
     return line
 
 

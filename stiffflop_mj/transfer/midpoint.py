@@ -114,50 +114,75 @@ class MidpointPlanner:
         return commanded_as_planned(self.backend, q)
 
 
+class _KeptPlan:
+    """A planner that keeps the last q (T, 3K) [m] it planned (the finish corrects by the planned miss)."""
+
+    def __init__(self, planner: MidpointPlanner) -> None:
+        self.planner = planner
+        self.q: Array | None = None
+
+    def plan(self, motion_m: ArrayLike) -> Array:
+        self.q = self.planner.plan(motion_m)
+        return self.q
+
+
 @dataclass(frozen=True, eq=False)
 class MidpointFinish:
     """The default method's finish of a mid-point run (``RefinementConfig.finish`` corrections).
 
-    The search's return sums the via-points' rewards over their masks, and near a via-point it hardly
-    separates a pass 0.3 mm from it from one 3 mm away (exp(-alpha d) of 0.98 and 0.83 at the paper's
-    alpha), so a run can end trading one via-point for another. Each correction moves the policy's
-    mid-point path toward every relevant via-point around the time the executed mid-point passes it
-    closest (within the half-maximum phase of its mask, ``adapt.mask_phases``), by a Gaussian in time as
-    wide as that phase: the first onto the via-point (the path's point there moved by v - P_cmd(t*)), the
-    next ones by the executed miss v - P(t*), as the reach check's corrections do. The shifted path is
-    read back into the policy's means (``GMMPolicy.with_readout_fit``: priors, time coordinates and
-    covariances kept), planned and executed by ``planner``; the highest-return policy of the given one
-    and its corrections is kept, so the finish never lowers the learned return."""
+    The search's return sums the via-points' rewards over their masks, and near a via-point it hardly separates a
+    pass 0.3 mm from it from one 3 mm away (exp(-alpha d) of 0.98 and 0.83 at the paper's alpha), so a run can end
+    passing one via-point millimetres off. Each correction moves the policy's mid-point path toward every relevant
+    via-point at the time t* in the half-maximum phase of its mask (``adapt.mask_phases``) where the planned
+    mid-point passes it closest, by a Gaussian in time as wide as that phase: the path's point there moved by the
+    planned miss v - P_plan(t*), as the reach check's corrections move their target. Given ``reach_m`` (J, T) [m]
+    (``MidpointReach.profile_m``: how near the planner brings the point to each via-point at each sample), t* is
+    where the larger of the planned pass's distance and that reach is smallest: where the pass is near and the
+    planner can bring it on. The shifted path is read back into the policy's means (``GMMPolicy.with_readout_fit``:
+    priors, time coordinates and covariances kept), planned and executed by ``planner``. Kept is the policy, of the
+    given one and its corrections, whose farthest via-point the executed mid-point passes nearest (the largest of
+    ``Evaluation.via_point_distance_m``), among those with no more steps on the sphere than the given one: the
+    finish aims at the via-points, and its return may fall below the given one's (the summary prints by how much)."""
 
     planner: MidpointPlanner
+    reach_m: Array | None = None
 
     def finish(self, prepared: Prepared, policy: GMMPolicy, evaluation: Evaluation, motion: Array, body: Array,
                config: RefinementConfig) -> tuple[GMMPolicy, Evaluation, Array, Array, Array]:
-        """(policy, evaluation, motion (T, 3), body (T, P, 3), returns (1 + config.finish,)): see the class."""
-        task, t = prepared.task, prepared.t_norm
+        """(policy, evaluation, motion (T, 3), body (T, P, 3), scores (1 + config.finish, 2)): the kept
+        policy (see the class) and, per policy from the given one on, its return and the largest closest
+        distance [m] of the executed mid-point to a via-point."""
+        task, t, arm = prepared.task, prepared.t_norm, prepared.arm
+        s = float(config.point_s or 0.0)
         peaks, widths = mask_phases(prepared.mask, t, len(task.via_points_m))
         half = widths * np.sqrt(2.0 * np.log(2.0))
+        kept = _KeptPlan(self.planner)
         best = (policy, evaluation, motion, body)
-        current, executed = policy, evaluation.point_path
-        returns = [evaluation.ret]
-        for k in range(int(config.finish or 0)):
+        current, planned = policy, arm.point(self.planner.plan(motion), s)
+        scores = [(evaluation.ret, float(np.max(evaluation.via_point_distance_m)))]
+        for _ in range(int(config.finish or 0)):
             path = policy_trajectory(prepared, current)
             shift = np.zeros_like(path)
             for j, v in enumerate(task.via_points_m):
                 active = np.flatnonzero(np.abs(t - peaks[j]) <= max(half[j], 1e-9))
-                n = int(active[np.argmin(np.linalg.norm(executed[active] - v, axis=1))])
+                miss = np.linalg.norm(planned[active] - v, axis=1)
+                if self.reach_m is not None and np.isfinite(self.reach_m[j, active]).any():
+                    miss = np.maximum(miss, self.reach_m[j, active])
+                n = int(active[np.argmin(miss)])
                 weight = np.exp(-0.5 * ((t - t[n]) / max(widths[j], 1e-9)) ** 2)[:, None]
-                shift += weight * (v - (path[n] if k == 0 else executed[n]))
+                shift += weight * (v - planned[n])
             current = current.with_readout_fit(t, prepared.coords.from_q(path + shift))
-            ev, m, b = evaluate_policy(prepared, task, current, self.planner.backend, config, planner=self.planner)
-            returns.append(ev.ret)
-            executed = ev.point_path
-            if ev.ret > best[1].ret:
+            ev, m, b = evaluate_policy(prepared, task, current, self.planner.backend, config, planner=kept)
+            assert kept.q is not None  # evaluate_policy plans the policy's motion once
+            planned = arm.point(kept.q, s)
+            scores.append((ev.ret, float(np.max(ev.via_point_distance_m))))
+            if ev.violation_steps <= evaluation.violation_steps and scores[-1][1] < float(
+                    np.max(best[1].via_point_distance_m)):  # fmt: skip
                 best = (current, ev, m, b)
         if best[0] is not current:  # the backend's last measurements (e.g. the scene's) are the kept policy's
             ev, m, b = evaluate_policy(prepared, task, best[0], self.planner.backend, config, planner=self.planner)
             best = (best[0], ev, m, b)
-        return (*best, np.asarray(returns))
+        return (*best, np.asarray(scores))
 
 
 def check_midpoint_config(config: RefinementConfig) -> None:
@@ -310,13 +335,16 @@ class MidpointReach:
     surface is clear of the sphere: ``closest_m`` (J, 3) the held point nearest it (NaN where no held
     shape is clear), ``distance_m`` (J,) [m] (inf there), ``time_s`` (J,) when, and ``touching`` (J,) how
     many of the active samples put the point within the success tolerance only with the body on the sphere;
-    ``plans_q`` (J, T, 3K) [m] the plan in which each closest point was found (NaN where none was)."""
+    ``plans_q`` (J, T, 3K) [m] the plan in which each closest point was found (NaN where none was) and
+    ``profile_m`` (J, T) [m] the distance of that plan's point from the via-point at every sample (inf where
+    there is no plan): where in time the planner brings the point near it."""
 
     closest_m: Array
     distance_m: Array
     time_s: Array
     touching: NDArray[np.int_]
     plans_q: Array
+    profile_m: Array
 
 
 REACH_CORRECTIONS = 8  # re-plans of the experiment's reach check, each with the target moved by the last miss
@@ -344,6 +372,7 @@ def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Back
     closest, dist, when = np.full((J, 3), np.nan), np.full(J, np.inf), np.full(J, np.nan)
     touching = np.zeros(J, dtype=int)
     plans = np.full((J, *q_ref.shape), np.nan)
+    profile = np.full((J, len(prepared.t_norm)), np.inf)
     planner = MidpointPlanner(backend, tip_m, q_ref, s, task.duration_s)
     for j, v in enumerate(task.via_points_m):
         active = np.flatnonzero(np.abs(prepared.t_norm - peaks[j]) <= max(half[j], 1e-9))
@@ -359,9 +388,9 @@ def midpoint_reach(prepared: Prepared, tip_m: Array, q_ref: Array, backend: Back
             if np.any(clear) and np.min(d[clear]) < dist[j]:
                 k = int(np.flatnonzero(clear)[np.argmin(d[clear])])
                 closest[j], dist[j], when[j] = points[active[k]], d[k], prepared.times_s[active[k]]
-                plans[j] = q
+                plans[j], profile[j] = q, np.linalg.norm(points - v, axis=1)
             target = target + weight * (v - points)
-    return MidpointReach(closest, dist, when, touching, plans)
+    return MidpointReach(closest, dist, when, touching, plans, profile)
 
 
 def check_midpoint_reach(reach: MidpointReach, task: Task, arm: ContinuumArm, backend_name: str) -> None:

@@ -129,8 +129,9 @@ class RefinementConfig:
     best can score below them, e.g. a body grazing the sphere between trials that pass beside it;
     docs/method_notes.md). The search itself is the same. None resolves to "best" where the tip is
     controlled with the phase credit (as the motion floor) and to "mean" otherwise.
-    finish: corrections of the returned policy after the last trial, each executed and scored, the
-    highest-return policy kept (``Finisher``; the mid-point's: ``midpoint.MidpointFinish``). Only a policy
+    finish: corrections of the returned policy after the last trial, each executed and scored, one of them
+    or the returned policy kept (``Finisher``; the mid-point's, ``midpoint.MidpointFinish``, keeps the one
+    passing its farthest via-point nearest). Only a policy
     over the controlled point's path has them (the mid-point experiment's). None resolves to
     ``FINISH_CORRECTIONS`` there with the phase credit and to 0 otherwise (Eq. 3 has none).
     """
@@ -344,8 +345,9 @@ class Planner(Protocol):
 
 class Finisher(Protocol):
     """Corrects a run's returned policy (``RefinementConfig.finish`` corrections, each executed): returns the
-    highest-return policy of it and its corrections with its evaluation, motion (T, D), body (T, P, 3) as the
-    backend executed it last, and the returns (1 + corrections,), the given policy's first."""
+    kept policy of it and its corrections with its evaluation, motion (T, D), body (T, P, 3) as the backend
+    executed it last, and per policy from the given one on its return and the largest closest distance [m]
+    of the controlled point to a via-point (1 + corrections, 2)."""
 
     def finish(self, prepared: Prepared, policy: GMMPolicy, evaluation: Evaluation, motion: Array, body: Array,
                config: RefinementConfig) -> tuple[GMMPolicy, Evaluation, Array, Array, Array]: ...
@@ -389,8 +391,9 @@ class RunState:
 class RunResult:
     """Outcome of one run: per-trial returns (iterations + 1,) (trial 0 = the initial policy), the final
     policy (``RefinementConfig.final``: the search mean, or the best trial where it scored higher) with its
-    evaluation, q (T, 3K) and body (T, P, 3), and the snapshots; ``finish_returns`` (1 + corrections,) the
-    returns of that policy before the finish and of its corrections (empty without a finish)."""
+    evaluation, q (T, 3K) and body (T, P, 3), and the snapshots; ``finish_returns`` and ``finish_misses_m``
+    (1 + corrections,) the returns and the largest via-point distances [m] of that policy before the finish
+    and of its corrections (empty without a finish)."""
 
     seed: int
     returns: Array
@@ -402,6 +405,7 @@ class RunResult:
     snapshot_iters: Array
     snapshot_rewards: Array
     finish_returns: Array = field(default_factory=lambda: np.zeros(0))
+    finish_misses_m: Array = field(default_factory=lambda: np.zeros(0))
 
 
 def _snapshot_schedule(config: RefinementConfig) -> set[int]:
@@ -538,13 +542,13 @@ def run_refinement(
         final_theta = opt.thetas[int(np.argmax(returns))]
         final_policy = base.with_theta(final_theta)
         final, q, body = evaluate_policy(prepared, task, final_policy, backend, config, planner=planner)
-    finish_returns = np.zeros(0)
+    scores = np.zeros((0, 2))
     if config.finish:  # a finisher is given (checked above)
         assert finisher is not None
-        final_policy, final, q, body, finish_returns = finisher.finish(prepared, final_policy, final, q, body, config)
+        final_policy, final, q, body, scores = finisher.finish(prepared, final_policy, final, q, body, config)
         final_theta = final_policy.to_theta()
     snaps = np.stack(state.snapshot_rewards) if state.snapshot_rewards else np.zeros((0,) + prepared.mask.shape)
     return RunResult(seed=seed, returns=np.asarray(state.returns), final_theta=final_theta, final=final, final_q=q,
                      final_body=body, final_policy=final_policy,
                      snapshot_iters=np.asarray(state.snapshot_iters, dtype=int), snapshot_rewards=snaps,
-                     finish_returns=finish_returns)
+                     finish_returns=scores[:, 0], finish_misses_m=scores[:, 1])

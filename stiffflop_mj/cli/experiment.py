@@ -98,7 +98,7 @@ SETTING_OPTIONS: tuple[Option, ...] = (
                                "paper)"}, "final"),  # fmt: skip
     Option("--finish", {"type": int, "metavar": "N",
                         "help": "midpoint: N corrections of each run's returned policy toward the via-points, "
-                                "each executed, the highest-return policy kept; 0: none (default: "
+                                "each executed, the one passing the farthest via-point nearest kept; 0: none (default: "
                                 f"{FINISH_CORRECTIONS}; 0 with --method paper)"}, "finish"),  # fmt: skip
     Option("--policy-space", {"choices": POLICY_SPACES,
                               "help": "pressure: the policy over the chambers' pressures, where their range is a "

@@ -126,6 +126,11 @@ class _KeptPlan:
         return self.q
 
 
+def _farthest(evaluation: Evaluation) -> float:
+    """The largest closest distance [m] of the controlled point to a via-point (0 without via-points)."""
+    return float(np.max(evaluation.via_point_distance_m, initial=0.0))
+
+
 @dataclass(frozen=True, eq=False)
 class MidpointFinish:
     """The default method's finish of a mid-point run (``RefinementConfig.finish`` corrections).
@@ -159,7 +164,7 @@ class MidpointFinish:
         kept = _KeptPlan(self.planner)
         best = (policy, evaluation, motion, body)
         current, planned = policy, arm.point(self.planner.plan(motion), s)
-        scores = [(evaluation.ret, float(np.max(evaluation.via_point_distance_m)))]
+        scores = [(evaluation.ret, _farthest(evaluation))]
         for _ in range(int(config.finish or 0)):
             path = policy_trajectory(prepared, current)
             shift = np.zeros_like(path)
@@ -175,9 +180,8 @@ class MidpointFinish:
             ev, m, b = evaluate_policy(prepared, task, current, self.planner.backend, config, planner=kept)
             assert kept.q is not None  # evaluate_policy plans the policy's motion once
             planned = arm.point(kept.q, s)
-            scores.append((ev.ret, float(np.max(ev.via_point_distance_m))))
-            if ev.violation_steps <= evaluation.violation_steps and scores[-1][1] < float(
-                    np.max(best[1].via_point_distance_m)):  # fmt: skip
+            scores.append((ev.ret, _farthest(ev)))
+            if ev.violation_steps <= evaluation.violation_steps and scores[-1][1] < _farthest(best[1]):
                 best = (current, ev, m, b)
         if best[0] is not current:  # the backend's last measurements (e.g. the scene's) are the kept policy's
             ev, m, b = evaluate_policy(prepared, task, best[0], self.planner.backend, config, planner=self.planner)

@@ -18,29 +18,17 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import local_search  # noqa: E402  (experiments/ is not a package)
 
+from stiffflop_mj.transfer.midpoint import KeptPlan  # noqa: E402
 from stiffflop_mj.transfer.refinement import evaluate_policy  # noqa: E402
 from stiffflop_mj.transfer.task import Task  # noqa: E402
 
 Array = np.ndarray
-
-
-class _KeptPlan:
-    """The run's planner, keeping the last plan it made (so a policy is planned once, not twice)."""
-
-    def __init__(self, planner: Any) -> None:
-        self.planner = planner
-        self.q: Array | None = None
-
-    def plan(self, motion_m: Array) -> Array:
-        self.q = self.planner.plan(motion_m)
-        return self.q
 
 
 def misses(theta: Array) -> dict[str, Array | float]:
@@ -49,7 +37,7 @@ def misses(theta: Array) -> dict[str, Array | float]:
     state = local_search._STATE
     prepared, config = state["prepared"], state["config"]
     policy = prepared.policy0.with_theta(theta)
-    kept = _KeptPlan(state["planner"])
+    kept = KeptPlan(state["planner"])
     ev, commanded, _ = evaluate_policy(prepared, prepared.task, policy, state["backend"], config, planner=kept)
     planned = prepared.arm.point(kept.q, float(config.point_s))
     via = prepared.task.via_points_m

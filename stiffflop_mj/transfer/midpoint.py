@@ -50,7 +50,7 @@ Array = NDArray[np.float64]
 PLANNER_ITERS = 12  # iterations of the mid-point planner's solve (MidpointPlanner)
 PLAN_TOLERANCE_M = COMMAND_TOLERANCE_M  # a plan is commanded as planned if the backend's projection moves it less
 
-__all__ = ["REACH_CORRECTIONS", "MidpointFinish", "MidpointPlanner", "MidpointReach", "best_subset",
+__all__ = ["REACH_CORRECTIONS", "KeptPlan", "MidpointFinish", "MidpointPlanner", "MidpointReach", "best_subset",
            "check_midpoint_config", "check_midpoint_reach", "cut_path", "displaced_start", "midpoint_reach",
            "prepare_midpoint"]
 
@@ -114,8 +114,9 @@ class MidpointPlanner:
         return commanded_as_planned(self.backend, q)
 
 
-class _KeptPlan:
-    """A planner that keeps the last q (T, 3K) [m] it planned (the finish corrects by the planned miss)."""
+class KeptPlan:
+    """``planner``, keeping the last q (T, 3K) [m] it planned (the finish corrects by the planned miss), so
+    that a policy is planned once."""
 
     def __init__(self, planner: MidpointPlanner) -> None:
         self.planner = planner
@@ -161,7 +162,7 @@ class MidpointFinish:
         s = float(config.point_s or 0.0)
         peaks, widths = mask_phases(prepared.mask, t, len(task.via_points_m))
         half = widths * np.sqrt(2.0 * np.log(2.0))
-        kept = _KeptPlan(self.planner)
+        kept = KeptPlan(self.planner)
         best = (policy, evaluation, motion, body)
         current, planned = policy, arm.point(self.planner.plan(motion), s)
         scores = [(evaluation.ret, _farthest(evaluation))]

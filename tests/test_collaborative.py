@@ -526,6 +526,8 @@ def test_the_finish_aims_where_the_reach_profile_lets_the_planner_bring_the_poin
     assert scores[1, 0] == pytest.approx(first.ret) and scores[1, 1] == pytest.approx(first.via_point_distance_m.max())
     unaimed = MidpointFinish(planner).finish(prep, prep.policy0, ev, motion, body, config)[-1]
     assert abs(unaimed[1, 0] - scores[1, 0]) > 1e-3  # the profile moved the correction
+    with pytest.raises(ValueError, match=r"reach_m: one distance per via-point and sample, shape \(2, "):
+        MidpointFinish(planner, reach[:, :-1]).finish(prep, prep.policy0, ev, motion, body, config)
 
 
 def test_the_finish_is_the_default_methods_and_the_midpoints_only():

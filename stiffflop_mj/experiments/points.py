@@ -131,7 +131,8 @@ def _finish_summary(records: list[RunRecord]) -> dict[str, Any]:
                            "return_change_min": float(change.min()), "farthest_via_m": None}  # fmt: skip
     if all(r.finish_misses_m.size for r in records):
         out["farthest_via_m"] = {"before": float(np.mean([r.finish_misses_m[0] for r in records])),
-                                 "after": float(np.mean([r.final.via_point_distance_m.max() for r in records]))}
+                                 "after": float(np.mean([np.max(r.final.via_point_distance_m, initial=0.0)
+                                                         for r in records]))}  # fmt: skip
     return out
 
 

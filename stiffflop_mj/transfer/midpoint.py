@@ -160,6 +160,9 @@ class MidpointFinish:
         distance [m] of the executed mid-point to a via-point."""
         task, t, arm = prepared.task, prepared.t_norm, prepared.arm
         s = float(config.point_s or 0.0)
+        if self.reach_m is not None and np.shape(self.reach_m) != (len(task.via_points_m), t.size):
+            raise ValueError(f"reach_m: one distance per via-point and sample, shape "
+                             f"{(len(task.via_points_m), t.size)}; got {np.shape(self.reach_m)}")  # fmt: skip
         peaks, widths = mask_phases(prepared.mask, t, len(task.via_points_m))
         half = widths * np.sqrt(2.0 * np.log(2.0))
         kept = KeptPlan(self.planner)

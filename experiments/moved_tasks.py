@@ -13,7 +13,9 @@ cut, body clear of the sphere). Prints per variant how far each via-point moved,
 tasks), and whether the experiment accepts it or why it refuses it; for an accepted mid-point variant also
 the adapted start the experiment would choose (``midpoint.displaced_start``: the via-points it is moved
 onto, its executed via-point distances and return) beside the start moved onto every via-point and the
-paper's ("none"). The first line judges the task itself the same way; the last counts the variants accepted.
+paper's ("none"), and the warning the experiment prints where the §5.2 criterion asks a via-point nearer
+than that reach (``MidpointControl.warnings``, here against the paper's start on the arm alone). The first
+line judges the task itself the same way; the last counts the variants accepted and those warned of.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from stiffflop_mj.experiments.plan import load_demonstration
+from stiffflop_mj.experiments.points import MidpointControl
 from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstration import Demonstration
@@ -58,10 +61,11 @@ def start_line(candidates: dict) -> str:
     return f", start moved onto {parts[0]} (" + "; ".join(parts[1:]) + ")" if len(parts) > 1 else f", start {parts[0]}"
 
 
-def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tuple[str, bool]:
-    """(", reach [...] mm, start ...: accepted" or ": refused: why", accepted) for the task at ``path``, as
-    ``stiffflop experiment`` checks it (the reach and the start: mid-point tasks only)."""
-    line = ""
+def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tuple[str, bool, bool]:
+    """(", reach [...] mm, start ...: accepted[; warning: ...]" or ": refused: why", accepted, warned) for the
+    task at ``path``, as ``stiffflop experiment`` checks it (the reach, the start and the warning: mid-point
+    tasks only)."""
+    line, warnings = "", []
     try:
         build_settings(settings.experiment, task_paths=(str(path),))
         task = load_task(path)
@@ -74,9 +78,11 @@ def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tupl
             line += f", reach {np.round(reach.distance_m * 1e3, 1).tolist()} mm"
             check_midpoint_reach(reach, task, arm, "physics")
             line += start_line(prep.start_candidates)
+            control = MidpointControl(tip, q_ref, reach.profile_m, reach.distance_m)
+            warnings = control.warnings(prep.start_candidates["none"], arm.length_m)
     except ValueError as err:
-        return f"{line}: refused: {err}", False
-    return f"{line}: accepted", True
+        return f"{line}: refused: {err}", False, False
+    return f"{line}: accepted" + "".join(f"; warning: {w}" for w in warnings), True, bool(warnings)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     demo = load_demonstration(settings, settings.demo_task)  # as the experiment records it (master seed 0)
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"{args.task.name} (the task itself)" + judge(args.task, settings, demo)[0], flush=True)
-    accepted, k, kept = 0, 0, 0
+    accepted, warned, k, kept = 0, 0, 0, 0
     while kept < args.n:
         moved = draw(raw, np.random.default_rng(args.seed + k), (low * 1e-3, high * 1e-3))
         k += 1
@@ -115,10 +121,11 @@ def main(argv: list[str] | None = None) -> int:
         path = args.out / f"mv_{k - 1}.json"
         path.write_text(json.dumps(dict(raw, via_points=np.round(moved, 4).tolist()), indent=2))
         line = f"{path.stem}: moved {np.round(np.linalg.norm(moved - base.via_points_m, axis=1) * 1e3, 1).tolist()} mm"
-        verdict, ok = judge(path, settings, demo)
-        accepted += ok
+        verdict, ok, warn = judge(path, settings, demo)
+        accepted, warned = accepted + ok, warned + warn
         print(line + verdict, flush=True)
-    print(f"{accepted} of {kept} variants accepted ({k - kept} draws too near the sphere drawn again)")
+    print(f"{accepted} of {kept} variants accepted, {warned} of them with a via-point the §5.2 criterion asks "
+          f"nearer than the planner reaches ({k - kept} draws too near the sphere drawn again)")
     return 0
 
 

@@ -197,6 +197,10 @@ def test_midpoint_physics_experiment_reports_the_scene(tmp_path, no_figures):
     assert 0.0 < summary["trocar_error_m_max"] < 2e-3
     assert "organ contact max" in one_line_summary(summary)
     assert summary["criteria"]["runs"] == 1 and "§5.2 criteria met by" in one_line_summary(summary)
+    # the shipped task's via-points are within the planner's reach of their criterion: nothing to warn of
+    assert summary["warnings"] == [] and summary["criteria"]["beyond_reach"] == []
+    assert np.all(np.array(summary["criteria"]["reach_m"]) <= summary["criteria"]["limits_m"]["via"])
+    assert "reachable to" not in one_line_summary(summary)
     # the via limits are half the demonstration's (the paper's start's) distances, not the adapted start's
     paper, start = summary["paper_start"], summary["demo"]
     assert paper["via_point_distance_m"] != pytest.approx(start["via_point_distance_m"], abs=1e-4)
@@ -422,6 +426,31 @@ def test_midpoint_criteria_count_each_rule_and_all_of_them():
         midpoint_criteria(via, [0, 0], [0.0] * 4, [0.0] * 4, demo, 0.15)
     with pytest.raises(ValueError, match="one distance per via-point"):
         midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, [9.0e-3], 0.15)
+    # the reach check's distances: a via-point whose limit is nearer than the planner's reach is named
+    reached = midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, demo, 0.15, reach_m=[4.4e-3, 1.6e-3])
+    assert reached["beyond_reach"] == [1] and reached["reach_m"] == pytest.approx([4.4e-3, 1.6e-3])
+    assert midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, demo, 0.15,
+                             reach_m=[4.5e-3, 1.5e-3])["beyond_reach"] == []  # fmt: skip
+    with pytest.raises(ValueError, match="reach_m"):
+        midpoint_criteria(via, [0] * 4, [0.0] * 4, [0.0] * 4, demo, 0.15, reach_m=[1e-3])
+
+
+def test_midpoint_control_warns_of_a_criterion_beyond_the_planners_reach():
+    """Before the runs: a via-point the planner brings the mid-point no nearer than 2.1 mm to, against a
+    criterion of 1.54 mm (half the paper's start's 3.08 mm), gets one line naming it and both distances;
+    one within reach gets none, and a control without the reach check's distances warns of nothing."""
+    from stiffflop_mj.experiments.points import MidpointControl, TipControl
+    from stiffflop_mj.transfer.objectives import Evaluation
+
+    demo = Evaluation(point_path=np.zeros((4, 3)), rewards=np.zeros((4, 3)), ret=100.0,
+                      via_point_distance_m=np.array([3.08e-3, 7.3e-3]), irrelevant_distance_m=np.zeros(1),
+                      violation_steps=0)  # fmt: skip
+    control = MidpointControl(np.zeros((4, 3)), np.zeros((4, 9)), reach_distance_m=np.array([2.1e-3, 0.2e-3]))
+    lines = control.warnings(demo, 0.15)
+    assert len(lines) == 1 and lines[0].startswith("via_points[0]: ")
+    assert "no closer than 2.10 mm" in lines[0] and "asks 1.54 mm" in lines[0] and "3.08 mm" in lines[0]
+    assert MidpointControl(np.zeros((4, 3)), np.zeros((4, 9))).warnings(demo, 0.15) == []
+    assert TipControl().warnings(demo, 0.15) == []
 
 
 def test_physics_plan_is_commanded_as_planned_at_the_edge_of_the_chambers_range():

@@ -22,7 +22,7 @@ def test_tip_variants_move_each_via_point_within_the_range_and_keep_the_via_poin
     lines = capsys.readouterr().out.strip().splitlines()
     files = sorted(out.glob("mv_*.json"))
     assert lines[0] == "tip.json (the task itself): accepted"
-    assert len(files) == 4 and len(lines) == 6 and re.fullmatch(r"\d of 4 variants accepted .*", lines[-1])
+    assert len(files) == 4 and len(lines) == 6 and re.fullmatch(r"\d of 4 variants accepted, 0 of them .*", lines[-1])
     for path in files:
         task = load_task(path)
         moved = np.linalg.norm(task.via_points_m - base.via_points_m, axis=1)
@@ -45,7 +45,8 @@ def test_midpoint_variant_is_judged_by_the_reach_check_and_bad_options_are_refus
     assert first.startswith("midpoint.json (the task itself), reach [") and first.endswith(": accepted")
     assert re.search(r"start (moved onto )?(via1\+via2|via1|via2|none) via \[", first), first
     reach = [float(x) for x in re.search(r"reach \[([^\]]+)\] mm", line).group(1).split(",")]
-    assert line.endswith(": accepted") == (max(reach) <= 3.0)
+    assert (": accepted" in line) == (max(reach) <= 3.0)
+    assert ("; warning: via_points[" in line) <= (": accepted" in line)  # a warning only on an accepted task
     if max(reach) > 3.0:  # the refusal names the first via-point beyond the tolerance
         assert f"no closer than {next(d for d in reach if d > 3.0):.1f} mm" in line
     for bad in (["--move-mm", "5", "2"], ["--n", "0"], ["--task", str(tmp_path / "none.json")]):

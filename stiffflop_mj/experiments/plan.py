@@ -100,8 +100,9 @@ def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonst
 @dataclass(frozen=True, eq=False)
 class SubPlan:
     """One sub-experiment (one task) ready to run: its jobs, its controlled point's control, the initial
-    policy's evaluation, motion (T, D) and body (T, P, 3), and the paper's start's evaluation (``initial``
-    itself unless the initial policy was adapted to the task)."""
+    policy's evaluation, motion (T, D) and body (T, P, 3), the paper's start's evaluation (``initial``
+    itself unless the initial policy was adapted to the task) and what the runs cannot meet, one line each
+    (``PointControl.warnings``)."""
 
     name: str
     task: Task
@@ -113,6 +114,7 @@ class SubPlan:
     q_init: np.ndarray
     body_init: np.ndarray
     reference: Evaluation
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,7 +160,9 @@ def plan_experiment(settings: ExperimentSettings, out: Path, *, resume: bool = F
         paper = prep.paper_start
         reference = initial if paper is None else evaluate_policy(paper, task, paper.policy0, run_backend, rconf,
                                                                   planner=planner)[0]  # fmt: skip
-        subs.append(SubPlan(name, task, prep, control, sub_out, jobs, initial, q_init, body_init, reference))
+        warnings = tuple(control.warnings(reference, arm.length_m))
+        subs.append(SubPlan(name, task, prep, control, sub_out, jobs, initial, q_init, body_init, reference,
+                            warnings))  # fmt: skip
     return Plan(settings, out, action, config, demo, subs, t_start)
 
 

@@ -37,7 +37,7 @@ from stiffflop_mj.transfer.task import Task
 Array = NDArray[np.float64]
 
 __all__ = ["POINTS", "ControlledPoint", "MidpointControl", "MidpointPoint", "PointControl", "TipControl", "TipPoint",
-           "midpoint_criteria"]
+           "midpoint_criteria", "via_limits_m"]
 
 
 class PointControl(Protocol):
@@ -51,6 +51,8 @@ class PointControl(Protocol):
     def finisher(self, planner: Planner | None) -> Finisher | None: ...
 
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]: ...
+
+    def warnings(self, demo: Evaluation, arm_length_m: float) -> list[str]: ...
 
 
 @dataclass(frozen=True)
@@ -68,17 +70,22 @@ class TipControl:
     def figures(self, records: dict[int, RunRecord], demo: Evaluation, arm_length_m: float) -> dict[str, Any]:
         return {}
 
+    def warnings(self, demo: Evaluation, arm_length_m: float) -> list[str]:
+        return []
+
 
 @dataclass(frozen=True, eq=False)
 class MidpointControl:
     """The mid-point is the controlled point: ``tip_command`` (T, 3) [m] the surgeon's cut at the tip,
     ``q_ref`` (T, 3K) [m] the reference solution the nullspace planner starts from, ``reach_m`` (J, T) [m]
     how near the planner brings the point to each via-point over time (``MidpointReach.profile_m``; the
-    finish aims where it can, None: where the planned point passes)."""
+    finish aims where it can, None: where the planned point passes) and ``reach_distance_m`` (J,) [m] the
+    closest it brings it while the via-point's mask is active (``MidpointReach.distance_m``; None: unknown)."""
 
     tip_command: Array
     q_ref: Array
     reach_m: Array | None = None
+    reach_distance_m: Array | None = None
 
     def planner(self, backend: Backend, task: Task, config: RefinementConfig) -> Planner | None:
         if config.point_s is None:
@@ -117,8 +124,23 @@ class MidpointControl:
         out["criteria"] = midpoint_criteria(np.array([r.final.via_point_distance_m for r in finals]),
                                             np.array([r.final.violation_steps for r in finals]),
                                             tip_err.max(axis=1), trocar, demo.via_point_distance_m,
-                                            arm_length_m)  # fmt: skip
+                                            arm_length_m, reach_m=self.reach_distance_m)  # fmt: skip
         return out
+
+    def warnings(self, demo: Evaluation, arm_length_m: float) -> list[str]:
+        """One line per via-point the planner cannot bring the mid-point within the §5.2 criterion's distance
+        of (:func:`midpoint_criteria` against ``demo``, the paper's start) while its mask is active (the reach
+        check's distance): the experiment runs, but its runs are not expected to meet that criterion."""
+        if self.reach_distance_m is None:
+            return []
+        demo_m = np.asarray(demo.via_point_distance_m, dtype=float)
+        limit = via_limits_m(demo_m, arm_length_m)
+        reach = self.reach_distance_m
+        return [f"via_points[{j}]: the planner brings the mid-point no closer than {reach[j] * 1e3:.2f} mm to it "
+                f"while its mask is active, and the §5.2 criterion asks {limit[j] * 1e3:.2f} mm (half the paper's "
+                f"start's {demo_m[j] * 1e3:.2f} mm, at least 1 % of the arm's length): the runs are not expected "
+                "to meet it"
+                for j in np.flatnonzero(reach > limit)]  # fmt: skip
 
 
 def _finish_summary(records: list[RunRecord]) -> dict[str, Any]:
@@ -140,20 +162,29 @@ TIP_TRACKING_LIMIT = 0.01  # the tip's largest distance from the surgeon's cut, 
 TROCAR_LIMIT_M = 0.002  # the backbone's largest distance from the trocar port [m]
 
 
+def via_limits_m(demo_via_m: Array, arm_length_m: float) -> Array:
+    """The §5.2 criterion's distance per via-point [m]: max(half the demonstration's distance
+    ``demo_via_m`` (J,), 1 % of the arm length)."""
+    return np.maximum(np.asarray(demo_via_m, dtype=float) / 2, TIP_TRACKING_LIMIT * arm_length_m)
+
+
 def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: ArrayLike, trocar_max_m: ArrayLike,
-                      demo_via_m: ArrayLike, arm_length_m: float) -> dict[str, Any]:  # fmt: skip
+                      demo_via_m: ArrayLike, arm_length_m: float, *,
+                      reach_m: ArrayLike | None = None) -> dict[str, Any]:  # fmt: skip
     """How many of R runs meet each criterion of the mid-point experiment (paper §5.2: the refined mid-point
     "passes closer to the via-points than the initial demonstration" without interfering with the
     teleoperation) and all of them: ``sphere`` the body's surface clear of the sphere at every step
     (``violation_steps`` (R,) 0), ``via`` every via-point within max(half the demonstration's distance
     ``demo_via_m`` (J,) (its policy, the paper's start), 1 % of the arm length) (``via_m`` (R, J) [m]),
     ``tip`` the tip within 1 % of the arm length of the cut throughout (``tip_max_m`` (R,)), ``trocar`` the
-    backbone within 2 mm of the port (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m]."""
+    backbone within 2 mm of the port (``trocar_max_m`` (R,)). Returns the counts, the runs and the limits [m];
+    given ``reach_m`` (J,) [m], the closest the planner brings the point to each via-point (the reach
+    check's), also those and ``beyond_reach``, the via-points whose limit is nearer than that."""
     via, demo = np.atleast_2d(np.asarray(via_m, dtype=float)), np.asarray(demo_via_m, dtype=float)
     if demo.shape != via.shape[1:]:
         raise ValueError(f"midpoint_criteria: demo_via_m {demo.shape} must give one distance per via-point of "
                          f"via_m {via.shape}")  # fmt: skip
-    via_limit = np.maximum(demo / 2, TIP_TRACKING_LIMIT * arm_length_m)
+    via_limit = via_limits_m(demo, arm_length_m)
     tip_limit = TIP_TRACKING_LIMIT * arm_length_m
     met = {
         "sphere": np.asarray(violation_steps) == 0,
@@ -165,13 +196,21 @@ def midpoint_criteria(via_m: ArrayLike, violation_steps: ArrayLike, tip_max_m: A
     if len(set(shapes.values())) != 1:
         raise ValueError(f"midpoint_criteria: one value per run for every criterion, got shapes {shapes}")
     every = np.logical_and.reduce(list(met.values()))
-    return {
+    out: dict[str, Any] = {
         "runs": int(every.size),
         "met": {k: int(v.sum()) for k, v in met.items()},
         "all": int(every.sum()),
         "all_rate_ci95": success_interval(int(every.sum()), int(every.size)),
         "limits_m": {"via": via_limit.tolist(), "tip": tip_limit, "trocar": TROCAR_LIMIT_M},
     }
+    if reach_m is not None:
+        reach = np.asarray(reach_m, dtype=float)
+        if reach.shape != demo.shape:
+            raise ValueError(f"midpoint_criteria: reach_m {reach.shape} must give one distance per via-point of "
+                             f"via_m {via.shape}")  # fmt: skip
+        out["reach_m"] = reach.tolist()
+        out["beyond_reach"] = np.flatnonzero(reach > via_limit).tolist()
+    return out
 
 
 class ControlledPoint(Protocol):
@@ -296,7 +335,7 @@ class MidpointPoint:
                 check_midpoint_reach(reach, task, arm, backend.name)
             except ValueError as err:
                 raise ValueError(f"{name}: {err}") from None
-            out[name] = (prepared, MidpointControl(tip, q_ref, reach.profile_m))
+            out[name] = (prepared, MidpointControl(tip, q_ref, reach.profile_m, reach.distance_m))
         return out
 
 

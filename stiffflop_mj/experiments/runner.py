@@ -7,6 +7,7 @@ The file layout is described in ``experiments.outputs``.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ def finish_sub_experiment(settings: ExperimentSettings, sub: SubPlan, runs: RunS
                             tip_command=sub.control.tip_command)  # fmt: skip
     summary = summarize(settings, sub.task, sub.prepared, sub.initial, runs, wall_s, reference=sub.reference)
     summary.update(sub.control.figures(runs.records, sub.reference, sub.prepared.arm.length_m))
+    summary["warnings"] = list(sub.warnings)
     summary["figures"] = figures
     write_json(sub.out / "summary.json", summary)
     return summary
@@ -67,6 +69,8 @@ def execute_experiment(
     open_plan(plan)
     summaries: dict[str, Any] = {}
     for sub in plan.subs:
+        for line in sub.warnings:
+            print(f"warning: {sub.name}: {line}", file=sys.stderr)
         t0 = time.perf_counter()
         progress = RunProgress(len(sub.jobs), int(settings.iterations or 0) + 1, label=sub.name,
                                enabled=settings.progress)  # fmt: skip

@@ -154,6 +154,8 @@ def _point_line(summary: dict[str, Any]) -> str:
     if crit:
         met = ", ".join(f"{k} {v}" for k, v in crit["met"].items())
         line += f"; §5.2 criteria met by {crit['all']}/{crit['runs']} runs ({met})"
+        line += "".join(f" (via-point {j} reachable to {crit['reach_m'][j] * 1e3:.2f} mm, the criterion "
+                        f"{crit['limits_m']['via'][j] * 1e3:.2f} mm)" for j in crit.get("beyond_reach", []))
     finish = summary.get("finish")
     if finish and crit:  # both come from the finished runs' records
         line += f"; finish ({finish['corrections']} corrections) changed {finish['runs_changed']}/{crit['runs']} runs"

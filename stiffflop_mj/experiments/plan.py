@@ -101,7 +101,8 @@ def load_demonstration(settings: ExperimentSettings, demo_task: Task) -> Demonst
 class SubPlan:
     """One sub-experiment (one task) ready to run: its jobs, its controlled point's control, the initial
     policy's evaluation, motion (T, D) and body (T, P, 3), the paper's start's evaluation (``initial``
-    itself unless the initial policy was adapted to the task) and what the runs cannot meet, one line each
+    itself unless the initial policy was adapted to the task) and what the runs are not expected to meet, one
+    line each
     (``PointControl.warnings``)."""
 
     name: str

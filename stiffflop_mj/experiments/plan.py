@@ -102,8 +102,7 @@ class SubPlan:
     """One sub-experiment (one task) ready to run: its jobs, its controlled point's control, the initial
     policy's evaluation, motion (T, D) and body (T, P, 3), the paper's start's evaluation (``initial``
     itself unless the initial policy was adapted to the task) and what the runs are not expected to meet, one
-    line each
-    (``PointControl.warnings``)."""
+    line each (``PointControl.warnings``)."""
 
     name: str
     task: Task

@@ -32,8 +32,9 @@ from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.backends import PhysicsBackend
 from stiffflop_mj.transfer.demonstration import Demonstration
 from stiffflop_mj.transfer.midpoint import REACH_CORRECTIONS, check_midpoint_reach, midpoint_reach, prepare_midpoint
-from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE
-from stiffflop_mj.transfer.task import default_task_path, load_task
+from stiffflop_mj.transfer.objectives import SUCCESS_TOLERANCE, Evaluation
+from stiffflop_mj.transfer.refinement import Prepared, RefinementConfig, evaluate_policy
+from stiffflop_mj.transfer.task import Task, default_task_path, load_task
 
 
 def draw(raw: dict, rng: np.random.Generator, move_m: tuple[float, float]) -> np.ndarray:
@@ -61,6 +62,17 @@ def start_line(candidates: dict) -> str:
     return f", start moved onto {parts[0]} (" + "; ".join(parts[1:]) + ")" if len(parts) > 1 else f", start {parts[0]}"
 
 
+def paper_start(prep: Prepared, task: Task, backend: PhysicsBackend, config: RefinementConfig,
+                control: MidpointControl) -> Evaluation:
+    """The paper's start executed on the arm alone: the start candidate "none" where the adapted start's
+    search tried it, else evaluated here (a local search over many via-points need not try it)."""
+    if "none" in prep.start_candidates:
+        return prep.start_candidates["none"]
+    paper = prep.paper_start if prep.paper_start is not None else prep
+    planner = control.planner(backend, task, config)
+    return evaluate_policy(paper, task, paper.policy0, backend, config, planner=planner)[0]
+
+
 def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tuple[str, bool, bool]:
     """(", reach [...] mm, start ...: accepted[; warning: ...]" or ": refused: why", accepted, warned) for the
     task at ``path``, as ``stiffflop experiment`` checks it (the reach, the start and the warning: mid-point
@@ -79,7 +91,7 @@ def judge(path: Path, settings: ExperimentSettings, demo: Demonstration) -> tupl
             check_midpoint_reach(reach, task, arm, "physics")
             line += start_line(prep.start_candidates)
             control = MidpointControl(tip, q_ref, reach.profile_m, reach.distance_m)
-            warnings = control.warnings(prep.start_candidates["none"], arm.length_m)
+            warnings = control.warnings(paper_start(prep, task, backend, config, control), arm.length_m)
     except ValueError as err:
         return f"{line}: refused: {err}", False, False
     return f"{line}: accepted" + "".join(f"; warning: {w}" for w in warnings), True, bool(warnings)

@@ -453,6 +453,19 @@ def test_midpoint_control_warns_of_a_criterion_beyond_the_planners_reach():
     assert TipControl().warnings(demo, 0.15) == []
 
 
+def test_warnings_are_printed_one_line_each_on_stderr(capsys):
+    """The runner and the sweep print a sub-experiment's warnings before its runs, labelled, one per line."""
+    from stiffflop_mj.experiments.runner import print_warnings
+
+    print_warnings("cell_a/mv_4", ("via_points[0]: first", "via_points[1]: second"))
+    out = capsys.readouterr()
+    assert out.out == ""
+    assert out.err.splitlines() == ["warning: cell_a/mv_4: via_points[0]: first",
+                                    "warning: cell_a/mv_4: via_points[1]: second"]  # fmt: skip
+    print_warnings("x", ())
+    assert capsys.readouterr().err == ""
+
+
 def test_physics_plan_is_commanded_as_planned_at_the_edge_of_the_chambers_range():
     """A refined mid-point motion that holds the mid-point near via1 at the edge of the chambers' range
     (tests/data/midpoint_edge_motion.csv): planned with the two smoothing rounds alone, the plan leaves

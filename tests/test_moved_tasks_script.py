@@ -69,3 +69,30 @@ def test_a_task_the_experiment_refuses_is_refused_in_one_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert "via_points[0]" in err[-1] and "5.0 mm from the sphere's surface" in err[-1]
     assert not (tmp_path / "o").exists()
+
+
+def test_the_paper_start_is_evaluated_when_the_start_search_did_not_try_it(experiment_script) -> None:
+    """The warning's reference is the paper's start on the arm alone: the start search's "none" candidate,
+    or, where a search over many via-points did not try it, the paper's start evaluated the same way (the
+    same figures on the shipped task, its candidate removed)."""
+    import dataclasses
+
+    from stiffflop_mj.experiments.plan import load_demonstration
+    from stiffflop_mj.experiments.points import MidpointControl
+    from stiffflop_mj.experiments.settings import build_settings
+    from stiffflop_mj.transfer.backends import PhysicsBackend
+    from stiffflop_mj.transfer.midpoint import prepare_midpoint
+
+    script = experiment_script("moved_tasks")
+    path = default_task_path("midpoint")
+    settings = build_settings("midpoint", task_paths=(str(path),))
+    task, arm, config = load_task(path), settings.arm(), settings.refinement()
+    backend = PhysicsBackend(arm, duration_s=task.duration_s)
+    prep, tip, q_ref = prepare_midpoint(arm, task, load_demonstration(settings, settings.demo_task), config,
+                                        adapt=True, backend=backend)  # fmt: skip
+    control = MidpointControl(tip, q_ref)
+    tried = script.paper_start(prep, task, backend, config, control)
+    assert tried is prep.start_candidates["none"]
+    again = script.paper_start(dataclasses.replace(prep, start_candidates={}), task, backend, config, control)
+    assert again.ret == pytest.approx(tried.ret, abs=1e-9)
+    assert again.via_point_distance_m == pytest.approx(tried.via_point_distance_m, abs=1e-9)

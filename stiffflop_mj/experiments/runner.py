@@ -21,7 +21,14 @@ from stiffflop_mj.experiments.results import RunSet
 from stiffflop_mj.experiments.settings import ExperimentSettings
 from stiffflop_mj.experiments.summary import summarize, variants_summary
 
-__all__ = ["execute_experiment", "finish_experiment", "finish_sub_experiment"]
+__all__ = ["execute_experiment", "finish_experiment", "finish_sub_experiment", "print_warnings"]
+
+
+def print_warnings(label: str, warnings: tuple[str, ...]) -> None:
+    """A sub-experiment's warnings (``SubPlan.warnings``), one "warning: LABEL: ..." line each on stderr,
+    before its runs."""
+    for line in warnings:
+        print(f"warning: {label}: {line}", file=sys.stderr)
 
 
 def finish_sub_experiment(settings: ExperimentSettings, sub: SubPlan, runs: RunSet, wall_s: float) -> dict[str, Any]:
@@ -69,8 +76,7 @@ def execute_experiment(
     open_plan(plan)
     summaries: dict[str, Any] = {}
     for sub in plan.subs:
-        for line in sub.warnings:
-            print(f"warning: {sub.name}: {line}", file=sys.stderr)
+        print_warnings(sub.name, sub.warnings)
         t0 = time.perf_counter()
         progress = RunProgress(len(sub.jobs), int(settings.iterations or 0) + 1, label=sub.name,
                                enabled=settings.progress)  # fmt: skip

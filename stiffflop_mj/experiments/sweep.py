@@ -30,7 +30,7 @@ from stiffflop_mj.experiments.plan import RERUN_KEYS, Plan, config_dict, open_pl
 from stiffflop_mj.experiments.progress import RunProgress
 from stiffflop_mj.experiments.registry import EXPERIMENTS
 from stiffflop_mj.experiments.results import RunOutcome, RunSet
-from stiffflop_mj.experiments.runner import finish_experiment, finish_sub_experiment
+from stiffflop_mj.experiments.runner import finish_experiment, finish_sub_experiment, print_warnings
 from stiffflop_mj.experiments.settings import ExperimentSettings, build_settings
 from stiffflop_mj.transfer.task import default_task_path
 
@@ -127,6 +127,7 @@ def execute_sweep(
             continue
         open_plan(plan)
         for s, sub in enumerate(plan.subs):
+            print_warnings(f"{cells[c][0]}/{sub.name}", sub.warnings)
             jobs.extend(sub.jobs)
             owners.extend((c, s, job.index) for job in sub.jobs)
     iterations = max((int(settings.iterations or 0) for _, settings in cells), default=0)

@@ -67,6 +67,10 @@ from stiffflop_mj.physics.sim import (
     fit_q,
     place_chain,
 )
+from stiffflop_mj.physics.stability import (
+    integral_gain_limit_per_s,
+    stable_integral_gain_per_s,
+)
 
 __all__ = [
     "ArmParams",
@@ -97,6 +101,7 @@ __all__ = [
     "execute_in_simulation",
     "fast_execute_params",
     "fit_q",
+    "integral_gain_limit_per_s",
     "load_scene_model",
     "motion_joint_loads",
     "motion_loads",
@@ -114,6 +119,7 @@ __all__ = [
     "scene_xml",
     "servo_plan",
     "shape_from_q",
+    "stable_integral_gain_per_s",
     "write_arm_xml",
     "write_module_json",
     "write_scene_xml",

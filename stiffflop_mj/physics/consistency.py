@@ -15,8 +15,12 @@ Reachability is reported from what the closed loop did, not from the feedforward
 ``reachable`` when the closed loop holds it (``ShapeController.drive`` converged to its tolerance, 0.05 %
 of K L0 on every segment end, with the arm at rest). Otherwise ``reason`` names why: the chambers whose
 final pressure sits at a bound (``seg2/chamber3 at p_max``), the chambers whose feedforward pressure is
-outside [0, p_max] (``feedforward needs -1.2 kPa``), or that the arm did not settle in time. The
-feedforward's own verdict is kept as ``feedforward_in_range``.
+outside [0, p_max] (``feedforward needs -1.2 kPa``), that the arm is unstable at the shape without
+feedback (it buckles under gravity: no integral gain keeps the loop stable, ``physics.stability``), or that
+the arm did not settle in time. The feedforward's own verdict is kept as ``feedforward_in_range``.
+The closed loop's integral gain is ``physics.stability``'s at each target (``integral_gain_per_s`` per
+row): with more segments the arm's slowest modes are slower and less damped, and a fixed gain that holds
+three segments sets four swaying.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from numpy.typing import NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
 from stiffflop_mj.physics.arm_model import ArmParams
-from stiffflop_mj.physics.control import ShapeController, q_from_shape, shape_from_q
+from stiffflop_mj.physics.control import DriveResult, ShapeController, q_from_shape, shape_from_q
 from stiffflop_mj.physics.sim import Simulation
 
 __all__ = ["evaluate", "random_configurations"]
@@ -66,11 +70,11 @@ def random_configurations(params: ArmParams, n: int, rng: np.random.Generator, *
     return out
 
 
-def _saturation(params: ArmParams, ff_raw: Array, final: Array, converged: bool, tip_pct: float,
-                drive_max_s: float) -> str | None:
+def _saturation(params: ArmParams, ff_raw: Array, res: DriveResult, tip_pct: float) -> str | None:
     """Why a configuration is not held (module docstring), or None when it is."""
-    if converged:
+    if res.converged:
         return None
+    final = res.pressures_pa
     p_max = params.p_max_pa
     reasons = []
     for (i, j), p in np.ndenumerate(final):
@@ -82,8 +86,12 @@ def _saturation(params: ArmParams, ff_raw: Array, final: Array, converged: bool,
             reasons.append(f"{name} at {bound}{needs}")
         elif needs:
             reasons.append(f"{name}{needs}")
+    if not reasons and res.integral_gain_per_s == 0:
+        why = " (it buckles under gravity)" if params.gravity else ""
+        return (f"unstable at this shape without feedback{why}, which integral feedback cannot hold "
+                f"(tip {tip_pct:.2f} % of K L0 away after {res.time_s:.3g} s)")
     if not reasons:
-        return f"not settled within {drive_max_s:g} s (tip {tip_pct:.2f} % of K L0 away, no chamber saturated)"
+        return f"not settled within {res.time_s:.3g} s (tip {tip_pct:.2f} % of K L0 away, no chamber saturated)"
     return "; ".join(reasons)
 
 
@@ -96,7 +104,7 @@ def _backbone_deviation(arm: ContinuumArm, q: Array, backbone: Array, n_per_link
 
 
 def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settle_max_s: float = 3.0,
-             drive_max_s: float = 6.0, progress: Any = None) -> dict[str, Any]:
+             drive_max_s: float | None = None, progress: Any = None) -> dict[str, Any]:
     """Open- and closed-loop consistency of the physics arm with the analytic model for targets (M, 3K) [m].
 
     Returns the JSON-ready report (module docstring); errors in percent of K L0.
@@ -129,7 +137,7 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
         closed_tip = _tip_error(arm, q, sim.tip()) * scale
         closed_bb = _backbone_deviation(arm, q, sim.backbone(n_per_link), n_per_link) * scale
         ff_raw = ctrl.load(shape_from_q(q, params.rest_length_m)) @ Cinv.T
-        reason = _saturation(params, ff_raw, res.pressures_pa, res.converged, closed_tip, drive_max_s)
+        reason = _saturation(params, ff_raw, res, closed_tip)
         rows.append({
             "index": m,
             "q_over_L0": (q / params.rest_length_m).round(6).tolist(),
@@ -141,6 +149,7 @@ def evaluate(q_targets: Array, *, params: ArmParams, n_per_link: int = 20, settl
             "open_loop_backbone_deviation_pct": open_bb,
             "closed_loop_converged": res.converged,
             "closed_loop_time_s": res.time_s,
+            "integral_gain_per_s": res.integral_gain_per_s,
             "closed_loop_tip_error_pct": closed_tip,
             "backbone_deviation_pct": closed_bb,
             "pressures_kpa": (res.pressures_pa / 1e3).round(3).tolist(),

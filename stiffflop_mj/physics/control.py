@@ -1,17 +1,17 @@
 """Shape control of the soft arm: target internal variables q = [Q_1..Q_K] -> chamber pressures.
 
-Per segment the controller works in *shape coordinates* ``s = (Theta_x, Theta_y, dL)``: the bend rotation
-vector of the constant-curvature link (beta about ``(-sin a, cos a, 0)``, so ``Theta = beta (-sin a,
-cos a)``) and the elongation ``dL = L - L0``. They are smooth functions of Q_i (also through the straight
-link) and the arm's statics is linear in them (see ``arm_model``): ``diag(K_b, K_b, K_a) s = C p + G``
-with C the (3, 3) chamber matrix and G the generalized gravity load of the segment (zero without gravity).
+Per segment the controller works in *shape coordinates* ``s = (Theta_x, Theta_y, dL)``
+(``physics.shape_coordinates``, whose functions this module also exports): the arm's statics is linear
+in them (see ``arm_model``): ``diag(K_b, K_b, K_a) s = C p + G`` with C the (3, 3) chamber matrix and G
+the generalized gravity load of the segment (zero without gravity).
 
 - **Feedforward** (inverse statics of the analytic model): ``p = C^-1 (S s* - G)``, clipped to
   [0, p_max]. Given a MuJoCo model of the arm, G (and, along a moving target, the inertial loads) is
   computed at the analytic target shape with MuJoCo's RNE and projected on s; a moving target adds the
   Kelvin-Voigt damping term ``S relaxation_time_s ds*/dt`` that cancels the arm's lag.
 - **Feedback**: an integral term on the measured shape, ``z += k_i dt (s* - s_measured)``, acting as
-  ``C^-1 S z``, with back-calculation anti-windup when a pressure saturates.
+  ``C^-1 S z``, with back-calculation anti-windup when a pressure saturates; k_i by default the stable
+  gain of ``physics.stability`` (it falls with the number of segments).
 
 ``execute`` runs a whole trajectory (the physics backend of the learning experiments).
 """
@@ -27,11 +27,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from stiffflop_mj.kinematics.arm import ContinuumArm
-from stiffflop_mj.kinematics.link import shape_of_links, sinc
 from stiffflop_mj.kinematics.tasks import ShapeLimits
 from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.chain_loads import ChainLoads
+from stiffflop_mj.physics.shape_coordinates import (
+    check_segments,
+    pressures_from_q,
+    q_from_pressures,
+    q_from_shape,
+    segment_stiffness,
+    shape_from_q,
+)
 from stiffflop_mj.physics.sim import Simulation
+from stiffflop_mj.physics.stability import stable_integral_gain_per_s
 
 __all__ = [
     "DriveResult",
@@ -54,76 +62,8 @@ Array = NDArray[np.float64]
 
 
 # --------------------------------------------------------------------------------------------------
-# Shape coordinates
+# Actuation limits
 # --------------------------------------------------------------------------------------------------
-def shape_from_q(q: ArrayLike, rest_length_m: float) -> Array:
-    """Shape coordinates of each link: q (..., 3K) [m] -> s (..., K, 3) = (Theta_x, Theta_y [rad], dL [m])."""
-    Q = np.asarray(q, dtype=np.float64)
-    if Q.ndim == 0 or Q.shape[-1] % 3:
-        raise ValueError(f"q: expected a trailing dimension 3K, got shape {Q.shape}")
-    if not np.isfinite(Q).all():
-        raise ValueError("q: contains NaN or inf")
-    Q = Q.reshape(Q.shape[:-1] + (-1, 3))
-    r = np.hypot(Q[..., 0], Q[..., 1])
-    n2 = np.sum(Q * Q, axis=-1)
-    if ((Q[..., 2] <= 0) & (r <= 1e-12 * np.abs(Q[..., 2]))).any() or (n2 <= 0).any():
-        raise ValueError("q: a link has zero length or is folded onto its own axis")
-    return shape_of_links(Q, r, n2, rest_length_m)  # shape_unchecked, its hypot and |Q|^2 reused
-
-
-def q_from_shape(s: ArrayLike, rest_length_m: float) -> Array:
-    """Inverse of ``shape_from_q``: s (..., K, 3) -> q (..., 3K) [m]."""
-    S = np.asarray(s, dtype=np.float64)
-    if S.ndim < 2 or S.shape[-1] != 3:
-        raise ValueError(f"s: expected shape (..., K, 3), got {S.shape}")
-    beta = np.hypot(S[..., 0], S[..., 1])
-    length = rest_length_m + S[..., 2]
-    half = 0.5 * length * sinc(0.5 * beta) ** 2
-    Q = np.stack([half * S[..., 1], -half * S[..., 0], length * sinc(beta)], axis=-1)
-    return Q.reshape(S.shape[:-2] + (-1,))
-
-
-def _stiffness(params: ArmParams) -> Array:
-    return np.array([params.bend_stiffness_nm_per_rad, params.bend_stiffness_nm_per_rad,
-                     params.axial_stiffness_n_per_m])
-
-
-def pressures_from_q(params: ArmParams, q: ArrayLike) -> Array:
-    """The chamber pressures that hold q against the springs alone, as fractions of p_max:
-    q (..., 3K) [m] -> u (..., 3K) = C^-1 S s / p_max, three chambers per segment (no gravity or motion
-    loads; the arm holds u within [0, 1] only at rest). Inverse: :func:`q_from_pressures`."""
-    _check_segments(params, q, "q")
-    s = shape_from_q(q, params.rest_length_m)
-    u = (_stiffness(params) * s) @ np.linalg.inv(params.chamber_matrix()).T / params.p_max_pa
-    return u.reshape(s.shape[:-2] + (-1,))
-
-
-def _check_segments(params: ArmParams, a: ArrayLike, name: str) -> None:
-    """ValueError unless a's trailing dimension is the arm's 3K."""
-    shape = np.shape(a)
-    if not shape or shape[-1] != 3 * params.n_segments:
-        raise ValueError(f"{name}: expected a trailing dimension {3 * params.n_segments} (3 per segment, "
-                         f"K = {params.n_segments}), got shape {shape}")
-
-
-def q_from_pressures(params: ArmParams, u: ArrayLike, *, within_limits: bool = False) -> Array:
-    """Inverse of :func:`pressures_from_q`: spring pressures / p_max u (..., 3K) -> q (..., 3K) [m].
-    ``within_limits``: the shape is first clipped to the kinematic limits (bend at most max_bend_rad at its
-    direction, length within [L0, (1 + max_elongation) L0], as ``ContinuumArm.clip_to_limits``), so
-    that pressures far beyond them do not wrap the arc around."""
-    U = np.asarray(u, dtype=np.float64)
-    _check_segments(params, U, "u")
-    if not np.all(np.isfinite(U)):
-        raise ValueError("u: contains NaN or inf")
-    P = U.reshape(U.shape[:-1] + (-1, 3)) * params.p_max_pa
-    s = P @ params.chamber_matrix().T / _stiffness(params)
-    if within_limits:
-        beta = np.hypot(s[..., 0], s[..., 1])
-        s[..., :2] *= np.minimum(1.0, params.max_bend_rad / np.maximum(beta, 1e-300))[..., None]
-        s[..., 2] = np.clip(s[..., 2], 0.0, params.max_elongation * params.rest_length_m)
-    return q_from_shape(s, params.rest_length_m)
-
-
 def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike | None = None) -> Array:
     """Configurations the chambers can hold: q (..., 3K) -> (..., 3K) [m].
 
@@ -136,13 +76,13 @@ def clip_to_actuation(params: ArmParams, q: ArrayLike, *, load_offset: ArrayLike
     supply (gravity, inertia; ``ShapeController.load`` minus the springs), held fixed.
     """
     C = params.chamber_matrix()
-    _check_segments(params, q, "q")
+    check_segments(params, q, "q")
     s = shape_from_q(q, params.rest_length_m)
     g = 0.0 if load_offset is None else np.asarray(load_offset, dtype=np.float64)
     if load_offset is not None and (np.shape(g)[-2:] != (params.n_segments, 3) or not np.all(np.isfinite(g))):
         raise ValueError(f"load_offset: expected finite loads of shape (..., {params.n_segments}, 3), got shape "
                          f"{np.shape(g)}")
-    return _clip_shapes(params, q, s, g, _stiffness(params), C, np.linalg.inv(C).T)
+    return _clip_shapes(params, q, s, g, segment_stiffness(params), C, np.linalg.inv(C).T)
 
 
 def clip_motion_to_actuation(ctrl: ShapeController, q_traj: ArrayLike, duration_s: float) -> Array:
@@ -187,7 +127,7 @@ def actuation_limits(params: ArmParams, *, margin: float = 0.05, load_offset: Ar
     if not (math.isfinite(margin) and 0.0 <= margin < 0.5):
         raise ValueError(f"margin must be in [0, 0.5), got {margin!r}")
     Cinv = np.linalg.inv(params.chamber_matrix())
-    M = Cinv * _stiffness(params)[None, :] / params.p_max_pa
+    M = Cinv * segment_stiffness(params)[None, :] / params.p_max_pa
     off = None
     if load_offset is not None:
         G = np.asarray(load_offset, dtype=np.float64)
@@ -204,12 +144,14 @@ def actuation_limits(params: ArmParams, *, margin: float = 0.05, load_offset: Ar
 @dataclass(frozen=True)
 class DriveResult:
     """Outcome of ``ShapeController.drive``: converged flag, time spent [s], final position error [m]
-    (max over segment ends of |FK(q_measured) - FK(q_target)|), the final pressures (K, 3) [Pa]."""
+    (max over segment ends of |FK(q_measured) - FK(q_target)|), the final pressures (K, 3) [Pa], the
+    integral gain used [1/s] (0: no gain keeps the loop stable at the target, ``physics.stability``)."""
 
     converged: bool
     time_s: float
     error_m: float
     pressures_pa: Array
+    integral_gain_per_s: float = math.nan
 
 
 class ShapeController:
@@ -220,11 +162,12 @@ class ShapeController:
     ``model``: a model containing the arm; when given, the feedforward includes the chain's gravity and
     inertial loads (MuJoCo's recursive Newton-Euler at the analytic shape); without it, only the
     springs and dampers of the analytic statics.
-    ``integral_gain_per_s``: k_i of the feedback.
+    ``integral_gain_per_s``: k_i of the feedback; default (None) ``physics.stability``'s stable gain, over
+    the whole workspace for ``update`` and ``track``, at the target for ``drive``.
     """
 
     def __init__(self, params: ArmParams | Simulation | ContinuumArm, *, model: mujoco.MjModel | None = None,
-                 integral_gain_per_s: float = 4.0) -> None:
+                 integral_gain_per_s: float | None = None) -> None:
         if isinstance(params, Simulation):
             model = params.model if model is None else model
             params = params.params
@@ -233,15 +176,16 @@ class ShapeController:
         if not isinstance(params, ArmParams):
             raise ValueError(
                 f"params must be an ArmParams, Simulation or ContinuumArm, got {type(params).__name__}")
-        if not (math.isfinite(integral_gain_per_s) and integral_gain_per_s >= 0):
+        self._auto_gain = integral_gain_per_s is None
+        if not (self._auto_gain or (math.isfinite(integral_gain_per_s) and integral_gain_per_s >= 0)):
             raise ValueError(f"integral_gain_per_s must be >= 0, got {integral_gain_per_s!r}")
         self.params = params
-        self.integral_gain_per_s = float(integral_gain_per_s)
+        self._gain = None if integral_gain_per_s is None else float(integral_gain_per_s)
         self._C = params.chamber_matrix()
         self._Cinv = np.linalg.inv(self._C)
         self._CinvT = self._Cinv.T
         self._CT = self._C.T
-        self._S = _stiffness(params)
+        self._S = segment_stiffness(params)
         self._rne: ChainLoads | None = None
         self._motion_cache: tuple[Any, tuple[Any, ...]] | None = None
         if model is not None:
@@ -249,6 +193,13 @@ class ShapeController:
                 raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
             self._rne = ChainLoads(model, params)
         self.reset()
+
+    @property
+    def integral_gain_per_s(self) -> float:
+        """k_i [1/s] of ``update`` and ``track`` (the default computed on first use)."""
+        if self._gain is None:
+            self._gain = stable_integral_gain_per_s(self.params)
+        return self._gain
 
     @property
     def n_segments(self) -> int:
@@ -349,15 +300,17 @@ class ShapeController:
 
     # ---- feedback -------------------------------------------------------------------------------------
     def update(self, sim: Simulation, shape_target: Array, dt_s: float, *, load: Array | None = None,
-               integrate: bool = True) -> Array:
+               integrate: bool = True, gain_per_s: float | None = None) -> Array:
         """One control step: integrate the shape error over dt_s, command and return pressures (K, 3).
 
         ``load`` (K, 3) is the feedforward generalized force for the target (default: its statics);
-        ``integrate=False`` holds the integral (conditional integration during large transients).
+        ``integrate=False`` holds the integral (conditional integration during large transients);
+        ``gain_per_s`` overrides ``integral_gain_per_s`` for this step.
         """
         ff = self.load(shape_target) if load is None else load
         if integrate:
-            self._z += self.integral_gain_per_s * dt_s * (shape_target - sim.measured_shape())
+            ki = self.integral_gain_per_s if gain_per_s is None else gain_per_s
+            self._z += ki * dt_s * (shape_target - sim.measured_shape())
         raw = (ff + self._S * self._z) @ self._CinvT
         if not np.isfinite(raw).all():  # never command NaN pressures: they reach MuJoCo unchecked
             raise ValueError("shape_target, load or dt_s: NaN or inf (the pressures would not be finite)")
@@ -389,23 +342,30 @@ class ShapeController:
         return self.update(sim, s, dt_s, load=self.load(s, v, a))
 
     def drive(self, sim: Simulation, q_target: ArrayLike, *, tol_m: float | None = None,
-              max_time_s: float = 6.0, control_dt_s: float = 0.01, speed_tol_m_per_s: float = 1e-3,
+              max_time_s: float | None = None, control_dt_s: float = 0.01, speed_tol_m_per_s: float = 1e-3,
               integrate_below_m_per_s: float = 0.02, reset: bool = True) -> DriveResult:
         """Closed loop to a fixed target: feedforward + integral feedback until the segment-end position
         error is below tol_m (default 0.05 % of the arm length) and the arm is at rest, or max_time_s.
+        With the default gain, k_i is ``physics.stability``'s stable gain at the target shape; the default
+        max_time_s is 12 time constants 1 / k_i of the integral, at least 6 s.
 
         The integral only runs while the segment ends move slower than integrate_below_m_per_s, so the
         large transient towards a distant target does not wind it up (and excite the arm's sway)."""
         q = self._check_q(q_target)
         p = self.params
         tol = 5e-4 * p.arm_length_m if tol_m is None else float(tol_m)
+        s = shape_from_q(q, p.rest_length_m)
+        ff = self.load(s)
+        ki = self.integral_gain_per_s
+        if self._auto_gain:
+            ki = stable_integral_gain_per_s(p, s, np.clip(ff @ self._CinvT, 0.0, p.p_max_pa))
+        if max_time_s is None:
+            max_time_s = max(6.0, 12.0 / ki) if ki > 0 else 6.0
         for name, v in (("tol_m", tol), ("max_time_s", max_time_s), ("control_dt_s", control_dt_s)):
             if not (math.isfinite(v) and v > 0):  # an infinite time would never end the loop
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
         if reset:
             self.reset()
-        s = shape_from_q(q, p.rest_length_m)
-        ff = self.load(s)
         target_ends = p.arm.link_frames(q)[0]
         n = max(1, round(control_dt_s / sim.timestep))
         dt = n * sim.timestep
@@ -413,7 +373,7 @@ class ShapeController:
         prev = sim.segment_ends()
         err, speed = float("inf"), 0.0
         while sim.time - t0 < max_time_s:
-            pressures = self.update(sim, s, dt, load=ff, integrate=speed < integrate_below_m_per_s)
+            pressures = self.update(sim, s, dt, load=ff, integrate=speed < integrate_below_m_per_s, gain_per_s=ki)
             sim.step(n)
             ends = sim.segment_ends()
             # the analytic kinematics of the measured q passes exactly through the measured ends
@@ -421,8 +381,8 @@ class ShapeController:
             speed = float(np.max(np.linalg.norm(ends - prev, axis=-1))) / dt
             prev = ends
             if err < tol and speed < speed_tol_m_per_s:
-                return DriveResult(True, sim.time - t0, err, pressures)
-        return DriveResult(False, sim.time - t0, err, sim.pressures())
+                return DriveResult(True, sim.time - t0, err, pressures, ki)
+        return DriveResult(False, sim.time - t0, err, sim.pressures(), ki)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from stiffflop_mj.physics.sim import Simulation, place_chain
 from stiffflop_mj.physics.stability import (
     MAX_INTEGRAL_GAIN_PER_S,
     integral_gain_limit_per_s,
+    loop_decay_rate_per_s,
     stable_integral_gain_per_s,
 )
 
@@ -52,6 +53,9 @@ def test_the_limit_separates_a_settling_loop_from_a_swaying_one() -> None:
     q = BENT4 * p.rest_length_m
     limit = _limit(p, q)
     assert 1.0 < limit < MAX_INTEGRAL_GAIN_PER_S  # below the gain the three-segment loop is run with
+    s = shape_from_q(q, p.rest_length_m)
+    pressures = np.clip(ShapeController(Simulation(params=p)).feedforward(q), 0.0, p.p_max_pa).reshape(4, 3)
+    assert loop_decay_rate_per_s(p, s, pressures, 0.8 * limit) > 0 > loop_decay_rate_per_s(p, s, pressures, 1.2 * limit)
     steps = round(1.0 / p.timestep_s)
     below = _loop_errors(p, q, 0.8 * limit, 10.0)  # 20 % below the limit the sway dies out
     assert below[-steps:].max() < 0.5 * below[steps:2 * steps].max()

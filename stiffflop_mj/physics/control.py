@@ -39,7 +39,7 @@ from stiffflop_mj.physics.shape_coordinates import (
     shape_from_q,
 )
 from stiffflop_mj.physics.sim import Simulation
-from stiffflop_mj.physics.stability import stable_integral_gain_per_s
+from stiffflop_mj.physics.stability import loop_decay_rate_per_s, stable_integral_gain_per_s
 
 __all__ = [
     "DriveResult",
@@ -347,7 +347,7 @@ class ShapeController:
         """Closed loop to a fixed target: feedforward + integral feedback until the segment-end position
         error is below tol_m (default 0.05 % of the arm length) and the arm is at rest, or max_time_s.
         With the default gain, k_i is ``physics.stability``'s stable gain at the target shape; the default
-        max_time_s is 12 time constants 1 / k_i of the integral, at least 6 s.
+        max_time_s is 12 time constants of the slowest mode of the loop linearized there, in [6, 60] s.
 
         The integral only runs while the segment ends move slower than integrate_below_m_per_s, so the
         large transient towards a distant target does not wind it up (and excite the arm's sway)."""
@@ -357,10 +357,12 @@ class ShapeController:
         s = shape_from_q(q, p.rest_length_m)
         ff = self.load(s)
         ki = self.integral_gain_per_s
+        pressures = np.clip(ff @ self._CinvT, 0.0, p.p_max_pa)
         if self._auto_gain:
-            ki = stable_integral_gain_per_s(p, s, np.clip(ff @ self._CinvT, 0.0, p.p_max_pa))
-        if max_time_s is None:
-            max_time_s = max(6.0, 12.0 / ki) if ki > 0 else 6.0
+            ki = stable_integral_gain_per_s(p, s, pressures)
+        if max_time_s is None:  # 12 time constants of the loop's slowest mode, at least 6 s
+            decay = loop_decay_rate_per_s(p, s, pressures, ki) if ki > 0 else 0.0
+            max_time_s = min(60.0, max(6.0, 12.0 / decay)) if decay > 0 else 6.0
         for name, v in (("tol_m", tol), ("max_time_s", max_time_s), ("control_dt_s", control_dt_s)):
             if not (math.isfinite(v) and v > 0):  # an infinite time would never end the loop
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")

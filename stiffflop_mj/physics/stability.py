@@ -35,7 +35,8 @@ from stiffflop_mj.physics.arm_model import ArmParams
 from stiffflop_mj.physics.shape_coordinates import segment_stiffness
 from stiffflop_mj.physics.sim import Simulation, place_chain
 
-__all__ = ["GAIN_MARGIN", "MAX_INTEGRAL_GAIN_PER_S", "integral_gain_limit_per_s", "stable_integral_gain_per_s"]
+__all__ = ["GAIN_MARGIN", "MAX_INTEGRAL_GAIN_PER_S", "integral_gain_limit_per_s", "loop_decay_rate_per_s",
+           "stable_integral_gain_per_s"]
 
 Array = NDArray[np.float64]
 
@@ -49,8 +50,20 @@ def _plant(params: ArmParams) -> Simulation:
     return Simulation(params=replace(params, servo_stiffness_ratio=0.0))
 
 
+_LAST: list = []  # the last linearization: (params, shape, pressures) and its matrices
+
+
 def _closed_loop(params: ArmParams, shape: Array, pressures: Array) -> tuple[Array, Array, Array, float]:
     """A (2nv, 2nv), B C^-1 S (2nv, 3K), H (3K, 2nv) of the linearized loop, and the step h [s]."""
+    key = (params, shape.tobytes(), pressures.tobytes())
+    if _LAST and _LAST[0] == key:
+        return _LAST[1]
+    out = _linearize(params, shape, pressures)
+    _LAST[:] = [key, out]
+    return out
+
+
+def _linearize(params: ArmParams, shape: Array, pressures: Array) -> tuple[Array, Array, Array, float]:
     sim = _plant(params)
     m, d = sim.model, sim.data
     mujoco.mj_resetData(m, d)
@@ -76,10 +89,30 @@ def _closed_loop(params: ArmParams, shape: Array, pressures: Array) -> tuple[Arr
     return A, BP, H, m.opt.timestep
 
 
-def _stable(A: Array, BP: Array, H: Array, h: float, gain: float) -> bool:
-    """Spectral radius of the loop with integral gain ``gain`` [1/s] below 1."""
+def _radius(A: Array, BP: Array, H: Array, h: float, gain: float) -> float:
+    """Spectral radius of the loop with integral gain ``gain`` [1/s]."""
     M = np.block([[A, BP], [-gain * h * H, np.eye(H.shape[0])]])
-    return float(np.max(np.abs(np.linalg.eigvals(M)))) < 1.0
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def _stable(A: Array, BP: Array, H: Array, h: float, gain: float) -> bool:
+    return _radius(A, BP, H, h, gain) < 1.0
+
+
+def _checked(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike) -> tuple[Array, Array]:
+    K = params.n_segments
+    s = np.asarray(shape, dtype=np.float64)
+    p = np.asarray(pressures_pa, dtype=np.float64)
+    if s.shape != (K, 3) or p.shape != (K, 3) or not (np.isfinite(s).all() and np.isfinite(p).all()):
+        raise ValueError(f"shape, pressures_pa: expected finite ({K}, 3) arrays, got {s.shape} and {p.shape}")
+    return s, p
+
+
+def loop_decay_rate_per_s(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike, gain_per_s: float) -> float:
+    """The slowest decay rate [1/s] of the linearized loop with integral gain ``gain_per_s`` about the arm
+    posed on ``shape`` at ``pressures_pa`` (as :func:`integral_gain_limit_per_s`); <= 0 when unstable."""
+    A, BP, H, h = _closed_loop(params, *_checked(params, shape, pressures_pa))
+    return -math.log(max(_radius(A, BP, H, h, gain_per_s), 1e-300)) / h
 
 
 def integral_gain_limit_per_s(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike, *,
@@ -87,12 +120,7 @@ def integral_gain_limit_per_s(params: ArmParams, shape: ArrayLike, pressures_pa:
     """The largest integral gain [1/s] (within ``upper_per_s``, to 2 %) for which the shape loop
     linearized about the arm posed on ``shape`` (K, 3) (Theta_x, Theta_y [rad], dL [m] per segment) at
     chamber ``pressures_pa`` (K, 3) is stable; 0 when no gain is (module docstring)."""
-    K = params.n_segments
-    s = np.asarray(shape, dtype=np.float64)
-    p = np.asarray(pressures_pa, dtype=np.float64)
-    if s.shape != (K, 3) or p.shape != (K, 3) or not (np.isfinite(s).all() and np.isfinite(p).all()):
-        raise ValueError(f"shape, pressures_pa: expected finite ({K}, 3) arrays, got {s.shape} and {p.shape}")
-    A, BP, H, h = _closed_loop(params, s, p)
+    A, BP, H, h = _closed_loop(params, *_checked(params, shape, pressures_pa))
     lo = 0.01 * upper_per_s
     if not _stable(A, BP, H, h, lo):
         lo = 1e-3

@@ -162,8 +162,8 @@ class ShapeController:
     ``model``: a model containing the arm; when given, the feedforward includes the chain's gravity and
     inertial loads (MuJoCo's recursive Newton-Euler at the analytic shape); without it, only the
     springs and dampers of the analytic statics.
-    ``integral_gain_per_s``: k_i of the feedback; default (None) ``physics.stability``'s stable gain, over
-    the whole workspace for ``update`` and ``track``, at the target for ``drive``.
+    ``integral_gain_per_s``: k_i of the feedback; default (None) ``physics.stability``'s stable gain: at
+    the straight, fully elongated arm for ``update`` and ``track``, at its target for ``drive``.
     """
 
     def __init__(self, params: ArmParams | Simulation | ContinuumArm, *, model: mujoco.MjModel | None = None,

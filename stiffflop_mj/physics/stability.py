@@ -17,8 +17,9 @@ feedback (an arm buckling under gravity) has the limit 0: integral feedback cann
 ``stable_integral_gain_per_s`` is the gain the controller uses by default: the limit divided by a gain
 margin of 2, at most 4 1/s (the gain the loop was designed with, whose transient the conditional
 integration of ``ShapeController.drive`` keeps from winding up). For the default arm (N = 10, straight,
-every chamber at p_max: the slowest arm of the workspace) it gives 4, 2.1, 0.68 and 0.28 1/s for
-K = 2, 3, 4 and 5 segments.
+every chamber at p_max, the longest arm of the workspace) the limit is 25.1, 8.85, 4.71 and 3.17 1/s for
+K = 2, 3, 4 and 5 segments, and the gain 4, 4, 2.37 and 1.60 1/s; a bent shape under gravity can have a
+lower limit (``ShapeController.drive`` computes it at its target).
 """
 
 from __future__ import annotations
@@ -138,8 +139,8 @@ def integral_gain_limit_per_s(params: ArmParams, shape: ArrayLike, pressures_pa:
 def stable_integral_gain_per_s(params: ArmParams, shape: ArrayLike | None = None,
                                pressures_pa: ArrayLike | None = None) -> float:
     """The integral gain [1/s] with a margin of ``GAIN_MARGIN`` below the limit at ``shape`` and
-    ``pressures_pa`` (default: the whole workspace's lowest, the straight arm with every chamber at
-    p_max), at most ``MAX_INTEGRAL_GAIN_PER_S``."""
+    ``pressures_pa`` (default: the straight arm with every chamber at p_max, the longest arm), at most
+    ``MAX_INTEGRAL_GAIN_PER_S``."""
     if shape is None:
         return _workspace_gain(params)
     limit = integral_gain_limit_per_s(params, shape, pressures_pa, upper_per_s=GAIN_MARGIN * MAX_INTEGRAL_GAIN_PER_S)

@@ -174,3 +174,25 @@ def test_plan_and_fit_helpers() -> None:
         ServoRollouts(p, nthread=0)
     with pytest.raises(ValueError, match="servo_stiffness_ratio > 0"):
         ServoRollouts(fast_execute_params())
+
+
+def test_the_arm_alone_skips_collision_detection_with_the_same_bodies() -> None:
+    """Nothing in the arm alone can touch (conaffinity 0 everywhere): collisions are off, bit for bit the
+    same trials; a model with something to touch keeps them."""
+    import mujoco
+
+    from stiffflop_mj.physics.scene import load_scene_model
+    from stiffflop_mj.physics.sim import skip_collisions_if_contact_free
+
+    p = fast_execute_params(servo_stiffness_ratio=2.0)
+    runner = ServoRollouts(p)
+    contact = mujoco.mjtDisableBit.mjDSBL_CONTACT
+    assert runner.model.opt.disableflags & contact
+    rng = np.random.default_rng(3)
+    trials = [_smooth(p, 101, 2.0, rng) for _ in range(2)]
+    fast = runner.run(trials, 2.0)
+    runner.model.opt.disableflags &= ~int(contact)
+    full = runner.run(trials, 2.0)
+    assert all(np.array_equal(a, b) for a, b in zip(fast, full, strict=True))
+    scene = load_scene_model()
+    assert not skip_collisions_if_contact_free(scene) and not scene.opt.disableflags & contact

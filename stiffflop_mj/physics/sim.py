@@ -91,11 +91,22 @@ def place_chain(model: mujoco.MjModel, data: mujoco.MjData, shape: ArrayLike) ->
     mujoco.mj_forward(model, data)
 
 
+def skip_collisions_if_contact_free(model: mujoco.MjModel) -> bool:
+    """Turn off collision detection (``mjDSBL_CONTACT``) when no two geoms or flexes can touch: no
+    explicit pair and every conaffinity 0, as for the arm alone (its geoms collide with others, never with
+    each other). The physics is the same (no contact could arise); the step is cheaper. Returns whether."""
+    if model.npair or model.geom_conaffinity.any() or (model.nflex and model.flex_conaffinity.any()):
+        return False
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return True
+
+
 class Simulation:
     """The soft arm in MuJoCo. Lengths in m, pressures in Pa, forces in N, time in s.
 
-    ``model=None`` builds the arm alone from ``params``. With a model (e.g. the surgical scene), ``params``
-    defaults to ``ArmParams`` with the model's K and N and must match the model's calibration.
+    ``model=None`` builds the arm alone from ``params`` (collision detection off: nothing to touch). With a
+    model (e.g. the surgical scene), ``params`` defaults to ``ArmParams`` with the model's K and N and must
+    match the model's calibration.
     ``hooks`` are called as ``hook(model, data)`` before every ``mj_step`` (e.g. a pulsating organ).
     ``pressure_noise_pa`` adds seeded zero-mean Gaussian noise to every pressure command (regulator noise).
     Jamming edits ``model.jnt_stiffness``, ``model.dof_damping`` and ``model.qpos_spring`` in place;
@@ -109,6 +120,7 @@ class Simulation:
             if not isinstance(params, ArmParams):
                 raise ValueError(f"params must be an ArmParams, got {type(params).__name__}")
             model = build_arm_spec(params).compile()
+            skip_collisions_if_contact_free(model)
         elif not isinstance(model, mujoco.MjModel):
             raise ValueError(f"model must be a mujoco.MjModel or None, got {type(model).__name__}")
         if not (np.isfinite(pressure_noise_pa) and pressure_noise_pa >= 0):

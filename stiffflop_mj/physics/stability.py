@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import replace
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -51,7 +52,7 @@ def _plant(params: ArmParams) -> Simulation:
     return Simulation(params=replace(params, servo_stiffness_ratio=0.0))
 
 
-_LAST: list = []  # the last linearization: (params, shape, pressures) and its matrices
+_LAST: list[Any] = []  # the last linearization: its key (params, shape, pressures) and its matrices
 
 
 def _closed_loop(params: ArmParams, shape: Array, pressures: Array) -> tuple[Array, Array, Array, float]:
@@ -65,6 +66,7 @@ def _closed_loop(params: ArmParams, shape: Array, pressures: Array) -> tuple[Arr
 
 
 def _linearize(params: ArmParams, shape: Array, pressures: Array) -> tuple[Array, Array, Array, float]:
+    """The matrices of :func:`_closed_loop`, computed on the plant posed on shape (K, 3) at pressures."""
     sim = _plant(params)
     m, d = sim.model, sim.data
     mujoco.mj_resetData(m, d)

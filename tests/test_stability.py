@@ -98,3 +98,11 @@ def test_bad_shapes_are_refused() -> None:
         integral_gain_limit_per_s(p, np.zeros((2, 3)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="expected finite"):
         integral_gain_limit_per_s(p, np.full((3, 3), np.nan), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="pressures_pa: needed"):
+        stable_integral_gain_per_s(p, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="params must be an ArmParams"):
+        integral_gain_limit_per_s("arm", np.zeros((3, 3)), np.zeros((3, 3)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="gain_per_s"):
+        loop_decay_rate_per_s(p, np.zeros((3, 3)), np.zeros((3, 3)), float("nan"))
+    with pytest.raises(ValueError, match="upper_per_s"):
+        integral_gain_limit_per_s(p, np.zeros((3, 3)), np.zeros((3, 3)), upper_per_s=0.0)

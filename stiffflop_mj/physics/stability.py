@@ -102,20 +102,35 @@ def _stable(A: Array, BP: Array, H: Array, h: float, gain: float) -> bool:
     return _radius(A, BP, H, h, gain) < 1.0
 
 
-def _checked(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike) -> tuple[Array, Array]:
+def _checked(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike | None) -> tuple[Array, Array]:
+    """shape and pressures_pa as finite (K, 3) arrays, or ValueError naming what is wrong."""
+    if not isinstance(params, ArmParams):
+        raise ValueError(f"params must be an ArmParams, got {type(params).__name__}")
+    if pressures_pa is None:
+        raise ValueError("pressures_pa: needed with a shape (the chamber pressures [Pa] it is held at)")
     K = params.n_segments
-    s = np.asarray(shape, dtype=np.float64)
-    p = np.asarray(pressures_pa, dtype=np.float64)
+    try:
+        s = np.asarray(shape, dtype=np.float64)
+        p = np.asarray(pressures_pa, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"shape, pressures_pa: expected numeric ({K}, 3) arrays ({err})") from None
     if s.shape != (K, 3) or p.shape != (K, 3) or not (np.isfinite(s).all() and np.isfinite(p).all()):
         raise ValueError(f"shape, pressures_pa: expected finite ({K}, 3) arrays, got {s.shape} and {p.shape}")
     return s, p
 
 
+def _check_gain(name: str, value: float) -> float:
+    if not (isinstance(value, int | float | np.floating | np.integer) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 def loop_decay_rate_per_s(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike, gain_per_s: float) -> float:
     """The slowest decay rate [1/s] of the linearized loop with integral gain ``gain_per_s`` about the arm
     posed on ``shape`` at ``pressures_pa`` (as :func:`integral_gain_limit_per_s`); <= 0 when unstable."""
+    gain = _check_gain("gain_per_s", gain_per_s)
     A, BP, H, h = _closed_loop(params, *_checked(params, shape, pressures_pa))
-    return -math.log(max(_radius(A, BP, H, h, gain_per_s), 1e-300)) / h
+    return -math.log(max(_radius(A, BP, H, h, gain), 1e-300)) / h
 
 
 def integral_gain_limit_per_s(params: ArmParams, shape: ArrayLike, pressures_pa: ArrayLike, *,
@@ -123,15 +138,17 @@ def integral_gain_limit_per_s(params: ArmParams, shape: ArrayLike, pressures_pa:
     """The largest integral gain [1/s] (within ``upper_per_s``, to 2 %) for which the shape loop
     linearized about the arm posed on ``shape`` (K, 3) (Theta_x, Theta_y [rad], dL [m] per segment) at
     chamber ``pressures_pa`` (K, 3) is stable; 0 when no gain is (module docstring)."""
+    upper = _check_gain("upper_per_s", upper_per_s)
+    if upper == 0:
+        raise ValueError("upper_per_s: must be > 0, got 0")
     A, BP, H, h = _closed_loop(params, *_checked(params, shape, pressures_pa))
-    lo = 0.01 * upper_per_s
+    lo, hi = 0.01 * upper, upper
     if not _stable(A, BP, H, h, lo):
-        lo = 1e-3
+        lo, hi = 1e-3, lo
         if not _stable(A, BP, H, h, lo):
             return 0.0
-    if _stable(A, BP, H, h, upper_per_s):
-        return upper_per_s
-    hi = upper_per_s
+    elif _stable(A, BP, H, h, upper):
+        return upper
     while hi / lo > 1.02:
         mid = math.sqrt(lo * hi)
         lo, hi = (mid, hi) if _stable(A, BP, H, h, mid) else (lo, mid)
